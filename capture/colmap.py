@@ -1,0 +1,210 @@
+"""COLMAP text models (cameras.txt, images.txt, points3D.txt) and pycolmap conversion.
+
+Reading is our own strict parser so that errors name the file, line and field;
+writing uses 17 significant digits so float64 poses survive the round trip.
+"""
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .camera import CAMERA_MODELS, Camera
+from .files import CaptureError, write_text
+from .pose import Pose
+
+
+@dataclass
+class Points3D:
+    """Sparse points: xyz (N, 3) float64, rgb (N, 3) uint8, reprojection error (N,)."""
+
+    xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+    error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+@dataclass
+class SparseModel:
+    """What a COLMAP text model holds, keyed the COLMAP way."""
+
+    cameras: dict[int, Camera]
+    images: list[tuple[int, str, int, Pose]]  # (image_id, name, camera_id, cam_from_world)
+    points: Points3D
+
+
+def _data_lines(path: Path):
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise CaptureError(f"{path}: file not found") from None
+    except UnicodeDecodeError:
+        raise CaptureError(f"{path}: not a text file") from None
+    for number, line in enumerate(text.splitlines(), start=1):
+        yield number, line
+
+
+def _numbers(path: Path, number: int, tokens: list[str], names: list[str], kind=float):
+    values = []
+    for token, name in zip(tokens, names):
+        try:
+            v = kind(token)
+        except ValueError:
+            raise CaptureError(f"{path}:{number}: field {name} = {token!r} is not a valid {kind.__name__}") from None
+        if kind is float and not np.isfinite(v):
+            raise CaptureError(f"{path}:{number}: field {name} = {token!r} is not finite")
+        values.append(v)
+    return values
+
+
+def read_cameras_txt(path: Path) -> dict[int, Camera]:
+    cameras = {}
+    for number, line in _data_lines(path):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        if len(tokens) < 4:
+            raise CaptureError(f"{path}:{number}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[], got {line!r}")
+        (camera_id,) = _numbers(path, number, tokens[:1], ["CAMERA_ID"], int)
+        model = tokens[1]
+        if model not in CAMERA_MODELS:
+            raise CaptureError(f"{path}:{number}: field MODEL = {model!r} is not supported "
+                               f"(supported: {', '.join(CAMERA_MODELS)})")
+        width, height = _numbers(path, number, tokens[2:4], ["WIDTH", "HEIGHT"], int)
+        names = list(CAMERA_MODELS[model])
+        if len(tokens) - 4 != len(names):
+            raise CaptureError(f"{path}:{number}: model {model} takes {len(names)} PARAMS "
+                               f"({' '.join(names)}), got {len(tokens) - 4}")
+        params = _numbers(path, number, tokens[4:], names)
+        if camera_id in cameras:
+            raise CaptureError(f"{path}:{number}: duplicate CAMERA_ID {camera_id}")
+        try:
+            cameras[camera_id] = Camera(model, width, height, np.array(params))
+        except ValueError as e:
+            raise CaptureError(f"{path}:{number}: {e}") from None
+    return cameras
+
+
+def read_images_txt(path: Path, cameras: dict[int, Camera]) -> list[tuple[int, str, int, Pose]]:
+    images, seen_ids, seen_names = [], set(), set()
+    expect_header = True  # images.txt alternates: header line, then a POINTS2D line (may be empty)
+    for number, line in _data_lines(path):
+        if line.startswith("#"):
+            continue
+        if not expect_header:
+            expect_header = True
+            continue
+        tokens = line.split()
+        if not tokens:
+            continue
+        if len(tokens) < 10:
+            raise CaptureError(f"{path}:{number}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, "
+                               f"got {len(tokens)} fields")
+        (image_id,) = _numbers(path, number, tokens[:1], ["IMAGE_ID"], int)
+        q = _numbers(path, number, tokens[1:5], ["QW", "QX", "QY", "QZ"])
+        t = _numbers(path, number, tokens[5:8], ["TX", "TY", "TZ"])
+        (camera_id,) = _numbers(path, number, tokens[8:9], ["CAMERA_ID"], int)
+        name = " ".join(tokens[9:])
+        if camera_id not in cameras:
+            raise CaptureError(f"{path}:{number}: field CAMERA_ID = {camera_id} of image {name!r} "
+                               f"is not in cameras.txt")
+        if image_id in seen_ids or name in seen_names:
+            raise CaptureError(f"{path}:{number}: duplicate image {image_id} {name!r}")
+        try:
+            pose = Pose.from_quaternion(q, t)
+        except ValueError as e:
+            raise CaptureError(f"{path}:{number}: field QW..QZ of image {name!r}: {e}") from None
+        seen_ids.add(image_id)
+        seen_names.add(name)
+        images.append((image_id, name, camera_id, pose))
+        expect_header = False
+    images.sort(key=lambda item: item[0])
+    return images
+
+
+def read_points3d_txt(path: Path) -> Points3D:
+    xyz, rgb, err = [], [], []
+    for number, line in _data_lines(path):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        if len(tokens) < 8:
+            raise CaptureError(f"{path}:{number}: expected POINT3D_ID X Y Z R G B ERROR TRACK[]")
+        xyz.append(_numbers(path, number, tokens[1:4], ["X", "Y", "Z"]))
+        rgb.append(_numbers(path, number, tokens[4:7], ["R", "G", "B"], int))
+        err.append(_numbers(path, number, tokens[7:8], ["ERROR"])[0])
+    return Points3D(np.array(xyz, dtype=np.float64).reshape(-1, 3),
+                    np.array(rgb, dtype=np.uint8).reshape(-1, 3), np.array(err, dtype=np.float64))
+
+
+def read_model(sparse_dir) -> SparseModel:
+    """Read a COLMAP text model; points3D.txt is optional."""
+    sparse_dir = Path(sparse_dir)
+    if not sparse_dir.is_dir():
+        raise CaptureError(f"{sparse_dir}: COLMAP model folder not found")
+    cameras = read_cameras_txt(sparse_dir / "cameras.txt")
+    images = read_images_txt(sparse_dir / "images.txt", cameras)
+    points_path = sparse_dir / "points3D.txt"
+    points = read_points3d_txt(points_path) if points_path.exists() else Points3D()
+    return SparseModel(cameras, images, points)
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{float(v):.17g}" for v in values)
+
+
+def write_model(sparse_dir, model: SparseModel) -> None:
+    """Write cameras.txt, images.txt, points3D.txt (atomically, each). Tracks are not kept."""
+    sparse_dir = Path(sparse_dir)
+    cams = ["# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]"]
+    for cid, cam in sorted(model.cameras.items()):
+        cams.append(f"{cid} {cam.model} {cam.width} {cam.height} {_fmt(cam.params)}")
+    imgs = ["# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", "# POINTS2D[] as (X, Y, POINT3D_ID)"]
+    for image_id, name, camera_id, pose in model.images:
+        if any(c.isspace() for c in name):
+            raise CaptureError(f"image name {name!r} contains whitespace, which COLMAP text models cannot hold")
+        imgs.append(f"{image_id} {_fmt(pose.quaternion)} {_fmt(pose.t)} {camera_id} {name}")
+        imgs.append("")
+    pts = ["# POINT3D_ID X Y Z R G B ERROR TRACK[]"]
+    p = model.points
+    for i in range(len(p)):
+        r, g, b = (int(c) for c in p.rgb[i])
+        pts.append(f"{i + 1} {_fmt(p.xyz[i])} {r} {g} {b} {float(p.error[i]):.17g}")
+    write_text(sparse_dir / "cameras.txt", "\n".join(cams) + "\n")
+    write_text(sparse_dir / "images.txt", "\n".join(imgs) + "\n")
+    write_text(sparse_dir / "points3D.txt", "\n".join(pts) + "\n")
+
+
+def to_pycolmap(model: SparseModel):
+    """SparseModel -> pycolmap.Reconstruction (through its own text reader, so rigs/frames are made for us)."""
+    import pycolmap
+
+    with tempfile.TemporaryDirectory() as tmp:
+        write_model(tmp, model)
+        return pycolmap.Reconstruction(tmp)
+
+
+def from_pycolmap(reconstruction) -> SparseModel:
+    """pycolmap.Reconstruction -> SparseModel (registered images only)."""
+    cameras = {}
+    for cid, cam in reconstruction.cameras.items():
+        cameras[int(cid)] = Camera(cam.model.name, cam.width, cam.height, np.array(cam.params))
+    images = []
+    for iid, im in sorted(reconstruction.images.items()):
+        if not im.has_pose:
+            continue
+        T = im.cam_from_world()
+        images.append((int(iid), im.name, int(im.camera_id),
+                       Pose(T.rotation.matrix(), np.array(T.translation))))
+    pts = reconstruction.points3D
+    ids = sorted(pts.keys())
+    points = Points3D(
+        np.array([pts[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3),
+        np.array([pts[i].color for i in ids], dtype=np.uint8).reshape(-1, 3),
+        np.array([pts[i].error for i in ids], dtype=np.float64),
+    )
+    return SparseModel(cameras, images, points)

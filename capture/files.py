@@ -1,0 +1,130 @@
+"""Atomic file writes and validated reads: a crash never leaves a half-written output,
+and a bad file is reported by path."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+class CaptureError(ValueError):
+    """Invalid input data; the message names the file (and field) at fault."""
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write `data` to `path` atomically (temp file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_text(path, text: str) -> Path:
+    return write_bytes(path, text.encode("utf-8"))
+
+
+def write_json(path, obj) -> Path:
+    return write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def write_npy(path, array: np.ndarray) -> Path:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
+    return write_bytes(path, buf.getvalue())
+
+
+def write_image(path, image: np.ndarray) -> Path:
+    """RGB(A) or single-channel uint8/uint16 image, encoded by the path's extension (atomic).
+
+    PNG is lossless; JPEG is written at quality 95.
+    """
+    path = Path(path)
+    img = np.asarray(image)
+    if img.dtype == bool:
+        img = img.astype(np.uint8) * 255
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR if img.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    ext = path.suffix.lower() or ".png"
+    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if ext in (".jpg", ".jpeg") else []
+    try:
+        ok, data = cv2.imencode(ext, img, params)
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise CaptureError(f"{path}: could not encode {ext} from array {img.shape} {img.dtype}")
+    return write_bytes(path, data.tobytes())
+
+
+def read_json(path) -> dict:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CaptureError(f"{path}: file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CaptureError(f"{path}: not valid JSON ({e})") from None
+
+
+def read_image(path) -> np.ndarray:
+    """PNG/JPEG/... -> RGB uint8 (H, W, 3), or (H, W) for single-channel files."""
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(f"{path}: image file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise CaptureError(f"{path}: unreadable or corrupt image")
+    if img.dtype != np.uint8:
+        img = (img / np.iinfo(img.dtype).max * 255 + 0.5).astype(np.uint8)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+    return img
+
+
+def image_size(path) -> tuple[int, int]:
+    """(width, height) from the file header only."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(f"{path}: image file not found")
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (UnidentifiedImageError, OSError) as e:
+        raise CaptureError(f"{path}: unreadable or corrupt image ({e})") from None
+
+
+def check_npy(path, shape: tuple[int, ...], dtype=np.float32) -> None:
+    """Validate a .npy file's header (shape, dtype) without reading its data."""
+    path = Path(path)
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except FileNotFoundError:
+        raise CaptureError(f"{path}: file not found") from None
+    except (ValueError, OSError) as e:
+        raise CaptureError(f"{path}: not a valid .npy file ({e})") from None
+    if arr.shape != tuple(shape):
+        raise CaptureError(f"{path}: shape {arr.shape}, expected {tuple(shape)}")
+    if arr.dtype != np.dtype(dtype):
+        raise CaptureError(f"{path}: dtype {arr.dtype}, expected {np.dtype(dtype)}")
+
+
+def read_npy(path, shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
+    check_npy(path, shape, dtype)
+    arr = np.load(path, allow_pickle=False)
+    if not np.all(np.isfinite(arr)):
+        raise CaptureError(f"{path}: contains NaN or infinite values (invalid pixels must be 0)")
+    return arr

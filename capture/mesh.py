@@ -1,0 +1,108 @@
+"""Triangle meshes shared by every stage: float64 vertices, int faces, PLY I/O."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .files import CaptureError, write_bytes
+
+
+@dataclass
+class Mesh:
+    """vertices (N, 3) float64, faces (M, 3) int64, optional normals (N, 3) and colors (N, 3) uint8."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray | None = None
+    colors: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.vertices = np.asarray(self.vertices, dtype=np.float64).reshape(-1, 3)
+        self.faces = np.asarray(self.faces, dtype=np.int64).reshape(-1, 3)
+        if len(self.faces) and (self.faces.min() < 0 or self.faces.max() >= len(self.vertices)):
+            raise ValueError("mesh faces index vertices that do not exist")
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+
+    @property
+    def diagonal(self) -> float:
+        lo, hi = self.bounds
+        return float(np.linalg.norm(hi - lo))
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        """Center of the bounding box and the radius that encloses every vertex."""
+        lo, hi = self.bounds
+        c = (lo + hi) / 2
+        return c, float(np.linalg.norm(self.vertices - c, axis=1).max())
+
+    def face_normals(self, unit: bool = True) -> np.ndarray:
+        v = self.vertices[self.faces]
+        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        if unit:
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        return n
+
+    def vertex_normals(self) -> np.ndarray:
+        """Area-weighted unit vertex normals."""
+        fn = self.face_normals(unit=False)  # length = 2 * area: area weighting for free
+        n = np.zeros_like(self.vertices)
+        for k in range(3):
+            for axis in range(3):
+                n[:, axis] += np.bincount(self.faces[:, k], weights=fn[:, axis], minlength=len(self.vertices))
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    def with_normals(self) -> "Mesh":
+        return Mesh(self.vertices, self.faces, self.vertex_normals(), self.colors)
+
+    @staticmethod
+    def concatenate(meshes: list["Mesh"]) -> "Mesh":
+        offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
+        normals = None
+        if all(m.normals is not None for m in meshes):
+            normals = np.concatenate([m.normals for m in meshes])
+        return Mesh(np.concatenate([m.vertices for m in meshes]),
+                    np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]), normals)
+
+    def write_ply(self, path) -> Path:
+        """Binary little-endian PLY (float32 positions as rendered, uint32 indices), atomically."""
+        n = len(self.vertices)
+        fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+        if self.normals is not None:
+            fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+        if self.colors is not None:
+            fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        vert = np.empty(n, dtype=fields)
+        vert["x"], vert["y"], vert["z"] = self.vertices.T
+        if self.normals is not None:
+            vert["nx"], vert["ny"], vert["nz"] = self.normals.T
+        if self.colors is not None:
+            vert["red"], vert["green"], vert["blue"] = np.asarray(self.colors, np.uint8).T
+        face = np.empty(len(self.faces), dtype=[("n", "u1"), ("i", "<u4", (3,))])
+        face["n"], face["i"] = 3, self.faces
+        ply_types = {"<f4": "float", "u1": "uchar"}
+        header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+        header += [f"property {ply_types[t]} {name}" for name, t in fields]
+        header += [f"element face {len(self.faces)}", "property list uchar uint vertex_indices", "end_header", ""]
+        return write_bytes(path, "\n".join(header).encode() + vert.tobytes() + face.tobytes())
+
+
+def read_mesh(path) -> Mesh:
+    """Any mesh Open3D reads (PLY, OBJ, OFF, STL, glTF), validated."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(f"{path}: mesh file not found")
+    m = o3d.io.read_triangle_mesh(str(path))
+    if len(m.triangles) == 0:
+        raise CaptureError(f"{path}: no triangles (unreadable, corrupt or not a triangle mesh)")
+    verts = np.asarray(m.vertices, dtype=np.float64)
+    if not np.all(np.isfinite(verts)):
+        raise CaptureError(f"{path}: vertices contain NaN or infinite coordinates")
+    normals = np.asarray(m.vertex_normals, dtype=np.float64) if m.has_vertex_normals() else None
+    colors = (np.asarray(m.vertex_colors) * 255 + 0.5).astype(np.uint8) if m.has_vertex_colors() else None
+    return Mesh(verts, np.asarray(m.triangles), normals, colors)

@@ -1,0 +1,51 @@
+"""Headless OpenGL helpers shared by every renderer: one EGL context per process
+(two standalone contexts render silently wrong images here), float32 targets, read-back."""
+from __future__ import annotations
+
+import os
+
+import moderngl
+import numpy as np
+
+_CONTEXT: moderngl.Context | None = None
+GL_VERSION = 330
+
+
+def context() -> moderngl.Context:
+    """The process's one standalone GL context (EGL: no display needed; llvmpipe or a GPU)."""
+    global _CONTEXT
+    if _CONTEXT is None:
+        backend = os.environ.get("PHOTOIMPOSTOR_GL_BACKEND", "egl")
+        try:
+            _CONTEXT = moderngl.create_standalone_context(require=GL_VERSION, backend=backend)
+        except Exception as e:  # moderngl raises plain Exception for missing drivers
+            raise RuntimeError(
+                f"could not create a headless OpenGL {GL_VERSION / 100:.1f} context with backend {backend!r}: {e}. "
+                "On Debian/Ubuntu install libegl1 libegl-mesa0 libgl1-mesa-dri (bash setup.sh does).") from e
+    return _CONTEXT
+
+
+def renderer_name() -> str:
+    return context().info["GL_RENDERER"]
+
+
+def float_target(size: tuple[int, int], channels: tuple[int, ...]) -> tuple[moderngl.Framebuffer, list]:
+    """Framebuffer with one float32 texture per entry of `channels` (components each) and a depth buffer."""
+    ctx = context()
+    textures = [ctx.texture(size, c, dtype="f4") for c in channels]
+    depth = ctx.depth_renderbuffer(size)
+    return ctx.framebuffer(color_attachments=textures, depth_attachment=depth), textures
+
+
+def read_texture(texture: moderngl.Texture) -> np.ndarray:
+    """(H, W, C) float32, first row = first GL row (our projections put the image top there)."""
+    w, h = texture.size
+    data = np.frombuffer(texture.read(), dtype=np.float32).reshape(h, w, texture.components)
+    return data.copy()
+
+
+def load_shader(package_file: str, name: str) -> str:
+    """Source of a .glsl file next to `package_file` (a module's __file__)."""
+    path = os.path.join(os.path.dirname(package_file), name)
+    with open(path) as f:
+        return f.read()

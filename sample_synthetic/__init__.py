@@ -1,0 +1,1 @@
+"""Procedural scenes rendered with exact ground truth (poses, depth, normals, masks, mesh)."""

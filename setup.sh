@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# One entry point for a fresh machine (run as root, or with the system packages present):
+#   bash setup.sh demo [photoimpostor demo options]   install everything, run the demo
+#   bash setup.sh test [pytest options]               install everything, run the tests
+# Re-running is fast: system packages and the venv are only touched when missing/stale.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+die() { echo "setup.sh: $*" >&2; exit 1; }
+
+mode=${1:-}
+[ $# -gt 0 ] && shift
+case "$mode" in demo|test) ;; *) die "usage: bash setup.sh demo|test [args...]";; esac
+
+# --- system libraries: Open3D needs libusb; headless GL needs Mesa's EGL + llvmpipe ---
+missing=()
+have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
+have_lib 'libusb-1.0.so.0' || missing+=(libusb-1.0-0)
+have_lib 'libgomp.so.1' || missing+=(libgomp1)
+have_lib 'libEGL.so.1' || missing+=(libegl1)
+have_lib 'libEGL_mesa.so.0' || missing+=(libegl-mesa0)
+compgen -G '/usr/lib/*/dri/swrast_dri.so' >/dev/null || missing+=(libgl1-mesa-dri)
+if [ ${#missing[@]} -gt 0 ]; then
+  [ "$(id -u)" -eq 0 ] || die "missing system packages: ${missing[*]} (run as root, or apt-get install them)"
+  echo "setup.sh: installing system packages: ${missing[*]}"
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+
+# --- Python environment ---
+PY=${PYTHON:-python3}
+"$PY" -c 'import sys; sys.exit(sys.version_info < (3, 10))' || die "$PY is older than Python 3.10"
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+stamp=.venv/.photoimpostor-installed
+want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
+if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+  echo "setup.sh: installing Python packages into .venv (first run: a few minutes)"
+  .venv/bin/python -m pip install -q -c constraints.txt -e '.[test]'
+  echo "$want" > "$stamp"
+fi
+
+case "$mode" in
+  demo) exec .venv/bin/photoimpostor demo "$@" ;;
+  test) exec .venv/bin/python -m pytest "$@" ;;
+esac
