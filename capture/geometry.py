@@ -116,16 +116,25 @@ def _check_image_shape(camera: Camera, array: np.ndarray, what: str) -> None:
 
 
 def reprojection_residuals(camera_a: Camera, pose_a: Pose, depth_a: np.ndarray,
-                           camera_b: Camera, pose_b: Pose, depth_b: np.ndarray) -> np.ndarray:
+                           camera_b: Camera, pose_b: Pose, depth_b: np.ndarray,
+                           planar_tolerance: float | None = None) -> np.ndarray:
     """Relative depth residuals |z_ab - z_b| / z_b for pixels of view a that land on valid depth in b.
 
     z_ab is a pixel's depth-derived point seen from b; z_b is b's depth there, interpolated as
     inverse depth (bilinear in 1/z is exact on planes). Pixels hidden in b give large residuals,
-    so summarize with the median or a quantile.
+    so summarize with the median or a quantile. With `planar_tolerance`, keep only points whose
+    2x2 neighbourhood in b is planar to that relative tolerance (1/z affine: c00 + c11 = c10 + c01),
+    where the interpolation itself is exact and the residual measures the two depth maps alone.
     """
     uv, z_ab = reproject_depth(camera_a, pose_a, depth_a, camera_b, pose_b)
+    depth_b = np.asarray(depth_b, np.float64)
     with np.errstate(divide="ignore"):
-        inv_b = np.where(depth_b > 0, 1.0 / np.asarray(depth_b, np.float64), 0.0)
+        inv_b = np.where(depth_b > 0, 1.0 / depth_b, 0.0)
     z_b = 1.0 / sample_bilinear(inv_b, uv)
     ok = np.isfinite(z_b) & (z_ab > 0)
+    if planar_tolerance is not None:
+        x0 = np.floor(np.where(ok, uv[..., 0] - 0.5, 0)).astype(np.int64)
+        y0 = np.floor(np.where(ok, uv[..., 1] - 0.5, 0)).astype(np.int64)
+        twist = inv_b[y0, x0] + inv_b[y0 + 1, x0 + 1] - inv_b[y0, x0 + 1] - inv_b[y0 + 1, x0]
+        ok &= np.abs(twist) <= planar_tolerance * inv_b[y0, x0]
     return np.abs(z_ab[ok] - z_b[ok]) / z_b[ok]

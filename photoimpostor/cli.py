@@ -1,0 +1,142 @@
+"""`photoimpostor SUBCOMMAND ...`: each subcommand parses its options and calls one stage function."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+DESCRIPTION = """\
+Turn photographs of an object (or a synthetic capture) into a real-time impostor.
+
+Stages: synth (ground-truth synthetic captures), demo (the built-in default run).
+Run `photoimpostor SUBCOMMAND --help` for each one's options."""
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
+    if w <= 0 or h <= 0 or w > 16384 or h > 16384:
+        raise argparse.ArgumentTypeError(f"size {text!r} out of range (1..16384 per side)")
+    return w, h
+
+
+def _floats(count: int):
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(x) for x in text.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != count:
+            raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers, got {text!r}")
+        return values
+    return parse
+
+
+def _add_synth_options(p: argparse.ArgumentParser) -> None:
+    from sample_synthetic.scenes import SCENES
+
+    p.add_argument("--scene", default="torus",
+                   help=f"built-in scene ({', '.join(SCENES)}) or a mesh file (OBJ/PLY, y-up, any scale) "
+                        "(default: %(default)s)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--layout", default="octa:1",
+                       help="camera layout: octa:K (subdivided octahedron: 6, 18, 66, 258 views for K=0..3), "
+                            "ring:N@E1,E2 (N views per ring at elevations in degrees), hemi:N, handheld:N "
+                            "(default: %(default)s)")
+    where.add_argument("--cameras", metavar="SPARSE_DIR",
+                       help="render at the cameras of a COLMAP text model instead (ground truth for novel views)")
+    p.add_argument("--size", type=_size, default=(640, 480), help="image size WxH (default: 640x480)")
+    p.add_argument("--fov", type=float, default=50.0, help="horizontal field of view, degrees (default: 50)")
+    p.add_argument("--distance", type=float, help="camera distance from the scene center (default: frame it)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scene, texture and effects (default: 0)")
+    p.add_argument("--unlit", action="store_true", help="albedo only, no Lambert shading")
+    p.add_argument("--light", type=_floats(3), default=(0.45, -0.35, 0.82), metavar="X,Y,Z",
+                   help="direction towards the light, world space (default: 0.45,-0.35,0.82)")
+    p.add_argument("--supersample", type=int, default=2, help="color anti-aliasing factor per axis (default: 2)")
+    p.add_argument("--distortion", type=_floats(2), default=(0.0, 0.0), metavar="K1,K2",
+                   help="radial lens distortion, written as an OPENCV camera (default: none)")
+    p.add_argument("--noise", type=float, default=0.0, help="sensor noise std in 8-bit levels (default: 0)")
+    p.add_argument("--blur", type=float, default=0.0, help="Gaussian blur sigma in pixels (default: 0)")
+    p.add_argument("--exposure", type=float, default=0.0, help="per-view exposure spread, log-gain std (default: 0)")
+
+
+def _synth_settings(args):
+    from sample_synthetic.render import Shading
+    from sample_synthetic.synth import Photographic, SynthSettings
+
+    if args.supersample < 1 or args.supersample > 8:
+        raise ValueError(f"--supersample must be in 1..8, got {args.supersample}")
+    for name in ("noise", "blur", "exposure"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name} must be >= 0, got {getattr(args, name)}")
+    if not 1 <= args.fov <= 170:
+        raise ValueError(f"--fov must be in 1..170 degrees, got {args.fov}")
+    return SynthSettings(
+        scene=args.scene, layout=args.layout, cameras=args.cameras, size=args.size, fov_deg=args.fov,
+        distance=args.distance, seed=args.seed, supersample=args.supersample,
+        shading=Shading(lit=not args.unlit, light_direction=args.light, texture_seed=args.seed),
+        photographic=Photographic(args.distortion, args.noise, args.blur, args.exposure))
+
+
+def cmd_synth(args) -> int:
+    from sample_synthetic.synth import synthesize
+
+    t = time.perf_counter()
+    capture = synthesize(args.out, _synth_settings(args), progress=not args.quiet)
+    print(f"synth: wrote {len(capture)} views to {args.out} in {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from sample_synthetic.summary import consistency_summary
+    from sample_synthetic.synth import synthesize
+
+    out = Path(args.out)
+    t = time.perf_counter()
+    capture = synthesize(out / "capture", _synth_settings(args), progress=not args.quiet)
+    elapsed = time.perf_counter() - t
+    print(f"demo: synthetic capture of {args.scene!r}, {len(capture)} views, "
+          f"{capture[0].camera.width}x{capture[0].camera.height}, in {out / 'capture'} ({elapsed:.1f} s)")
+    print(consistency_summary(capture))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="photoimpostor", description=DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
+
+    p = sub.add_parser("synth", help="render a procedural or given scene with exact ground truth into a capture folder",
+                       description="Render a scene at a camera layout (or at the cameras of a COLMAP model) into a "
+                                   "capture folder: images/, sparse/ (COLMAP text), depth/, normals/, masks/, gt/. "
+                                   "Deterministic for a seed; re-running with the same settings resumes.")
+    _add_synth_options(p)
+    p.add_argument("--out", required=True, help="output capture folder")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("demo", help="the built-in default run on a synthetic scene (for now: synth + a summary)",
+                       description="Generate the default synthetic capture and print a summary of its ground truth "
+                                   "(view count, mutual depth consistency). Later stages join as they land.")
+    _add_synth_options(p)
+    p.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from capture import CaptureError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CaptureError, ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"photoimpostor {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"photoimpostor {args.command}: interrupted; finished outputs are kept, re-run to resume",
+              file=sys.stderr)
+        return 130
