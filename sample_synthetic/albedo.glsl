@@ -60,8 +60,10 @@ vec3 albedo(vec3 world) {
     uint s = u_texture_seed;
     float a = fbm(q * 1.5, s, 4);
     float b = fbm(q * 6.0 + 3.1, s + 1u, 3);
-    vec3 col = 0.5 + 0.42 * cos(6.2831853 * (vec3(1.7 * a + 0.3 * b) + vec3(0.0, 0.33, 0.67)));
-    col *= mix(0.15, 1.0, smoothstep(0.2, 0.32, cell_distance(q * 6.0, s + 2u)));
-    col *= 0.55 + 0.9 * value_noise(q * 28.0, s + 3u);
+    vec3 col = 0.55 + 0.4 * cos(6.2831853 * (vec3(1.7 * a + 0.3 * b) + vec3(0.0, 0.33, 0.67)));
+    col *= mix(0.15, 1.0, smoothstep(0.2, 0.32, cell_distance(q * 6.0, s + 2u)));  // large dark spots
+    float dots = 1.0 - smoothstep(0.18, 0.28, cell_distance(q * 22.0, s + 4u));     // small dots,
+    col *= 1.0 + dots * (hash01(ivec3(floor(q * 22.0)), s + 5u) > 0.5 ? 0.8 : -0.7);  // light or dark
+    col *= 0.6 + 0.8 * fbm(q * 35.0, s + 3u, 2);                                     // fine grain
     return clamp(col, 0.03, 0.97);
 }

@@ -24,7 +24,7 @@ class Shading:
 
     lit: bool = True
     light_direction: tuple[float, float, float] = (0.45, -0.35, 0.82)
-    ambient: float = 0.3
+    ambient: float = 0.35
     texture_scale: float = 1.0
     texture_seed: int = 0
 
