@@ -1,0 +1,49 @@
+"""The console script, in the exact forms the README and issues give."""
+import subprocess
+import sys
+
+import numpy as np
+import pycolmap
+
+from capture import read_capture
+
+
+def run(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "photoimpostor", "-q", *args], capture_output=True, text=True)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_help_explains_each_subcommand():
+    out = run("--help").stdout
+    for command in ("synth", "demo"):
+        assert command in out
+    synth_help = run("synth", "--help").stdout
+    for option in ("--scene", "--layout", "--cameras", "--size", "--out", "octa:K"):
+        assert option in synth_help
+
+
+def test_synth_layout_then_synth_at_its_cameras(tmp_path):
+    run("synth", "--scene", "torus", "--layout", "octa:1", "--size", "96x72", "--out", str(tmp_path / "a"))
+    assert pycolmap.Reconstruction(str(tmp_path / "a" / "sparse")).num_reg_images() == 18
+    run("synth", "--scene", "torus", "--cameras", str(tmp_path / "a" / "sparse"), "--out", str(tmp_path / "b"))
+    a, b = read_capture(tmp_path / "a"), read_capture(tmp_path / "b")
+    for va, vb in zip(a, b):
+        np.testing.assert_array_equal(va.image, vb.image)
+
+
+def test_demo_prints_a_summary(tmp_path):
+    out = run("demo", "--size", "96x72", "--layout", "octa:0", "--out", str(tmp_path)).stdout
+    assert "6 views" in out and "median relative residual" in out
+
+
+def test_bad_arguments_name_the_parameter(tmp_path):
+    p = run("synth", "--layout", "cube:2", "--out", str(tmp_path / "x"), check=False)
+    assert p.returncode == 2 and "layout 'cube:2'" in p.stderr
+    p = run("synth", "--cameras", str(tmp_path / "missing"), "--out", str(tmp_path / "y"), check=False)
+    assert p.returncode == 2 and "missing" in p.stderr and "cameras.txt" in p.stderr
+    p = run("synth", "--size", "640by480", "--out", str(tmp_path / "z"), check=False)
+    assert p.returncode == 2 and "WIDTHxHEIGHT" in p.stderr
+    p = run("synth", "--scene", str(tmp_path / "nope.obj"), "--out", str(tmp_path / "w"), check=False)
+    assert p.returncode == 2 and "nope.obj: mesh file not found" in p.stderr
