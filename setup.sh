@@ -35,7 +35,11 @@ stamp=.venv/.photoimpostor-installed
 want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "setup.sh: installing Python packages into .venv (first run: a few minutes)"
-  .venv/bin/python -m pip install -q -c constraints.txt -e '.[test]'
+  log=.venv/pip-install.log
+  if ! .venv/bin/python -m pip install -c constraints.txt -e '.[test]' >"$log" 2>&1; then
+    tail -n 30 "$log" >&2
+    die "pip install failed (full log: $log)"
+  fi
   echo "$want" > "$stamp"
 fi
 

@@ -91,7 +91,7 @@ def cmd_synth(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from sample_synthetic.summary import consistency_summary
+    from sample_synthetic.summary import consistency_summary, contact_sheet
     from sample_synthetic.synth import synthesize
 
     out = Path(args.out)
@@ -101,6 +101,7 @@ def cmd_demo(args) -> int:
     print(f"demo: synthetic capture of {args.scene!r}, {len(capture)} views, "
           f"{capture[0].camera.width}x{capture[0].camera.height}, in {out / 'capture'} ({elapsed:.1f} s)")
     print(consistency_summary(capture))
+    print(f"demo: views and depth maps at a glance: {contact_sheet(capture, out / 'capture_preview.png')}")
     return 0
 
 

@@ -31,3 +31,31 @@ def consistency_summary(capture: Capture) -> str:
     return (f"depth consistency over {len(neighbour_pairs(capture))} neighbouring pairs, {r.size} pixels: "
             f"median relative residual {np.median(r):.2e}, {100 * np.mean(r < 1e-3):.1f}% below 1e-3 "
             f"(the rest: occlusions and sub-pixel relief)")
+
+
+def contact_sheet(capture: Capture, path, columns: int = 6, thumb_width: int = 160, max_views: int = 36):
+    """A PNG of the first views: color above depth (turbo colormap, near = red) per tile."""
+    import cv2
+
+    from capture.files import write_image
+
+    tiles = []
+    for view in capture.views[:max_views]:
+        scale = thumb_width / view.camera.width
+        size = (thumb_width, max(1, round(view.camera.height * scale)))
+        color = cv2.resize(view.image, size, interpolation=cv2.INTER_AREA)
+        d = view.depth
+        valid = d > 0
+        if valid.any():
+            lo, hi = d[valid].min(), d[valid].max()
+            t = np.where(valid, 1 - (d - lo) / max(hi - lo, 1e-12), 0)
+        else:
+            t = np.zeros_like(d)
+        depth = cv2.applyColorMap((t * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
+        depth[~valid] = 0
+        depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+        tiles.append(np.vstack([color, depth]))
+    while len(tiles) % columns:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.hstack(tiles[i:i + columns]) for i in range(0, len(tiles), columns)]
+    return write_image(path, np.vstack(rows))

@@ -36,6 +36,7 @@ def test_synth_layout_then_synth_at_its_cameras(tmp_path):
 def test_demo_prints_a_summary(tmp_path):
     out = run("demo", "--size", "96x72", "--layout", "octa:0", "--out", str(tmp_path)).stdout
     assert "6 views" in out and "median relative residual" in out
+    assert (tmp_path / "capture_preview.png").stat().st_size > 1000
 
 
 def test_bad_arguments_name_the_parameter(tmp_path):
