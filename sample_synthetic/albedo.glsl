@@ -64,6 +64,6 @@ vec3 albedo(vec3 world) {
     col *= mix(0.15, 1.0, smoothstep(0.2, 0.32, cell_distance(q * 6.0, s + 2u)));  // large dark spots
     float dots = 1.0 - smoothstep(0.18, 0.28, cell_distance(q * 22.0, s + 4u));     // small dots,
     col *= 1.0 + dots * (hash01(ivec3(floor(q * 22.0)), s + 5u) > 0.5 ? 0.8 : -0.7);  // light or dark
-    col *= 0.6 + 0.8 * fbm(q * 35.0, s + 3u, 2);                                     // fine grain
+    col *= 0.8 + 0.4 * value_noise(q * 30.0, s + 3u);  // fine grain, kept below ~4 px at 512^2 (band-limited like optics)
     return clamp(col, 0.03, 0.97);
 }

@@ -1,0 +1,198 @@
+"""The bake stage: a capture (synthetic, with GT depth and mesh) -> an impostor bundle.
+
+Reference views: all, or a greedy surface-coverage choice (the thesis's manual coverage aid of
+§4.3.2, automated). Proxies: Open3D quadric decimation into LODs, each with its measured
+distance to the source surface, plus a conservative shell per LOD for the `refine` renderer.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from capture import CaptureError, read_capture
+from capture.mesh import Mesh, read_mesh
+
+from .bundle import Bundle, Proxy, ReferenceView, write_bundle
+
+DEFAULT_PROXY_FACES = (500, 2000, 8000)
+_SURFACE_SAMPLES = 40_000
+_VISIBILITY_TOLERANCE = 0.005  # of the bounding radius: a sample is seen if it is this close to the view's depth
+_SHELL_MARGIN = 0.002          # of the bounding radius, added to the largest outside distance
+
+
+def surface_samples(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Area-uniform random points (count, 3) on the mesh and their face normals."""
+    rng = np.random.default_rng(seed)
+    v = mesh.vertices[mesh.faces]
+    cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    face = rng.choice(len(area), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], -1)
+    points = np.einsum("nk,nkd->nd", bary, v[face])
+    return points, cross[face] / np.maximum(area[face, None], 1e-300)
+
+
+def visibility_matrix(views, points: np.ndarray, normals: np.ndarray, tolerance: float) -> np.ndarray:
+    """(views, points) float: cos(view angle) where a view sees a surface point, else 0."""
+    out = np.zeros((len(views), len(points)))
+    for i, view in enumerate(views):
+        uv, z = view.camera.project(view.pose.apply(points))
+        col = np.floor(uv[:, 0]).astype(np.int64, copy=False) if np.all(np.isfinite(uv)) else \
+            np.floor(np.nan_to_num(uv[:, 0], nan=-1)).astype(np.int64)
+        row = np.floor(np.nan_to_num(uv[:, 1], nan=-1)).astype(np.int64)
+        inside = (col >= 0) & (row >= 0) & (col < view.camera.width) & (row < view.camera.height) & (z > 0)
+        d = np.zeros(len(points))
+        d[inside] = view.depth[row[inside], col[inside]]
+        to_cam = view.pose.center - points
+        cos = np.einsum("nd,nd->n", normals, to_cam) / np.linalg.norm(to_cam, axis=1)
+        seen = inside & (d > 0) & (np.abs(z - d) < tolerance) & (cos > 0)
+        out[i, seen] = cos[seen]
+    return out
+
+
+def choose_views(visibility: np.ndarray, count: int | None = None, coverage: float | None = None,
+                 min_cos: float = 0.3) -> list[int]:
+    """Greedy set cover: repeatedly take the view that newly covers the most (well-seen) surface."""
+    good = visibility >= min_cos
+    covered = np.zeros(visibility.shape[1], dtype=bool)
+    chosen: list[int] = []
+    target = count if count is not None else len(visibility)
+    while len(chosen) < target:
+        gain = (good & ~covered).sum(axis=1).astype(float)
+        gain[chosen] = -1
+        best = int(np.argmax(gain))
+        if gain[best] <= 0:
+            break
+        chosen.append(best)
+        covered |= good[best]
+        if coverage is not None and covered.mean() >= coverage:
+            break
+    return sorted(chosen)
+
+
+def _o3d(mesh: Mesh):
+    import open3d as o3d
+
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+
+
+def _scene(mesh: Mesh):
+    import open3d as o3d
+
+    s = o3d.t.geometry.RaycastingScene()
+    s.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
+    return s
+
+
+def proxy_error(proxy: Mesh, source_points: np.ndarray, source: Mesh, diagonal: float) -> dict:
+    """Distances between proxy and source surfaces as fractions of the bbox diagonal."""
+    to_proxy = _scene(proxy).compute_distance(source_points.astype(np.float32)).numpy()
+    proxy_points, _ = surface_samples(proxy, len(source_points) // 2, seed=1)
+    to_source = _scene(source).compute_distance(proxy_points.astype(np.float32)).numpy()
+    return {"source_to_proxy_mean": float(to_proxy.mean() / diagonal),
+            "source_to_proxy_max": float(to_proxy.max() / diagonal),
+            "proxy_to_source_mean": float(to_source.mean() / diagonal),
+            "chamfer": float((to_proxy.mean() + to_source.mean()) / 2 / diagonal)}
+
+
+def conservative_shell(proxy: Mesh, source_points: np.ndarray, radius: float) -> tuple[Mesh, float]:
+    """The proxy pushed out along its vertex normals until every source sample is inside it."""
+    normals = proxy.vertex_normals()
+    offset = 0.0
+    for _ in range(4):
+        shell = Mesh(proxy.vertices + offset * normals, proxy.faces)
+        outside = _scene(shell).compute_signed_distance(source_points.astype(np.float32)).numpy()
+        if outside.max() <= 0:
+            break
+        offset += float(outside.max()) + _SHELL_MARGIN * radius
+    return Mesh(proxy.vertices + offset * normals, proxy.faces).with_normals(), offset
+
+
+def outward(mesh: Mesh) -> Mesh:
+    """The mesh with faces wound so that the signed volume is positive (normals point out)."""
+    v = mesh.vertices[mesh.faces]
+    if np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() < 0:
+        return Mesh(mesh.vertices, mesh.faces[:, ::-1]).with_normals()
+    return mesh
+
+
+def simplify_lods(source: Mesh, faces: tuple[int, ...]) -> list[Mesh]:
+    """Quadric decimation, largest LOD from the source, each smaller one from the previous LOD."""
+    lods, current = [], _o3d(outward(source))
+    for n in sorted(faces, reverse=True):
+        current = current.simplify_quadric_decimation(target_number_of_triangles=int(n))
+        lods.append(outward(Mesh(np.asarray(current.vertices), np.asarray(current.triangles)).with_normals()))
+    return lods[::-1]
+
+
+def _octa_level(metadata: dict) -> int | None:
+    layout = metadata.get("settings", {}).get("layout", "")
+    return int(layout.split(":")[1]) if layout.startswith("octa:") else None
+
+
+def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,
+         coverage: float | None = None, progress: bool = True) -> Bundle:
+    """Bake `source` (a synthetic capture folder) into the bundle folder `out`."""
+    source, out = Path(source), Path(out)
+    t0 = time.perf_counter()
+    capture = read_capture(source)
+    mesh_path = source / "gt" / "mesh.ply"
+    if not mesh_path.is_file():
+        raise CaptureError(f"{mesh_path}: not found. Baking needs a synthetic capture (with gt/) for now; "
+                           "baking reconstructions arrives with the reconstruct stage")
+    missing = [v.name for v in capture if not (v.has("depth") and v.has("normals"))]
+    if missing:
+        raise CaptureError(f"{source}: views without depth/normals: {', '.join(missing[:5])}")
+    sizes = {v.camera.size for v in capture}
+    if len(sizes) != 1:
+        raise CaptureError(f"{source}: reference views must share one image size, found {sorted(sizes)}")
+    if any(not v.camera.is_pinhole for v in capture):
+        raise CaptureError(f"{source}: reference views must be undistorted (pinhole) images")
+    if any(int(n) < 4 for n in proxy_faces):
+        raise ValueError(f"--proxy-faces must be at least 4, got {list(proxy_faces)}")
+
+    dense = read_mesh(mesh_path)
+    center, radius = dense.bounding_sphere()
+    points, normals = surface_samples(dense, _SURFACE_SAMPLES)
+    timings = {}
+
+    t = time.perf_counter()
+    if reference_views is None and coverage is None:
+        chosen = list(range(len(capture)))
+        vis = None
+    else:
+        vis = visibility_matrix(list(capture), points, normals, _VISIBILITY_TOLERANCE * radius)
+        chosen = choose_views(vis, reference_views, coverage)
+    if vis is None:
+        vis = visibility_matrix([capture[i] for i in chosen], points, normals, _VISIBILITY_TOLERANCE * radius)
+        covered = float((vis >= 0.3).any(axis=0).mean())
+    else:
+        covered = float((vis[chosen] >= 0.3).any(axis=0).mean())
+    level = _octa_level(capture.metadata) if len(chosen) == len(capture) else None
+    timings["choose_views"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    proxies = []
+    lods = simplify_lods(dense, tuple(proxy_faces))
+    for n, lod in tqdm(list(zip(sorted(proxy_faces), lods)), desc="bake: proxies", disable=not progress):
+        shell, offset = conservative_shell(lod, points, radius)
+        proxies.append(Proxy(int(n), lod, f"proxy/lod_{n}.ply", proxy_error(lod, points, dense, dense.diagonal),
+                             shell, f"proxy/shell_{n}.ply", offset))
+    timings["proxies"] = time.perf_counter() - t
+
+    views = [ReferenceView(capture[i].name, capture[i].camera, capture[i].pose, capture[i].image,
+                           capture[i].depth, capture[i].normals) for i in chosen]
+    bundle = Bundle(views, proxies, level, center, radius, {
+        "source": str(source.resolve()), "source_mesh": str(mesh_path.resolve()),
+        "source_triangles": len(dense.faces), "shading": capture.metadata.get("settings", {}).get("shading"),
+        "chosen_views": [capture[i].name for i in chosen], "surface_coverage": covered,
+        "timings_s": {**{k: round(v, 3) for k, v in timings.items()},
+                      "total": round(time.perf_counter() - t0, 3)}})
+    write_bundle(bundle, out)
+    bundle.root = out
+    return bundle

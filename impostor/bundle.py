@@ -1,0 +1,178 @@
+"""The impostor bundle: reference views (color, depth, normals, camera) + proxy LODs.
+
+Layout:
+  manifest.json                 versioned; everything below is listed in it
+  views/<stem>.color.png        RGB uint8
+  views/<stem>.depth.npy        float32 camera z, 0 = invalid
+  views/<stem>.normals.npy      float32 world unit normals, 0 = invalid
+  proxy/lod_<faces>.ply         simplified proxy meshes
+  proxy/shell_<faces>.ply       conservative proxies (enclose the surface) for `refine`
+Loading validates every file and fails with a message naming it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from capture import Camera, CaptureError, Pose
+from capture.files import check_npy, image_size, read_image, read_json, read_npy, write_json
+from capture.layouts import ViewSphere
+from capture.mesh import Mesh, read_mesh
+
+FORMAT = "photoimpostor-bundle"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+@dataclass
+class ReferenceView:
+    name: str
+    camera: Camera
+    pose: Pose
+    color: np.ndarray    # (H, W, 3) uint8
+    depth: np.ndarray    # (H, W) float32, 0 = invalid
+    normals: np.ndarray  # (H, W, 3) float32 world
+
+    @property
+    def files(self) -> dict[str, str]:
+        stem = str(PurePosixPath(self.name).with_suffix("")).replace("/", "__")
+        return {k: f"views/{stem}.{k}.{ext}" for k, ext in (("color", "png"), ("depth", "npy"), ("normals", "npy"))}
+
+
+@dataclass
+class Proxy:
+    faces: int          # target triangle count (the LOD's key)
+    mesh: Mesh
+    file: str
+    error: dict         # distances to the source surface, as fractions of the bbox diagonal
+    shell: Mesh | None = None  # conservative version
+    shell_file: str | None = None
+    shell_offset: float = 0.0
+
+
+@dataclass
+class Bundle:
+    views: list[ReferenceView]
+    proxies: list[Proxy]
+    view_sphere_level: int | None = None  # views are the vertices of this octahedral sphere, in order
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    radius: float = 1.0
+    provenance: dict = field(default_factory=dict)
+    root: Path | None = None
+
+    def proxy(self, faces: int | None = None) -> Proxy:
+        """The LOD with `faces` triangles (default: the largest)."""
+        if faces is None:
+            return max(self.proxies, key=lambda p: p.faces)
+        for p in self.proxies:
+            if p.faces == faces:
+                return p
+        raise KeyError(f"bundle has no proxy with {faces} faces (has {[p.faces for p in self.proxies]})")
+
+    def view_sphere(self) -> ViewSphere | None:
+        return ViewSphere.octahedron(self.view_sphere_level) if self.view_sphere_level is not None else None
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.views[0].camera.size
+
+    def view_centers(self) -> np.ndarray:
+        return np.array([v.pose.center for v in self.views])
+
+    def source_mesh_path(self) -> Path | None:
+        p = self.provenance.get("source_mesh")
+        return Path(p) if p else None
+
+
+def _camera_json(c: Camera) -> dict:
+    return {"model": c.model, "width": c.width, "height": c.height, "params": c.params.tolist()}
+
+
+def write_bundle(bundle: Bundle, root) -> Path:
+    """Write every file atomically, the manifest last (a bundle without one is unfinished)."""
+    from capture.files import write_image, write_npy
+
+    root = Path(root)
+    views = []
+    for v in bundle.views:
+        f = v.files
+        write_image(root / f["color"], v.color)
+        write_npy(root / f["depth"], v.depth.astype(np.float32))
+        write_npy(root / f["normals"], v.normals.astype(np.float32))
+        views.append({"name": v.name, "camera": _camera_json(v.camera),
+                      "pose": {"qvec_wxyz": v.pose.quaternion.tolist(), "t": v.pose.t.tolist()}, "files": f})
+    proxies = []
+    for p in bundle.proxies:
+        p.mesh.write_ply(root / p.file)
+        entry = {"faces": p.faces, "triangles": len(p.mesh.faces), "file": p.file, "error": p.error}
+        if p.shell is not None:
+            p.shell.write_ply(root / p.shell_file)
+            entry.update(shell_file=p.shell_file, shell_offset=p.shell_offset)
+        proxies.append(entry)
+    write_json(root / MANIFEST, {
+        "format": FORMAT, "version": FORMAT_VERSION, "views": views, "proxies": proxies,
+        "view_sphere": None if bundle.view_sphere_level is None else {"type": "octahedron",
+                                                                        "level": bundle.view_sphere_level},
+        "bounding_sphere": {"center": np.asarray(bundle.center).tolist(), "radius": bundle.radius},
+        "provenance": bundle.provenance,
+    })
+    return root
+
+
+def _get(d: dict, key: str, where: str):
+    if not isinstance(d, dict) or key not in d:
+        raise CaptureError(f"{where}: missing field {key!r}")
+    return d[key]
+
+
+def read_bundle(root) -> Bundle:
+    """Load and validate a bundle; any missing/corrupt file or old format is named in the error."""
+    root = Path(root)
+    mpath = root / MANIFEST
+    if not mpath.is_file():
+        raise CaptureError(f"{mpath}: bundle manifest not found (not a bundle, or an unfinished bake)")
+    m = read_json(mpath)
+    if m.get("format") != FORMAT:
+        raise CaptureError(f"{mpath}: field 'format' is {m.get('format')!r}, expected {FORMAT!r}")
+    if m.get("version") != FORMAT_VERSION:
+        raise CaptureError(f"{mpath}: bundle format version {m.get('version')!r}; this photoimpostor reads "
+                           f"version {FORMAT_VERSION}: re-bake it")
+    views = []
+    for i, entry in enumerate(_get(m, "views", str(mpath))):
+        where = f"{mpath}: views[{i}]"
+        try:
+            cj = _get(entry, "camera", where)
+            camera = Camera(cj["model"], cj["width"], cj["height"], np.array(cj["params"]))
+            pj = _get(entry, "pose", where)
+            pose = Pose.from_quaternion(pj["qvec_wxyz"], pj["t"])
+        except (KeyError, ValueError, TypeError) as e:
+            raise CaptureError(f"{where}: invalid camera or pose ({e})") from None
+        files = _get(entry, "files", where)
+        h, w = camera.height, camera.width
+        color_path = root / _get(files, "color", where)
+        if image_size(color_path) != (w, h):
+            raise CaptureError(f"{color_path}: size differs from its camera's {w}x{h}")
+        color = read_image(color_path)
+        depth = read_npy(root / _get(files, "depth", where), (h, w))
+        normals = read_npy(root / _get(files, "normals", where), (h, w, 3))
+        views.append(ReferenceView(entry["name"], camera, pose, color, depth, normals))
+    if not views:
+        raise CaptureError(f"{mpath}: no reference views")
+    proxies = []
+    for i, entry in enumerate(_get(m, "proxies", str(mpath))):
+        where = f"{mpath}: proxies[{i}]"
+        mesh = read_mesh(root / _get(entry, "file", where))
+        shell = read_mesh(root / entry["shell_file"]) if entry.get("shell_file") else None
+        proxies.append(Proxy(entry["faces"], mesh, entry["file"], entry.get("error", {}), shell,
+                             entry.get("shell_file"), entry.get("shell_offset", 0.0)))
+    if not proxies:
+        raise CaptureError(f"{mpath}: no proxy meshes")
+    vs = m.get("view_sphere")
+    level = vs["level"] if vs else None
+    if level is not None and len(ViewSphere.octahedron(level).vertices) != len(views):
+        raise CaptureError(f"{mpath}: view_sphere level {level} does not match {len(views)} views")
+    bs = _get(m, "bounding_sphere", str(mpath))
+    return Bundle(views, proxies, level, np.array(bs["center"], dtype=np.float64), float(bs["radius"]),
+                  m.get("provenance", {}), root)

@@ -1,0 +1,335 @@
+"""CPU reference backend (numpy, float64): the same per-pixel math as the GL shaders.
+
+Rasterization is ray casting through pixel centers (Open3D), which samples exactly where
+GL's rasterizer does; bilinear lookups use the same taps and validity rule as the shaders.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from capture import Camera, Pose
+from capture.mesh import Mesh
+
+from .bundle import Bundle
+from .methods import RenderOptions, RenderResult
+
+_MAX_LAYERS = 4  # shell layers a refine ray may enter
+
+
+class _Rays:
+    """World rays through the pixel centers with z = 1 in camera space, so t = camera z."""
+
+    def __init__(self, camera: Camera, pose: Pose):
+        self.camera, self.pose = camera, pose
+        self.origin = pose.center
+        self.dirs = (camera.pixel_rays(camera.pixel_centers()) @ pose.R).reshape(-1, 3)
+
+    def cast(self, mesh: Mesh, layers: bool = False):
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
+        rays = np.hstack([np.broadcast_to(self.origin, self.dirs.shape), self.dirs]).astype(np.float32)
+        if not layers:
+            hit = scene.cast_rays(rays)
+            return hit["t_hit"].numpy().astype(np.float64), hit["primitive_ids"].numpy(), \
+                hit["primitive_uvs"].numpy().astype(np.float64)
+        lx = scene.list_intersections(rays)
+        return lx["ray_splits"].numpy(), lx["t_hit"].numpy().astype(np.float64), lx["primitive_ids"].numpy()
+
+
+class _Reference:
+    """A reference view as arrays, with the shaders' projection and bilinear taps."""
+
+    def __init__(self, view):
+        self.K = view.camera.K
+        self.R, self.t, self.C = view.pose.R, view.pose.t, view.pose.center
+        self.h, self.w = view.depth.shape
+        self.depth = view.depth.astype(np.float64)
+        self.color = view.color.astype(np.float64) / 255.0
+        self.normals = view.normals.astype(np.float64)
+
+    def project(self, X):
+        x = X @ self.R.T + self.t
+        z = x[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.K[0, 0] * x[:, 0] / z + self.K[0, 2]
+            v = self.K[1, 1] * x[:, 1] / z + self.K[1, 2]
+        return np.stack([u, v], -1), z
+
+    def unproject(self, uv, d):
+        x = np.stack([(uv[:, 0] - self.K[0, 2]) / self.K[0, 0], (uv[:, 1] - self.K[1, 2]) / self.K[1, 1],
+                      np.ones(len(uv))], -1) * d[:, None]
+        return (x - self.t) @ self.R
+
+    def taps(self, uv):
+        x, y = uv[:, 0] - 0.5, uv[:, 1] - 0.5
+        finite = np.isfinite(x) & np.isfinite(y)
+        x0 = np.floor(np.where(finite, x, -10)).astype(np.int64)
+        y0 = np.floor(np.where(finite, y, -10)).astype(np.int64)
+        inside = finite & (x0 >= 0) & (y0 >= 0) & (x0 + 1 < self.w) & (y0 + 1 < self.h)
+        x0, y0 = np.clip(x0, 0, self.w - 2), np.clip(y0, 0, self.h - 2)
+        return x0, y0, x - x0, y - y0, inside
+
+    @staticmethod
+    def gather(img, taps):
+        x0, y0, fx, fy, _ = taps
+        if img.ndim == 3:
+            fx, fy = fx[:, None], fy[:, None]
+        return ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
+                + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
+
+    def occupancy_depth(self, taps):
+        """Depth for the inside/outside test: bilinear where all taps are valid, else the nearest
+        tap's (0 = background: free space), so reference silhouettes do not erode the shape."""
+        x0, y0, fx, fy, inside = taps
+        d = self.depth
+        nx, ny = x0 + (fx >= 0.5), y0 + (fy >= 0.5)
+        bil = self.depth_at(taps)
+        return np.where(np.isfinite(bil), bil, d[ny, nx]), inside
+
+    def depth_at(self, taps):
+        """Bilinear depth; NaN unless all four taps are valid (no blending across silhouettes)."""
+        x0, y0, _, _, inside = taps
+        d = self.depth
+        ok = inside & (d[y0, x0] > 0) & (d[y0, x0 + 1] > 0) & (d[y0 + 1, x0] > 0) & (d[y0 + 1, x0 + 1] > 0)
+        return np.where(ok, self.gather(d, taps), np.nan)
+
+
+def _refs(bundle: Bundle, ids) -> list[_Reference]:
+    cache = bundle.__dict__.setdefault("_cpu_refs", {})
+    for i in ids:
+        if int(i) not in cache:
+            cache[int(i)] = _Reference(bundle.views[int(i)])
+    return [cache[int(i)] for i in ids]
+
+
+def _empty(camera: Camera, k: int, ids) -> RenderResult:
+    h, w = camera.height, camera.width
+    return RenderResult(np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.float32),
+                        np.full((h, w), -1, np.int16), np.zeros((h, w, k), np.float32), np.asarray(ids))
+
+
+def _angles(P, C_ref, C_virtual):
+    a = C_ref - P
+    b = C_virtual - P
+    cos = np.einsum("nd,nd->n", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    return np.arccos(np.clip(cos, -1, 1))
+
+
+def ulr_weights(angles: np.ndarray) -> np.ndarray:
+    """(N, K) per-pixel angles -> unnormalized weights (1 - a / a_th)_+ / a, a_th = 1.2 max a."""
+    th = 1.2 * angles.max(axis=1, keepdims=True) + 1e-9
+    return np.maximum(1 - angles / th, 0) / np.maximum(angles, 1e-6)
+
+
+def render_vdtm(bundle, camera, pose, ids, frame_weights, options: RenderOptions, ulr: bool) -> RenderResult:
+    out = _empty(camera, len(ids), ids)
+    rays = _Rays(camera, pose)
+    t, _, _ = rays.cast(bundle.proxy(options.proxy_faces).mesh)
+    hit = np.isfinite(t)
+    P = rays.origin + t[hit, None] * rays.dirs[hit]
+    eps = options.visibility_eps * bundle.radius
+    refs = _refs(bundle, ids)
+    if ulr:
+        base = ulr_weights(np.stack([_angles(P, r.C, pose.center) for r in refs], 1))
+    else:
+        base = np.broadcast_to(np.asarray(frame_weights, np.float64), (len(P), len(refs)))
+    colors, weights, valid = [], [], []
+    for j, ref in enumerate(refs):
+        uv, z = ref.project(P)
+        taps = ref.taps(uv)
+        d = ref.depth_at(taps)
+        valid.append(np.isfinite(d))
+        colors.append(ref.gather(ref.color, taps))
+        weights.append(np.where(valid[-1] & (z <= d + eps), base[:, j], 0.0))
+    W = np.stack(weights, 1)
+    # where every candidate fails the visibility test (proxy far off the surface), drop the test
+    unseen = W.sum(1) == 0
+    W[unseen] = (base * np.stack(valid, 1))[unseen]
+    total = W.sum(1)
+    covered = total > 0
+    Wn = np.where(covered[:, None], W / np.where(covered, total, 1)[:, None], 0)
+    color = np.einsum("nk,knc->nc", Wn, np.stack(colors))
+    _store(out, hit, covered, color, t[hit], Wn, ids)
+    return out
+
+
+def _store(out: RenderResult, hit, covered, color, z, weights, ids):
+    h, w = out.depth.shape
+    idx = np.flatnonzero(hit)[covered]
+    out.color.reshape(-1, 3)[idx] = color[covered]
+    out.depth.reshape(-1)[idx] = z[covered]
+    out.weights.reshape(-1, len(ids))[idx] = weights[covered]
+    best = np.argmax(weights[covered], axis=1)
+    out.source.reshape(-1)[idx] = np.asarray(ids)[best]
+
+
+def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> RenderResult:
+    """§4.3: per pixel, the reference point P_i closest to the proxy point P gives color and depth."""
+    out = _empty(camera, len(ids), ids)
+    rays = _Rays(camera, pose)
+    t, _, _ = rays.cast(bundle.proxy(options.proxy_faces).mesh)
+    hit = np.isfinite(t)
+    P = rays.origin + t[hit, None] * rays.dirs[hit]
+    pix = camera.pixel_centers().reshape(-1, 2)[hit]
+    refs = _refs(bundle, ids)
+    dist, colors, points = [], [], []
+    for ref in refs:
+        uv, _ = ref.project(P)
+        taps = ref.taps(uv)
+        d = ref.depth_at(taps)
+        Pi = ref.unproject(uv, np.nan_to_num(d, nan=1.0))
+        if options.selection == "3d":
+            e = np.linalg.norm(Pi - P, axis=1)
+        else:
+            x = Pi @ pose.R.T + pose.t
+            with np.errstate(divide="ignore", invalid="ignore"):
+                q = np.stack([camera.K[0, 0] * x[:, 0] / x[:, 2] + camera.K[0, 2],
+                              camera.K[1, 1] * x[:, 1] / x[:, 2] + camera.K[1, 2]], -1)
+            e = np.linalg.norm(q - pix, axis=1)
+        dist.append(np.where(np.isfinite(d), e, np.inf))
+        colors.append(ref.gather(ref.color, taps))
+        points.append(Pi)
+    D = np.stack(dist, 1)
+    best = np.argmin(D, axis=1)
+    covered = np.isfinite(D[np.arange(len(D)), best])
+    rows = np.arange(len(P))
+    color = np.stack(colors)[best, rows]
+    Pbest = np.stack(points)[best, rows]
+    z = (Pbest @ pose.R.T + pose.t)[:, 2]
+    W = np.zeros((len(P), len(ids)))
+    W[rows, best] = 1.0
+    _store(out, hit, covered, color, z, W, ids)
+    return out
+
+
+def _occupied(X, refs, eps):
+    """Inside the object as far as every reference can tell: behind (or on) its depth, or unseen."""
+    occ = np.ones(len(X), dtype=bool)
+    for ref in refs:
+        uv, z = ref.project(X)
+        d, seen = ref.occupancy_depth(ref.taps(uv))
+        occ &= ~(seen & ((d <= 0) | (z < d - eps)))
+    return occ
+
+
+def render_refine(bundle, camera, pose, ids, frame_weights, options: RenderOptions) -> RenderResult:
+    """March each view ray from every conservative-shell entry against the reference depth maps."""
+    out = _empty(camera, len(ids), ids)
+    proxy = bundle.proxy(options.proxy_faces)
+    rays = _Rays(camera, pose)
+    splits, t_all, prim = rays.cast(proxy.shell, layers=True)
+    dir_len = np.linalg.norm(rays.dirs, axis=1)
+    # front faces only: the geometric normal faces the ray
+    v = proxy.shell.vertices[proxy.shell.faces[prim]]
+    fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    ray_of = np.repeat(np.arange(len(rays.dirs)), np.diff(splits))
+    front = np.einsum("nd,nd->n", fn, rays.dirs[ray_of]) < 0
+    # the nearest back face of each ray: where its first pass through the shell ends
+    exit_t = np.full(len(rays.dirs), np.inf)
+    np.minimum.at(exit_t, ray_of[~front], t_all[~front])
+    fixed = march_length(proxy, bundle.radius) / dir_len
+    refs = _refs(bundle, ids)
+    best_t = np.full(len(rays.dirs), np.inf)
+    rank = _rank_within(ray_of[front], t_all[front])
+    for layer in range(_MAX_LAYERS):
+        sel = rank == layer
+        if not sel.any():
+            break
+        r = ray_of[front][sel]
+        t0 = t_all[front][sel]
+        span = np.where(np.isfinite(exit_t[r]) & (exit_t[r] > t0), np.maximum(fixed[r], exit_t[r] - t0), fixed[r])
+        t_hit = _march(rays.origin, rays.dirs[r], t0, span, refs, options.surface_eps * bundle.radius, options)
+        best_t[r] = np.minimum(best_t[r], t_hit)
+    hit = np.isfinite(best_t)
+    X = rays.origin + best_t[hit, None] * rays.dirs[hit]
+    color, W, covered = _shade_visible(X, refs, pose, options.visibility_eps * bundle.radius)
+    _store(out, hit, covered, color, best_t[hit], W, ids)
+    return out
+
+
+def march_length(proxy, radius: float) -> float:
+    """The shortest march beyond a shell entry: twice the shell offset plus a margin (world units);
+    the first pass marches on to the shell's nearest back face when that is farther."""
+    return 2.0 * proxy.shell_offset + 0.02 * radius
+
+
+def _rank_within(ray_ids, t):
+    order = np.lexsort((t, ray_ids))
+    ranks = np.empty(len(t), dtype=np.int64)
+    sorted_ids = ray_ids[order]
+    start = np.r_[0, np.flatnonzero(np.diff(sorted_ids)) + 1]
+    counts = np.diff(np.r_[start, len(sorted_ids)])
+    ranks[order] = np.arange(len(t)) - np.repeat(start, counts)
+    return ranks
+
+
+def _march(origin, dirs, t0, span, refs, eps, options):
+    """First t in [t0, t0 + span] where the ray is occupied; refined by bisection. inf = none."""
+    n = len(t0)
+    steps = options.march_steps
+    dt = span / steps
+    found = np.full(n, np.inf)
+    lo = t0.copy()
+    active = np.ones(n, dtype=bool)
+    for s in range(steps + 1):
+        t = t0 + s * dt
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        occ = _occupied(origin + t[idx, None] * dirs[idx], refs, eps)
+        hit_idx = idx[occ]
+        found[hit_idx] = t[hit_idx]
+        active[hit_idx] = False
+        lo[idx[~occ]] = t[idx[~occ]]
+    hit = np.isfinite(found) & (found > t0)  # occupied right at the entry: the shell touches the surface
+    a, b = lo[hit], found[hit]
+    for _ in range(options.bisection_steps):
+        m = 0.5 * (a + b)
+        occ = _occupied(origin + m[:, None] * dirs[hit], refs, eps)
+        b = np.where(occ, m, b)
+        a = np.where(occ, a, m)
+    found[hit] = b
+    return found
+
+
+def _shade_visible(X, refs, pose, eps):
+    """Blend the references that see X (|z - d| < eps) with per-pixel angle weights."""
+    colors, vis = [], []
+    for ref in refs:
+        uv, z = ref.project(X)
+        taps = ref.taps(uv)
+        d = ref.depth_at(taps)
+        vis.append(np.isfinite(d) & (np.abs(z - d) < eps))
+        colors.append(ref.gather(ref.color, taps))
+    angles = np.stack([_angles(X, r.C, pose.center) for r in refs], 1)
+    W = ulr_weights(angles) * np.stack(vis, 1)
+    total = W.sum(1)
+    covered = total > 0
+    Wn = np.where(covered[:, None], W / np.where(covered, total, 1)[:, None], 0)
+    return np.einsum("nk,knc->nc", Wn, np.stack(colors)), Wn, covered
+
+
+def render_mesh(mesh: Mesh, camera, pose, shading: dict | None) -> RenderResult:
+    """The source mesh with its vertex colors (and the capture's Lambert shading), ray cast."""
+    out = _empty(camera, 1, [-1])
+    rays = _Rays(camera, pose)
+    t, prim, buv = rays.cast(mesh)
+    hit = np.isfinite(t)
+    f = mesh.faces[prim[hit]]
+    b = np.stack([1 - buv[hit].sum(1), buv[hit, 0], buv[hit, 1]], 1)
+    colors = mesh.colors.astype(np.float64) / 255 if mesh.colors is not None else np.full((len(mesh.vertices), 3), 0.7)
+    c = np.einsum("nk,nkc->nc", b, colors[f])
+    if shading and shading.get("lit", True):
+        n = np.einsum("nk,nkc->nc", b, mesh.normals[f])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        P = rays.origin + t[hit, None] * rays.dirs[hit]
+        n *= np.sign(np.einsum("nd,nd->n", n, pose.center - P))[:, None]
+        light = np.asarray(shading["light_direction"], float)
+        light /= np.linalg.norm(light)
+        amb = shading["ambient"]
+        c = c * (amb + (1 - amb) * np.maximum(n @ light, 0))[:, None]
+    covered = np.ones(hit.sum(), dtype=bool)
+    _store(out, hit, covered, c, t[hit], np.ones((hit.sum(), 1)), [-1])
+    return out

@@ -1,0 +1,65 @@
+"""Options and results shared by both backends, and the math constants they must agree on."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+METHODS = ("vdtm", "perpixel", "refine", "mesh")
+MAX_CANDIDATES = 8
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """How to render a bundle.
+
+    proxy_faces: which proxy LOD (default: the largest).
+    candidates: K reference views considered per frame (vdtm barycentric uses 3).
+    vdtm_weights: 'auto' (barycentric on an octahedral view sphere, else angle/ULR), 'barycentric', 'ulr'.
+    selection: perpixel's closest-point rule: '3d' |P - P_i| or 'screen' (pixels in the rendered image).
+    visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
+      reference depth (vdtm, refine).
+    surface_eps: refine's inside/outside slack (fraction of the bounding radius); the surface is found
+      this far in front of the reference depth at most.
+    march_steps / bisection_steps: refine's ray march along the shell's thickness.
+    """
+
+    proxy_faces: int | None = None
+    candidates: int = 3
+    vdtm_weights: str = "auto"
+    selection: str = "3d"
+    visibility_eps: float = 0.01
+    surface_eps: float = 0.001
+    march_steps: int = 48
+    bisection_steps: int = 6
+    refine_candidates: int = 4
+
+    def __post_init__(self):
+        if not 1 <= self.candidates <= MAX_CANDIDATES:
+            raise ValueError(f"candidates must be in 1..{MAX_CANDIDATES}, got {self.candidates}")
+        if not 1 <= self.refine_candidates <= MAX_CANDIDATES:
+            raise ValueError(f"refine_candidates must be in 1..{MAX_CANDIDATES}, got {self.refine_candidates}")
+        if self.vdtm_weights not in ("auto", "barycentric", "ulr"):
+            raise ValueError(f"vdtm_weights must be auto, barycentric or ulr, got {self.vdtm_weights!r}")
+        if self.selection not in ("3d", "screen"):
+            raise ValueError(f"selection must be '3d' or 'screen', got {self.selection!r}")
+        if self.march_steps < 1 or self.bisection_steps < 0:
+            raise ValueError("march_steps must be >= 1 and bisection_steps >= 0")
+
+
+@dataclass
+class RenderResult:
+    """color (H, W, 3) float32 in [0, 1]; depth (H, W) float32 camera z, 0 = empty;
+    source (H, W) int16 bundle view index that gave the pixel (-1 = none/blend-less);
+    weights (H, W, K) float32 blend weights of `view_ids` (K candidates)."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    source: np.ndarray
+    weights: np.ndarray
+    view_ids: np.ndarray
+    timings_ms: dict = field(default_factory=dict)
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.depth > 0

@@ -1,0 +1,72 @@
+"""The one rendering API: render(bundle, camera, pose, method, options, backend) -> RenderResult.
+
+Methods: vdtm (§2.2, barycentric on the view sphere or angle/ULR weights, visibility-tested),
+perpixel (§4.3, closest back-projected reference point), refine (ray march from a conservative
+shell against the reference depth maps, fig. 4.14), mesh (the source mesh, the baseline).
+Backends: 'gl' (moderngl shaders, float32 targets) and 'cpu' (numpy reference, float64).
+"""
+from __future__ import annotations
+
+import time
+
+from capture import Camera, Pose
+from capture.mesh import read_mesh
+
+from . import cpu
+from .bundle import Bundle
+from .methods import METHODS, RenderOptions, RenderResult
+from .views import candidate_views
+
+
+def frame_views(bundle: Bundle, pose: Pose, method: str, options: RenderOptions):
+    """The candidate reference views of this frame and their per-frame weights."""
+    k = options.refine_candidates if method == "refine" else options.candidates
+    if method == "vdtm" and options.vdtm_weights == "barycentric":
+        if bundle.view_sphere_level is None:
+            raise ValueError("vdtm_weights='barycentric' needs an octahedral bundle (baked from an octa:K layout)")
+        k = 3
+    return candidate_views(bundle, pose, k)
+
+
+def uses_ulr(bundle: Bundle, options: RenderOptions) -> bool:
+    if options.vdtm_weights == "auto":
+        return bundle.view_sphere_level is None or options.candidates != 3
+    return options.vdtm_weights == "ulr"
+
+
+def source_mesh(bundle: Bundle):
+    cache = bundle.__dict__.setdefault("_source_mesh", {})
+    if "mesh" not in cache:
+        path = bundle.source_mesh_path()
+        if path is None:
+            raise ValueError("this bundle records no source mesh; the 'mesh' baseline needs one")
+        cache["mesh"] = read_mesh(path)
+    return cache["mesh"]
+
+
+def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
+           options: RenderOptions = RenderOptions(), backend: str = "gl") -> RenderResult:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if not camera.is_pinhole:
+        raise ValueError("render cameras must be pinhole (undistorted)")
+    t0 = time.perf_counter()
+    if backend == "cpu":
+        if method == "mesh":
+            result = cpu.render_mesh(source_mesh(bundle), camera, pose, bundle.provenance.get("shading"))
+        else:
+            ids, w = frame_views(bundle, pose, method, options)
+            if method == "vdtm":
+                result = cpu.render_vdtm(bundle, camera, pose, ids, w, options, uses_ulr(bundle, options))
+            elif method == "perpixel":
+                result = cpu.render_perpixel(bundle, camera, pose, ids, options)
+            else:
+                result = cpu.render_refine(bundle, camera, pose, ids, w, options)
+    elif backend == "gl":
+        from .glbackend import gl_renderer
+
+        result = gl_renderer(bundle).render(camera, pose, method, options)
+    else:
+        raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
+    result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
+    return result

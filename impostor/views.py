@@ -1,0 +1,45 @@
+"""Per-frame choice of the reference views to interpolate, on the CPU (thesis §2.2.2.2).
+
+Octahedral bundles descend the view-sphere tree (O(log n)) and weight the three views by the
+barycentric coordinates of the hit (§2.2.2.3); unstructured bundles take the k nearest views by
+angle around the object with Unstructured-Lumigraph-style weights.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from capture import Pose
+
+from .bundle import Bundle
+
+_ANGLE_EPS = 1e-6  # radians: a candidate this close to the virtual direction takes all the weight
+
+
+def nearest_by_angle(bundle: Bundle, pose: Pose, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k views whose directions from the object center are closest to the camera's,
+    with ULR weights (1 - a_i / a_thresh) / a_i, a_thresh the (k+1)-th angle."""
+    d = pose.center - bundle.center
+    d /= np.linalg.norm(d)
+    dirs = bundle.view_centers() - bundle.center
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    angles = np.arccos(np.clip(dirs @ d, -1, 1))
+    order = np.argsort(angles, kind="stable")
+    k = min(k, len(order))
+    ids = order[:k]
+    a = angles[ids]
+    thresh = angles[order[k]] if k < len(order) else a[-1] * 1.5 + 1e-3
+    if a[0] < _ANGLE_EPS:
+        w = (np.arange(k) == 0).astype(np.float64)
+    else:
+        w = np.maximum(1 - a / max(thresh, 1e-12), 0) / a
+    return ids, w / w.sum()
+
+
+def candidate_views(bundle: Bundle, pose: Pose, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """(view ids, per-frame weights). With a view sphere and k = 3, the sphere triangle's vertices."""
+    sphere = bundle.view_sphere()
+    if sphere is not None and k == 3:
+        ids, w, _ = sphere.locate(pose.center - bundle.center)
+        w = np.clip(w, 0, None)
+        return np.asarray(ids), w / w.sum()
+    return nearest_by_angle(bundle, pose, k)
