@@ -16,7 +16,8 @@ class RenderOptions:
     proxy_faces: which proxy LOD (default: the largest).
     candidates: K reference views considered per frame (vdtm barycentric uses 3).
     vdtm_weights: 'auto' (barycentric on an octahedral view sphere, else angle/ULR), 'barycentric', 'ulr'.
-    selection: perpixel's closest-point rule: '3d' |P - P_i| or 'screen' (pixels in the rendered image).
+    selection: perpixel's closest-point rule: 'screen' (distance of P_i's projection to the pixel, in
+      the rendered image plane; §4.2.4.3 compares in 2D for precision) or '3d' (|P - P_i|).
     visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
       reference depth (vdtm, refine).
     surface_eps: refine's inside/outside slack (fraction of the bounding radius); the surface is found
@@ -27,7 +28,7 @@ class RenderOptions:
     proxy_faces: int | None = None
     candidates: int = 3
     vdtm_weights: str = "auto"
-    selection: str = "3d"
+    selection: str = "screen"
     visibility_eps: float = 0.01
     surface_eps: float = 0.001
     march_steps: int = 48

@@ -1,0 +1,213 @@
+"""GL backend: the renderers as moderngl shaders on float32 render targets (headless EGL).
+
+Everything per bundle (reference texture arrays, proxy buffers, programs) is uploaded once;
+a frame only sets the candidate views' uniforms and draws.
+"""
+from __future__ import annotations
+
+import time
+
+import moderngl
+import numpy as np
+
+from capture import Camera, Pose, gl_projection
+
+from . import gl
+from .bundle import Bundle
+from .methods import MAX_CANDIDATES, RenderOptions, RenderResult
+
+_CLIP_MARGIN = 1.05
+
+
+def _src(name: str) -> str:
+    return gl.load_shader(__file__, f"shaders/{name}.glsl")
+
+
+def _set(prog: moderngl.Program, name: str, value):
+    """Set a uniform the compiler kept (unused ones are optimized away); arrays as raw float32/int."""
+    if name not in prog:
+        return
+    if isinstance(value, np.ndarray):
+        prog[name].write(value.astype("f4").tobytes())
+    else:
+        prog[name].value = value
+
+
+class GLRenderer:
+    def __init__(self, bundle: Bundle):
+        self.bundle = bundle
+        ctx = self.ctx = gl.context()
+        w, h = bundle.image_size
+        n = len(bundle.views)
+        color = np.zeros((n, h, w, 4), np.uint8)
+        for i, v in enumerate(bundle.views):
+            color[i, ..., :3] = v.color
+        self.ref_color = ctx.texture_array((w, h, n), 4, color.tobytes())
+        self.ref_depth = ctx.texture_array((w, h, n), 1, np.stack([v.depth for v in bundle.views])
+                                           .astype("f4").tobytes(), dtype="f4")
+        for tex in (self.ref_color, self.ref_depth):
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)  # lookups are texelFetch, bilinear by hand
+        vertex = _src("proxy_vertex")
+        common = "#version 330\n" + _src("references")
+        self.programs = {
+            name: ctx.program(vertex_shader=vertex, fragment_shader=common + _src(f"{name}_fragment"))
+            for name in ("vdtm", "perpixel", "refine")}
+        self.programs["exit"] = ctx.program(vertex_shader=vertex, fragment_shader=_src("exit_fragment"))
+        self._vaos: dict = {}
+        self._targets: dict = {}
+
+    # --- resources ---
+
+    def _vao(self, key, mesh, program_name: str):
+        if (key, program_name) not in self._vaos:
+            if key not in self._vaos:
+                self._vaos[key] = (self.ctx.buffer(mesh.vertices.astype("f4").tobytes()),
+                                   self.ctx.buffer(mesh.faces.astype("u4").tobytes()))
+            vbo, ibo = self._vaos[key]
+            self._vaos[(key, program_name)] = self.ctx.vertex_array(
+                self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4)
+        return self._vaos[(key, program_name)]
+
+    def _mesh_vao(self):
+        if "mesh" not in self._vaos:
+            from .render import source_mesh
+
+            mesh = source_mesh(self.bundle)
+            colors = (mesh.colors / 255.0 if mesh.colors is not None else np.full((len(mesh.vertices), 3), 0.7))
+            normals = mesh.normals if mesh.normals is not None else mesh.vertex_normals()
+            prog = self.programs["mesh"] = self.ctx.program(vertex_shader=_src("mesh_vertex"),
+                                                            fragment_shader=_src("mesh_fragment"))
+            vbo = self.ctx.buffer(np.hstack([mesh.vertices, normals, colors]).astype("f4").tobytes())
+            ibo = self.ctx.buffer(mesh.faces.astype("u4").tobytes())
+            self._vaos["mesh"] = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_position", "in_normal",
+                                                               "in_color")], ibo, index_element_size=4)
+            shading = self.bundle.provenance.get("shading") or {"lit": False}
+            _set(prog, "u_lit", bool(shading.get("lit", False)))
+            if shading.get("lit", False):
+                light = np.asarray(shading["light_direction"], float)
+                _set(prog, "u_light_dir", tuple(light / np.linalg.norm(light)))
+                _set(prog, "u_ambient", float(shading["ambient"]))
+        return self._vaos["mesh"]
+
+    def _target(self, size):
+        if size not in self._targets:
+            ctx = self.ctx
+            textures = [ctx.texture(size, c, dtype="f4") for c in (4, 1, 1, 4, 4)]
+            depth = ctx.depth_texture(size)
+            exit_tex = ctx.texture(size, 1, dtype="f4")
+            exit_depth = ctx.depth_renderbuffer(size)
+            self._targets[size] = (ctx.framebuffer(textures, depth), textures,
+                                   ctx.framebuffer([exit_tex], exit_depth), exit_tex)
+        return self._targets[size]
+
+    # --- frame ---
+
+    def _set_frame(self, prog, camera: Camera, pose: Pose, near, far, ids=None, weights=None):
+        _set(prog, "u_R", pose.R.T)
+        _set(prog, "u_t", tuple(pose.t))
+        _set(prog, "u_proj", gl_projection(camera.K, camera.width, camera.height, near, far).T)
+        if ids is None:
+            return
+        (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+        _set(prog, "u_K", (fx, fy, cx, cy))
+        _set(prog, "u_camera_center", tuple(pose.center))
+        _set(prog, "u_ref_size", self.bundle.image_size)
+        _set(prog, "u_count", len(ids))
+        views = [self.bundle.views[int(i)] for i in ids]
+        pad = MAX_CANDIDATES - len(ids)
+        _set(prog, "u_layer", [int(i) for i in ids] + [0] * pad)
+        _set(prog, "u_ref_R", np.concatenate([v.pose.R.T.reshape(-1) for v in views] + [np.zeros(9 * pad)]))
+        _set(prog, "u_ref_t", np.concatenate([v.pose.t for v in views] + [np.zeros(3 * pad)]))
+        Ks = [(v.camera.focal[0], v.camera.focal[1], *v.camera.principal_point) for v in views]
+        _set(prog, "u_ref_K", np.array(Ks + [(1, 1, 0, 0)] * pad))
+        _set(prog, "u_ref_C", np.concatenate([v.pose.center for v in views] + [np.zeros(3 * pad)]))
+        _set(prog, "u_frame_w", np.concatenate([weights, np.zeros(pad)]))
+        self.ref_color.use(0)
+        self.ref_depth.use(1)
+        _set(prog, "u_ref_color", 0)
+        _set(prog, "u_ref_depth", 1)
+
+    def clip_range(self, pose: Pose) -> tuple[float, float]:
+        d = float(np.linalg.norm(pose.center - self.bundle.center))
+        r = self.bundle.radius * _CLIP_MARGIN
+        return max(d - r, r * 1e-3), d + r
+
+    def render(self, camera: Camera, pose: Pose, method: str, options: RenderOptions) -> RenderResult:
+        from .render import frame_views, uses_ulr
+
+        ctx = self.ctx
+        t0 = time.perf_counter()
+        fbo, textures, exit_fbo, exit_tex = self._target(camera.size)
+        near, far = self.clip_range(pose)
+        if method == "mesh":
+            ids, weights = np.array([-1]), np.array([1.0])
+        else:
+            ids, weights = frame_views(self.bundle, pose, method, options)
+        radius = self.bundle.radius
+        proxy = self.bundle.proxy(options.proxy_faces)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.front_face = "cw"  # gl_projection's y flip mirrors the winding
+
+        if method == "refine":
+            prog = self.programs["exit"]
+            self._set_frame(prog, camera, pose, near, far)
+            exit_fbo.use()
+            exit_fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            ctx.enable(moderngl.CULL_FACE)
+            ctx.cull_face = "front"
+            self._vao(("shell", proxy.faces), proxy.shell, "exit").render()
+
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        if method == "mesh":
+            ctx.disable(moderngl.CULL_FACE)
+            vao = self._mesh_vao()
+            self._set_frame(self.programs["mesh"], camera, pose, near, far)
+            _set(self.programs["mesh"], "u_camera_center", tuple(pose.center))
+            vao.render()
+        else:
+            prog = self.programs[method]
+            self._set_frame(prog, camera, pose, near, far, ids, weights)
+            if method == "vdtm":
+                _set(prog, "u_ulr", uses_ulr(self.bundle, options))
+                _set(prog, "u_visibility_eps", options.visibility_eps * radius)
+                ctx.disable(moderngl.CULL_FACE)
+                self._vao(("lod", proxy.faces), proxy.mesh, method).render()
+            elif method == "perpixel":
+                _set(prog, "u_screen_selection", options.selection == "screen")
+                ctx.disable(moderngl.CULL_FACE)
+                self._vao(("lod", proxy.faces), proxy.mesh, method).render()
+            else:
+                from .cpu import march_length
+
+                exit_tex.use(2)
+                _set(prog, "u_exit_z", 2)
+                _set(prog, "u_min_span", march_length(proxy, radius))
+                _set(prog, "u_steps", options.march_steps)
+                _set(prog, "u_bisections", options.bisection_steps)
+                _set(prog, "u_surface_eps", options.surface_eps * radius)
+                _set(prog, "u_visibility_eps", options.visibility_eps * radius)
+                _set(prog, "u_near_far", (near, far))
+                ctx.enable(moderngl.CULL_FACE)
+                ctx.cull_face = "back"
+                self._vao(("shell", proxy.faces), proxy.shell, method).render()
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.finish()
+        t_draw = time.perf_counter()
+        color, z, source, w0, w1 = (gl.read_texture(t) for t in textures)
+        k = len(ids)
+        covered = color[..., 3] > 0.5
+        depth = np.where(covered, z[..., 0], 0.0).astype(np.float32)
+        result = RenderResult(np.where(covered[..., None], color[..., :3], 0).astype(np.float32), depth,
+                              np.where(covered, source[..., 0], -1).astype(np.int16),
+                              np.concatenate([w0, w1], -1)[..., :k] * covered[..., None], np.asarray(ids))
+        result.timings_ms = {"draw": (t_draw - t0) * 1e3, "readback": (time.perf_counter() - t_draw) * 1e3}
+        return result
+
+
+def gl_renderer(bundle: Bundle) -> GLRenderer:
+    """The bundle's GL renderer, created on first use (uploads happen once)."""
+    cache = bundle.__dict__.setdefault("_gl_renderer", {})
+    if "renderer" not in cache:
+        cache["renderer"] = GLRenderer(bundle)
+    return cache["renderer"]

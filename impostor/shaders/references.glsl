@@ -1,0 +1,98 @@
+// Reference views as texture arrays, and the lookups both backends share (impostor/cpu.py).
+#define MAX_CANDIDATES 8
+uniform sampler2DArray u_ref_color;   // RGBA8
+uniform sampler2DArray u_ref_depth;   // R32F camera z, 0 = invalid
+uniform ivec2 u_ref_size;
+uniform int u_count;                  // candidates this frame
+uniform int u_layer[MAX_CANDIDATES];  // texture layer = bundle view index
+uniform mat3 u_ref_R[MAX_CANDIDATES];
+uniform vec3 u_ref_t[MAX_CANDIDATES];
+uniform vec4 u_ref_K[MAX_CANDIDATES]; // fx, fy, cx, cy
+uniform vec3 u_ref_C[MAX_CANDIDATES]; // centers
+uniform float u_frame_w[MAX_CANDIDATES];
+uniform vec3 u_camera_center;
+uniform mat3 u_R;
+uniform vec3 u_t;
+uniform vec4 u_K;                     // virtual camera fx, fy, cx, cy
+
+layout(location = 0) out vec4 out_color;
+layout(location = 1) out float out_z;
+layout(location = 2) out float out_source;
+layout(location = 3) out vec4 out_w0;
+layout(location = 4) out vec4 out_w1;
+
+vec3 ref_project(int i, vec3 X) {  // (u, v, z)
+    vec3 x = u_ref_R[i] * X + u_ref_t[i];
+    return vec3(u_ref_K[i].x * x.x / x.z + u_ref_K[i].z, u_ref_K[i].y * x.y / x.z + u_ref_K[i].w, x.z);
+}
+
+vec3 ref_unproject(int i, vec2 uv, float d) {
+    vec3 x = vec3((uv - u_ref_K[i].zw) / u_ref_K[i].xy, 1.0) * d;
+    return transpose(u_ref_R[i]) * (x - u_ref_t[i]);
+}
+
+struct Taps { ivec2 p0; vec2 f; bool inside; };
+
+Taps ref_taps(vec2 uv) {
+    vec2 x = uv - 0.5;
+    ivec2 p0 = ivec2(floor(x));
+    bool inside = all(greaterThanEqual(p0, ivec2(0))) && all(lessThan(p0 + 1, u_ref_size));
+    p0 = clamp(p0, ivec2(0), u_ref_size - 2);
+    return Taps(p0, x - vec2(p0), inside);
+}
+
+float depth_tap(int i, ivec2 p) { return texelFetch(u_ref_depth, ivec3(p, u_layer[i]), 0).r; }
+
+// Bilinear depth, or -1 unless all four taps are valid (no blending across silhouettes, §4.2.4.2).
+float ref_depth(int i, Taps t) {
+    float d00 = depth_tap(i, t.p0), d10 = depth_tap(i, t.p0 + ivec2(1, 0));
+    float d01 = depth_tap(i, t.p0 + ivec2(0, 1)), d11 = depth_tap(i, t.p0 + ivec2(1, 1));
+    if (!t.inside || d00 <= 0.0 || d10 <= 0.0 || d01 <= 0.0 || d11 <= 0.0) return -1.0;
+    return mix(mix(d00, d10, t.f.x), mix(d01, d11, t.f.x), t.f.y);
+}
+
+// For the inside/outside test: bilinear where valid, else the nearest tap (0 = background).
+float ref_occupancy_depth(int i, Taps t) {
+    float d = ref_depth(i, t);
+    if (d > 0.0) return d;
+    return depth_tap(i, t.p0 + ivec2(greaterThanEqual(t.f, vec2(0.5))));
+}
+
+vec3 color_tap(int i, ivec2 p) { return texelFetch(u_ref_color, ivec3(p, u_layer[i]), 0).rgb; }
+
+vec3 ref_color(int i, Taps t) {
+    return mix(mix(color_tap(i, t.p0), color_tap(i, t.p0 + ivec2(1, 0)), t.f.x),
+               mix(color_tap(i, t.p0 + ivec2(0, 1)), color_tap(i, t.p0 + ivec2(1, 1)), t.f.x), t.f.y);
+}
+
+float view_angle(int i, vec3 P) {
+    vec3 a = u_ref_C[i] - P, b = u_camera_center - P;
+    return acos(clamp(dot(a, b) / (length(a) * length(b)), -1.0, 1.0));
+}
+
+// Unstructured-Lumigraph-style weights (1 - a / a_th)_+ / a with a_th = 1.2 max a.
+void ulr_weights(vec3 P, out float w[MAX_CANDIDATES]) {
+    float a[MAX_CANDIDATES];
+    float amax = 0.0;
+    for (int i = 0; i < u_count; ++i) { a[i] = view_angle(i, P); amax = max(amax, a[i]); }
+    float th = 1.2 * amax + 1e-9;
+    for (int i = 0; i < u_count; ++i) w[i] = max(1.0 - a[i] / th, 0.0) / max(a[i], 1e-6);
+}
+
+void write_result(vec3 color, float z, float w[MAX_CANDIDATES]) {
+    int best = 0;
+    for (int i = 1; i < u_count; ++i) if (w[i] > w[best]) best = i;
+    out_color = vec4(color, 1.0);
+    out_z = z;
+    out_source = float(u_layer[best]);
+    vec4 w0 = vec4(0.0), w1 = vec4(0.0);
+    for (int i = 0; i < u_count; ++i) { if (i < 4) w0[i] = w[i]; else w1[i - 4] = w[i]; }
+    out_w0 = w0;
+    out_w1 = w1;
+}
+
+void write_empty() {
+    out_color = vec4(0.0); out_z = 0.0; out_source = -1.0; out_w0 = vec4(0.0); out_w1 = vec4(0.0);
+}
+
+float virtual_z(vec3 X) { return dot(vec3(u_R[0][2], u_R[1][2], u_R[2][2]), X) + u_t.z; }
