@@ -115,6 +115,15 @@ def hemisphere_directions(count: int, min_elevation_deg: float = 5.0) -> np.ndar
     return np.stack([r * np.cos(az), r * np.sin(az), z], axis=-1)
 
 
+def sphere_directions(count: int) -> np.ndarray:
+    """Fibonacci-spiral directions evenly spread over the whole sphere (an unstructured layout)."""
+    i = np.arange(count) + 0.5
+    z = 1 - 2 * i / count
+    az = np.pi * (3 - np.sqrt(5)) * i
+    r = np.sqrt(1 - z * z)
+    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=-1)
+
+
 def poses_from_directions(directions: np.ndarray, distance: float, target=(0.0, 0.0, 0.0)) -> list[Pose]:
     target = np.asarray(target, dtype=np.float64)
     return [Pose.look_at(target + distance * d, target, _UP) for d in directions]
@@ -148,6 +157,7 @@ def layout_poses(spec: str, distance: float, target=(0.0, 0.0, 0.0), seed: int =
     octa:K                 subdivided octahedron of level K (6, 18, 66, 258, ... views)
     ring:N@E1,E2,...       N views per turntable ring at elevations E (degrees)
     hemi:N                 N views spread over the upper hemisphere
+    sphere:N               N views spread over the whole sphere (Fibonacci spiral)
     handheld:N             N jittered hand-held views around the object
     """
     kind, _, arg = spec.partition(":")
@@ -160,8 +170,10 @@ def layout_poses(spec: str, distance: float, target=(0.0, 0.0, 0.0), seed: int =
             return poses_from_directions(ring_directions(int(count), elevations), distance, target)
         if kind == "hemi":
             return poses_from_directions(hemisphere_directions(int(arg)), distance, target)
+        if kind == "sphere":
+            return poses_from_directions(sphere_directions(int(arg)), distance, target)
         if kind == "handheld":
             return handheld_poses(int(arg), distance, target, seed)
     except ValueError as e:
         raise ValueError(f"layout {spec!r}: {e} (see photoimpostor synth --help)") from None
-    raise ValueError(f"layout {spec!r}: unknown kind {kind!r}; use octa:K, ring:N@E1,E2, hemi:N or handheld:N")
+    raise ValueError(f"layout {spec!r}: unknown kind {kind!r}; use octa:K, ring:N@E1,E2, hemi:N, sphere:N or handheld:N")

@@ -6,10 +6,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 DESCRIPTION = """\
 Turn photographs of an object (or a synthetic capture) into a real-time impostor.
 
-Stages: synth (ground-truth synthetic captures), demo (the built-in default run).
+Stages: synth (ground-truth synthetic captures), bake (capture -> impostor bundle),
+render (bundle -> images at COLMAP cameras), bench (benchmarks), demo (the built-in default run).
 Run `photoimpostor SUBCOMMAND --help` for each one's options."""
 
 
@@ -44,7 +47,7 @@ def _add_synth_options(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group()
     where.add_argument("--layout", default="octa:1",
                        help="camera layout: octa:K (subdivided octahedron: 6, 18, 66, 258 views for K=0..3), "
-                            "ring:N@E1,E2 (N views per ring at elevations in degrees), hemi:N, handheld:N "
+                            "ring:N@E1,E2 (N views per ring at elevations in degrees), hemi:N, sphere:N, handheld:N "
                             "(default: %(default)s)")
     where.add_argument("--cameras", metavar="SPARSE_DIR",
                        help="render at the cameras of a COLMAP text model instead (ground truth for novel views)")
@@ -90,6 +93,53 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_bake(args) -> int:
+    from impostor.bake import bake
+
+    t = time.perf_counter()
+    if args.coverage is not None and not 0 < args.coverage <= 1:
+        raise ValueError(f"--coverage must be in (0, 1], got {args.coverage}")
+    if args.views is not None and args.views < 1:
+        raise ValueError(f"--views must be >= 1, got {args.views}")
+    bundle = bake(args.source, args.out, tuple(args.proxy_faces), args.views, args.coverage,
+                  progress=not args.quiet)
+    lods = ", ".join(f"{p.faces} faces (Chamfer {100 * p.error['chamfer']:.3f}% of the diagonal)"
+                     for p in bundle.proxies)
+    print(f"bake: {len(bundle.views)} reference views (surface coverage "
+          f"{100 * bundle.provenance['surface_coverage']:.1f}%), proxies {lods}; "
+          f"{args.out} in {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def _render_options(args):
+    from impostor.methods import RenderOptions
+
+    return RenderOptions(proxy_faces=args.proxy_faces, candidates=args.candidates, selection=args.selection,
+                         vdtm_weights=args.vdtm_weights)
+
+
+def cmd_render(args) -> int:
+    from impostor.render_cameras import render_cameras
+
+    report = render_cameras(args.bundle, args.cameras, args.out, args.method, _render_options(args),
+                            args.backend, args.gt, args.debug, progress=not args.quiet)
+    ms = [v["ms"] for v in report["views"].values()]
+    line = f"render: {len(ms)} views with {args.method} ({args.backend}) to {args.out}, median {np.median(ms):.1f} ms/view"
+    if args.gt:
+        line += ", interior PSNR {:.2f} dB, IoU {:.3f}".format(
+            np.mean([v["psnr_interior"] for v in report["views"].values()]),
+            np.mean([v["iou"] for v in report["views"].values()]))
+    print(line)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench_impostor import bench_impostor
+
+    bench_impostor(Path(args.out), quick=args.quick, progress=not args.quiet)
+    return 0
+
+
 def cmd_demo(args) -> int:
     from sample_synthetic.summary import consistency_summary, contact_sheet
     from sample_synthetic.synth import synthesize
@@ -118,6 +168,47 @@ def build_parser() -> argparse.ArgumentParser:
     _add_synth_options(p)
     p.add_argument("--out", required=True, help="output capture folder")
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("bake", help="bake a capture into an impostor bundle (reference views + proxy LODs)",
+                       description="Bake SOURCE (a synthetic capture folder with gt/) into BUNDLE: reference views "
+                                   "(all, a count, or a coverage fraction chosen greedily), Open3D-simplified proxy "
+                                   "LODs with their measured error, and conservative shells for `refine`.")
+    p.add_argument("source", help="capture folder (from `photoimpostor synth`)")
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--proxy-faces", type=int, nargs="+", default=[500, 2000, 8000],
+                   help="triangle counts of the proxy LODs (default: 500 2000 8000)")
+    pick = p.add_mutually_exclusive_group()
+    pick.add_argument("--views", type=int, help="number of reference views, chosen by greedy surface coverage")
+    pick.add_argument("--coverage", type=float, help="take views until this fraction of the surface is covered")
+    p.set_defaults(func=cmd_bake)
+
+    from impostor.methods import METHODS
+
+    p = sub.add_parser("render", help="render a bundle at the cameras of a COLMAP model (PNG + depth .npy)",
+                       description="Render BUNDLE at every camera of a COLMAP text model; writes a capture folder "
+                                   "(images/, depth/, masks/, sparse/) named after the model's images.")
+    p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
+    p.add_argument("--cameras", required=True, metavar="SPARSE_DIR", help="COLMAP text model with the cameras")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
+    p.add_argument("--backend", choices=("gl", "cpu"), default="gl", help="GL shaders or the CPU reference")
+    p.add_argument("--proxy-faces", type=int, help="proxy LOD to use (default: the largest)")
+    p.add_argument("--candidates", type=int, default=3, help="K reference views per frame (default: 3)")
+    p.add_argument("--selection", choices=("screen", "3d"), default="screen",
+                   help="perpixel closest-point rule (default: screen)")
+    p.add_argument("--vdtm-weights", choices=("auto", "barycentric", "ulr"), default="auto",
+                   help="vdtm blending weights (default: barycentric on a view sphere, else ulr)")
+    p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")
+    p.add_argument("--debug", action="store_true", help="also write source-view colorings (and error heatmaps "
+                                                        "with --gt) to OUT/debug/")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("bench", help="benchmarks that print and save their figures (JSON + plots)")
+    bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
+    b = bench.add_parser("impostor", help="impostor renderers: quality vs time over methods, LODs, K, views")
+    b.add_argument("--out", default="runs/bench-impostor", help="output folder (default: %(default)s)")
+    b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
+    b.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", help="the built-in default run on a synthetic scene (for now: synth + a summary)",
                        description="Generate the default synthetic capture and print a summary of its ground truth "

@@ -135,6 +135,7 @@ def normalized(mesh: Mesh) -> tuple[Mesh, dict]:
 
 SCENES = {
     "torus": displaced_torus,
+    "torus-hd": lambda seed=0: displaced_torus(seed, n_major=1600, n_minor=800),  # same surface, 2.56M triangles
     "rock": noise_rock,
     "cluster": occluder_cluster,
 }

@@ -1,0 +1,203 @@
+"""`photoimpostor bench impostor`: quality against time for every renderer, measured side by side.
+
+Setup (the Impostor issue's acceptance): torus and rock, octa:1 reference views (18) with GT
+depth, 8 held-out cameras midway between neighbouring reference views (new vertices of the
+level-2 sphere), GT = the source mesh rendered there with the same shading. Axes: method,
+proxy LOD, K candidates, number of reference views, resolution, source complexity.
+Writes bench_impostor.json and plots next to it.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from capture import Camera, SparseModel, read_capture, write_model
+from capture.colmap import Points3D
+from capture.files import write_json
+from capture.layouts import ViewSphere, poses_from_directions
+from impostor import gl
+from impostor.bake import bake
+from impostor.bundle import read_bundle
+from impostor.methods import RenderOptions
+from impostor.metrics import compare
+from impostor.render import render
+from sample_synthetic.synth import SynthSettings, frame_distance, synthesize
+
+FOV_DEG = 50.0
+TIMING_REPEATS = 5
+
+
+def held_out_directions(count: int) -> np.ndarray:
+    """Midpoints of octa:1 sphere edges (the level-2 vertices that are not level-1 ones), spread out."""
+    mids = ViewSphere.octahedron(2).vertices[18:]
+    return mids[np.linspace(0, len(mids) - 1, count).round().astype(int)]
+
+
+def held_out_model(size: int, radius_fit: float, count: int, center) -> SparseModel:
+    camera = Camera.from_fov(size, size, FOV_DEG)
+    poses = poses_from_directions(held_out_directions(count), frame_distance(radius_fit, camera), center)
+    return SparseModel({1: camera}, [(i + 1, f"held_{i:02d}.png", 1, p) for i, p in enumerate(poses)], Points3D())
+
+
+def _capture(out: Path, scene: str, layout: str, size: int, progress: bool):
+    return synthesize(out, SynthSettings(scene=scene, layout=layout, size=(size, size), fov_deg=FOV_DEG),
+                      progress=progress)
+
+
+def _bundle(capture_dir: Path, out: Path, faces, views=None):
+    if not (out / "manifest.json").exists():
+        bake(capture_dir, out, faces, views, progress=False)
+    return read_bundle(out)
+
+
+def frame_ms(bundle, camera, pose, method, options) -> float:
+    """Median GL draw time (to completion, read-back excluded) after a warm-up frame."""
+    render(bundle, camera, pose, method, options)
+    return float(np.median([render(bundle, camera, pose, method, options).timings_ms["draw"]
+                            for _ in range(TIMING_REPEATS)]))
+
+
+def evaluate(bundle, truth, method, options, backend="gl") -> dict:
+    rows = []
+    for view in truth:
+        r = render(bundle, view.camera, view.pose, method, options, backend)
+        rows.append(compare(view.image / 255.0, view.depth, r.color, r.depth))
+    summary = {k: float(np.mean([row[k] for row in rows])) for k in rows[0]}
+    summary["frame_ms"] = frame_ms(bundle, truth[0].camera, truth[0].pose, method, options)
+    return summary
+
+
+def _configs(lods, quick: bool):
+    for faces in lods:
+        yield "vdtm", faces, 3, RenderOptions(proxy_faces=faces, vdtm_weights="barycentric", visibility_eps=1e9), \
+            "barycentric (§2.2, no visibility)"
+        yield "vdtm", faces, 4, RenderOptions(proxy_faces=faces, vdtm_weights="ulr", candidates=4), "ulr + visibility"
+        for k in ((3,) if quick else (3, 4, 6)):
+            yield "perpixel", faces, k, RenderOptions(proxy_faces=faces, candidates=k), "screen rule"
+        yield "refine", faces, 4, RenderOptions(proxy_faces=faces), "shell march"
+
+
+def bench_impostor(out: Path, quick: bool = False, progress: bool = True) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    size = 128 if quick else 512
+    held = 2 if quick else 8
+    lods = (500, 2000) if quick else (500, 2000, 8000)
+    scenes = ("torus",) if quick else ("torus", "rock")
+    results = {"gl_renderer": gl.renderer_name(), "size": size, "held_out": held, "rows": [], "axes": {}}
+    t0 = time.perf_counter()
+    for scene in scenes:
+        cap = _capture(out / scene / "capture", scene, "octa:1", size, progress)
+        bundle = _bundle(cap.root, out / scene / "bundle", lods)
+        model = held_out_model(size, bundle.radius, held, bundle.center)
+        write_model(out / scene / "held_out_cameras", model)
+        truth = synthesize(out / scene / "held_out_gt", SynthSettings(scene=scene, cameras=str(out / scene /
+                                                                                           "held_out_cameras")),
+                           progress=False)
+        for method, faces, k, options, note in _configs(lods, quick):
+            row = {"scene": scene, "method": method, "proxy_faces": faces, "K": k, "views": len(bundle.views),
+                   "note": note, **evaluate(bundle, truth, method, options)}
+            results["rows"].append(row)
+            _print_row(row)
+        row = {"scene": scene, "method": "mesh", "proxy_faces": bundle.provenance["source_triangles"], "K": 0,
+               "views": 0, "note": "source mesh, vertex colors", **evaluate(bundle, truth, "mesh", RenderOptions())}
+        results["rows"].append(row)
+        _print_row(row)
+    if not quick:
+        results["axes"]["reference_views"] = _views_axis(out, size, held, lods, progress)
+        results["axes"]["source_complexity"] = _complexity_axis(out, lods, progress)
+    results["wall_s"] = time.perf_counter() - t0
+    write_json(out / "bench_impostor.json", results)
+    _plot(results, out)
+    print(f"bench impostor: {out / 'bench_impostor.json'}, plots {out / 'time_vs_psnr.png'}")
+    return results
+
+
+def _print_row(row):
+    print(f"{row['scene']:>6} {row['method']:>8} faces={row['proxy_faces']:>7} K={row['K']} "
+          f"interior {row['psnr_interior']:6.2f} dB / SSIM {row['ssim_interior']:.3f}, union "
+          f"{row['psnr_union']:6.2f} dB, IoU {row['iou']:.3f}, {row['frame_ms']:7.1f} ms  ({row['note']})",
+          flush=True)
+
+
+def _views_axis(out: Path, size: int, held: int, lods, progress) -> list[dict]:
+    """Unstructured references (Fibonacci sphere), subsets chosen by greedy coverage."""
+    cap = _capture(out / "views_axis" / "capture", "torus", "sphere:48", size, progress)
+    rows = []
+    for n in (12, 18, 24, 48):
+        bundle = _bundle(cap.root, out / "views_axis" / f"bundle_{n}", (lods[-1], 2000), n)
+        model = held_out_model(size, bundle.radius, held, bundle.center)
+        write_model(out / "views_axis" / "held_out_cameras", model)
+        truth = synthesize(out / "views_axis" / "held_out_gt",
+                           SynthSettings(scene="torus", cameras=str(out / "views_axis" / "held_out_cameras")),
+                           progress=False)
+        for method, options in (("perpixel", RenderOptions(proxy_faces=lods[-1])),
+                                ("refine", RenderOptions(proxy_faces=2000))):
+            row = {"views": len(bundle.views), "method": method, **evaluate(bundle, truth, method, options)}
+            rows.append(row)
+            print(f"  views={row['views']:>3} {method:>8} interior {row['psnr_interior']:6.2f} dB, "
+                  f"IoU {row['iou']:.3f}, {row['frame_ms']:.1f} ms", flush=True)
+    return rows
+
+
+def _complexity_axis(out: Path, lods, progress) -> dict:
+    """The same bundle layout from a 262k and a 2.56M triangle torus; frame times at 1024^2 side by side."""
+    camera = Camera.from_fov(1024, 1024, FOV_DEG)
+    res = {}
+    bundles = {}
+    for scene in ("torus", "torus-hd"):
+        cap = _capture(out / "complexity" / scene, scene, "octa:1", 512, progress)
+        bundles[scene] = _bundle(cap.root, out / "complexity" / f"bundle_{scene}", lods)
+    pose = poses_from_directions(held_out_directions(1), frame_distance(bundles["torus"].radius, camera),
+                                 bundles["torus"].center)[0]
+    for scene, bundle in bundles.items():
+        res[scene] = {"source_triangles": bundle.provenance["source_triangles"],
+                      "perpixel_ms": frame_ms(bundle, camera, pose, "perpixel", RenderOptions()),
+                      "refine_ms": frame_ms(bundle, camera, pose, "refine", RenderOptions(proxy_faces=2000)),
+                      "mesh_ms": frame_ms(bundle, camera, pose, "mesh", RenderOptions())}
+    t, hd = res["torus"], res["torus-hd"]
+    res["perpixel_ratio_hd_over_base"] = hd["perpixel_ms"] / t["perpixel_ms"]
+    res["refine_ratio_hd_over_base"] = hd["refine_ms"] / t["refine_ms"]
+    res["mesh_over_perpixel_on_hd"] = hd["mesh_ms"] / hd["perpixel_ms"]
+    print(f"  1024^2 GL frame times (ms): {json.dumps(res, indent=None)}", flush=True)
+    return res
+
+
+def _plot(results: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes = sorted({r["scene"] for r in results["rows"]})
+    fig, axes = plt.subplots(1, len(scenes), figsize=(7 * len(scenes), 5), squeeze=False)
+    markers = {"vdtm": "o", "perpixel": "s", "refine": "^", "mesh": "*"}
+    for ax, scene in zip(axes[0], scenes):
+        for r in (r for r in results["rows"] if r["scene"] == scene):
+            label = f"{r['method']} {r['proxy_faces']}f K{r['K']}" + (" bary" if "bary" in r["note"] else "")
+            ax.scatter(r["frame_ms"], r["psnr_interior"], marker=markers[r["method"]], s=60)
+            ax.annotate(label, (r["frame_ms"], r["psnr_interior"]), fontsize=7, xytext=(3, 3),
+                        textcoords="offset points")
+        ax.set_xscale("log")
+        ax.set_xlabel(f"GL frame time, ms ({results['size']}^2, {results['gl_renderer'][:24]})")
+        ax.set_ylabel("interior PSNR, dB")
+        ax.set_title(f"{scene}: quality vs time")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "time_vs_psnr.png", dpi=110)
+    plt.close(fig)
+    views = results["axes"].get("reference_views")
+    if views:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for method in ("perpixel", "refine"):
+            pts = [(r["views"], r["psnr_interior"]) for r in views if r["method"] == method]
+            ax.plot(*zip(*pts), marker="o", label=method)
+        ax.set_xlabel("reference views (greedy coverage subsets of sphere:48)")
+        ax.set_ylabel("interior PSNR, dB")
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "views_vs_psnr.png", dpi=110)
+        plt.close(fig)
