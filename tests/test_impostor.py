@@ -1,0 +1,194 @@
+"""Bundles, view choice, and the four renderers: GL against the CPU reference, and against GT."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from capture import Camera, CaptureError, read_capture, write_model
+from capture.colmap import Points3D, SparseModel
+from capture.layouts import ViewSphere, poses_from_directions
+from capture.mesh import read_mesh
+from impostor.bake import _scene, bake, choose_views, surface_samples, visibility_matrix
+from impostor.bundle import read_bundle
+from impostor.methods import METHODS, RenderOptions
+from impostor.metrics import compare
+from impostor.render import render
+from impostor.render_cameras import render_cameras
+from impostor.views import candidate_views, nearest_by_angle
+from sample_synthetic.synth import SynthSettings, frame_distance, synthesize
+
+SIZE = 96
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    root = tmp_path_factory.mktemp("impostor")
+    synthesize(root / "capture", SynthSettings(scene="torus", layout="octa:1", size=(SIZE, SIZE)), progress=False)
+    bake(root / "capture", root / "bundle", (300, 1500), progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def bundle(work):
+    return read_bundle(work / "bundle")
+
+
+def held_out(bundle, count=3, size=SIZE):
+    camera = Camera.from_fov(size, size, 50)
+    mids = ViewSphere.octahedron(2).vertices[18:]
+    dirs = mids[np.linspace(0, len(mids) - 1, count).round().astype(int)]
+    return camera, poses_from_directions(dirs, frame_distance(bundle.radius, camera), bundle.center)
+
+
+def test_bundle_holds_views_proxies_and_the_view_sphere(bundle):
+    assert len(bundle.views) == 18 and bundle.view_sphere_level == 1
+    assert [p.faces for p in bundle.proxies] == [300, 1500]
+    coarse, fine = bundle.proxies
+    assert fine.error["chamfer"] < coarse.error["chamfer"] < 0.02
+    assert len(fine.mesh.faces) <= 1500
+
+
+def test_shells_enclose_the_source_surface(bundle, work):
+    points, _ = surface_samples(read_mesh(work / "capture" / "gt" / "mesh.ply"), 5000, seed=7)
+    for p in bundle.proxies:
+        signed = _scene(p.shell).compute_signed_distance(points.astype(np.float32)).numpy()
+        assert signed.max() <= 1e-6 and p.shell_offset > 0
+
+
+def test_octahedral_bundles_blend_the_sphere_triangle(bundle):
+    _, poses = held_out(bundle, 1)
+    ids, w = candidate_views(bundle, poses[0], 3)
+    face = {tuple(sorted(f)) for f in ViewSphere.octahedron(1).faces}
+    assert tuple(sorted(ids)) in face and w.sum() == pytest.approx(1) and np.all(w >= 0)
+    ids4, w4 = nearest_by_angle(bundle, poses[0], 4)
+    assert len(ids4) == 4 and w4.sum() == pytest.approx(1) and set(ids) <= set(ids4)
+
+
+def test_greedy_coverage_picks_the_views_that_add_most():
+    vis = np.array([[1, 1, 0, 0], [1, 1, 1, 0], [0, 0, 0, 1.0]])
+    assert choose_views(vis, count=1) == [1]
+    assert choose_views(vis, count=5) == [1, 2]  # stops once all is covered
+    assert choose_views(vis, coverage=0.7) == [1]
+
+
+def test_a_view_subset_is_unstructured(work):
+    sub = bake(work / "capture", work / "bundle_8", (300,), reference_views=8, progress=False)
+    assert len(sub.views) == 8 and sub.view_sphere_level is None
+    capture = read_capture(work / "capture")
+    points, normals = surface_samples(read_mesh(work / "capture" / "gt" / "mesh.ply"), 40_000)
+    vis = visibility_matrix(list(capture), points, normals, 0.005 * sub.radius) >= 0.3
+    first_eight = vis[:8].any(axis=0).mean()
+    print(f"8 views: greedy coverage {sub.provenance['surface_coverage']:.3f}, views 0-7 {first_eight:.3f}")
+    assert sub.provenance["surface_coverage"] > first_eight + 0.05
+    ids, w = candidate_views(read_bundle(work / "bundle_8"), sub.views[0].pose, 3)
+    assert ids[0] == 0 and w[0] == pytest.approx(1.0)  # at a reference camera, that view takes all the weight
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_gl_and_cpu_backends_agree(bundle, method):
+    camera, poses = held_out(bundle, 3)
+    options = RenderOptions(proxy_faces=300)
+    for pose in poses:
+        g = render(bundle, camera, pose, method, options, backend="gl")
+        c = render(bundle, camera, pose, method, options, backend="cpu")
+        both = g.mask & c.mask
+        assert both.sum() > 0.99 * max(g.mask.sum(), c.mask.sum())
+        mad = np.abs(g.color[both] - c.color[both]).mean()
+        same_source = (g.source[both] == c.source[both]).mean()
+        print(f"{method}: mean |GL - CPU| = {255 * mad:.4f}/255, same source on {100 * same_source:.2f}%")
+        assert mad <= 1 / 255 and same_source >= 0.99
+        rel = np.abs(g.depth[both] - c.depth[both]) / c.depth[both]
+        assert np.median(rel) < 1e-5 and np.percentile(rel, 99) < 1e-4  # float32 vs float64 bisection flips
+
+
+def test_at_a_reference_camera_perpixel_returns_the_reference(bundle):
+    view = bundle.views[5]
+    r = render(bundle, view.camera, view.pose, "perpixel", RenderOptions(proxy_faces=1500))
+    both = r.mask & (view.depth > 0)
+    assert np.mean(r.source[both] == 5) > 0.95
+    figures = compare(view.color / 255.0, view.depth, r.color, r.depth)
+    assert figures["psnr_interior"] > 40
+
+
+@pytest.fixture(scope="module")
+def truth(work, bundle):
+    camera, poses = held_out(bundle, 3)
+    model = SparseModel({1: camera}, [(i + 1, f"held_{i}.png", 1, p) for i, p in enumerate(poses)], Points3D())
+    write_model(work / "held_cameras", model)
+    return synthesize(work / "held_gt", SynthSettings(scene="torus", cameras=str(work / "held_cameras")),
+                      progress=False)
+
+
+def _mean(bundle, truth, method, **kw):
+    rows = []
+    for v in truth:
+        r = render(bundle, v.camera, v.pose, method, RenderOptions(**kw))
+        rows.append(compare(v.image / 255.0, v.depth, r.color, r.depth))
+    return {k: float(np.mean([row[k] for row in rows])) for k in rows[0]}
+
+
+def test_refine_takes_relief_and_silhouettes_from_the_references(bundle, truth):
+    perpixel = _mean(bundle, truth, "perpixel", proxy_faces=300)
+    refine = _mean(bundle, truth, "refine", proxy_faces=300)
+    print(f"coarse proxy: perpixel {perpixel['psnr_interior']:.2f} dB IoU {perpixel['iou']:.3f}; "
+          f"refine {refine['psnr_interior']:.2f} dB IoU {refine['iou']:.3f}")
+    assert refine["iou"] > 0.95 and refine["iou"] > perpixel["iou"]
+    assert refine["psnr_union"] > perpixel["psnr_union"] + 2
+    assert refine["depth_median_rel_error"] < perpixel["depth_median_rel_error"]
+
+
+def test_finer_proxies_help_perpixel(bundle, truth):
+    coarse = _mean(bundle, truth, "perpixel", proxy_faces=300)
+    fine = _mean(bundle, truth, "perpixel", proxy_faces=1500)
+    assert fine["psnr_interior"] > coarse["psnr_interior"] + 1
+
+
+def test_visibility_test_stops_hidden_surfaces_bleeding_in(bundle, truth):
+    plain = _mean(bundle, truth, "vdtm", proxy_faces=1500, vdtm_weights="ulr", candidates=4, visibility_eps=1e9)
+    tested = _mean(bundle, truth, "vdtm", proxy_faces=1500, vdtm_weights="ulr", candidates=4)
+    assert tested["psnr_interior"] > plain["psnr_interior"] + 0.5
+
+
+def test_render_stage_writes_a_capture_named_after_the_cameras(work, truth):
+    out = work / "rendered"
+    report = render_cameras(work / "bundle", work / "held_cameras", out, "refine", RenderOptions(proxy_faces=300),
+                            gt=work / "held_gt", debug=True, progress=False)
+    rendered = read_capture(out)
+    assert rendered.names == truth.names
+    assert rendered[0].depth.dtype == np.float32 and rendered[0].depth.max() > 0
+    assert (out / "debug" / "held_0.source.png").is_file() and (out / "debug" / "held_0.error.png").is_file()
+    assert json.loads((out / "render_report.json").read_text())["views"]["held_1.png"]["iou"] == \
+        report["views"]["held_1.png"]["iou"] > 0.9
+
+
+@pytest.mark.parametrize("damage,message", [
+    (lambda b: (b / "manifest.json").unlink(), "manifest not found"),
+    (lambda b: next((b / "views").glob("*.depth.npy")).unlink(), r"\.depth\.npy: file not found"),
+    (lambda b: next((b / "views").glob("*.color.png")).write_bytes(b"junk"), r"\.color\.png: unreadable or corrupt"),
+    (lambda b: (b / "proxy" / "lod_300.ply").write_bytes(b"ply\nformat garbage"), r"lod_300\.ply"),
+    (lambda b: _edit_manifest(b, version=0), "format version 0.*re-bake"),
+    (lambda b: _edit_manifest(b, format="other"), "field 'format'"),
+])
+def test_damaged_bundles_fail_naming_the_file(work, tmp_path, damage, message):
+    broken = tmp_path / "b"
+    shutil.copytree(work / "bundle", broken)
+    damage(broken)
+    with pytest.raises(CaptureError, match=message):
+        read_bundle(broken)
+
+
+def _edit_manifest(root, **fields):
+    m = json.loads((root / "manifest.json").read_text())
+    m.update(fields)
+    (root / "manifest.json").write_text(json.dumps(m))
+
+
+def test_bad_render_requests_are_refused(bundle):
+    camera, poses = held_out(bundle, 1)
+    with pytest.raises(ValueError, match="method must be one of"):
+        render(bundle, camera, poses[0], "raytrace")
+    with pytest.raises(ValueError, match="candidates must be in"):
+        RenderOptions(candidates=12)
+    with pytest.raises(KeyError, match="no proxy with 999 faces"):
+        render(bundle, camera, poses[0], "perpixel", RenderOptions(proxy_faces=999))
