@@ -15,12 +15,13 @@ from tqdm import tqdm
 from capture import CaptureError, read_capture
 from capture.mesh import Mesh, read_mesh
 
-from .bundle import Bundle, Proxy, ReferenceView, write_bundle
+from .bundle import Bundle, Proxy, ReferenceView, Shell, write_bundle
 
 DEFAULT_PROXY_FACES = (500, 2000, 8000)
 _SURFACE_SAMPLES = 40_000
 _VISIBILITY_TOLERANCE = 0.005  # of the bounding radius: a sample is seen if it is this close to the view's depth
 _SHELL_MARGIN = 0.002          # of the bounding radius, added to the largest outside distance
+_FIELD_RESOLUTION = 96         # grid nodes along the longest side of the distance field
 
 
 def surface_samples(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -100,8 +101,9 @@ def proxy_error(proxy: Mesh, source_points: np.ndarray, source: Mesh, diagonal: 
             "chamfer": float((to_proxy.mean() + to_source.mean()) / 2 / diagonal)}
 
 
-def conservative_shell(proxy: Mesh, source_points: np.ndarray, radius: float) -> tuple[Mesh, float]:
-    """The proxy pushed out along its vertex normals until every source sample is inside it."""
+def conservative_shell(proxy: Mesh, source_points: np.ndarray, radius: float, faces: int) -> Shell:
+    """The proxy pushed out along its vertex normals until every source sample is inside it, with
+    the band depth below the proxy that holds the source, and the proxy's signed distance field."""
     normals = proxy.vertex_normals()
     offset = 0.0
     for _ in range(4):
@@ -110,7 +112,19 @@ def conservative_shell(proxy: Mesh, source_points: np.ndarray, radius: float) ->
         if outside.max() <= 0:
             break
         offset += float(outside.max()) + _SHELL_MARGIN * radius
-    return Mesh(proxy.vertices + offset * normals, proxy.faces).with_normals(), offset
+    shell = Mesh(proxy.vertices + offset * normals, proxy.faces).with_normals()
+    proxy_scene = _scene(proxy)
+    inner = float(max(0.0, -proxy_scene.compute_signed_distance(source_points.astype(np.float32)).numpy().min()))
+    lo, hi = shell.bounds
+    spacing = float((hi - lo).max()) / (_FIELD_RESOLUTION - 5)
+    origin = lo - 2 * spacing
+    shape = np.ceil((hi - lo) / spacing).astype(int) + 5
+    axes = [origin[k] + spacing * np.arange(shape[k]) for k in range(3)]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    grid = np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32)
+    field = proxy_scene.compute_signed_distance(grid).numpy().reshape(shape[2], shape[1], shape[0])
+    return Shell(shell, offset, inner + _SHELL_MARGIN * radius, field.astype(np.float32), origin, spacing,
+                 f"proxy/shell_{faces}.ply", f"proxy/field_{faces}.npy")
 
 
 def outward(mesh: Mesh) -> Mesh:
@@ -180,9 +194,8 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     proxies = []
     lods = simplify_lods(dense, tuple(proxy_faces))
     for n, lod in tqdm(list(zip(sorted(proxy_faces), lods)), desc="bake: proxies", disable=not progress):
-        shell, offset = conservative_shell(lod, points, radius)
         proxies.append(Proxy(int(n), lod, f"proxy/lod_{n}.ply", proxy_error(lod, points, dense, dense.diagonal),
-                             shell, f"proxy/shell_{n}.ply", offset))
+                             conservative_shell(lod, points, radius, int(n))))
     timings["proxies"] = time.perf_counter() - t
 
     views = [ReferenceView(capture[i].name, capture[i].camera, capture[i].pose, capture[i].image,

@@ -7,6 +7,8 @@ Layout:
   views/<stem>.normals.npy      float32 world unit normals, 0 = invalid
   proxy/lod_<faces>.ply         simplified proxy meshes
   proxy/shell_<faces>.ply       conservative proxies (enclose the surface) for `refine`
+  proxy/field_<faces>.npy       signed distance to the proxy on a grid (float32, [z, y, x]): where the
+                                surface band ends below the shell
 Loading validates every file and fails with a message naming it.
 """
 from __future__ import annotations
@@ -42,14 +44,27 @@ class ReferenceView:
 
 
 @dataclass
+class Shell:
+    """A conservative proxy for `refine`: the LOD pushed out by `offset` so the surface is inside it,
+    and the signed distance to the LOD on a grid; the surface lies where -inner <= distance <= offset."""
+
+    mesh: Mesh
+    offset: float
+    inner: float
+    field: np.ndarray          # (nz, ny, nx) float32 signed distance to the LOD, negative inside
+    field_origin: np.ndarray   # world position of field[0, 0, 0]
+    field_spacing: float
+    file: str = ""
+    field_file: str = ""
+
+
+@dataclass
 class Proxy:
     faces: int          # target triangle count (the LOD's key)
     mesh: Mesh
     file: str
     error: dict         # distances to the source surface, as fractions of the bbox diagonal
-    shell: Mesh | None = None  # conservative version
-    shell_file: str | None = None
-    shell_offset: float = 0.0
+    shell: Shell | None = None
 
 
 @dataclass
@@ -108,8 +123,12 @@ def write_bundle(bundle: Bundle, root) -> Path:
         p.mesh.write_ply(root / p.file)
         entry = {"faces": p.faces, "triangles": len(p.mesh.faces), "file": p.file, "error": p.error}
         if p.shell is not None:
-            p.shell.write_ply(root / p.shell_file)
-            entry.update(shell_file=p.shell_file, shell_offset=p.shell_offset)
+            sh = p.shell
+            sh.mesh.write_ply(root / sh.file)
+            write_npy(root / sh.field_file, sh.field.astype(np.float32))
+            entry["shell"] = {"file": sh.file, "offset": sh.offset, "inner": sh.inner, "field_file": sh.field_file,
+                              "field_origin": np.asarray(sh.field_origin).tolist(),
+                              "field_spacing": sh.field_spacing, "field_shape": list(sh.field.shape)}
         proxies.append(entry)
     write_json(root / MANIFEST, {
         "format": FORMAT, "version": FORMAT_VERSION, "views": views, "proxies": proxies,
@@ -164,9 +183,17 @@ def read_bundle(root) -> Bundle:
     for i, entry in enumerate(_get(m, "proxies", str(mpath))):
         where = f"{mpath}: proxies[{i}]"
         mesh = read_mesh(root / _get(entry, "file", where))
-        shell = read_mesh(root / entry["shell_file"]) if entry.get("shell_file") else None
-        proxies.append(Proxy(entry["faces"], mesh, entry["file"], entry.get("error", {}), shell,
-                             entry.get("shell_file"), entry.get("shell_offset", 0.0)))
+        shell = None
+        if entry.get("shell"):
+            sj = entry["shell"]
+            try:
+                field = read_npy(root / sj["field_file"], tuple(sj["field_shape"]))
+                shell = Shell(read_mesh(root / sj["file"]), float(sj["offset"]), float(sj["inner"]), field,
+                              np.array(sj["field_origin"], dtype=np.float64), float(sj["field_spacing"]),
+                              sj["file"], sj["field_file"])
+            except (KeyError, TypeError) as e:
+                raise CaptureError(f"{where}: invalid shell entry ({e})") from None
+        proxies.append(Proxy(entry["faces"], mesh, entry["file"], entry.get("error", {}), shell))
     if not proxies:
         raise CaptureError(f"{mpath}: no proxy meshes")
     vs = m.get("view_sphere")

@@ -13,7 +13,7 @@ from capture.mesh import Mesh
 from .bundle import Bundle
 from .methods import RenderOptions, RenderResult
 
-_MAX_LAYERS = 4  # shell layers a refine ray may enter
+_MAX_LAYERS = 6  # shell layers a refine ray may enter
 
 
 class _Rays:
@@ -155,14 +155,15 @@ def render_vdtm(bundle, camera, pose, ids, frame_weights, options: RenderOptions
     return out
 
 
-def _store(out: RenderResult, hit, covered, color, z, weights, ids):
-    h, w = out.depth.shape
+def _store(out: RenderResult, hit, covered, color, z, weights, ids, source=None):
+    """Write per-hit values into the image; source defaults to the view of the largest weight."""
     idx = np.flatnonzero(hit)[covered]
     out.color.reshape(-1, 3)[idx] = color[covered]
     out.depth.reshape(-1)[idx] = z[covered]
     out.weights.reshape(-1, len(ids))[idx] = weights[covered]
-    best = np.argmax(weights[covered], axis=1)
-    out.source.reshape(-1)[idx] = np.asarray(ids)[best]
+    if source is None:
+        source = np.asarray(ids)[np.argmax(weights, axis=1)]
+    out.source.reshape(-1)[idx] = source[covered]
 
 
 def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> RenderResult:
@@ -219,40 +220,98 @@ def render_refine(bundle, camera, pose, ids, frame_weights, options: RenderOptio
     out = _empty(camera, len(ids), ids)
     proxy = bundle.proxy(options.proxy_faces)
     rays = _Rays(camera, pose)
-    splits, t_all, prim = rays.cast(proxy.shell, layers=True)
-    dir_len = np.linalg.norm(rays.dirs, axis=1)
+    shell = proxy.shell
+    splits, t_all, prim = rays.cast(shell.mesh, layers=True)
     # front faces only: the geometric normal faces the ray
-    v = proxy.shell.vertices[proxy.shell.faces[prim]]
+    v = shell.mesh.vertices[shell.mesh.faces[prim]]
     fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     ray_of = np.repeat(np.arange(len(rays.dirs)), np.diff(splits))
     front = np.einsum("nd,nd->n", fn, rays.dirs[ray_of]) < 0
-    # the nearest back face of each ray: where its first pass through the shell ends
-    exit_t = np.full(len(rays.dirs), np.inf)
-    np.minimum.at(exit_t, ray_of[~front], t_all[~front])
-    fixed = march_length(proxy, bundle.radius) / dir_len
+    step_t = march_step(shell, options.march_steps) / np.linalg.norm(rays.dirs, axis=1)
     refs = _refs(bundle, ids)
-    best_t = np.full(len(rays.dirs), np.inf)
+    all_refs = _refs(bundle, range(len(bundle.views)))
+    eps = options.visibility_eps * bundle.radius
+    n = len(rays.dirs)
+    best_t = np.full(n, np.inf)
+    color, W, source = np.zeros((n, 3)), np.zeros((n, len(ids))), np.full(n, -1)
     rank = _rank_within(ray_of[front], t_all[front])
     for layer in range(_MAX_LAYERS):
         sel = rank == layer
         if not sel.any():
             break
         r = ray_of[front][sel]
-        t0 = t_all[front][sel]
-        span = np.where(np.isfinite(exit_t[r]) & (exit_t[r] > t0), np.maximum(fixed[r], exit_t[r] - t0), fixed[r])
-        t_hit = _march(rays.origin, rays.dirs[r], t0, span, refs, options.surface_eps * bundle.radius, options)
-        best_t[r] = np.minimum(best_t[r], t_hit)
+        t_hit = _march(rays.origin, rays.dirs[r], t_all[front][sel], step_t[r], shell, refs,
+                       options.surface_eps * bundle.radius, options)
+        found = np.isfinite(t_hit)
+        r, t_hit = r[found], t_hit[found]
+        X = rays.origin + t_hit[:, None] * rays.dirs[r]
+        c, w, seen = _shade_visible(X, refs, pose, eps)
+        src = np.asarray(ids)[np.argmax(w, axis=1)]
+        # surface no candidate sees (disocclusions): the best-aligned view of the whole bundle that does
+        lost = np.flatnonzero(~seen)
+        if lost.size:
+            fb_color, fb_view = _fallback_view(X[lost], all_refs, pose, eps)
+            ok = fb_view >= 0
+            c[lost[ok]], src[lost[ok]], seen[lost[ok]] = fb_color[ok], fb_view[ok], True
+        # a hit no view sees is space no reference could carve, not surface: this layer gives nothing
+        nearer = seen & (t_hit < best_t[r])
+        r = r[nearer]
+        best_t[r], color[r], W[r], source[r] = t_hit[nearer], c[nearer], w[nearer], src[nearer]
     hit = np.isfinite(best_t)
-    X = rays.origin + best_t[hit, None] * rays.dirs[hit]
-    color, W, covered = _shade_visible(X, refs, pose, options.visibility_eps * bundle.radius)
-    _store(out, hit, covered, color, best_t[hit], W, ids)
+    _store(out, hit, np.ones(hit.sum(), dtype=bool), color[hit], best_t[hit], W[hit], ids, source[hit])
     return out
 
 
-def march_length(proxy, radius: float) -> float:
-    """The shortest march beyond a shell entry: twice the shell offset plus a margin (world units);
-    the first pass marches on to the shell's nearest back face when that is farther."""
-    return 2.0 * proxy.shell_offset + 0.02 * radius
+def _fallback_view(X, refs, pose, eps):
+    """For each point, the view (among all) that sees it with the smallest angle: (color, view or -1)."""
+    best_angle = np.full(len(X), np.inf)
+    best_view = np.full(len(X), -1)
+    color = np.zeros((len(X), 3))
+    for j, ref in enumerate(refs):
+        uv, z = ref.project(X)
+        taps = ref.taps(uv)
+        d = ref.depth_at(taps)
+        a = _angles(X, ref.C, pose.center)
+        better = np.isfinite(d) & (np.abs(z - d) < eps) & (a < best_angle)
+        best_angle[better], best_view[better] = a[better], j
+        color[better] = ref.gather(ref.color, taps)[better]
+    return color, best_view
+
+
+MAX_BAND_CROSSINGS = 8  # an oblique ray may march this many band thicknesses before giving up
+
+
+def march_step(shell, steps_per_band: int) -> float:
+    """World step of the march: the band's thickness (offset above the proxy + inner depth below
+    it, along its normal) over `steps_per_band`."""
+    return (shell.offset + shell.inner) / steps_per_band
+
+
+def field_distance(shell, X: np.ndarray) -> np.ndarray:
+    """Trilinear signed distance to the proxy at world points X (N, 3); +inf outside the grid."""
+    g = (X - shell.field_origin) / shell.field_spacing
+    nz, ny, nx = shell.field.shape
+    size = np.array([nx, ny, nz])
+    finite = np.all(np.isfinite(g), axis=1)
+    i0 = np.floor(np.where(finite[:, None], g, -10)).astype(np.int64)
+    inside = finite & np.all(i0 >= 0, axis=1) & np.all(i0 + 1 < size, axis=1)
+    i0 = np.clip(i0, 0, size - 2)
+    f = g - i0
+    F = shell.field.astype(np.float64)
+    out = 0.0
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+                     * (f[:, 2] if dz else 1 - f[:, 2]))
+                out = out + w * F[i0[:, 2] + dz, i0[:, 1] + dy, i0[:, 0] + dx]
+    return np.where(inside, out, np.inf)
+
+
+def in_band(shell, X: np.ndarray) -> np.ndarray:
+    """Between the shell (with one grid cell of slack) and the band's inner limit below the proxy."""
+    d = field_distance(shell, X)
+    return (d >= -shell.inner) & (d <= shell.offset + shell.field_spacing)
 
 
 def _rank_within(ray_ids, t):
@@ -265,24 +324,24 @@ def _rank_within(ray_ids, t):
     return ranks
 
 
-def _march(origin, dirs, t0, span, refs, eps, options):
-    """First t in [t0, t0 + span] where the ray is occupied; refined by bisection. inf = none."""
+def _march(origin, dirs, t0, dt, shell, refs, eps, options):
+    """First t from t0 on, in steps dt, where the ray is occupied while it stays in the shell's band;
+    refined by bisection. inf = the ray left the band first."""
     n = len(t0)
-    steps = options.march_steps
-    dt = span / steps
     found = np.full(n, np.inf)
     lo = t0.copy()
     active = np.ones(n, dtype=bool)
-    for s in range(steps + 1):
-        t = t0 + s * dt
+    for s in range(options.march_steps * MAX_BAND_CROSSINGS + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        occ = _occupied(origin + t[idx, None] * dirs[idx], refs, eps)
-        hit_idx = idx[occ]
-        found[hit_idx] = t[hit_idx]
-        active[hit_idx] = False
-        lo[idx[~occ]] = t[idx[~occ]]
+        t = t0[idx] + s * dt[idx]
+        X = origin + t[:, None] * dirs[idx]
+        band = in_band(shell, X)
+        occ = band & _occupied(X, refs, eps)
+        found[idx[occ]] = t[occ]
+        active[idx[occ | ~band]] = False
+        lo[idx[~occ]] = t[~occ]
     hit = np.isfinite(found) & (found > t0)  # occupied right at the entry: the shell touches the surface
     a, b = lo[hit], found[hit]
     for _ in range(options.bisection_steps):

@@ -45,14 +45,19 @@ class GLRenderer:
         self.ref_color = ctx.texture_array((w, h, n), 4, color.tobytes())
         self.ref_depth = ctx.texture_array((w, h, n), 1, np.stack([v.depth for v in bundle.views])
                                            .astype("f4").tobytes(), dtype="f4")
-        for tex in (self.ref_color, self.ref_depth):
+        table = np.zeros((n, 5, 4), np.float32)
+        for j, v in enumerate(bundle.views):
+            table[j, :3, :3], table[j, :3, 3] = v.pose.R, v.pose.t
+            table[j, 3] = (*v.camera.focal, *v.camera.principal_point)
+            table[j, 4, :3] = v.pose.center
+        self.view_table = ctx.texture((5, n), 4, table.tobytes(), dtype="f4")
+        for tex in (self.ref_color, self.ref_depth, self.view_table):
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)  # lookups are texelFetch, bilinear by hand
         vertex = _src("proxy_vertex")
         common = "#version 330\n" + _src("references")
         self.programs = {
             name: ctx.program(vertex_shader=vertex, fragment_shader=common + _src(f"{name}_fragment"))
             for name in ("vdtm", "perpixel", "refine")}
-        self.programs["exit"] = ctx.program(vertex_shader=vertex, fragment_shader=_src("exit_fragment"))
         self._vaos: dict = {}
         self._targets: dict = {}
 
@@ -67,6 +72,15 @@ class GLRenderer:
             self._vaos[(key, program_name)] = self.ctx.vertex_array(
                 self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4)
         return self._vaos[(key, program_name)]
+
+    def _field(self, proxy):
+        key = ("field", proxy.faces)
+        if key not in self._vaos:
+            nz, ny, nx = proxy.shell.field.shape
+            tex = self.ctx.texture3d((nx, ny, nz), 1, proxy.shell.field.astype("f4").tobytes(), dtype="f4")
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self._vaos[key] = tex
+        return self._vaos[key]
 
     def _mesh_vao(self):
         if "mesh" not in self._vaos:
@@ -93,11 +107,7 @@ class GLRenderer:
         if size not in self._targets:
             ctx = self.ctx
             textures = [ctx.texture(size, c, dtype="f4") for c in (4, 1, 1, 4, 4)]
-            depth = ctx.depth_texture(size)
-            exit_tex = ctx.texture(size, 1, dtype="f4")
-            exit_depth = ctx.depth_renderbuffer(size)
-            self._targets[size] = (ctx.framebuffer(textures, depth), textures,
-                                   ctx.framebuffer([exit_tex], exit_depth), exit_tex)
+            self._targets[size] = (ctx.framebuffer(textures, ctx.depth_renderbuffer(size)), textures)
         return self._targets[size]
 
     # --- frame ---
@@ -124,8 +134,11 @@ class GLRenderer:
         _set(prog, "u_frame_w", np.concatenate([weights, np.zeros(pad)]))
         self.ref_color.use(0)
         self.ref_depth.use(1)
+        self.view_table.use(3)
         _set(prog, "u_ref_color", 0)
         _set(prog, "u_ref_depth", 1)
+        _set(prog, "u_view_table", 3)
+        _set(prog, "u_view_count", len(self.bundle.views))
 
     def clip_range(self, pose: Pose) -> tuple[float, float]:
         d = float(np.linalg.norm(pose.center - self.bundle.center))
@@ -137,7 +150,7 @@ class GLRenderer:
 
         ctx = self.ctx
         t0 = time.perf_counter()
-        fbo, textures, exit_fbo, exit_tex = self._target(camera.size)
+        fbo, textures = self._target(camera.size)
         near, far = self.clip_range(pose)
         if method == "mesh":
             ids, weights = np.array([-1]), np.array([1.0])
@@ -147,15 +160,6 @@ class GLRenderer:
         proxy = self.bundle.proxy(options.proxy_faces)
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.front_face = "cw"  # gl_projection's y flip mirrors the winding
-
-        if method == "refine":
-            prog = self.programs["exit"]
-            self._set_frame(prog, camera, pose, near, far)
-            exit_fbo.use()
-            exit_fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            ctx.enable(moderngl.CULL_FACE)
-            ctx.cull_face = "front"
-            self._vao(("shell", proxy.faces), proxy.shell, "exit").render()
 
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -178,19 +182,24 @@ class GLRenderer:
                 ctx.disable(moderngl.CULL_FACE)
                 self._vao(("lod", proxy.faces), proxy.mesh, method).render()
             else:
-                from .cpu import march_length
+                from .cpu import MAX_BAND_CROSSINGS, march_step
 
-                exit_tex.use(2)
-                _set(prog, "u_exit_z", 2)
-                _set(prog, "u_min_span", march_length(proxy, radius))
-                _set(prog, "u_steps", options.march_steps)
+                shell = proxy.shell
+                self._field(proxy).use(2)
+                _set(prog, "u_field", 2)
+                _set(prog, "u_field_origin", tuple(shell.field_origin))
+                _set(prog, "u_field_spacing", shell.field_spacing)
+                _set(prog, "u_offset", shell.offset)
+                _set(prog, "u_inner", shell.inner)
+                _set(prog, "u_step", march_step(shell, options.march_steps))
+                _set(prog, "u_max_steps", options.march_steps * MAX_BAND_CROSSINGS)
                 _set(prog, "u_bisections", options.bisection_steps)
                 _set(prog, "u_surface_eps", options.surface_eps * radius)
                 _set(prog, "u_visibility_eps", options.visibility_eps * radius)
                 _set(prog, "u_near_far", (near, far))
                 ctx.enable(moderngl.CULL_FACE)
                 ctx.cull_face = "back"
-                self._vao(("shell", proxy.faces), proxy.shell, method).render()
+                self._vao(("shell", proxy.faces), shell.mesh, method).render()
         ctx.disable(moderngl.CULL_FACE)
         ctx.finish()
         t_draw = time.perf_counter()

@@ -22,7 +22,10 @@ class RenderOptions:
       reference depth (vdtm, refine).
     surface_eps: refine's inside/outside slack (fraction of the bounding radius); the surface is found
       this far in front of the reference depth at most.
-    march_steps / bisection_steps: refine's ray march along the shell's thickness.
+    march_steps / bisection_steps: refine's ray march: steps per band thickness (the band below the
+      shell that holds the surface), then bisection steps on the crossing.
+    supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
+      like the references); depth, source and weights come from one sample per pixel.
     """
 
     proxy_faces: int | None = None
@@ -31,9 +34,10 @@ class RenderOptions:
     selection: str = "screen"
     visibility_eps: float = 0.01
     surface_eps: float = 0.001
-    march_steps: int = 48
+    march_steps: int = 8
     bisection_steps: int = 6
     refine_candidates: int = 4
+    supersample: int = 1
 
     def __post_init__(self):
         if not 1 <= self.candidates <= MAX_CANDIDATES:
@@ -44,6 +48,8 @@ class RenderOptions:
             raise ValueError(f"vdtm_weights must be auto, barycentric or ulr, got {self.vdtm_weights!r}")
         if self.selection not in ("3d", "screen"):
             raise ValueError(f"selection must be '3d' or 'screen', got {self.selection!r}")
+        if not 1 <= self.supersample <= 4:
+            raise ValueError(f"supersample must be in 1..4, got {self.supersample}")
         if self.march_steps < 1 or self.bisection_steps < 0:
             raise ValueError("march_steps must be >= 1 and bisection_steps >= 0")
 

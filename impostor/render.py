@@ -8,6 +8,9 @@ Backends: 'gl' (moderngl shaders, float32 targets) and 'cpu' (numpy reference, f
 from __future__ import annotations
 
 import time
+from dataclasses import replace
+
+import numpy as np
 
 from capture import Camera, Pose
 from capture.mesh import read_mesh
@@ -46,6 +49,9 @@ def source_mesh(bundle: Bundle):
 
 def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
            options: RenderOptions = RenderOptions(), backend: str = "gl") -> RenderResult:
+    """Render `bundle` at (camera, pose); see the module docstring for methods and backends."""
+    if options.supersample > 1:
+        return _supersampled(bundle, camera, pose, method, options, backend)
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if not camera.is_pinhole:
@@ -70,3 +76,25 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
         raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
     result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
     return result
+
+
+def _supersampled(bundle, camera, pose, method, options, backend) -> RenderResult:
+    """Box-filtered color over s x s samples (premultiplied by coverage, as the references are);
+    the mask is the majority of samples; depth, source and weights from each block's first sample."""
+    s = options.supersample
+    big = render(bundle, camera.scaled(s), pose, method, replace(options, supersample=1), backend)
+    h, w = camera.height, camera.width
+
+    def blocks(a):
+        return a[:h * s, :w * s].reshape(h, s, w, s, *a.shape[2:])
+
+    covered = blocks(big.mask).mean(axis=(1, 3)) >= 0.5
+    color = blocks(big.color * big.mask[..., None]).mean(axis=(1, 3))
+    first = (slice(None), 0, slice(None), 0)
+    depth_first = blocks(big.depth)[first]
+    depth_any = np.where(blocks(big.mask), blocks(big.depth), np.inf).min(axis=(1, 3))
+    depth = np.where(covered, np.where(depth_first > 0, depth_first, depth_any), 0).astype(np.float32)
+    return RenderResult(np.where(covered[..., None], color, 0).astype(np.float32), depth,
+                        np.where(covered, blocks(big.source)[first], -1).astype(np.int16),
+                        blocks(big.weights)[first] * covered[..., None], big.view_ids,
+                        {**big.timings_ms, "supersample": s})

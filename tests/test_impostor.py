@@ -52,8 +52,13 @@ def test_bundle_holds_views_proxies_and_the_view_sphere(bundle):
 def test_shells_enclose_the_source_surface(bundle, work):
     points, _ = surface_samples(read_mesh(work / "capture" / "gt" / "mesh.ply"), 5000, seed=7)
     for p in bundle.proxies:
-        signed = _scene(p.shell).compute_signed_distance(points.astype(np.float32)).numpy()
-        assert signed.max() <= 1e-6 and p.shell_offset > 0
+        signed = _scene(p.shell.mesh).compute_signed_distance(points.astype(np.float32)).numpy()
+        assert signed.max() <= 1e-6 and p.shell.offset > 0
+        from impostor.cpu import field_distance, in_band
+
+        to_proxy = _scene(p.mesh).compute_signed_distance(points.astype(np.float32)).numpy()
+        np.testing.assert_allclose(field_distance(p.shell, points), to_proxy, atol=p.shell.field_spacing)
+        assert in_band(p.shell, points).all()  # the band holds the whole source surface
 
 
 def test_octahedral_bundles_blend_the_sphere_triangle(bundle):

@@ -14,6 +14,8 @@ uniform vec3 u_camera_center;
 uniform mat3 u_R;
 uniform vec3 u_t;
 uniform vec4 u_K;                     // virtual camera fx, fy, cx, cy
+uniform sampler2D u_view_table;       // every bundle view j, row j: R|t rows, (fx, fy, cx, cy), center
+uniform int u_view_count;
 
 layout(location = 0) out vec4 out_color;
 layout(location = 1) out float out_z;
@@ -96,3 +98,48 @@ void write_empty() {
 }
 
 float virtual_z(vec3 X) { return dot(vec3(u_R[0][2], u_R[1][2], u_R[2][2]), X) + u_t.z; }
+
+// Any bundle view j from the table (for fallbacks beyond this frame's candidates).
+vec3 table_project(int j, vec3 X, out vec3 center) {
+    vec4 r0 = texelFetch(u_view_table, ivec2(0, j), 0), r1 = texelFetch(u_view_table, ivec2(1, j), 0);
+    vec4 r2 = texelFetch(u_view_table, ivec2(2, j), 0), k = texelFetch(u_view_table, ivec2(3, j), 0);
+    center = texelFetch(u_view_table, ivec2(4, j), 0).xyz;
+    vec3 x = vec3(dot(r0.xyz, X) + r0.w, dot(r1.xyz, X) + r1.w, dot(r2.xyz, X) + r2.w);
+    return vec3(k.x * x.x / x.z + k.z, k.y * x.y / x.z + k.w, x.z);
+}
+
+float layer_depth(int layer, Taps t) {
+    float d00 = texelFetch(u_ref_depth, ivec3(t.p0, layer), 0).r;
+    float d10 = texelFetch(u_ref_depth, ivec3(t.p0 + ivec2(1, 0), layer), 0).r;
+    float d01 = texelFetch(u_ref_depth, ivec3(t.p0 + ivec2(0, 1), layer), 0).r;
+    float d11 = texelFetch(u_ref_depth, ivec3(t.p0 + ivec2(1, 1), layer), 0).r;
+    if (!t.inside || d00 <= 0.0 || d10 <= 0.0 || d01 <= 0.0 || d11 <= 0.0) return -1.0;
+    return mix(mix(d00, d10, t.f.x), mix(d01, d11, t.f.x), t.f.y);
+}
+
+vec3 layer_color(int layer, Taps t) {
+    vec3 c00 = texelFetch(u_ref_color, ivec3(t.p0, layer), 0).rgb;
+    vec3 c10 = texelFetch(u_ref_color, ivec3(t.p0 + ivec2(1, 0), layer), 0).rgb;
+    vec3 c01 = texelFetch(u_ref_color, ivec3(t.p0 + ivec2(0, 1), layer), 0).rgb;
+    vec3 c11 = texelFetch(u_ref_color, ivec3(t.p0 + ivec2(1, 1), layer), 0).rgb;
+    return mix(mix(c00, c10, t.f.x), mix(c01, c11, t.f.x), t.f.y);
+}
+
+// The view (of all) that sees X with the smallest angle to the viewer, or -1.
+int fallback_view(vec3 X, float eps, out vec3 color) {
+    int best = -1;
+    float best_angle = 1e30;
+    color = vec3(0.0);
+    for (int j = 0; j < u_view_count; ++j) {
+        vec3 c;
+        vec3 q = table_project(j, X, c);
+        Taps t = ref_taps(q.xy);
+        float d = layer_depth(j, t);
+        vec3 a = c - X, b = u_camera_center - X;
+        float angle = acos(clamp(dot(a, b) / (length(a) * length(b)), -1.0, 1.0));
+        if (d > 0.0 && abs(q.z - d) < eps && angle < best_angle) {
+            best_angle = angle; best = j; color = layer_color(j, t);
+        }
+    }
+    return best;
+}

@@ -1,15 +1,38 @@
 // Beyond the thesis (fig. 4.14): from each entry into the conservative shell, march the view ray
 // against the reference depth maps; the first point that every reference sees as inside is the
 // surface. Relief and silhouettes then come from the references, not from the proxy.
-uniform sampler2D u_exit_z;      // nearest back face of the shell (camera z), 0 = none
-uniform float u_min_span;        // world length of the shortest march
-uniform int u_steps;
+uniform sampler3D u_field;       // signed distance to the proxy, R32F, texel (x, y, z)
+uniform vec3 u_field_origin;
+uniform float u_field_spacing;
+uniform float u_offset;          // the shell's offset above the proxy
+uniform float u_inner;           // the band's depth below the proxy
+uniform float u_step;            // world step of the march
+uniform int u_max_steps;
 uniform int u_bisections;
 uniform float u_surface_eps;
 uniform float u_visibility_eps;
 uniform vec2 u_near_far;
 in vec3 v_world;
 in float v_z;
+
+float field_distance(vec3 X) {
+    vec3 g = (X - u_field_origin) / u_field_spacing;
+    ivec3 size = textureSize(u_field, 0);
+    ivec3 i0 = ivec3(floor(g));
+    if (any(lessThan(i0, ivec3(0))) || any(greaterThanEqual(i0 + 1, size))) return 1e30;
+    vec3 f = g - vec3(i0);
+    float c000 = texelFetch(u_field, i0, 0).r, c100 = texelFetch(u_field, i0 + ivec3(1, 0, 0), 0).r;
+    float c010 = texelFetch(u_field, i0 + ivec3(0, 1, 0), 0).r, c110 = texelFetch(u_field, i0 + ivec3(1, 1, 0), 0).r;
+    float c001 = texelFetch(u_field, i0 + ivec3(0, 0, 1), 0).r, c101 = texelFetch(u_field, i0 + ivec3(1, 0, 1), 0).r;
+    float c011 = texelFetch(u_field, i0 + ivec3(0, 1, 1), 0).r, c111 = texelFetch(u_field, i0 + ivec3(1, 1, 1), 0).r;
+    return mix(mix(mix(c000, c100, f.x), mix(c010, c110, f.x), f.y),
+               mix(mix(c001, c101, f.x), mix(c011, c111, f.x), f.y), f.z);
+}
+
+bool in_band(vec3 X) {
+    float d = field_distance(X);
+    return d >= -u_inner && d <= u_offset + u_field_spacing;
+}
 
 bool occupied(vec3 X) {
     for (int i = 0; i < u_count; ++i) {
@@ -25,14 +48,13 @@ void main() {
     vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
     vec3 C = u_camera_center;
     float t0 = v_z;
-    float fixed_span = u_min_span / length(dir);
-    float exit_z = texelFetch(u_exit_z, ivec2(gl_FragCoord.xy), 0).r;
-    float span = (exit_z > t0) ? max(fixed_span, exit_z - t0) : fixed_span;
-    float dt = span / float(u_steps);
+    float dt = u_step / length(dir);
     float lo = t0, found = -1.0;
-    for (int s = 0; s <= u_steps; ++s) {
+    for (int s = 0; s <= u_max_steps; ++s) {  // march while in the band that holds the surface
         float t = t0 + float(s) * dt;
-        if (occupied(C + t * dir)) { found = t; break; }
+        vec3 X = C + t * dir;
+        if (!in_band(X)) break;
+        if (occupied(X)) { found = t; break; }
         lo = t;
     }
     if (found < 0.0) discard;
@@ -59,7 +81,14 @@ void main() {
         color += w[i] * ref_color(i, t);
         total += w[i];
     }
-    if (total == 0.0) { write_empty(); return; }
+    if (total == 0.0) {  // no candidate sees this surface (a disocclusion): any view that does
+        int j = fallback_view(X, u_visibility_eps, color);
+        if (j < 0) discard;  // space no reference could carve, not surface: let farther layers show
+        for (int i = 0; i < u_count; ++i) w[i] = 0.0;
+        write_result(color, found, w);
+        out_source = float(j);
+        return;
+    }
     for (int i = 0; i < u_count; ++i) w[i] /= total;
     write_result(color / total, found, w);
 }
