@@ -58,20 +58,22 @@ def visibility_matrix(views, points: np.ndarray, normals: np.ndarray, tolerance:
 
 def choose_views(visibility: np.ndarray, count: int | None = None, coverage: float | None = None,
                  min_cos: float = 0.3) -> list[int]:
-    """Greedy set cover: repeatedly take the view that newly covers the most (well-seen) surface."""
+    """Greedy coverage: repeatedly take the view that adds most, a surface point counting 1 when newly
+    seen and half as much for each time it is already seen (so past full coverage, views add redundancy
+    where it is thinnest). Stops at `count` views or once `coverage` of the surface is seen."""
     good = visibility >= min_cos
-    covered = np.zeros(visibility.shape[1], dtype=bool)
+    seen = np.zeros(visibility.shape[1])
     chosen: list[int] = []
     target = count if count is not None else len(visibility)
     while len(chosen) < target:
-        gain = (good & ~covered).sum(axis=1).astype(float)
+        gain = good @ (0.5 ** seen)
         gain[chosen] = -1
         best = int(np.argmax(gain))
         if gain[best] <= 0:
             break
         chosen.append(best)
-        covered |= good[best]
-        if coverage is not None and covered.mean() >= coverage:
+        seen += good[best]
+        if coverage is not None and np.mean(seen > 0) >= coverage:
             break
     return sorted(chosen)
 
