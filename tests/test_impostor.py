@@ -71,11 +71,12 @@ def test_octahedral_bundles_blend_the_sphere_triangle(bundle):
 
 
 def test_greedy_coverage_picks_the_views_that_add_most():
-    vis = np.array([[1, 1, 0, 0], [1, 1, 1, 0], [0, 0, 0, 1.0]])
+    vis = np.array([[1, 1, 0, 0, 0], [1, 1, 1, 0, 0], [0, 0, 0, 1, 1.0]])
     assert choose_views(vis, count=1) == [1]
     assert choose_views(vis, count=2) == [1, 2]  # the point nobody sees yet beats re-seeing two
     assert choose_views(vis, count=5) == [0, 1, 2]  # then redundancy, until the views run out
-    assert choose_views(vis, coverage=0.7) == [1]
+    assert choose_views(vis, coverage=0.6) == [1]
+    assert choose_views(vis, coverage=0.7) == [1, 2]
     assert choose_views(np.zeros((2, 3)), count=2) == []  # views that see nothing add nothing
 
 
