@@ -46,8 +46,8 @@ class _Reference:
         self.R, self.t, self.C = view.pose.R, view.pose.t, view.pose.center
         self.h, self.w = view.depth.shape
         self.depth = view.depth.astype(np.float64)
-        self.color = view.color.astype(np.float64) / 255.0
-        self.normals = view.normals.astype(np.float64)
+        # color and world normal, blended alike (normal maps are interpolated like colors, §2.2.4.2)
+        self.attrs = np.concatenate([view.color.astype(np.float64) / 255.0, view.normals.astype(np.float64)], -1)
 
     def project(self, X):
         x = X @ self.R.T + self.t
@@ -107,7 +107,8 @@ def _refs(bundle: Bundle, ids) -> list[_Reference]:
 def _empty(camera: Camera, k: int, ids) -> RenderResult:
     h, w = camera.height, camera.width
     return RenderResult(np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.float32),
-                        np.full((h, w), -1, np.int16), np.zeros((h, w, k), np.float32), np.asarray(ids))
+                        np.full((h, w), -1, np.int16), np.zeros((h, w, k), np.float32), np.asarray(ids),
+                        normals=np.zeros((h, w, 3), np.float32))
 
 
 def _angles(P, C_ref, C_virtual):
@@ -141,7 +142,7 @@ def render_vdtm(bundle, camera, pose, ids, frame_weights, options: RenderOptions
         taps = ref.taps(uv)
         d = ref.depth_at(taps)
         valid.append(np.isfinite(d))
-        colors.append(ref.gather(ref.color, taps))
+        colors.append(ref.gather(ref.attrs, taps))
         weights.append(np.where(valid[-1] & (z <= d + eps), base[:, j], 0.0))
     W = np.stack(weights, 1)
     # where every candidate fails the visibility test (proxy far off the surface), drop the test
@@ -156,9 +157,12 @@ def render_vdtm(bundle, camera, pose, ids, frame_weights, options: RenderOptions
 
 
 def _store(out: RenderResult, hit, covered, color, z, weights, ids, source=None):
-    """Write per-hit values into the image; source defaults to the view of the largest weight."""
+    """Write per-hit values (color: 3 channels, or 6 with the normal) into the image; source defaults
+    to the view of the largest weight."""
     idx = np.flatnonzero(hit)[covered]
-    out.color.reshape(-1, 3)[idx] = color[covered]
+    out.color.reshape(-1, 3)[idx] = color[covered, :3]
+    if color.shape[1] == 6:
+        out.normals.reshape(-1, 3)[idx] = color[covered, 3:]
     out.depth.reshape(-1)[idx] = z[covered]
     out.weights.reshape(-1, len(ids))[idx] = weights[covered]
     if source is None:
@@ -190,7 +194,7 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
                               camera.K[1, 1] * x[:, 1] / x[:, 2] + camera.K[1, 2]], -1)
             e = np.linalg.norm(q - pix, axis=1)
         dist.append(np.where(np.isfinite(d), e, np.inf))
-        colors.append(ref.gather(ref.color, taps))
+        colors.append(ref.gather(ref.attrs, taps))
         points.append(Pi)
     D = np.stack(dist, 1)
     best = np.argmin(D, axis=1)
@@ -233,7 +237,7 @@ def render_refine(bundle, camera, pose, ids, frame_weights, options: RenderOptio
     eps = options.visibility_eps * bundle.radius
     n = len(rays.dirs)
     best_t = np.full(n, np.inf)
-    color, W, source = np.zeros((n, 3)), np.zeros((n, len(ids))), np.full(n, -1)
+    color, W, source = np.zeros((n, 6)), np.zeros((n, len(ids))), np.full(n, -1)
     rank = _rank_within(ray_of[front], t_all[front])
     for layer in range(_MAX_LAYERS):
         sel = rank == layer
@@ -266,7 +270,7 @@ def _fallback_view(X, refs, pose, eps):
     """For each point, the view (among all) that sees it with the smallest angle: (color, view or -1)."""
     best_angle = np.full(len(X), np.inf)
     best_view = np.full(len(X), -1)
-    color = np.zeros((len(X), 3))
+    color = np.zeros((len(X), 6))
     for j, ref in enumerate(refs):
         uv, z = ref.project(X)
         taps = ref.taps(uv)
@@ -274,7 +278,7 @@ def _fallback_view(X, refs, pose, eps):
         a = _angles(X, ref.C, pose.center)
         better = np.isfinite(d) & (np.abs(z - d) < eps) & (a < best_angle)
         best_angle[better], best_view[better] = a[better], j
-        color[better] = ref.gather(ref.color, taps)[better]
+        color[better] = ref.gather(ref.attrs, taps)[better]
     return color, best_view
 
 
@@ -361,7 +365,7 @@ def _shade_visible(X, refs, pose, eps):
         taps = ref.taps(uv)
         d = ref.depth_at(taps)
         vis.append(np.isfinite(d) & (np.abs(z - d) < eps))
-        colors.append(ref.gather(ref.color, taps))
+        colors.append(ref.gather(ref.attrs, taps))
     angles = np.stack([_angles(X, r.C, pose.center) for r in refs], 1)
     W = ulr_weights(angles) * np.stack(vis, 1)
     total = W.sum(1)
@@ -389,6 +393,7 @@ def render_mesh(mesh: Mesh, camera, pose, shading: dict | None) -> RenderResult:
         light /= np.linalg.norm(light)
         amb = shading["ambient"]
         c = c * (amb + (1 - amb) * np.maximum(n @ light, 0))[:, None]
+    n = np.einsum("nk,nkc->nc", b, mesh.normals[f])
     covered = np.ones(hit.sum(), dtype=bool)
-    _store(out, hit, covered, c, t[hit], np.ones((hit.sum(), 1)), [-1])
+    _store(out, hit, covered, np.hstack([c, n]), t[hit], np.ones((hit.sum(), 1)), [-1])
     return out

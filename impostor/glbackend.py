@@ -73,6 +73,16 @@ class GLRenderer:
                 self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4)
         return self._vaos[(key, program_name)]
 
+    def _normals(self):
+        """The reference normal maps, uploaded on the first lit frame (unlit frames never need them)."""
+        if "normals" not in self._vaos:
+            w, h = self.bundle.image_size
+            data = np.stack([v.normals for v in self.bundle.views]).astype("f4")
+            tex = self.ctx.texture_array((w, h, len(self.bundle.views)), 3, data.tobytes(), dtype="f4")
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self._vaos["normals"] = tex
+        return self._vaos["normals"]
+
     def _field(self, proxy):
         key = ("field", proxy.faces)
         if key not in self._vaos:
@@ -96,7 +106,7 @@ class GLRenderer:
             self._vaos["mesh"] = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_position", "in_normal",
                                                                "in_color")], ibo, index_element_size=4)
             shading = self.bundle.provenance.get("shading") or {"lit": False}
-            _set(prog, "u_lit", bool(shading.get("lit", False)))
+            self._mesh_lit = bool(shading.get("lit", False))
             if shading.get("lit", False):
                 light = np.asarray(shading["light_direction"], float)
                 _set(prog, "u_light_dir", tuple(light / np.linalg.norm(light)))
@@ -106,13 +116,13 @@ class GLRenderer:
     def _target(self, size):
         if size not in self._targets:
             ctx = self.ctx
-            textures = [ctx.texture(size, c, dtype="f4") for c in (4, 1, 1, 4, 4)]
+            textures = [ctx.texture(size, c, dtype="f4") for c in (4, 1, 1, 4, 4, 4)]
             self._targets[size] = (ctx.framebuffer(textures, ctx.depth_renderbuffer(size)), textures)
         return self._targets[size]
 
     # --- frame ---
 
-    def _set_frame(self, prog, camera: Camera, pose: Pose, near, far, ids=None, weights=None):
+    def _set_frame(self, prog, camera: Camera, pose: Pose, near, far, ids=None, weights=None, need_normals=False):
         _set(prog, "u_R", pose.R.T)
         _set(prog, "u_t", tuple(pose.t))
         _set(prog, "u_proj", gl_projection(camera.K, camera.width, camera.height, near, far).T)
@@ -139,6 +149,10 @@ class GLRenderer:
         _set(prog, "u_ref_depth", 1)
         _set(prog, "u_view_table", 3)
         _set(prog, "u_view_count", len(self.bundle.views))
+        _set(prog, "u_need_normals", need_normals)
+        if need_normals:
+            self._normals().use(4)
+            _set(prog, "u_ref_normal", 4)
 
     def clip_range(self, pose: Pose) -> tuple[float, float]:
         d = float(np.linalg.norm(pose.center - self.bundle.center))
@@ -158,6 +172,7 @@ class GLRenderer:
             ids, weights = frame_views(self.bundle, pose, method, options)
         radius = self.bundle.radius
         proxy = self.bundle.proxy(options.proxy_faces)
+        need_normals = options.light is not None
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.front_face = "cw"  # gl_projection's y flip mirrors the winding
 
@@ -167,11 +182,12 @@ class GLRenderer:
             ctx.disable(moderngl.CULL_FACE)
             vao = self._mesh_vao()
             self._set_frame(self.programs["mesh"], camera, pose, near, far)
+            _set(self.programs["mesh"], "u_lit", self._mesh_lit and not need_normals)  # relit later
             _set(self.programs["mesh"], "u_camera_center", tuple(pose.center))
             vao.render()
         else:
             prog = self.programs[method]
-            self._set_frame(prog, camera, pose, near, far, ids, weights)
+            self._set_frame(prog, camera, pose, near, far, ids, weights, need_normals)
             if method == "vdtm":
                 _set(prog, "u_ulr", uses_ulr(self.bundle, options))
                 _set(prog, "u_visibility_eps", options.visibility_eps * radius)
@@ -203,13 +219,15 @@ class GLRenderer:
         ctx.disable(moderngl.CULL_FACE)
         ctx.finish()
         t_draw = time.perf_counter()
-        color, z, source, w0, w1 = (gl.read_texture(t) for t in textures)
+        color, z, source, w0, w1 = (gl.read_texture(t) for t in textures[:5])
         k = len(ids)
         covered = color[..., 3] > 0.5
         depth = np.where(covered, z[..., 0], 0.0).astype(np.float32)
         result = RenderResult(np.where(covered[..., None], color[..., :3], 0).astype(np.float32), depth,
                               np.where(covered, source[..., 0], -1).astype(np.int16),
                               np.concatenate([w0, w1], -1)[..., :k] * covered[..., None], np.asarray(ids))
+        if need_normals:
+            result.normals = gl.read_texture(textures[5])[..., :3] * covered[..., None]
         result.timings_ms = {"draw": (t_draw - t0) * 1e3, "readback": (time.perf_counter() - t_draw) * 1e3}
         return result
 

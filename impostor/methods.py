@@ -26,6 +26,12 @@ class RenderOptions:
       shell that holds the surface), then bisection steps on the crossing.
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
       like the references); depth, source and weights come from one sample per pixel.
+    light: relight with a directional light (world direction towards it): Lambert from the blended
+      reference normal maps, `ambient` + (1 - ambient) max(n.l, 0), times the shadow term. Needs a
+      bundle of albedo (baked from an unlit capture). None: the references' own colors, and no
+      normal fetches and no shadow pass at all.
+    shadows: self-shadowing by a shadow map of the reconstructed relief (§4.3.3.1): the impostor
+      itself rendered from the light at `shadow_size`^2; `shadow_bias` as a fraction of the radius.
     """
 
     proxy_faces: int | None = None
@@ -38,6 +44,11 @@ class RenderOptions:
     bisection_steps: int = 6
     refine_candidates: int = 4
     supersample: int = 1
+    light: tuple[float, float, float] | None = None
+    ambient: float = 0.35
+    shadows: bool = True
+    shadow_size: int = 512
+    shadow_bias: float = 0.01
 
     def __post_init__(self):
         if not 1 <= self.candidates <= MAX_CANDIDATES:
@@ -48,6 +59,8 @@ class RenderOptions:
             raise ValueError(f"vdtm_weights must be auto, barycentric or ulr, got {self.vdtm_weights!r}")
         if self.selection not in ("3d", "screen"):
             raise ValueError(f"selection must be '3d' or 'screen', got {self.selection!r}")
+        if self.light is not None and not np.linalg.norm(self.light) > 0:
+            raise ValueError(f"light direction {self.light} has no length")
         if not 1 <= self.supersample <= 4:
             raise ValueError(f"supersample must be in 1..4, got {self.supersample}")
         if self.march_steps < 1 or self.bisection_steps < 0:
@@ -66,6 +79,8 @@ class RenderResult:
     weights: np.ndarray
     view_ids: np.ndarray
     timings_ms: dict = field(default_factory=dict)
+    normals: np.ndarray | None = None  # (H, W, 3) blended world normals (not unit), when computed
+    shadow: np.ndarray | None = None   # (H, W) bool, in the light's shadow, when lit with shadows
 
     @property
     def mask(self) -> np.ndarray:

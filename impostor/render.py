@@ -15,7 +15,7 @@ import numpy as np
 from capture import Camera, Pose
 from capture.mesh import read_mesh
 
-from . import cpu
+from . import cpu, lighting
 from .bundle import Bundle
 from .methods import METHODS, RenderOptions, RenderResult
 from .views import candidate_views
@@ -52,6 +52,8 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
     """Render `bundle` at (camera, pose); see the module docstring for methods and backends."""
     if options.supersample > 1:
         return _supersampled(bundle, camera, pose, method, options, backend)
+    if options.light is not None:
+        return _relit(bundle, camera, pose, method, options, backend)
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if not camera.is_pinhole:
@@ -59,7 +61,8 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
     t0 = time.perf_counter()
     if backend == "cpu":
         if method == "mesh":
-            result = cpu.render_mesh(source_mesh(bundle), camera, pose, bundle.provenance.get("shading"))
+            shading = None if options.light is not None else bundle.provenance.get("shading")
+            result = cpu.render_mesh(source_mesh(bundle), camera, pose, shading)
         else:
             ids, w = frame_views(bundle, pose, method, options)
             if method == "vdtm":
@@ -98,3 +101,32 @@ def _supersampled(bundle, camera, pose, method, options, backend) -> RenderResul
                         np.where(covered, blocks(big.source)[first], -1).astype(np.int16),
                         blocks(big.weights)[first] * covered[..., None], big.view_ids,
                         {**big.timings_ms, "supersample": s})
+
+
+def _relit(bundle, camera, pose, method, options, backend) -> RenderResult:
+    """Albedo + normals from the method, a shadow map of the impostor seen from the light, then Lambert."""
+    shading = bundle.provenance.get("shading") or {}
+    if shading.get("lit", False):
+        raise ValueError("relighting needs a bundle of albedo, baked from an unlit capture (synth --unlit); "
+                         "this bundle's colors have their capture's lighting baked in")
+    t0 = time.perf_counter()
+    result = _render_unlit_with_normals(bundle, camera, pose, method, options, backend)
+    shadow = None
+    if options.shadows:
+        light_camera, light_pose = lighting.light_view(bundle, options.light, options.shadow_size)
+        depth = render(bundle, light_camera, light_pose, method, replace(options, light=None), backend).depth
+        shadow = (depth, light_camera, light_pose, options.shadow_bias * bundle.radius)
+    lighting.relight(result, camera, pose, options.light, options.ambient, shadow)
+    result.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+    return result
+
+
+def _render_unlit_with_normals(bundle, camera, pose, method, options, backend) -> RenderResult:
+    """The method's output with normals (the light in `options` asks the backends for them)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if backend == "cpu":
+        return render(bundle, camera, pose, method, replace(options, light=None), "cpu")  # CPU always blends normals
+    from .glbackend import gl_renderer
+
+    return gl_renderer(bundle).render(camera, pose, method, options)

@@ -13,6 +13,7 @@ layout(location = 1) out float out_z;
 layout(location = 2) out float out_source;
 layout(location = 3) out vec4 out_w0;
 layout(location = 4) out vec4 out_w1;
+layout(location = 5) out vec4 out_normal;
 void main() {
     vec3 c = v_color;
     if (u_lit) {
@@ -25,4 +26,5 @@ void main() {
     out_source = -1.0;
     out_w0 = vec4(1.0, 0.0, 0.0, 0.0);
     out_w1 = vec4(0.0);
+    out_normal = vec4(v_normal, 0.0);
 }

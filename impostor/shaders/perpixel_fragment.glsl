@@ -6,7 +6,7 @@ void main() {
     vec3 P = v_world;
     float best_e = 1e30;
     int best = -1;
-    vec3 best_color = vec3(0.0), best_point = vec3(0.0);
+    vec3 best_color = vec3(0.0), best_normal = vec3(0.0), best_point = vec3(0.0);
     for (int i = 0; i < u_count; ++i) {
         vec3 q = ref_project(i, P);
         Taps t = ref_taps(q.xy);
@@ -20,10 +20,11 @@ void main() {
         } else {
             e = length(Pi - P);
         }
-        if (e < best_e) { best_e = e; best = i; best_color = ref_color(i, t); best_point = Pi; }
+        if (e < best_e) { best_e = e; best = i; best_color = ref_color(i, t);
+                           best_normal = ref_normal(i, t); best_point = Pi; }
     }
     if (best < 0) { write_empty(); return; }
     float w[MAX_CANDIDATES];
     for (int i = 0; i < u_count; ++i) w[i] = i == best ? 1.0 : 0.0;
-    write_result(best_color, virtual_z(best_point), w);
+    write_result(best_color, best_normal, virtual_z(best_point), w);
 }

@@ -2,6 +2,8 @@
 #define MAX_CANDIDATES 8
 uniform sampler2DArray u_ref_color;   // RGBA8
 uniform sampler2DArray u_ref_depth;   // R32F camera z, 0 = invalid
+uniform sampler2DArray u_ref_normal;  // RGB32F world normals (bound only when lighting needs them)
+uniform bool u_need_normals;
 uniform ivec2 u_ref_size;
 uniform int u_count;                  // candidates this frame
 uniform int u_layer[MAX_CANDIDATES];  // texture layer = bundle view index
@@ -22,6 +24,7 @@ layout(location = 1) out float out_z;
 layout(location = 2) out float out_source;
 layout(location = 3) out vec4 out_w0;
 layout(location = 4) out vec4 out_w1;
+layout(location = 5) out vec4 out_normal;
 
 vec3 ref_project(int i, vec3 X) {  // (u, v, z)
     vec3 x = u_ref_R[i] * X + u_ref_t[i];
@@ -67,6 +70,18 @@ vec3 ref_color(int i, Taps t) {
                mix(color_tap(i, t.p0 + ivec2(0, 1)), color_tap(i, t.p0 + ivec2(1, 1)), t.f.x), t.f.y);
 }
 
+// Normal maps are blended like colors (§2.2.4.2); only fetched when lighting needs them.
+vec3 layer_normal(int layer, Taps t) {
+    if (!u_need_normals) return vec3(0.0);
+    vec3 n00 = texelFetch(u_ref_normal, ivec3(t.p0, layer), 0).xyz;
+    vec3 n10 = texelFetch(u_ref_normal, ivec3(t.p0 + ivec2(1, 0), layer), 0).xyz;
+    vec3 n01 = texelFetch(u_ref_normal, ivec3(t.p0 + ivec2(0, 1), layer), 0).xyz;
+    vec3 n11 = texelFetch(u_ref_normal, ivec3(t.p0 + ivec2(1, 1), layer), 0).xyz;
+    return mix(mix(n00, n10, t.f.x), mix(n01, n11, t.f.x), t.f.y);
+}
+
+vec3 ref_normal(int i, Taps t) { return layer_normal(u_layer[i], t); }
+
 float view_angle(int i, vec3 P) {
     vec3 a = u_ref_C[i] - P, b = u_camera_center - P;
     return acos(clamp(dot(a, b) / (length(a) * length(b)), -1.0, 1.0));
@@ -81,7 +96,7 @@ void ulr_weights(vec3 P, out float w[MAX_CANDIDATES]) {
     for (int i = 0; i < u_count; ++i) w[i] = max(1.0 - a[i] / th, 0.0) / max(a[i], 1e-6);
 }
 
-void write_result(vec3 color, float z, float w[MAX_CANDIDATES]) {
+void write_result(vec3 color, vec3 normal, float z, float w[MAX_CANDIDATES]) {
     int best = 0;
     for (int i = 1; i < u_count; ++i) if (w[i] > w[best]) best = i;
     out_color = vec4(color, 1.0);
@@ -91,10 +106,12 @@ void write_result(vec3 color, float z, float w[MAX_CANDIDATES]) {
     for (int i = 0; i < u_count; ++i) { if (i < 4) w0[i] = w[i]; else w1[i - 4] = w[i]; }
     out_w0 = w0;
     out_w1 = w1;
+    out_normal = vec4(normal, 0.0);
 }
 
 void write_empty() {
     out_color = vec4(0.0); out_z = 0.0; out_source = -1.0; out_w0 = vec4(0.0); out_w1 = vec4(0.0);
+    out_normal = vec4(0.0);
 }
 
 float virtual_z(vec3 X) { return dot(vec3(u_R[0][2], u_R[1][2], u_R[2][2]), X) + u_t.z; }
@@ -126,10 +143,11 @@ vec3 layer_color(int layer, Taps t) {
 }
 
 // The view (of all) that sees X with the smallest angle to the viewer, or -1.
-int fallback_view(vec3 X, float eps, out vec3 color) {
+int fallback_view(vec3 X, float eps, out vec3 color, out vec3 normal) {
     int best = -1;
     float best_angle = 1e30;
     color = vec3(0.0);
+    normal = vec3(0.0);
     for (int j = 0; j < u_view_count; ++j) {
         vec3 c;
         vec3 q = table_project(j, X, c);
@@ -138,7 +156,7 @@ int fallback_view(vec3 X, float eps, out vec3 color) {
         vec3 a = c - X, b = u_camera_center - X;
         float angle = acos(clamp(dot(a, b) / (length(a) * length(b)), -1.0, 1.0));
         if (d > 0.0 && abs(q.z - d) < eps && angle < best_angle) {
-            best_angle = angle; best = j; color = layer_color(j, t);
+            best_angle = angle; best = j; color = layer_color(j, t); normal = layer_normal(j, t);
         }
     }
     return best;

@@ -71,7 +71,7 @@ void main() {
     vec3 X = C + found * dir;
     float w[MAX_CANDIDATES];
     ulr_weights(X, w);
-    vec3 color = vec3(0.0);
+    vec3 color = vec3(0.0), normal = vec3(0.0);
     float total = 0.0;
     for (int i = 0; i < u_count; ++i) {
         vec3 q = ref_project(i, X);
@@ -79,16 +79,17 @@ void main() {
         float d = ref_depth(i, t);
         if (!(d > 0.0 && abs(q.z - d) < u_visibility_eps)) w[i] = 0.0;
         color += w[i] * ref_color(i, t);
+        normal += w[i] * ref_normal(i, t);
         total += w[i];
     }
     if (total == 0.0) {  // no candidate sees this surface (a disocclusion): any view that does
-        int j = fallback_view(X, u_visibility_eps, color);
+        int j = fallback_view(X, u_visibility_eps, color, normal);
         if (j < 0) discard;  // space no reference could carve, not surface: let farther layers show
         for (int i = 0; i < u_count; ++i) w[i] = 0.0;
-        write_result(color, found, w);
+        write_result(color, normal, found, w);
         out_source = float(j);
         return;
     }
     for (int i = 0; i < u_count; ++i) w[i] /= total;
-    write_result(color / total, found, w);
+    write_result(color / total, normal / total, found, w);
 }

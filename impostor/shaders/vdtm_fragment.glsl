@@ -7,7 +7,7 @@ void main() {
     vec3 P = v_world;
     float base[MAX_CANDIDATES], w[MAX_CANDIDATES];
     bool valid[MAX_CANDIDATES];
-    vec3 c[MAX_CANDIDATES];
+    vec3 c[MAX_CANDIDATES], nrm[MAX_CANDIDATES];
     if (u_ulr) ulr_weights(P, base);
     else for (int i = 0; i < u_count; ++i) base[i] = u_frame_w[i];
     float total = 0.0;
@@ -17,6 +17,7 @@ void main() {
         float d = ref_depth(i, t);
         valid[i] = d > 0.0;
         c[i] = ref_color(i, t);
+        nrm[i] = ref_normal(i, t);
         w[i] = (valid[i] && q.z <= d + u_visibility_eps) ? base[i] : 0.0;
         total += w[i];
     }
@@ -24,7 +25,7 @@ void main() {
         for (int i = 0; i < u_count; ++i) { w[i] = valid[i] ? base[i] : 0.0; total += w[i]; }
     }
     if (total == 0.0) { write_empty(); return; }
-    vec3 color = vec3(0.0);
-    for (int i = 0; i < u_count; ++i) { w[i] /= total; color += w[i] * c[i]; }
-    write_result(color, v_z, w);
+    vec3 color = vec3(0.0), normal = vec3(0.0);
+    for (int i = 0; i < u_count; ++i) { w[i] /= total; color += w[i] * c[i]; normal += w[i] * nrm[i]; }
+    write_result(color, normal, v_z, w);
 }
