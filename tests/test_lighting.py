@@ -1,0 +1,88 @@
+"""Relighting from reference normal maps and self-shadowing, against GT renders and ray casting."""
+import numpy as np
+import open3d as o3d
+import pytest
+
+from capture import depth_to_points, write_model
+from capture.mesh import read_mesh
+from impostor.bake import bake
+from impostor.bundle import read_bundle
+from impostor.glbackend import gl_renderer
+from impostor.methods import RenderOptions
+from impostor.metrics import compare
+from impostor.render import render
+from photoimpostor.bench_impostor import held_out_model
+from sample_synthetic.render import Shading
+from sample_synthetic.synth import SynthSettings, synthesize
+
+SIZE = 128
+LIGHT = (0.3, 0.8, 0.5)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("relight")
+    synthesize(root / "albedo", SynthSettings(scene="rock", layout="octa:1", size=(SIZE, SIZE),
+                                              shading=Shading(lit=False)), progress=False)
+    bake(root / "albedo", root / "bundle", (2000,), progress=False)
+    bundle = read_bundle(root / "bundle")
+    write_model(root / "cams", held_out_model(SIZE, bundle.radius, 2, bundle.center))
+    lit = synthesize(root / "lit", SynthSettings(scene="rock", cameras=str(root / "cams"),
+                                                 shading=Shading(lit=True, light_direction=LIGHT)), progress=False)
+    return root, bundle, lit
+
+
+def test_relit_impostor_matches_the_lit_ground_truth(scene):
+    _, bundle, lit = scene
+    for view in lit:
+        relit = render(bundle, view.camera, view.pose, "refine", RenderOptions(light=LIGHT, shadows=False))
+        albedo = render(bundle, view.camera, view.pose, "refine")
+        a = compare(view.image / 255.0, view.depth, relit.color, relit.depth)
+        b = compare(view.image / 255.0, view.depth, albedo.color, albedo.depth)
+        print(f"relit {a['psnr_interior']:.2f} dB vs not relit {b['psnr_interior']:.2f} dB")
+        assert a["psnr_interior"] > 28 and a["psnr_interior"] > b["psnr_interior"] + 5
+
+
+def _raycast_shadow(mesh, view, light):
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
+    X = depth_to_points(view.camera, view.pose, view.depth)[view.mask]
+    n = view.normals[view.mask]
+    rays = np.hstack([X + 2e-3 * n, np.broadcast_to(light, X.shape)]).astype(np.float32)
+    return np.isfinite(scene.cast_rays(rays)["t_hit"].numpy()), (n @ light) > 0.05
+
+
+def test_shadows_of_the_reconstructed_relief_match_ray_casting(scene):
+    root, bundle, lit = scene
+    mesh = read_mesh(root / "albedo" / "gt" / "mesh.ply")
+    light = np.asarray(LIGHT) / np.linalg.norm(LIGHT)
+    for view in lit:
+        gl = render(bundle, view.camera, view.pose, "refine", RenderOptions(light=LIGHT), "gl")
+        cpu = render(bundle, view.camera, view.pose, "refine", RenderOptions(light=LIGHT), "cpu")
+        both = gl.mask & cpu.mask
+        assert (gl.shadow[both] == cpu.shadow[both]).mean() > 0.99
+        assert np.abs(gl.color[both] - cpu.color[both]).mean() < 1 / 255
+        truth, facing = _raycast_shadow(mesh, view, light)
+        sel = gl.mask[view.mask] & facing
+        agreement = (gl.shadow[view.mask][sel] == truth[sel]).mean()
+        print(f"shadow agreement with ray casting: {agreement:.3f} ({truth[sel].mean():.2f} of pixels shadowed)")
+        assert agreement > 0.85
+
+
+def test_unlit_frames_skip_normals_and_the_shadow_pass(scene):
+    _, bundle, lit = scene
+    view = lit[0]
+    fresh = read_bundle(bundle.root)
+    r = render(fresh, view.camera, view.pose, "perpixel")
+    assert r.shadow is None and r.normals is None
+    assert "normals" not in gl_renderer(fresh)._vaos  # the normal maps were never uploaded
+    r = render(fresh, view.camera, view.pose, "perpixel", RenderOptions(light=LIGHT, shadows=False))
+    assert r.normals is not None and not r.shadow.any()
+
+
+def test_baked_lighting_cannot_be_relit(tmp_path):
+    synthesize(tmp_path / "c", SynthSettings(layout="octa:0", size=(48, 48)), progress=False)
+    bundle = bake(tmp_path / "c", tmp_path / "b", (300,), progress=False)
+    v = bundle.views[0]
+    with pytest.raises(ValueError, match="unlit capture"):
+        render(read_bundle(tmp_path / "b"), v.camera, v.pose, "perpixel", RenderOptions(light=LIGHT))
