@@ -88,12 +88,34 @@ class _Reference:
         bil = self.depth_at(taps)
         return np.where(np.isfinite(bil), bil, d[ny, nx]), inside
 
+    def attributes(self, taps, bicubic: bool):
+        """Color + normal (N, 6) at the taps: Catmull-Rom over the 4x4 texels around them where all
+        sixteen have depth (sharper resampling), bilinear otherwise (never blends in background)."""
+        lin = self.gather(self.attrs, taps)
+        if not bicubic:
+            return lin
+        x0, y0, fx, fy, _ = taps
+        ok = (x0 >= 1) & (y0 >= 1) & (x0 + 2 < self.w) & (y0 + 2 < self.h)
+        xs = np.clip(x0[:, None] + np.arange(-1, 3), 0, self.w - 1)  # (N, 4)
+        ys = np.clip(y0[:, None] + np.arange(-1, 3), 0, self.h - 1)
+        ok &= np.all(self.depth[ys[:, :, None], xs[:, None, :]] > 0, axis=(1, 2))
+        wx, wy = catmull_rom(fx), catmull_rom(fy)
+        cubic = np.einsum("nj,ni,njic->nc", wy, wx, self.attrs[ys[:, :, None], xs[:, None, :]])
+        return np.where(ok[:, None], cubic, lin)
+
     def depth_at(self, taps):
         """Bilinear depth; NaN unless all four taps are valid (no blending across silhouettes)."""
         x0, y0, _, _, inside = taps
         d = self.depth
         ok = inside & (d[y0, x0] > 0) & (d[y0, x0 + 1] > 0) & (d[y0 + 1, x0] > 0) & (d[y0 + 1, x0 + 1] > 0)
         return np.where(ok, self.gather(d, taps), np.nan)
+
+
+def catmull_rom(t: np.ndarray) -> np.ndarray:
+    """(N,) fractions -> (N, 4) Catmull-Rom weights of the taps at -1, 0, 1, 2."""
+    t2, t3 = t * t, t * t * t
+    return np.stack([-0.5 * t3 + t2 - 0.5 * t, 1.5 * t3 - 2.5 * t2 + 1, -1.5 * t3 + 2 * t2 + 0.5 * t,
+                     0.5 * t3 - 0.5 * t2], -1)
 
 
 def _refs(bundle: Bundle, ids) -> list[_Reference]:
@@ -142,7 +164,7 @@ def render_vdtm(bundle, camera, pose, ids, frame_weights, options: RenderOptions
         taps = ref.taps(uv)
         d = ref.depth_at(taps)
         valid.append(np.isfinite(d))
-        colors.append(ref.gather(ref.attrs, taps))
+        colors.append(ref.attributes(taps, options.bicubic))
         weights.append(np.where(valid[-1] & (z <= d + eps), base[:, j], 0.0))
     W = np.stack(weights, 1)
     # where every candidate fails the visibility test (proxy far off the surface), drop the test
@@ -194,7 +216,7 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
                               camera.K[1, 1] * x[:, 1] / x[:, 2] + camera.K[1, 2]], -1)
             e = np.linalg.norm(q - pix, axis=1)
         dist.append(np.where(np.isfinite(d), e, np.inf))
-        colors.append(ref.gather(ref.attrs, taps))
+        colors.append(ref.attributes(taps, options.bicubic))
         points.append(Pi)
     D = np.stack(dist, 1)
     best = np.argmin(D, axis=1)
@@ -249,12 +271,12 @@ def render_refine(bundle, camera, pose, ids, frame_weights, options: RenderOptio
         found = np.isfinite(t_hit)
         r, t_hit = r[found], t_hit[found]
         X = rays.origin + t_hit[:, None] * rays.dirs[r]
-        c, w, seen = _shade_visible(X, refs, pose, eps)
+        c, w, seen = _shade_visible(X, refs, pose, eps, options.bicubic)
         src = np.asarray(ids)[np.argmax(w, axis=1)]
         # surface no candidate sees (disocclusions): the best-aligned view of the whole bundle that does
         lost = np.flatnonzero(~seen)
         if lost.size:
-            fb_color, fb_view = _fallback_view(X[lost], all_refs, pose, eps)
+            fb_color, fb_view = _fallback_view(X[lost], all_refs, pose, eps, options.bicubic)
             ok = fb_view >= 0
             c[lost[ok]], src[lost[ok]], seen[lost[ok]] = fb_color[ok], fb_view[ok], True
         # a hit no view sees is space no reference could carve, not surface: this layer gives nothing
@@ -266,7 +288,7 @@ def render_refine(bundle, camera, pose, ids, frame_weights, options: RenderOptio
     return out
 
 
-def _fallback_view(X, refs, pose, eps):
+def _fallback_view(X, refs, pose, eps, bicubic):
     """For each point, the view (among all) that sees it with the smallest angle: (color, view or -1)."""
     best_angle = np.full(len(X), np.inf)
     best_view = np.full(len(X), -1)
@@ -278,7 +300,7 @@ def _fallback_view(X, refs, pose, eps):
         a = _angles(X, ref.C, pose.center)
         better = np.isfinite(d) & (np.abs(z - d) < eps) & (a < best_angle)
         best_angle[better], best_view[better] = a[better], j
-        color[better] = ref.gather(ref.attrs, taps)[better]
+        color[better] = ref.attributes(taps, bicubic)[better]
     return color, best_view
 
 
@@ -357,7 +379,7 @@ def _march(origin, dirs, t0, dt, shell, refs, eps, options):
     return found
 
 
-def _shade_visible(X, refs, pose, eps):
+def _shade_visible(X, refs, pose, eps, bicubic):
     """Blend the references that see X (|z - d| < eps) with per-pixel angle weights."""
     colors, vis = [], []
     for ref in refs:
@@ -365,7 +387,7 @@ def _shade_visible(X, refs, pose, eps):
         taps = ref.taps(uv)
         d = ref.depth_at(taps)
         vis.append(np.isfinite(d) & (np.abs(z - d) < eps))
-        colors.append(ref.gather(ref.attrs, taps))
+        colors.append(ref.attributes(taps, bicubic))
     angles = np.stack([_angles(X, r.C, pose.center) for r in refs], 1)
     W = ulr_weights(angles) * np.stack(vis, 1)
     total = W.sum(1)

@@ -122,7 +122,8 @@ class GLRenderer:
 
     # --- frame ---
 
-    def _set_frame(self, prog, camera: Camera, pose: Pose, near, far, ids=None, weights=None, need_normals=False):
+    def _set_frame(self, prog, camera: Camera, pose: Pose, near, far, ids=None, weights=None, need_normals=False,
+                   bicubic=True):
         _set(prog, "u_R", pose.R.T)
         _set(prog, "u_t", tuple(pose.t))
         _set(prog, "u_proj", gl_projection(camera.K, camera.width, camera.height, near, far).T)
@@ -150,6 +151,7 @@ class GLRenderer:
         _set(prog, "u_view_table", 3)
         _set(prog, "u_view_count", len(self.bundle.views))
         _set(prog, "u_need_normals", need_normals)
+        _set(prog, "u_bicubic", bicubic)
         if need_normals:
             self._normals().use(4)
             _set(prog, "u_ref_normal", 4)
@@ -187,7 +189,7 @@ class GLRenderer:
             vao.render()
         else:
             prog = self.programs[method]
-            self._set_frame(prog, camera, pose, near, far, ids, weights, need_normals)
+            self._set_frame(prog, camera, pose, near, far, ids, weights, need_normals, options.bicubic)
             if method == "vdtm":
                 _set(prog, "u_ulr", uses_ulr(self.bundle, options))
                 _set(prog, "u_visibility_eps", options.visibility_eps * radius)

@@ -26,6 +26,8 @@ class RenderOptions:
       shell that holds the surface), then bisection steps on the crossing.
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
       like the references); depth, source and weights come from one sample per pixel.
+    bicubic: resample reference colors (and normals) with Catmull-Rom over 4x4 texels where all of
+      them have depth, bilinearly elsewhere; bilinear everywhere when False.
     light: relight with a directional light (world direction towards it): Lambert from the blended
       reference normal maps, `ambient` + (1 - ambient) max(n.l, 0), times the shadow term. Needs a
       bundle of albedo (baked from an unlit capture). None: the references' own colors, and no
@@ -44,6 +46,7 @@ class RenderOptions:
     bisection_steps: int = 6
     refine_candidates: int = 4
     supersample: int = 1
+    bicubic: bool = True
     light: tuple[float, float, float] | None = None
     ambient: float = 0.35
     shadows: bool = True

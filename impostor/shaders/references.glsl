@@ -63,22 +63,50 @@ float ref_occupancy_depth(int i, Taps t) {
     return depth_tap(i, t.p0 + ivec2(greaterThanEqual(t.f, vec2(0.5))));
 }
 
-vec3 color_tap(int i, ivec2 p) { return texelFetch(u_ref_color, ivec3(p, u_layer[i]), 0).rgb; }
+uniform bool u_bicubic;
 
-vec3 ref_color(int i, Taps t) {
-    return mix(mix(color_tap(i, t.p0), color_tap(i, t.p0 + ivec2(1, 0)), t.f.x),
-               mix(color_tap(i, t.p0 + ivec2(0, 1)), color_tap(i, t.p0 + ivec2(1, 1)), t.f.x), t.f.y);
+vec4 catmull_rom(float t) {  // weights of the taps at -1, 0, 1, 2
+    float t2 = t * t, t3 = t2 * t;
+    return vec4(-0.5 * t3 + t2 - 0.5 * t, 1.5 * t3 - 2.5 * t2 + 1.0, -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+                0.5 * t3 - 0.5 * t2);
 }
+
+// Catmull-Rom needs all 4x4 texels around the taps to have depth (no background bleeding).
+bool cubic_ok(int layer, Taps t) {
+    if (!u_bicubic || any(lessThan(t.p0, ivec2(1))) || any(greaterThanEqual(t.p0 + 2, u_ref_size))) return false;
+    for (int j = -1; j <= 2; ++j)
+        for (int i = -1; i <= 2; ++i)
+            if (texelFetch(u_ref_depth, ivec3(t.p0 + ivec2(i, j), layer), 0).r <= 0.0) return false;
+    return true;
+}
+
+vec3 sample_attr(sampler2DArray tex, int layer, Taps t, bool cubic) {
+    if (cubic) {
+        vec4 wx = catmull_rom(t.f.x), wy = catmull_rom(t.f.y);
+        vec3 acc = vec3(0.0);
+        for (int j = 0; j < 4; ++j) {
+            vec3 row = vec3(0.0);
+            for (int i = 0; i < 4; ++i) row += wx[i] * texelFetch(tex, ivec3(t.p0 + ivec2(i - 1, j - 1), layer), 0).xyz;
+            acc += wy[j] * row;
+        }
+        return acc;
+    }
+    vec3 a00 = texelFetch(tex, ivec3(t.p0, layer), 0).xyz;
+    vec3 a10 = texelFetch(tex, ivec3(t.p0 + ivec2(1, 0), layer), 0).xyz;
+    vec3 a01 = texelFetch(tex, ivec3(t.p0 + ivec2(0, 1), layer), 0).xyz;
+    vec3 a11 = texelFetch(tex, ivec3(t.p0 + ivec2(1, 1), layer), 0).xyz;
+    return mix(mix(a00, a10, t.f.x), mix(a01, a11, t.f.x), t.f.y);
+}
+
+vec3 layer_color(int layer, Taps t) { return sample_attr(u_ref_color, layer, t, cubic_ok(layer, t)); }
 
 // Normal maps are blended like colors (§2.2.4.2); only fetched when lighting needs them.
 vec3 layer_normal(int layer, Taps t) {
     if (!u_need_normals) return vec3(0.0);
-    vec3 n00 = texelFetch(u_ref_normal, ivec3(t.p0, layer), 0).xyz;
-    vec3 n10 = texelFetch(u_ref_normal, ivec3(t.p0 + ivec2(1, 0), layer), 0).xyz;
-    vec3 n01 = texelFetch(u_ref_normal, ivec3(t.p0 + ivec2(0, 1), layer), 0).xyz;
-    vec3 n11 = texelFetch(u_ref_normal, ivec3(t.p0 + ivec2(1, 1), layer), 0).xyz;
-    return mix(mix(n00, n10, t.f.x), mix(n01, n11, t.f.x), t.f.y);
+    return sample_attr(u_ref_normal, layer, t, cubic_ok(layer, t));
 }
+
+vec3 ref_color(int i, Taps t) { return layer_color(u_layer[i], t); }
 
 vec3 ref_normal(int i, Taps t) { return layer_normal(u_layer[i], t); }
 
@@ -132,14 +160,6 @@ float layer_depth(int layer, Taps t) {
     float d11 = texelFetch(u_ref_depth, ivec3(t.p0 + ivec2(1, 1), layer), 0).r;
     if (!t.inside || d00 <= 0.0 || d10 <= 0.0 || d01 <= 0.0 || d11 <= 0.0) return -1.0;
     return mix(mix(d00, d10, t.f.x), mix(d01, d11, t.f.x), t.f.y);
-}
-
-vec3 layer_color(int layer, Taps t) {
-    vec3 c00 = texelFetch(u_ref_color, ivec3(t.p0, layer), 0).rgb;
-    vec3 c10 = texelFetch(u_ref_color, ivec3(t.p0 + ivec2(1, 0), layer), 0).rgb;
-    vec3 c01 = texelFetch(u_ref_color, ivec3(t.p0 + ivec2(0, 1), layer), 0).rgb;
-    vec3 c11 = texelFetch(u_ref_color, ivec3(t.p0 + ivec2(1, 1), layer), 0).rgb;
-    return mix(mix(c00, c10, t.f.x), mix(c01, c11, t.f.x), t.f.y);
 }
 
 // The view (of all) that sees X with the smallest angle to the viewer, or -1.
