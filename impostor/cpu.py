@@ -201,6 +201,18 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
     P = rays.origin + t[hit, None] * rays.dirs[hit]
     pix = camera.pixel_centers().reshape(-1, 2)[hit]
     refs = _refs(bundle, ids)
+    for _ in range(options.perpixel_iterations):  # move P along the view ray to the chosen P_i's depth
+        *_, Pbest, covered = _closest_reference_points(P, pix, refs, camera, pose, options)
+        zb = (Pbest @ pose.R.T + pose.t)[:, 2]
+        P = np.where(covered[:, None], rays.origin + zb[:, None] * rays.dirs[hit], P)
+    color, W, Pbest, covered = _closest_reference_points(P, pix, refs, camera, pose, options)
+    z = (Pbest @ pose.R.T + pose.t)[:, 2]
+    _store(out, hit, covered, color, z, W, ids)
+    return out
+
+
+def _closest_reference_points(P, pix, refs, camera, pose, options):
+    """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P."""
     dist, colors, points = [], [], []
     for ref in refs:
         uv, _ = ref.project(P)
@@ -222,13 +234,9 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
     best = np.argmin(D, axis=1)
     covered = np.isfinite(D[np.arange(len(D)), best])
     rows = np.arange(len(P))
-    color = np.stack(colors)[best, rows]
-    Pbest = np.stack(points)[best, rows]
-    z = (Pbest @ pose.R.T + pose.t)[:, 2]
-    W = np.zeros((len(P), len(ids)))
+    W = np.zeros((len(P), len(refs)))
     W[rows, best] = 1.0
-    _store(out, hit, covered, color, z, W, ids)
-    return out
+    return np.stack(colors)[best, rows], W, np.stack(points)[best, rows], covered
 
 
 def _occupied(X, refs, eps):

@@ -197,6 +197,7 @@ class GLRenderer:
                 self._vao(("lod", proxy.faces), proxy.mesh, method).render()
             elif method == "perpixel":
                 _set(prog, "u_screen_selection", options.selection == "screen")
+                _set(prog, "u_iterations", options.perpixel_iterations)
                 ctx.disable(moderngl.CULL_FACE)
                 self._vao(("lod", proxy.faces), proxy.mesh, method).render()
             else:

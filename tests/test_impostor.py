@@ -146,10 +146,19 @@ def test_refine_takes_relief_and_silhouettes_from_the_references(bundle, truth):
     assert refine["depth_median_rel_error"] < perpixel["depth_median_rel_error"]
 
 
-def test_finer_proxies_help_perpixel(bundle, truth):
-    coarse = _mean(bundle, truth, "perpixel", proxy_faces=300)
-    fine = _mean(bundle, truth, "perpixel", proxy_faces=1500)
+def test_finer_proxies_help_the_thesis_perpixel_rule(bundle, truth):
+    coarse = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=0)
+    fine = _mean(bundle, truth, "perpixel", proxy_faces=1500, perpixel_iterations=0)
     assert fine["psnr_interior"] > coarse["psnr_interior"] + 1
+
+
+def test_one_perpixel_iteration_corrects_depth(bundle, truth):
+    thesis = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=0)
+    iterated = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=1)
+    print(f"perpixel on 300 faces: {thesis['psnr_interior']:.2f} dB -> {iterated['psnr_interior']:.2f} dB, "
+          f"depth {thesis['depth_median_rel_error']:.2e} -> {iterated['depth_median_rel_error']:.2e}")
+    assert iterated["depth_median_rel_error"] < 0.7 * thesis["depth_median_rel_error"]
+    assert iterated["psnr_interior"] > thesis["psnr_interior"]
 
 
 def test_visibility_test_stops_hidden_surfaces_bleeding_in(bundle, truth):

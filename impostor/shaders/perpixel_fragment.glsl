@@ -1,12 +1,12 @@
 // Per-pixel viewpoint interpolation (§4.3): the reference point P_i closest to the proxy point P.
 uniform bool u_screen_selection;  // compare in the rendered image plane (§4.2.4.3) instead of 3D
+uniform int u_iterations;         // beyond the thesis: move P to the chosen P_i's depth and choose again
 in vec3 v_world;
 in float v_z;
-void main() {
-    vec3 P = v_world;
+
+int closest(vec3 P, out vec3 color, out vec3 normal, out vec3 point) {
     float best_e = 1e30;
     int best = -1;
-    vec3 best_color = vec3(0.0), best_normal = vec3(0.0), best_point = vec3(0.0);
     for (int i = 0; i < u_count; ++i) {
         vec3 q = ref_project(i, P);
         Taps t = ref_taps(q.xy);
@@ -20,11 +20,25 @@ void main() {
         } else {
             e = length(Pi - P);
         }
-        if (e < best_e) { best_e = e; best = i; best_color = ref_color(i, t);
-                           best_normal = ref_normal(i, t); best_point = Pi; }
+        if (e < best_e) { best_e = e; best = i; point = Pi; }
     }
+    if (best >= 0) {
+        Taps t = ref_taps(ref_project(best, P).xy);
+        color = ref_color(best, t);
+        normal = ref_normal(best, t);
+    }
+    return best;
+}
+
+void main() {
+    vec3 P = v_world;
+    vec3 color, normal, point;
+    vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
+    for (int k = 0; k < u_iterations; ++k)
+        if (closest(P, color, normal, point) >= 0) P = u_camera_center + virtual_z(point) * dir;
+    int best = closest(P, color, normal, point);
     if (best < 0) { write_empty(); return; }
     float w[MAX_CANDIDATES];
     for (int i = 0; i < u_count; ++i) w[i] = i == best ? 1.0 : 0.0;
-    write_result(best_color, best_normal, virtual_z(best_point), w);
+    write_result(color, normal, virtual_z(point), w);
 }
