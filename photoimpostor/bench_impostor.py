@@ -53,11 +53,16 @@ def _bundle(capture_dir: Path, out: Path, faces, views=None):
     return read_bundle(out)
 
 
-def frame_ms(bundle, camera, pose, method, options) -> float:
-    """Median GL draw time (to completion, read-back excluded) after a warm-up frame."""
-    render(bundle, camera, pose, method, options)
-    return float(np.median([render(bundle, camera, pose, method, options).timings_ms["draw"]
-                            for _ in range(TIMING_REPEATS)]))
+def interleaved_ms(cases: dict, rounds: int = 2 * TIMING_REPEATS) -> dict:
+    """Median draw times of several (bundle, camera, pose, method, options) cases, timed in turn
+    round after round so that machine noise hits all of them alike (ratios side by side)."""
+    times = {k: [] for k in cases}
+    for args in cases.values():
+        render(*args)  # warm-up: uploads, shader compilation
+    for _ in range(rounds):
+        for k, args in cases.items():
+            times[k].append(render(*args).timings_ms["draw"])
+    return {k: float(np.median(v)) for k, v in times.items()}
 
 
 def evaluate(bundle, truth, method, options, backend="gl") -> dict:
@@ -66,7 +71,10 @@ def evaluate(bundle, truth, method, options, backend="gl") -> dict:
         r = render(bundle, view.camera, view.pose, method, options, backend)
         rows.append(compare(view.image / 255.0, view.depth, r.color, r.depth))
     summary = {k: float(np.mean([row[k] for row in rows])) for k in rows[0]}
-    summary["frame_ms"] = frame_ms(bundle, truth[0].camera, truth[0].pose, method, options)
+    key = "total" if options.light is not None else "draw"  # lit frames: shadow pass + lighting included
+    render(bundle, truth[0].camera, truth[0].pose, method, options)
+    summary["frame_ms"] = float(np.median([render(bundle, truth[0].camera, truth[0].pose, method, options)
+                                           .timings_ms[key] for _ in range(TIMING_REPEATS)]))
     return summary
 
 
@@ -76,7 +84,9 @@ def _configs(lods, quick: bool):
             "barycentric (§2.2, no visibility)"
         yield "vdtm", faces, 4, RenderOptions(proxy_faces=faces, vdtm_weights="ulr", candidates=4), "ulr + visibility"
         for k in ((3,) if quick else (3, 4, 6)):
-            yield "perpixel", faces, k, RenderOptions(proxy_faces=faces, candidates=k), "screen rule"
+            yield "perpixel", faces, k, RenderOptions(proxy_faces=faces, candidates=k, perpixel_iterations=0), \
+                "thesis rule (§4.3)"
+        yield "perpixel", faces, 3, RenderOptions(proxy_faces=faces), "+1 depth iteration (default)"
         yield "refine", faces, 4, RenderOptions(proxy_faces=faces), "shell march"
 
 
@@ -105,6 +115,7 @@ def bench_impostor(out: Path, quick: bool = False, progress: bool = True) -> dic
                "views": 0, "note": "source mesh, vertex colors", **evaluate(bundle, truth, "mesh", RenderOptions())}
         results["rows"].append(row)
         _print_row(row)
+    results["axes"]["relighting"] = _relighting(out, size, held, progress)
     if not quick:
         results["axes"]["reference_views"] = _views_axis(out, size, held, lods, progress)
         results["axes"]["source_complexity"] = _complexity_axis(out, lods, progress)
@@ -120,6 +131,29 @@ def _print_row(row):
           f"interior {row['psnr_interior']:6.2f} dB / SSIM {row['ssim_interior']:.3f}, union "
           f"{row['psnr_union']:6.2f} dB, IoU {row['iou']:.3f}, {row['frame_ms']:7.1f} ms  ({row['note']})",
           flush=True)
+
+
+def _relighting(out: Path, size: int, held: int, progress) -> list[dict]:
+    """Rock baked from an unlit (albedo) capture, relit with a new light: against the GT lit with it."""
+    from sample_synthetic.render import Shading
+
+    light = (0.3, 0.8, 0.5)
+    cap = synthesize(out / "relight" / "albedo", SynthSettings(scene="rock", layout="octa:1", size=(size, size),
+                                                               fov_deg=FOV_DEG, shading=Shading(lit=False)),
+                     progress=progress)
+    bundle = _bundle(cap.root, out / "relight" / "bundle", (2000,))
+    write_model(out / "relight" / "held_out_cameras", held_out_model(size, bundle.radius, held, bundle.center))
+    truth = synthesize(out / "relight" / "held_out_gt", SynthSettings(
+        scene="rock", cameras=str(out / "relight" / "held_out_cameras"),
+        shading=Shading(lit=True, light_direction=light)), progress=False)
+    rows = []
+    for method, shadows in (("refine", False), ("refine", True), ("perpixel", True)):
+        row = {"method": method, "shadows": shadows,
+               **evaluate(bundle, truth, method, RenderOptions(proxy_faces=2000, light=light, shadows=shadows))}
+        rows.append(row)
+        print(f"  relit rock {method:>8} shadows={shadows!s:>5}: interior {row['psnr_interior']:6.2f} dB, "
+              f"{row['frame_ms']:.1f} ms (GT has no shadows)", flush=True)
+    return rows
 
 
 def _views_axis(out: Path, size: int, held: int, lods, progress) -> list[dict]:
@@ -152,11 +186,12 @@ def _complexity_axis(out: Path, lods, progress) -> dict:
         bundles[scene] = _bundle(cap.root, out / "complexity" / f"bundle_{scene}", lods)
     pose = poses_from_directions(held_out_directions(1), frame_distance(bundles["torus"].radius, camera),
                                  bundles["torus"].center)[0]
+    methods = {"perpixel": RenderOptions(), "refine": RenderOptions(proxy_faces=2000), "mesh": RenderOptions()}
+    ms = interleaved_ms({(scene, m): (b, camera, pose, m, o) for scene, b in bundles.items()
+                         for m, o in methods.items()})
     for scene, bundle in bundles.items():
         res[scene] = {"source_triangles": bundle.provenance["source_triangles"],
-                      "perpixel_ms": frame_ms(bundle, camera, pose, "perpixel", RenderOptions()),
-                      "refine_ms": frame_ms(bundle, camera, pose, "refine", RenderOptions(proxy_faces=2000)),
-                      "mesh_ms": frame_ms(bundle, camera, pose, "mesh", RenderOptions())}
+                      **{f"{m}_ms": ms[(scene, m)] for m in methods}}
     t, hd = res["torus"], res["torus-hd"]
     res["perpixel_ratio_hd_over_base"] = hd["perpixel_ms"] / t["perpixel_ms"]
     res["refine_ratio_hd_over_base"] = hd["refine_ms"] / t["refine_ms"]

@@ -1,4 +1,5 @@
 """The console script, in the exact forms the README and issues give."""
+import json
 import subprocess
 import sys
 
@@ -48,3 +49,24 @@ def test_bad_arguments_name_the_parameter(tmp_path):
     assert p.returncode == 2 and "WIDTHxHEIGHT" in p.stderr
     p = run("synth", "--scene", str(tmp_path / "nope.obj"), "--out", str(tmp_path / "w"), check=False)
     assert p.returncode == 2 and "nope.obj: mesh file not found" in p.stderr
+
+
+def test_bake_render_and_bench_commands(tmp_path):
+    run("synth", "--layout", "octa:1", "--size", "64x64", "--out", str(tmp_path / "cap"))
+    out = run("bake", str(tmp_path / "cap"), "--out", str(tmp_path / "bundle"), "--proxy-faces", "300").stdout
+    assert "18 reference views" in out and "300 faces" in out
+    out = run("render", str(tmp_path / "bundle"), "--cameras", str(tmp_path / "cap" / "sparse"), "--out",
+              str(tmp_path / "r"), "--method", "perpixel", "--gt", str(tmp_path / "cap")).stdout
+    assert "18 views" in out and "interior PSNR" in out
+    assert len(list((tmp_path / "r" / "images").iterdir())) == 18
+    p = run("bake", str(tmp_path / "nothing"), "--out", str(tmp_path / "b2"), check=False)
+    assert p.returncode == 2 and "nothing: capture folder not found" in p.stderr
+
+
+def test_bench_impostor_quick_writes_json_and_plot(tmp_path):
+    run("bench", "impostor", "--quick", "--out", str(tmp_path))
+    results = json.loads((tmp_path / "bench_impostor.json").read_text())
+    methods = {row["method"] for row in results["rows"]}
+    assert methods == {"vdtm", "perpixel", "refine", "mesh"}
+    assert all(np.isfinite(row["psnr_interior"]) and row["frame_ms"] > 0 for row in results["rows"])
+    assert (tmp_path / "time_vs_psnr.png").stat().st_size > 10_000
