@@ -151,19 +151,67 @@ def _octa_level(metadata: dict) -> int | None:
     return int(layout.split(":")[1]) if layout.startswith("octa:") else None
 
 
-def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,
-         coverage: float | None = None, progress: bool = True) -> Bundle:
-    """Bake `source` (a synthetic capture folder) into the bundle folder `out`."""
-    source, out = Path(source), Path(out)
-    t0 = time.perf_counter()
-    capture = read_capture(source)
+def _synthetic_source(source: Path, capture) -> tuple[Mesh, Path, list[ReferenceView], dict]:
+    """Synthetic capture: GT depth and normals per view, the GT mesh as the source surface."""
     mesh_path = source / "gt" / "mesh.ply"
-    if not mesh_path.is_file():
-        raise CaptureError(f"{mesh_path}: not found. Baking needs a synthetic capture (with gt/) for now; "
-                           "baking reconstructions arrives with the reconstruct stage")
     missing = [v.name for v in capture if not (v.has("depth") and v.has("normals"))]
     if missing:
         raise CaptureError(f"{source}: views without depth/normals: {', '.join(missing[:5])}")
+    views = [ReferenceView(v.name, v.camera, v.pose, v.image, v.depth, v.normals) for v in capture]
+    return read_mesh(mesh_path), mesh_path, views, {"shading": capture.metadata.get("settings", {}).get("shading")}
+
+
+def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[ReferenceView], dict]:
+    """Reconstruction WORK folder: MVS depth where it exists, holes filled by ray casting the dense
+    mesh; normals from the dense mesh (smoother than differentiated MVS depth)."""
+    from .cpu import _Rays
+
+    mesh_path = source / "mesh" / "dense.ply"
+    dense = read_mesh(mesh_path)
+    if dense.normals is None:
+        dense = dense.with_normals()
+    views, filled, total = [], 0, 0
+    for v in capture:
+        if not v.has("depth"):
+            continue  # only the views the reconstruction made depth for become references
+        rays = _Rays(v.camera, v.pose)
+        t, prim, buv = rays.cast(dense)
+        hit = np.isfinite(t)
+        depth = v.depth.astype(np.float32).copy()
+        hole = (depth.reshape(-1) <= 0) & hit
+        depth.reshape(-1)[hole] = t[hole]
+        f = dense.faces[prim[hit]]
+        b = np.stack([1 - buv[hit].sum(1), buv[hit, 0], buv[hit, 1]], 1)
+        n = np.einsum("nk,nkc->nc", b, dense.normals[f])
+        normals = np.zeros((v.camera.height * v.camera.width, 3), np.float32)
+        normals[hit] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        normals[depth.reshape(-1) <= 0] = 0
+        views.append(ReferenceView(v.name, v.camera, v.pose, v.image, depth, normals.reshape(depth.shape + (3,))))
+        filled += int(hole.sum())
+        total += int((depth > 0).sum())
+    if not views:
+        raise CaptureError(f"{source / 'depth'}: no depth maps; the reconstruction has no views to bake")
+    # photographs carry their own lighting: the bundle is not relightable
+    return dense, mesh_path, views, {"shading": {"lit": True, "source": "photographs"},
+                                     "depth_filled_from_mesh": filled / max(total, 1)}
+
+
+def _given_proxies(source: Path) -> list[Mesh]:
+    folder = source / "proxy"
+    return [outward(read_mesh(p).with_normals()) for p in sorted(folder.glob("*.ply"))] if folder.is_dir() else []
+
+
+def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,
+         coverage: float | None = None, progress: bool = True) -> Bundle:
+    """Bake `source` into the bundle folder `out`.
+
+    `source` is a synthetic capture (images/, sparse/, depth/, normals/, gt/mesh.ply) or a
+    reconstruction WORK folder (images/ undistorted, sparse/ pinhole cameras, depth/<stem>.npy from
+    MVS, mesh/dense.ply, and optionally proxy/*.ply LODs, used as given instead of decimating).
+    """
+    source, out = Path(source), Path(out)
+    t0 = time.perf_counter()
+    capture = read_capture(source)
     sizes = {v.camera.size for v in capture}
     if len(sizes) != 1:
         raise CaptureError(f"{source}: reference views must share one image size, found {sorted(sizes)}")
@@ -171,41 +219,42 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
         raise CaptureError(f"{source}: reference views must be undistorted (pinhole) images")
     if any(int(n) < 4 for n in proxy_faces):
         raise ValueError(f"--proxy-faces must be at least 4, got {list(proxy_faces)}")
+    if (source / "gt" / "mesh.ply").is_file():
+        dense, mesh_path, all_views, info = _synthetic_source(source, capture)
+        given = []
+    elif (source / "mesh" / "dense.ply").is_file():
+        dense, mesh_path, all_views, info = _reconstruction_source(source, capture)
+        given = _given_proxies(source)
+    else:
+        raise CaptureError(f"{source}: neither gt/mesh.ply (a synthetic capture) nor mesh/dense.ply "
+                           "(a reconstruction) found")
 
-    dense = read_mesh(mesh_path)
     center, radius = dense.bounding_sphere()
     points, normals = surface_samples(dense, _SURFACE_SAMPLES)
     timings = {}
 
     t = time.perf_counter()
+    vis = visibility_matrix(all_views, points, normals, _VISIBILITY_TOLERANCE * radius)
     if reference_views is None and coverage is None:
-        chosen = list(range(len(capture)))
-        vis = None
+        chosen = list(range(len(all_views)))
     else:
-        vis = visibility_matrix(list(capture), points, normals, _VISIBILITY_TOLERANCE * radius)
         chosen = choose_views(vis, reference_views, coverage)
-    if vis is None:
-        vis = visibility_matrix([capture[i] for i in chosen], points, normals, _VISIBILITY_TOLERANCE * radius)
-        covered = float((vis >= 0.3).any(axis=0).mean())
-    else:
-        covered = float((vis[chosen] >= 0.3).any(axis=0).mean())
+    covered = float((vis[chosen] >= 0.3).any(axis=0).mean())
     level = _octa_level(capture.metadata) if len(chosen) == len(capture) else None
     timings["choose_views"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    proxies = []
-    lods = simplify_lods(dense, tuple(proxy_faces))
-    for n, lod in tqdm(list(zip(sorted(proxy_faces), lods)), desc="bake: proxies", disable=not progress):
-        proxies.append(Proxy(int(n), lod, f"proxy/lod_{n}.ply", proxy_error(lod, points, dense, dense.diagonal),
-                             conservative_shell(lod, points, radius, int(n))))
+    lods = given or simplify_lods(dense, tuple(proxy_faces))
+    keys = [len(m.faces) for m in given] if given else sorted(int(n) for n in proxy_faces)
+    proxies = [Proxy(n, lod, f"proxy/lod_{n}.ply", proxy_error(lod, points, dense, dense.diagonal),
+                     conservative_shell(lod, points, radius, n))
+               for n, lod in tqdm(list(zip(keys, lods)), desc="bake: proxies", disable=not progress)]
     timings["proxies"] = time.perf_counter() - t
 
-    views = [ReferenceView(capture[i].name, capture[i].camera, capture[i].pose, capture[i].image,
-                           capture[i].depth, capture[i].normals) for i in chosen]
-    bundle = Bundle(views, proxies, level, center, radius, {
+    bundle = Bundle([all_views[i] for i in chosen], proxies, level, center, radius, {
         "source": str(source.resolve()), "source_mesh": str(mesh_path.resolve()),
-        "source_triangles": len(dense.faces), "shading": capture.metadata.get("settings", {}).get("shading"),
-        "chosen_views": [capture[i].name for i in chosen], "surface_coverage": covered,
+        "source_triangles": len(dense.faces), **info,
+        "chosen_views": [all_views[i].name for i in chosen], "surface_coverage": covered,
         "timings_s": {**{k: round(v, 3) for k, v in timings.items()},
                       "total": round(time.perf_counter() - t0, 3)}})
     write_bundle(bundle, out)

@@ -58,42 +58,42 @@ class GLRenderer:
         self.programs = {
             name: ctx.program(vertex_shader=vertex, fragment_shader=common + _src(f"{name}_fragment"))
             for name in ("vdtm", "perpixel", "refine")}
-        self._vaos: dict = {}
+        self._cache: dict = {}
         self._targets: dict = {}
 
     # --- resources ---
 
     def _vao(self, key, mesh, program_name: str):
-        if (key, program_name) not in self._vaos:
-            if key not in self._vaos:
-                self._vaos[key] = (self.ctx.buffer(mesh.vertices.astype("f4").tobytes()),
+        if (key, program_name) not in self._cache:
+            if key not in self._cache:
+                self._cache[key] = (self.ctx.buffer(mesh.vertices.astype("f4").tobytes()),
                                    self.ctx.buffer(mesh.faces.astype("u4").tobytes()))
-            vbo, ibo = self._vaos[key]
-            self._vaos[(key, program_name)] = self.ctx.vertex_array(
+            vbo, ibo = self._cache[key]
+            self._cache[(key, program_name)] = self.ctx.vertex_array(
                 self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4)
-        return self._vaos[(key, program_name)]
+        return self._cache[(key, program_name)]
 
     def _normals(self):
         """The reference normal maps, uploaded on the first lit frame (unlit frames never need them)."""
-        if "normals" not in self._vaos:
+        if "normals" not in self._cache:
             w, h = self.bundle.image_size
             data = np.stack([v.normals for v in self.bundle.views]).astype("f4")
             tex = self.ctx.texture_array((w, h, len(self.bundle.views)), 3, data.tobytes(), dtype="f4")
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            self._vaos["normals"] = tex
-        return self._vaos["normals"]
+            self._cache["normals"] = tex
+        return self._cache["normals"]
 
     def _field(self, proxy):
         key = ("field", proxy.faces)
-        if key not in self._vaos:
+        if key not in self._cache:
             nz, ny, nx = proxy.shell.field.shape
             tex = self.ctx.texture3d((nx, ny, nz), 1, proxy.shell.field.astype("f4").tobytes(), dtype="f4")
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
-            self._vaos[key] = tex
-        return self._vaos[key]
+            self._cache[key] = tex
+        return self._cache[key]
 
     def _mesh_vao(self):
-        if "mesh" not in self._vaos:
+        if "mesh" not in self._cache:
             from .render import source_mesh
 
             mesh = source_mesh(self.bundle)
@@ -103,7 +103,7 @@ class GLRenderer:
                                                             fragment_shader=_src("mesh_fragment"))
             vbo = self.ctx.buffer(np.hstack([mesh.vertices, normals, colors]).astype("f4").tobytes())
             ibo = self.ctx.buffer(mesh.faces.astype("u4").tobytes())
-            self._vaos["mesh"] = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_position", "in_normal",
+            self._cache["mesh"] = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_position", "in_normal",
                                                                "in_color")], ibo, index_element_size=4)
             shading = self.bundle.provenance.get("shading") or {"lit": False}
             self._mesh_lit = bool(shading.get("lit", False))
@@ -111,7 +111,7 @@ class GLRenderer:
                 light = np.asarray(shading["light_direction"], float)
                 _set(prog, "u_light_dir", tuple(light / np.linalg.norm(light)))
                 _set(prog, "u_ambient", float(shading["ambient"]))
-        return self._vaos["mesh"]
+        return self._cache["mesh"]
 
     def _target(self, size):
         if size not in self._targets:

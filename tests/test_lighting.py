@@ -75,7 +75,7 @@ def test_unlit_frames_skip_normals_and_the_shadow_pass(scene):
     fresh = read_bundle(bundle.root)
     r = render(fresh, view.camera, view.pose, "perpixel")
     assert r.shadow is None and r.normals is None
-    assert "normals" not in gl_renderer(fresh)._vaos  # the normal maps were never uploaded
+    assert "normals" not in gl_renderer(fresh)._cache  # the normal maps were never uploaded
     r = render(fresh, view.camera, view.pose, "perpixel", RenderOptions(light=LIGHT, shadows=False))
     assert r.normals is not None and not r.shadow.any()
 
