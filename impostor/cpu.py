@@ -48,6 +48,7 @@ class _Reference:
         self.depth = view.depth.astype(np.float64)
         # color and world normal, blended alike (normal maps are interpolated like colors, §2.2.4.2)
         self.attrs = np.concatenate([view.color.astype(np.float64) / 255.0, view.normals.astype(np.float64)], -1)
+        self.cubic_ok = cubic_support(view.depth)
 
     def project(self, X):
         x = X @ self.R.T + self.t
@@ -95,10 +96,9 @@ class _Reference:
         if not bicubic:
             return lin
         x0, y0, fx, fy, _ = taps
-        ok = (x0 >= 1) & (y0 >= 1) & (x0 + 2 < self.w) & (y0 + 2 < self.h)
+        ok = self.cubic_ok[y0, x0]
         xs = np.clip(x0[:, None] + np.arange(-1, 3), 0, self.w - 1)  # (N, 4)
         ys = np.clip(y0[:, None] + np.arange(-1, 3), 0, self.h - 1)
-        ok &= np.all(self.depth[ys[:, :, None], xs[:, None, :]] > 0, axis=(1, 2))
         wx, wy = catmull_rom(fx), catmull_rom(fy)
         cubic = np.einsum("nj,ni,njic->nc", wy, wx, self.attrs[ys[:, :, None], xs[:, None, :]])
         return np.where(ok[:, None], cubic, lin)
@@ -109,6 +109,18 @@ class _Reference:
         d = self.depth
         ok = inside & (d[y0, x0] > 0) & (d[y0, x0 + 1] > 0) & (d[y0 + 1, x0] > 0) & (d[y0 + 1, x0 + 1] > 0)
         return np.where(ok, self.gather(d, taps), np.nan)
+
+
+def cubic_support(depth: np.ndarray) -> np.ndarray:
+    """(H, W) bool: texel p can anchor a Catmull-Rom lookup, i.e. the 4x4 texels p + [-1, 2]^2 all lie
+    in the image and have depth."""
+    import cv2
+
+    valid = (depth > 0).astype(np.uint8)
+    # erode with a 4x4 box whose anchor sits at (1, 1): out[p] = min over p + [-1, 2]^2
+    ok = cv2.erode(valid, np.ones((4, 4), np.uint8), anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
+                   borderValue=0) > 0
+    return ok
 
 
 def catmull_rom(t: np.ndarray) -> np.ndarray:

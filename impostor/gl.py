@@ -38,10 +38,11 @@ def float_target(size: tuple[int, int], channels: tuple[int, ...]) -> tuple[mode
 
 
 def read_texture(texture: moderngl.Texture) -> np.ndarray:
-    """(H, W, C) float32, first row = first GL row (our projections put the image top there)."""
+    """(H, W, C) float32 (from f4 or f2 textures), first row = first GL row (our projections put the
+    image top there)."""
     w, h = texture.size
-    data = np.frombuffer(texture.read(), dtype=np.float32).reshape(h, w, texture.components)
-    return data.copy()
+    dtype = {"f4": np.float32, "f2": np.float16}[texture.dtype]
+    return np.frombuffer(texture.read(), dtype=dtype).reshape(h, w, texture.components).astype(np.float32)
 
 
 def load_shader(package_file: str, name: str) -> str:

@@ -39,9 +39,12 @@ class GLRenderer:
         ctx = self.ctx = gl.context()
         w, h = bundle.image_size
         n = len(bundle.views)
+        from .cpu import cubic_support
+
         color = np.zeros((n, h, w, 4), np.uint8)
         for i, v in enumerate(bundle.views):
             color[i, ..., :3] = v.color
+            color[i, ..., 3] = cubic_support(v.depth) * 255
         self.ref_color = ctx.texture_array((w, h, n), 4, color.tobytes())
         self.ref_depth = ctx.texture_array((w, h, n), 1, np.stack([v.depth for v in bundle.views])
                                            .astype("f4").tobytes(), dtype="f4")
@@ -54,10 +57,12 @@ class GLRenderer:
         for tex in (self.ref_color, self.ref_depth, self.view_table):
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)  # lookups are texelFetch, bilinear by hand
         vertex = _src("proxy_vertex")
-        common = "#version 330\n" + _src("references")
+        common = "#version 330\n" + _src("outputs") + _src("references")
         self.programs = {
             name: ctx.program(vertex_shader=vertex, fragment_shader=common + _src(f"{name}_fragment"))
             for name in ("vdtm", "perpixel", "refine")}
+        self.programs["depth_only"] = ctx.program(vertex_shader=vertex,
+                                                  fragment_shader="#version 330\nvoid main() {}\n")
         self._cache: dict = {}
         self._targets: dict = {}
 
@@ -72,6 +77,16 @@ class GLRenderer:
             self._cache[(key, program_name)] = self.ctx.vertex_array(
                 self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4)
         return self._cache[(key, program_name)]
+
+    def _depth_prepass(self, fbo, camera, pose, near, far, proxy):
+        """Lay down the proxy's depth first so the costly shader runs once per pixel, not per layer."""
+        prog = self.programs["depth_only"]
+        self._set_frame(prog, camera, pose, near, far)
+        n = len(fbo.color_attachments)
+        fbo.color_mask = [(False, False, False, False)] * n
+        self._vao(("lod", proxy.faces), proxy.mesh, "depth_only").render()
+        fbo.color_mask = [(True, True, True, True)] * n
+        self.ctx.depth_func = "<="
 
     def _normals(self):
         """The reference normal maps, uploaded on the first lit frame (unlit frames never need them)."""
@@ -99,8 +114,8 @@ class GLRenderer:
             mesh = source_mesh(self.bundle)
             colors = (mesh.colors / 255.0 if mesh.colors is not None else np.full((len(mesh.vertices), 3), 0.7))
             normals = mesh.normals if mesh.normals is not None else mesh.vertex_normals()
-            prog = self.programs["mesh"] = self.ctx.program(vertex_shader=_src("mesh_vertex"),
-                                                            fragment_shader=_src("mesh_fragment"))
+            prog = self.programs["mesh"] = self.ctx.program(
+                vertex_shader=_src("mesh_vertex"), fragment_shader="#version 330\n" + _src("outputs") + _src("mesh_fragment"))
             vbo = self.ctx.buffer(np.hstack([mesh.vertices, normals, colors]).astype("f4").tobytes())
             ibo = self.ctx.buffer(mesh.faces.astype("u4").tobytes())
             self._cache["mesh"] = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_position", "in_normal",
@@ -116,8 +131,13 @@ class GLRenderer:
     def _target(self, size):
         if size not in self._targets:
             ctx = self.ctx
-            textures = [ctx.texture(size, c, dtype="f4") for c in (4, 1, 1, 4, 4, 4)]
-            self._targets[size] = (ctx.framebuffer(textures, ctx.depth_renderbuffer(size)), textures)
+            # half floats where 11 bits are plenty (color, source id, weights, normals); depth in float32
+            textures = [ctx.texture(size, c, dtype=t) for c, t in
+                        ((4, "f2"), (1, "f4"), (1, "f2"), (4, "f2"), (4, "f2"), (4, "f2"))]
+            depth = ctx.depth_renderbuffer(size)
+            # unlit frames write no normals: a framebuffer without that attachment saves the bandwidth
+            self._targets[size] = {True: (ctx.framebuffer(textures, depth), textures),
+                                   False: (ctx.framebuffer(textures[:5], depth), textures)}
         return self._targets[size]
 
     # --- frame ---
@@ -166,7 +186,7 @@ class GLRenderer:
 
         ctx = self.ctx
         t0 = time.perf_counter()
-        fbo, textures = self._target(camera.size)
+        fbo, textures = self._target(camera.size)[options.light is not None]
         near, far = self.clip_range(pose)
         if method == "mesh":
             ids, weights = np.array([-1]), np.array([1.0])
@@ -190,16 +210,17 @@ class GLRenderer:
         else:
             prog = self.programs[method]
             self._set_frame(prog, camera, pose, near, far, ids, weights, need_normals, options.bicubic)
-            if method == "vdtm":
-                _set(prog, "u_ulr", uses_ulr(self.bundle, options))
-                _set(prog, "u_visibility_eps", options.visibility_eps * radius)
+            if method in ("vdtm", "perpixel"):
+                if method == "vdtm":
+                    _set(prog, "u_ulr", uses_ulr(self.bundle, options))
+                    _set(prog, "u_visibility_eps", options.visibility_eps * radius)
+                else:
+                    _set(prog, "u_screen_selection", options.selection == "screen")
+                    _set(prog, "u_iterations", options.perpixel_iterations)
                 ctx.disable(moderngl.CULL_FACE)
+                self._depth_prepass(fbo, camera, pose, near, far, proxy)
                 self._vao(("lod", proxy.faces), proxy.mesh, method).render()
-            elif method == "perpixel":
-                _set(prog, "u_screen_selection", options.selection == "screen")
-                _set(prog, "u_iterations", options.perpixel_iterations)
-                ctx.disable(moderngl.CULL_FACE)
-                self._vao(("lod", proxy.faces), proxy.mesh, method).render()
+                ctx.depth_func = "<"
             else:
                 from .cpu import MAX_BAND_CROSSINGS, march_step
 

@@ -1,4 +1,3 @@
-#version 330
 // The source mesh with vertex colors and the capture's Lambert shading (the baseline).
 uniform vec3 u_camera_center;
 uniform vec3 u_light_dir;
@@ -8,12 +7,6 @@ in vec3 v_world;
 in vec3 v_normal;
 in vec3 v_color;
 in float v_z;
-layout(location = 0) out vec4 out_color;
-layout(location = 1) out float out_z;
-layout(location = 2) out float out_source;
-layout(location = 3) out vec4 out_w0;
-layout(location = 4) out vec4 out_w1;
-layout(location = 5) out vec4 out_normal;
 void main() {
     vec3 c = v_color;
     if (u_lit) {

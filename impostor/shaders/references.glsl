@@ -1,6 +1,6 @@
 // Reference views as texture arrays, and the lookups both backends share (impostor/cpu.py).
 #define MAX_CANDIDATES 8
-uniform sampler2DArray u_ref_color;   // RGBA8
+uniform sampler2DArray u_ref_color;   // RGBA8; alpha = 1 where the 4x4 texels from (-1, -1) all have depth
 uniform sampler2DArray u_ref_depth;   // R32F camera z, 0 = invalid
 uniform sampler2DArray u_ref_normal;  // RGB32F world normals (bound only when lighting needs them)
 uniform bool u_need_normals;
@@ -19,12 +19,6 @@ uniform vec4 u_K;                     // virtual camera fx, fy, cx, cy
 uniform sampler2D u_view_table;       // every bundle view j, row j: R|t rows, (fx, fy, cx, cy), center
 uniform int u_view_count;
 
-layout(location = 0) out vec4 out_color;
-layout(location = 1) out float out_z;
-layout(location = 2) out float out_source;
-layout(location = 3) out vec4 out_w0;
-layout(location = 4) out vec4 out_w1;
-layout(location = 5) out vec4 out_normal;
 
 vec3 ref_project(int i, vec3 X) {  // (u, v, z)
     vec3 x = u_ref_R[i] * X + u_ref_t[i];
@@ -71,13 +65,10 @@ vec4 catmull_rom(float t) {  // weights of the taps at -1, 0, 1, 2
                 0.5 * t3 - 0.5 * t2);
 }
 
-// Catmull-Rom needs all 4x4 texels around the taps to have depth (no background bleeding).
+// Catmull-Rom needs all 4x4 texels around the taps to have depth (no background bleeding):
+// precomputed per texel at upload (impostor.cpu.cubic_support), one fetch here.
 bool cubic_ok(int layer, Taps t) {
-    if (!u_bicubic || any(lessThan(t.p0, ivec2(1))) || any(greaterThanEqual(t.p0 + 2, u_ref_size))) return false;
-    for (int j = -1; j <= 2; ++j)
-        for (int i = -1; i <= 2; ++i)
-            if (texelFetch(u_ref_depth, ivec3(t.p0 + ivec2(i, j), layer), 0).r <= 0.0) return false;
-    return true;
+    return u_bicubic && texelFetch(u_ref_color, ivec3(t.p0, layer), 0).a > 0.5;
 }
 
 vec3 sample_attr(sampler2DArray tex, int layer, Taps t, bool cubic) {
