@@ -213,23 +213,32 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
     P = rays.origin + t[hit, None] * rays.dirs[hit]
     pix = camera.pixel_centers().reshape(-1, 2)[hit]
     refs = _refs(bundle, ids)
-    for _ in range(options.perpixel_iterations):  # move P along the view ray to the chosen P_i's depth
-        *_, Pbest, covered = _closest_reference_points(P, pix, refs, camera, pose, options)
-        zb = (Pbest @ pose.R.T + pose.t)[:, 2]
-        P = np.where(covered[:, None], rays.origin + zb[:, None] * rays.dirs[hit], P)
-    color, W, Pbest, covered = _closest_reference_points(P, pix, refs, camera, pose, options)
+    W, Pbest, uv, covered = _closest_reference_points(P, pix, refs, camera, pose, options)
+    best = np.argmax(W, axis=1)
+    for _ in range(options.perpixel_iterations):  # slide P to the chosen point's depth, look again in that view
+        P = rays.origin + ((Pbest @ pose.R.T + pose.t)[:, 2])[:, None] * rays.dirs[hit]
+        for j, ref in enumerate(refs):
+            sel = np.flatnonzero(covered & (best == j))
+            q, _ = ref.project(P[sel])
+            d = ref.depth_at(ref.taps(q))
+            ok = np.isfinite(d)  # off valid depth: keep the previous estimate (the shader stops there)
+            Pbest[sel[ok]], uv[sel[ok]] = ref.unproject(q[ok], d[ok]), q[ok]
+    color = np.zeros((len(P), 6))
+    for j, ref in enumerate(refs):  # color and normal once, where the lookups ended
+        sel = np.flatnonzero(covered & (best == j))
+        color[sel] = ref.attributes(ref.taps(uv[sel]), options.bicubic)
     z = (Pbest @ pose.R.T + pose.t)[:, 2]
     _store(out, hit, covered, color, z, W, ids)
     return out
 
 
 def _closest_reference_points(P, pix, refs, camera, pose, options):
-    """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P."""
-    dist, colors, points = [], [], []
+    """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P.
+    Returns one-hot weights (N, K), P_best, its pixel in the chosen view, and validity."""
+    dist, points, uvs = [], [], []
     for ref in refs:
         uv, _ = ref.project(P)
-        taps = ref.taps(uv)
-        d = ref.depth_at(taps)
+        d = ref.depth_at(ref.taps(uv))
         Pi = ref.unproject(uv, np.nan_to_num(d, nan=1.0))
         if options.selection == "3d":
             e = np.linalg.norm(Pi - P, axis=1)
@@ -240,15 +249,15 @@ def _closest_reference_points(P, pix, refs, camera, pose, options):
                               camera.K[1, 1] * x[:, 1] / x[:, 2] + camera.K[1, 2]], -1)
             e = np.linalg.norm(q - pix, axis=1)
         dist.append(np.where(np.isfinite(d), e, np.inf))
-        colors.append(ref.attributes(taps, options.bicubic))
         points.append(Pi)
+        uvs.append(uv)
     D = np.stack(dist, 1)
     best = np.argmin(D, axis=1)
-    covered = np.isfinite(D[np.arange(len(D)), best])
     rows = np.arange(len(P))
+    covered = np.isfinite(D[rows, best])
     W = np.zeros((len(P), len(refs)))
     W[rows, best] = 1.0
-    return np.stack(colors)[best, rows], W, np.stack(points)[best, rows], covered
+    return W, np.stack(points)[best, rows], np.stack(uvs)[best, rows], covered
 
 
 def _occupied(X, refs, eps):

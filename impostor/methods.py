@@ -18,8 +18,8 @@ class RenderOptions:
     vdtm_weights: 'auto' (barycentric on an octahedral view sphere, else angle/ULR), 'barycentric', 'ulr'.
     selection: perpixel's closest-point rule: 'screen' (distance of P_i's projection to the pixel, in
       the rendered image plane; §4.2.4.3 compares in 2D for precision) or '3d' (|P - P_i|).
-    perpixel_iterations: beyond the thesis, move P along the view ray to the chosen P_i's depth and
-      choose again, this many times (0 = the thesis's single choice; 1 measured best).
+    perpixel_iterations: beyond the thesis, slide P along the view ray to the chosen P_i's depth and
+      look it up again in the chosen view, this many times (0 = the thesis's rule as is).
     visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
       reference depth (vdtm, refine).
     surface_eps: refine's inside/outside slack (fraction of the bounding radius); the surface is found
@@ -42,7 +42,7 @@ class RenderOptions:
     candidates: int = 3
     vdtm_weights: str = "auto"
     selection: str = "screen"
-    perpixel_iterations: int = 1
+    perpixel_iterations: int = 2
     visibility_eps: float = 0.01
     surface_eps: float = 0.001
     march_steps: int = 8

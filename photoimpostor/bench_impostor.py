@@ -86,7 +86,7 @@ def _configs(lods, quick: bool):
         for k in ((3,) if quick else (3, 4, 6)):
             yield "perpixel", faces, k, RenderOptions(proxy_faces=faces, candidates=k, perpixel_iterations=0), \
                 "thesis rule (§4.3)"
-        yield "perpixel", faces, 3, RenderOptions(proxy_faces=faces), "+1 depth iteration (default)"
+        yield "perpixel", faces, 3, RenderOptions(proxy_faces=faces), "+2 depth iterations (default)"
         yield "refine", faces, 4, RenderOptions(proxy_faces=faces), "shell march"
 
 
@@ -186,8 +186,9 @@ def _complexity_axis(out: Path, lods, progress) -> dict:
         bundles[scene] = _bundle(cap.root, out / "complexity" / f"bundle_{scene}", lods)
     pose = poses_from_directions(held_out_directions(1), frame_distance(bundles["torus"].radius, camera),
                                  bundles["torus"].center)[0]
-    methods = {"perpixel": RenderOptions(), "refine": RenderOptions(proxy_faces=2000), "mesh": RenderOptions()}
-    ms = interleaved_ms({(scene, m): (b, camera, pose, m, o) for scene, b in bundles.items()
+    methods = {"perpixel": RenderOptions(), "perpixel_thesis": RenderOptions(perpixel_iterations=0, bicubic=False),
+               "refine": RenderOptions(proxy_faces=2000), "mesh": RenderOptions()}
+    ms = interleaved_ms({(scene, m): (b, camera, pose, m.split("_")[0], o) for scene, b in bundles.items()
                          for m, o in methods.items()})
     for scene, bundle in bundles.items():
         res[scene] = {"source_triangles": bundle.provenance["source_triangles"],
@@ -196,6 +197,7 @@ def _complexity_axis(out: Path, lods, progress) -> dict:
     res["perpixel_ratio_hd_over_base"] = hd["perpixel_ms"] / t["perpixel_ms"]
     res["refine_ratio_hd_over_base"] = hd["refine_ms"] / t["refine_ms"]
     res["mesh_over_perpixel_on_hd"] = hd["mesh_ms"] / hd["perpixel_ms"]
+    res["mesh_over_perpixel_thesis_on_hd"] = hd["mesh_ms"] / hd["perpixel_thesis_ms"]
     print(f"  1024^2 GL frame times (ms): {json.dumps(res, indent=None)}", flush=True)
     return res
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -152,7 +153,47 @@ def cmd_demo(args) -> int:
           f"{capture[0].camera.width}x{capture[0].camera.height}, in {out / 'capture'} ({elapsed:.1f} s)")
     print(consistency_summary(capture))
     print(f"demo: views and depth maps at a glance: {contact_sheet(capture, out / 'capture_preview.png')}")
+    _demo_impostor(out, args, capture)
     return 0
+
+
+def _demo_impostor(out: Path, args, capture) -> None:
+    """Bake the capture, render held-out cameras with each method, compare with their ground truth."""
+    from capture import write_model
+    from capture.files import write_image
+    from impostor.bake import bake
+    from impostor.methods import RenderOptions
+    from impostor.metrics import compare
+    from impostor.render import render
+    from sample_synthetic.synth import synthesize
+
+    from .bench_impostor import held_out_model
+
+    t = time.perf_counter()
+    bundle = bake(capture.root, out / "bundle", (2000, 8000), progress=not args.quiet)
+    print(f"demo: baked {len(bundle.views)} reference views and proxies of 2000/8000 faces into "
+          f"{out / 'bundle'} ({time.perf_counter() - t:.1f} s)")
+    size = min(capture[0].camera.width, capture[0].camera.height)
+    write_model(out / "held_out_cameras", held_out_model(size, bundle.radius, 4, bundle.center))
+    truth = synthesize(out / "held_out_gt", replace(_synth_settings(args), cameras=str(out / "held_out_cameras")),
+                       progress=False)
+    rows = [("vdtm", RenderOptions(proxy_faces=8000)), ("perpixel", RenderOptions(proxy_faces=8000)),
+            ("refine", RenderOptions(proxy_faces=2000))]
+    strip = [np.hstack([v.image for v in truth])]
+    for method, options in rows:
+        figures, images = [], []
+        t = time.perf_counter()
+        for v in truth:
+            r = render(bundle, v.camera, v.pose, method, options)
+            figures.append(compare(v.image / 255.0, v.depth, r.color, r.depth))
+            images.append((np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8))
+        ms = (time.perf_counter() - t) * 1e3 / len(truth)
+        strip.append(np.hstack(images))
+        print(f"demo: {method:>8} ({options.proxy_faces}-face proxy) on {len(truth)} held-out views: interior PSNR "
+              f"{np.mean([f['psnr_interior'] for f in figures]):.2f} dB, IoU {np.mean([f['iou'] for f in figures]):.3f},"
+              f" {ms:.0f} ms/frame")
+    path = write_image(out / "held_out_comparison.png", np.vstack(strip))
+    print(f"demo: ground truth (top row) and vdtm / perpixel / refine below: {path}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -210,9 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
     b.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("demo", help="the built-in default run on a synthetic scene (for now: synth + a summary)",
-                       description="Generate the default synthetic capture and print a summary of its ground truth "
-                                   "(view count, mutual depth consistency). Later stages join as they land.")
+    p = sub.add_parser("demo", help="the built-in default run on a synthetic scene: synth, bake, render, compare",
+                       description="Generate the default synthetic capture (with a ground-truth summary), bake it "
+                                   "into an impostor, render held-out cameras with vdtm, perpixel and refine, and "
+                                   "compare them with the ground truth there. Reconstruction joins as it lands.")
     _add_synth_options(p)
     p.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
     p.set_defaults(func=cmd_demo)

@@ -1,16 +1,15 @@
 // Per-pixel viewpoint interpolation (§4.3): the reference point P_i closest to the proxy point P.
 uniform bool u_screen_selection;  // compare in the rendered image plane (§4.2.4.3) instead of 3D
-uniform int u_iterations;         // beyond the thesis: move P to the chosen P_i's depth and choose again
+uniform int u_iterations;         // beyond the thesis: slide P to the chosen P_i's depth, look again
 in vec3 v_world;
 in float v_z;
 
-int closest(vec3 P, out vec3 color, out vec3 normal, out vec3 point) {
+int closest(vec3 P, out vec3 point, out vec2 uv) {
     float best_e = 1e30;
     int best = -1;
     for (int i = 0; i < u_count; ++i) {
         vec3 q = ref_project(i, P);
-        Taps t = ref_taps(q.xy);
-        float d = ref_depth(i, t);
+        float d = ref_depth(i, ref_taps(q.xy));
         if (d <= 0.0) continue;
         vec3 Pi = ref_unproject(i, q.xy, d);
         float e;
@@ -20,25 +19,26 @@ int closest(vec3 P, out vec3 color, out vec3 normal, out vec3 point) {
         } else {
             e = length(Pi - P);
         }
-        if (e < best_e) { best_e = e; best = i; point = Pi; }
-    }
-    if (best >= 0) {
-        Taps t = ref_taps(ref_project(best, P).xy);
-        color = ref_color(best, t);
-        normal = ref_normal(best, t);
+        if (e < best_e) { best_e = e; best = i; point = Pi; uv = q.xy; }
     }
     return best;
 }
 
 void main() {
-    vec3 P = v_world;
-    vec3 color, normal, point;
-    vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
-    for (int k = 0; k < u_iterations; ++k)
-        if (closest(P, color, normal, point) >= 0) P = u_camera_center + virtual_z(point) * dir;
-    int best = closest(P, color, normal, point);
+    vec3 point;
+    vec2 uv;
+    int best = closest(v_world, point, uv);
     if (best < 0) { write_empty(); return; }
+    vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
+    for (int k = 0; k < u_iterations; ++k) {  // slide P to the chosen point's depth, look again in that view
+        vec3 q = ref_project(best, u_camera_center + virtual_z(point) * dir);
+        float d = ref_depth(best, ref_taps(q.xy));
+        if (d <= 0.0) break;
+        point = ref_unproject(best, q.xy, d);
+        uv = q.xy;
+    }
+    Taps t = ref_taps(uv);  // color and normal once, where the lookups ended
     float w[MAX_CANDIDATES];
     for (int i = 0; i < u_count; ++i) w[i] = i == best ? 1.0 : 0.0;
-    write_result(color, normal, virtual_z(point), w);
+    write_result(ref_color(best, t), ref_normal(best, t), virtual_z(point), w);
 }
