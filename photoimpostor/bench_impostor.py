@@ -211,10 +211,13 @@ def _plot(results: dict, out: Path) -> None:
     scenes = sorted({r["scene"] for r in results["rows"]})
     fig, axes = plt.subplots(1, len(scenes), figsize=(7 * len(scenes), 5), squeeze=False)
     markers = {"vdtm": "o", "perpixel": "s", "refine": "^", "mesh": "*"}
+    colors = {"vdtm": "tab:blue", "perpixel": "tab:green", "refine": "tab:red", "mesh": "black"}
     for ax, scene in zip(axes[0], scenes):
         for r in (r for r in results["rows"] if r["scene"] == scene):
-            label = f"{r['method']} {r['proxy_faces']}f K{r['K']}" + (" bary" if "bary" in r["note"] else "")
-            ax.scatter(r["frame_ms"], r["psnr_interior"], marker=markers[r["method"]], s=60)
+            label = (f"{r['method']} {r['proxy_faces']}f K{r['K']}" + (" bary" if "bary" in r["note"] else "")
+                     + (" +iter" if "iteration" in r["note"] else ""))
+            ax.scatter(r["frame_ms"], r["psnr_interior"], marker=markers[r["method"]], s=60,
+                       c=colors[r["method"]], alpha=0.5 if "thesis" in r["note"] or "bary" in r["note"] else 1.0)
             ax.annotate(label, (r["frame_ms"], r["psnr_interior"]), fontsize=7, xytext=(3, 3),
                         textcoords="offset points")
         ax.set_xscale("log")
