@@ -137,7 +137,7 @@ def _mean(bundle, truth, method, **kw):
 
 
 def test_refine_takes_relief_and_silhouettes_from_the_references(bundle, truth):
-    perpixel = _mean(bundle, truth, "perpixel", proxy_faces=300)
+    perpixel = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=0)  # the thesis's rule
     refine = _mean(bundle, truth, "refine", proxy_faces=300)
     print(f"coarse proxy: perpixel {perpixel['psnr_interior']:.2f} dB IoU {perpixel['iou']:.3f}; "
           f"refine {refine['psnr_interior']:.2f} dB IoU {refine['iou']:.3f}")
