@@ -199,10 +199,11 @@ def _demo_impostor(out: Path, args, capture) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="photoimpostor", description=DESCRIPTION,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    quiet = argparse.ArgumentParser(add_help=False)
+    quiet.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     sub = parser.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
 
-    p = sub.add_parser("synth", help="render a procedural or given scene with exact ground truth into a capture folder",
+    p = sub.add_parser("synth", parents=[quiet], help="render a procedural or given scene with exact ground truth into a capture folder",
                        description="Render a scene at a camera layout (or at the cameras of a COLMAP model) into a "
                                    "capture folder: images/, sparse/ (COLMAP text), depth/, normals/, masks/, gt/. "
                                    "Deterministic for a seed; re-running with the same settings resumes.")
@@ -210,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output capture folder")
     p.set_defaults(func=cmd_synth)
 
-    p = sub.add_parser("bake", help="bake a capture into an impostor bundle (reference views + proxy LODs)",
+    p = sub.add_parser("bake", parents=[quiet], help="bake a capture into an impostor bundle (reference views + proxy LODs)",
                        description="Bake SOURCE (a synthetic capture folder with gt/) into BUNDLE: reference views "
                                    "(all, a count, or a coverage fraction chosen greedily), Open3D-simplified proxy "
                                    "LODs with their measured error, and conservative shells for `refine`.")
@@ -225,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from impostor.methods import METHODS
 
-    p = sub.add_parser("render", help="render a bundle at the cameras of a COLMAP model (PNG + depth .npy)",
+    p = sub.add_parser("render", parents=[quiet], help="render a bundle at the cameras of a COLMAP model (PNG + depth .npy)",
                        description="Render BUNDLE at every camera of a COLMAP text model; writes a capture folder "
                                    "(images/, depth/, masks/, sparse/) named after the model's images.")
     p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
@@ -246,12 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks that print and save their figures (JSON + plots)")
     bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
-    b = bench.add_parser("impostor", help="impostor renderers: quality vs time over methods, LODs, K, views")
+    b = bench.add_parser("impostor", parents=[quiet], help="impostor renderers: quality vs time over methods, LODs, K, views")
     b.add_argument("--out", default="runs/bench-impostor", help="output folder (default: %(default)s)")
     b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
     b.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("demo", help="the built-in default run on a synthetic scene: synth, bake, render, compare",
+    p = sub.add_parser("demo", parents=[quiet], help="the built-in default run on a synthetic scene: synth, bake, render, compare",
                        description="Generate the default synthetic capture (with a ground-truth summary), bake it "
                                    "into an impostor, render held-out cameras with vdtm, perpixel and refine, and "
                                    "compare them with the ground truth there. Reconstruction joins as it lands.")

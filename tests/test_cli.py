@@ -10,7 +10,7 @@ from capture import read_capture
 
 
 def run(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "photoimpostor", "-q", *args], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "photoimpostor", *args, "-q"], capture_output=True, text=True)
     if check:
         assert proc.returncode == 0, proc.stderr
     return proc
