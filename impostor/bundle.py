@@ -19,7 +19,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from capture import Camera, CaptureError, Pose
-from capture.files import check_npy, image_size, read_image, read_json, read_npy, write_json
+from capture.files import image_size, read_image, read_json, read_npy, write_json
 from capture.layouts import ViewSphere
 from capture.mesh import Mesh, read_mesh
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import Camera, SparseModel, read_capture, write_model
+from capture import Camera, SparseModel, write_model
 from capture.colmap import Points3D
 from capture.files import write_json
 from capture.layouts import ViewSphere, poses_from_directions

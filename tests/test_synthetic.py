@@ -1,6 +1,5 @@
 """The synthetic ground truth is exact: depth against independent ray casting, depth maps
 against each other, normals against depth, and renders reproducible at given cameras."""
-import os
 
 import cv2
 import numpy as np
@@ -8,10 +7,10 @@ import open3d as o3d
 import pycolmap
 import pytest
 
-from capture import CaptureError, normals_from_depth, read_capture, reprojection_residuals
+from capture import CaptureError, normals_from_depth, reprojection_residuals
 from capture.mesh import read_mesh
 from sample_synthetic.render import Shading
-from sample_synthetic.scenes import SCENES, displaced_torus, icosphere, load_scene
+from sample_synthetic.scenes import displaced_torus, icosphere, load_scene
 from sample_synthetic.summary import depth_consistency, neighbour_pairs
 from sample_synthetic.synth import Photographic, SynthSettings, synthesize
 
@@ -194,9 +193,10 @@ def test_rock_has_deep_concavities():
 def test_cluster_objects_occlude_each_other(tmp_path):
     capture = synthesize(tmp_path, SynthSettings(scene="cluster", layout="octa:1", size=SMALL), progress=False)
     mesh = read_mesh(tmp_path / "gt" / "mesh.ply")
-    _, labels = None, o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
-                                                 o3d.utility.Vector3iVector(mesh.faces)).cluster_connected_triangles()[0]
-    assert len(np.unique(np.asarray(labels))) >= 4
+    triangles = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                          o3d.utility.Vector3iVector(mesh.faces))
+    labels = np.asarray(triangles.cluster_connected_triangles()[0])
+    assert len(np.unique(labels)) >= 4
     # occlusion: some pixels of one view are hidden in its neighbour (large residuals)
     r = reprojection_residuals(capture[0].camera, capture[0].pose, capture[0].depth,
                                capture[6].camera, capture[6].pose, capture[6].depth)
