@@ -87,14 +87,21 @@ class Bundle:
         raise KeyError(f"bundle has no proxy with {faces} faces (has {[p.faces for p in self.proxies]})")
 
     def view_sphere(self) -> ViewSphere | None:
-        return ViewSphere.octahedron(self.view_sphere_level) if self.view_sphere_level is not None else None
+        """The octahedral view sphere and its tree, built once (per-frame lookups descend it)."""
+        if self.view_sphere_level is None:
+            return None
+        if "_view_sphere" not in self.__dict__:
+            self.__dict__["_view_sphere"] = ViewSphere.octahedron(self.view_sphere_level)
+        return self.__dict__["_view_sphere"]
 
     @property
     def image_size(self) -> tuple[int, int]:
         return self.views[0].camera.size
 
     def view_centers(self) -> np.ndarray:
-        return np.array([v.pose.center for v in self.views])
+        if "_view_centers" not in self.__dict__:
+            self.__dict__["_view_centers"] = np.array([v.pose.center for v in self.views])
+        return self.__dict__["_view_centers"]
 
     def source_mesh_path(self) -> Path | None:
         p = self.provenance.get("source_mesh")
