@@ -13,7 +13,8 @@ DESCRIPTION = """\
 Turn photographs of an object (or a synthetic capture) into a real-time impostor.
 
 Stages: synth (ground-truth synthetic captures), bake (capture -> impostor bundle),
-render (bundle -> images at COLMAP cameras), bench (benchmarks), demo (the built-in default run).
+render (bundle -> images at COLMAP cameras), evaluate (pose accuracy against ground truth),
+bench (benchmarks), demo (the built-in default run).
 Run `photoimpostor SUBCOMMAND --help` for each one's options."""
 
 
@@ -134,6 +135,23 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    import json
+
+    from capture import read_model
+    from reconstruct.evaluate import pose_errors, read_middlebury
+
+    truth = Path(args.truth)
+    gt = read_middlebury(truth) if truth.suffix == ".txt" else read_model(truth)
+    report = pose_errors(read_model(args.estimate), gt)
+    print(json.dumps(report, indent=2))
+    if args.json:
+        from capture.files import write_json
+
+        write_json(args.json, report)
+    return 0
+
+
 def cmd_bench(args) -> int:
     from .bench_impostor import bench_impostor
 
@@ -244,6 +262,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", help="also write source-view colorings (and error heatmaps "
                                                         "with --gt) to OUT/debug/")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("evaluate", parents=[quiet], help="pose accuracy of a COLMAP model against ground truth",
+                       description="Registered count, relative rotation and translation-direction errors over all "
+                                   "image pairs (degrees, median and max), and ATE after a similarity alignment. "
+                                   "Images are matched by name.")
+    p.add_argument("--estimate", required=True, metavar="SPARSE_DIR", help="COLMAP text model to judge")
+    p.add_argument("--truth", required=True, help="COLMAP text model folder, or a Middlebury *_par.txt")
+    p.add_argument("--json", help="also write the figures to this JSON file")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("bench", help="benchmarks that print and save their figures (JSON + plots)")
     bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")

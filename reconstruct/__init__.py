@@ -1,1 +1,1 @@
-"""reconstruct."""
+"""Reconstruct: COLMAP calibration, dense depth, fusion and proxy (in progress: evaluation first)."""

@@ -70,3 +70,15 @@ def test_bench_impostor_quick_writes_json_and_plot(tmp_path):
     assert methods == {"vdtm", "perpixel", "refine", "mesh"}
     assert all(np.isfinite(row["psnr_interior"]) and row["frame_ms"] > 0 for row in results["rows"])
     assert (tmp_path / "time_vs_psnr.png").stat().st_size > 10_000
+
+
+def test_evaluate_poses_against_middlebury(shared_data, tmp_path):
+    from capture import write_model
+    from reconstruct.evaluate import read_middlebury
+
+    par = shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt"
+    write_model(tmp_path / "est", read_middlebury(par))  # the calibration judged against itself
+    out = run("evaluate", "--estimate", str(tmp_path / "est"), "--truth", str(par), "--json",
+              str(tmp_path / "e.json")).stdout
+    report = json.loads((tmp_path / "e.json").read_text())
+    assert report["registered"] == 16 and report["relative_rotation_deg"]["max"] < 1e-6 and "registered" in out

@@ -1,0 +1,66 @@
+"""Pose metrics against known answers, and the Middlebury calibration reader."""
+import numpy as np
+import pytest
+
+from capture import Pose, SparseModel
+from capture.colmap import Points3D
+from capture.layouts import layout_poses
+from capture.pose import quaternion_to_rotation
+from reconstruct.evaluate import pose_errors, read_middlebury, umeyama
+
+
+def model(poses, names=None):
+    names = names or [f"v{i}.png" for i in range(len(poses))]
+    return SparseModel({}, [(i + 1, n, 1, p) for i, (n, p) in enumerate(zip(names, poses))], Points3D())
+
+
+def similarity(poses, s, R, t):
+    """The same cameras in a world mapped by x' = s R x + t (what an SfM gauge freedom does)."""
+    return [Pose(p.R @ R.T, s * p.t - p.R @ R.T @ t) for p in poses]
+
+
+def test_a_similar_world_has_zero_error(rng):
+    gt = layout_poses("octa:1", 3.0)
+    R = quaternion_to_rotation(rng.normal(size=4))
+    est = similarity(gt, 0.37, R, np.array([5.0, -2.0, 1.0]))
+    e = pose_errors(model(est), model(gt))
+    assert e["registered"] == 18 and e["unregistered"] == []
+    assert e["relative_rotation_deg"]["max"] < 1e-9
+    assert e["relative_translation_direction_deg"]["max"] < 1e-9
+    assert e["ate"]["rmse"] < 1e-9 and e["ate"]["scale"] == pytest.approx(1 / 0.37)
+
+
+def test_a_known_rotation_error_is_measured():
+    gt = layout_poses("octa:1", 3.0)
+    th = np.radians(0.05)
+    Rz = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
+    est = list(gt)
+    est[3] = Pose(Rz @ gt[3].R, Rz @ gt[3].t)  # camera 3 rotated about its own axis, center kept
+    e = pose_errors(model(est), model(gt))
+    assert e["relative_rotation_deg"]["max"] == pytest.approx(0.05, rel=1e-6)
+    assert e["ate"]["rmse"] < 1e-9  # centers unchanged
+
+
+def test_missing_images_are_named():
+    gt = layout_poses("octa:0", 3.0)
+    e = pose_errors(model(gt[:4]), model(gt))
+    assert e["registered"] == 4 and e["unregistered"] == ["v4.png", "v5.png"]
+
+
+def test_umeyama_recovers_a_similarity(rng):
+    x = rng.normal(size=(20, 3))
+    R = quaternion_to_rotation(rng.normal(size=4))
+    s, R2, t = umeyama(x, 2.5 * x @ R.T + [1, 2, 3])
+    assert s == pytest.approx(2.5) and np.allclose(R2, R) and np.allclose(t, [1, 2, 3])
+
+
+def test_middlebury_calibration_reads(shared_data):
+    m = read_middlebury(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt")
+    assert len(m.images) == 16
+    cam = m.cameras[1]
+    assert cam.size == (640, 480) and cam.focal == pytest.approx((1520.4, 1525.9))
+    # every camera looks at the temple (README bounding box center)
+    center = np.array([(-0.073568 + 0.028855) / 2, (0.021728 + 0.181892) / 2, (-0.012445 + 0.062736) / 2])
+    for _, name, cid, pose in m.images:
+        uv, z = m.cameras[cid].project(pose.apply(center))
+        assert z > 0 and 0 < uv[0] < 640 and 0 < uv[1] < 480, name
