@@ -55,6 +55,17 @@ class Mesh:
                 n[:, axis] += np.bincount(self.faces[:, k], weights=fn[:, axis], minlength=len(self.vertices))
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
+    def raycasting_scene(self):
+        """Open3D ray-casting scene of this mesh (float32), built once per mesh: meshes are not
+        edited after construction, and every renderer/bake step that casts or measures reuses it."""
+        if "_raycasting_scene" not in self.__dict__:
+            import open3d as o3d
+
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(self.vertices.astype(np.float32), self.faces.astype(np.uint32))
+            self.__dict__["_raycasting_scene"] = scene
+        return self.__dict__["_raycasting_scene"]
+
     def with_normals(self) -> "Mesh":
         return Mesh(self.vertices, self.faces, self.vertex_normals(), self.colors)
 

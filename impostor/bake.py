@@ -84,19 +84,11 @@ def _o3d(mesh: Mesh):
     return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
 
 
-def _scene(mesh: Mesh):
-    import open3d as o3d
-
-    s = o3d.t.geometry.RaycastingScene()
-    s.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
-    return s
-
-
 def proxy_error(proxy: Mesh, source_points: np.ndarray, source: Mesh, diagonal: float) -> dict:
     """Distances between proxy and source surfaces as fractions of the bbox diagonal."""
-    to_proxy = _scene(proxy).compute_distance(source_points.astype(np.float32)).numpy()
+    to_proxy = proxy.raycasting_scene().compute_distance(source_points.astype(np.float32)).numpy()
     proxy_points, _ = surface_samples(proxy, len(source_points) // 2, seed=1)
-    to_source = _scene(source).compute_distance(proxy_points.astype(np.float32)).numpy()
+    to_source = source.raycasting_scene().compute_distance(proxy_points.astype(np.float32)).numpy()
     return {"source_to_proxy_mean": float(to_proxy.mean() / diagonal),
             "source_to_proxy_max": float(to_proxy.max() / diagonal),
             "proxy_to_source_mean": float(to_source.mean() / diagonal),
@@ -110,12 +102,12 @@ def conservative_shell(proxy: Mesh, source_points: np.ndarray, radius: float, fa
     offset = 0.0
     for _ in range(4):
         shell = Mesh(proxy.vertices + offset * normals, proxy.faces)
-        outside = _scene(shell).compute_signed_distance(source_points.astype(np.float32)).numpy()
+        outside = shell.raycasting_scene().compute_signed_distance(source_points.astype(np.float32)).numpy()
         if outside.max() <= 0:
             break
         offset += float(outside.max()) + _SHELL_MARGIN * radius
     shell = Mesh(proxy.vertices + offset * normals, proxy.faces).with_normals()
-    proxy_scene = _scene(proxy)
+    proxy_scene = proxy.raycasting_scene()
     inner = float(max(0.0, -proxy_scene.compute_signed_distance(source_points.astype(np.float32)).numpy().min()))
     lo, hi = shell.bounds
     spacing = float((hi - lo).max()) / (_FIELD_RESOLUTION - 5)

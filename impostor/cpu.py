@@ -25,10 +25,7 @@ class _Rays:
         self.dirs = (camera.pixel_rays(camera.pixel_centers()) @ pose.R).reshape(-1, 3)
 
     def cast(self, mesh: Mesh, layers: bool = False):
-        import open3d as o3d
-
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
+        scene = mesh.raycasting_scene()
         rays = np.hstack([np.broadcast_to(self.origin, self.dirs.shape), self.dirs]).astype(np.float32)
         if not layers:
             hit = scene.cast_rays(rays)

@@ -9,7 +9,7 @@ from capture import Camera, CaptureError, read_capture, write_model
 from capture.colmap import Points3D, SparseModel
 from capture.layouts import ViewSphere, poses_from_directions
 from capture.mesh import read_mesh
-from impostor.bake import _scene, bake, choose_views, surface_samples, visibility_matrix
+from impostor.bake import bake, choose_views, surface_samples, visibility_matrix
 from impostor.bundle import read_bundle
 from impostor.methods import METHODS, RenderOptions
 from impostor.metrics import compare
@@ -52,11 +52,11 @@ def test_bundle_holds_views_proxies_and_the_view_sphere(bundle):
 def test_shells_enclose_the_source_surface(bundle, work):
     points, _ = surface_samples(read_mesh(work / "capture" / "gt" / "mesh.ply"), 5000, seed=7)
     for p in bundle.proxies:
-        signed = _scene(p.shell.mesh).compute_signed_distance(points.astype(np.float32)).numpy()
+        signed = p.shell.mesh.raycasting_scene().compute_signed_distance(points.astype(np.float32)).numpy()
         assert signed.max() <= 1e-6 and p.shell.offset > 0
         from impostor.cpu import field_distance, in_band
 
-        to_proxy = _scene(p.mesh).compute_signed_distance(points.astype(np.float32)).numpy()
+        to_proxy = p.mesh.raycasting_scene().compute_signed_distance(points.astype(np.float32)).numpy()
         np.testing.assert_allclose(field_distance(p.shell, points), to_proxy, atol=p.shell.field_spacing)
         assert in_band(p.shell, points).all()  # the band holds the whole source surface
 
