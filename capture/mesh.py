@@ -117,3 +117,52 @@ def read_mesh(path) -> Mesh:
     normals = np.asarray(m.vertex_normals, dtype=np.float64) if m.has_vertex_normals() else None
     colors = (np.asarray(m.vertex_colors) * 255 + 0.5).astype(np.uint8) if m.has_vertex_colors() else None
     return Mesh(verts, np.asarray(m.triangles), normals, colors)
+
+
+def surface_samples(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Area-uniform random points (count, 3) on the mesh and their face normals."""
+    rng = np.random.default_rng(seed)
+    v = mesh.vertices[mesh.faces]
+    cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    area = np.linalg.norm(cross, axis=1)
+    face = rng.choice(len(area), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], -1)
+    points = np.einsum("nk,nkd->nd", bary, v[face])
+    return points, cross[face] / np.maximum(area[face, None], 1e-300)
+
+
+def to_open3d(mesh: Mesh):
+    """The mesh as an Open3D TriangleMesh (geometry only)."""
+    import open3d as o3d
+
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+
+
+def surface_error(proxy: Mesh, source_points: np.ndarray, source: Mesh, diagonal: float) -> dict:
+    """Distances between proxy and source surfaces as fractions of the bbox diagonal."""
+    to_proxy = proxy.raycasting_scene().compute_distance(source_points.astype(np.float32)).numpy()
+    proxy_points, _ = surface_samples(proxy, len(source_points) // 2, seed=1)
+    to_source = source.raycasting_scene().compute_distance(proxy_points.astype(np.float32)).numpy()
+    return {"source_to_proxy_mean": float(to_proxy.mean() / diagonal),
+            "source_to_proxy_max": float(to_proxy.max() / diagonal),
+            "proxy_to_source_mean": float(to_source.mean() / diagonal),
+            "chamfer": float((to_proxy.mean() + to_source.mean()) / 2 / diagonal)}
+
+
+def outward(mesh: Mesh) -> Mesh:
+    """The mesh with faces wound so that the signed volume is positive (normals point out)."""
+    v = mesh.vertices[mesh.faces]
+    if np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() < 0:
+        return Mesh(mesh.vertices, mesh.faces[:, ::-1]).with_normals()
+    return mesh
+
+
+def simplify_lods(source: Mesh, faces: tuple[int, ...]) -> list[Mesh]:
+    """Quadric decimation, largest LOD from the source, each smaller one from the previous LOD."""
+    lods, current = [], to_open3d(outward(source))
+    for n in sorted(faces, reverse=True):
+        current = current.simplify_quadric_decimation(target_number_of_triangles=int(n))
+        lods.append(outward(Mesh(np.asarray(current.vertices), np.asarray(current.triangles)).with_normals()))
+    return lods[::-1]

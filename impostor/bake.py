@@ -13,7 +13,8 @@ import numpy as np
 from tqdm import tqdm
 
 from capture import CaptureError, read_capture
-from capture.mesh import Mesh, read_mesh
+from capture.coverage import choose_views
+from capture.mesh import Mesh, outward, read_mesh, simplify_lods, surface_error, surface_samples
 
 from .bundle import Bundle, Proxy, ReferenceView, Shell, write_bundle
 
@@ -24,18 +25,6 @@ _SHELL_MARGIN = 0.002          # of the bounding radius, added to the largest ou
 _FIELD_RESOLUTION = 96         # grid nodes along the longest side of the distance field
 
 
-def surface_samples(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Area-uniform random points (count, 3) on the mesh and their face normals."""
-    rng = np.random.default_rng(seed)
-    v = mesh.vertices[mesh.faces]
-    cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    area = np.linalg.norm(cross, axis=1)
-    face = rng.choice(len(area), size=count, p=area / area.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], -1)
-    points = np.einsum("nk,nkd->nd", bary, v[face])
-    return points, cross[face] / np.maximum(area[face, None], 1e-300)
 
 
 def visibility_matrix(views, points: np.ndarray, normals: np.ndarray, tolerance: float) -> np.ndarray:
@@ -56,43 +45,10 @@ def visibility_matrix(views, points: np.ndarray, normals: np.ndarray, tolerance:
     return out
 
 
-def choose_views(visibility: np.ndarray, count: int | None = None, coverage: float | None = None,
-                 min_cos: float = 0.3) -> list[int]:
-    """Greedy coverage: repeatedly take the view that adds most, a surface point counting 1 when newly
-    seen and half as much for each time it is already seen (so past full coverage, views add redundancy
-    where it is thinnest). Stops at `count` views or once `coverage` of the surface is seen."""
-    good = visibility >= min_cos
-    seen = np.zeros(visibility.shape[1])
-    chosen: list[int] = []
-    target = count if count is not None else len(visibility)
-    while len(chosen) < target:
-        gain = good @ (0.5 ** seen)
-        gain[chosen] = -1
-        best = int(np.argmax(gain))
-        if gain[best] <= 0:
-            break
-        chosen.append(best)
-        seen += good[best]
-        if coverage is not None and np.mean(seen > 0) >= coverage:
-            break
-    return sorted(chosen)
 
 
-def _o3d(mesh: Mesh):
-    import open3d as o3d
-
-    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
 
 
-def proxy_error(proxy: Mesh, source_points: np.ndarray, source: Mesh, diagonal: float) -> dict:
-    """Distances between proxy and source surfaces as fractions of the bbox diagonal."""
-    to_proxy = proxy.raycasting_scene().compute_distance(source_points.astype(np.float32)).numpy()
-    proxy_points, _ = surface_samples(proxy, len(source_points) // 2, seed=1)
-    to_source = source.raycasting_scene().compute_distance(proxy_points.astype(np.float32)).numpy()
-    return {"source_to_proxy_mean": float(to_proxy.mean() / diagonal),
-            "source_to_proxy_max": float(to_proxy.max() / diagonal),
-            "proxy_to_source_mean": float(to_source.mean() / diagonal),
-            "chamfer": float((to_proxy.mean() + to_source.mean()) / 2 / diagonal)}
 
 
 def conservative_shell(proxy: Mesh, source_points: np.ndarray, radius: float, faces: int) -> Shell:
@@ -121,21 +77,8 @@ def conservative_shell(proxy: Mesh, source_points: np.ndarray, radius: float, fa
                  f"proxy/shell_{faces}.ply", f"proxy/field_{faces}.npy")
 
 
-def outward(mesh: Mesh) -> Mesh:
-    """The mesh with faces wound so that the signed volume is positive (normals point out)."""
-    v = mesh.vertices[mesh.faces]
-    if np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() < 0:
-        return Mesh(mesh.vertices, mesh.faces[:, ::-1]).with_normals()
-    return mesh
 
 
-def simplify_lods(source: Mesh, faces: tuple[int, ...]) -> list[Mesh]:
-    """Quadric decimation, largest LOD from the source, each smaller one from the previous LOD."""
-    lods, current = [], _o3d(outward(source))
-    for n in sorted(faces, reverse=True):
-        current = current.simplify_quadric_decimation(target_number_of_triangles=int(n))
-        lods.append(outward(Mesh(np.asarray(current.vertices), np.asarray(current.triangles)).with_normals()))
-    return lods[::-1]
 
 
 def _octa_level(metadata: dict) -> int | None:
@@ -238,7 +181,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     t = time.perf_counter()
     lods = given or simplify_lods(dense, tuple(proxy_faces))
     keys = [len(m.faces) for m in given] if given else sorted(int(n) for n in proxy_faces)
-    proxies = [Proxy(n, lod, f"proxy/lod_{n}.ply", proxy_error(lod, points, dense, dense.diagonal),
+    proxies = [Proxy(n, lod, f"proxy/lod_{n}.ply", surface_error(lod, points, dense, dense.diagonal),
                      conservative_shell(lod, points, radius, n))
                for n, lod in tqdm(list(zip(keys, lods)), desc="bake: proxies", disable=not progress)]
     timings["proxies"] = time.perf_counter() - t

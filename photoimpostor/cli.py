@@ -13,7 +13,8 @@ DESCRIPTION = """\
 Turn photographs of an object (or a synthetic capture) into a real-time impostor.
 
 Stages: synth (ground-truth synthetic captures), bake (capture -> impostor bundle),
-render (bundle -> images at COLMAP cameras), evaluate (pose accuracy against ground truth),
+render (bundle -> images at COLMAP cameras), reconstruct (photos -> depth, mesh, proxies),
+evaluate (a reconstruction against ground truth),
 bench (benchmarks), demo (the built-in default run).
 Run `photoimpostor SUBCOMMAND --help` for each one's options."""
 
@@ -135,19 +136,51 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_reconstruct(args) -> int:
+    from reconstruct.fusion import FusionOptions
+    from reconstruct.mvs import MvsOptions
+    from reconstruct.pipeline import ReconstructOptions, reconstruct
+    from reconstruct.sfm import SfmOptions
+
+    options = ReconstructOptions(
+        poses=args.poses, depth_views=args.depth_views, proxy_faces=tuple(args.proxy_faces),
+        proxy_error=args.proxy_error,
+        sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, camera_model=args.camera_model,
+                       fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
+                       vocab_tree=args.vocab_tree),
+        mvs=MvsOptions(neighbours=args.neighbours, planes=args.planes, best_of=min(3, args.neighbours)),
+        fusion=FusionOptions(voxels=args.voxels))
+    report = reconstruct(args.capture, args.out, options, progress=not args.quiet)
+    stages = report["stages"]
+    times = ", ".join(f"{name} {s['wall_s']:.1f} s" + (" (up to date)" if s.get("skipped") else "")
+                      for name, s in stages.items())
+    print(f"reconstruct: {report['registered']}/{report['images']} images registered ({report['poses']} poses); "
+          f"depth for {len(report['depth_views'])} views; {times}")
+    for name, why in (report["unregistered"] or {}).items():
+        print(f"reconstruct: not registered: {name}: {why}")
+    levels = stages["proxy"]["statistics"]["levels"]
+    print("reconstruct: proxies " + ", ".join(f"{v['triangles']} triangles (Chamfer {100 * v['error_to_dense']['chamfer']:.3f}% "
+                                             "of the diagonal to the dense mesh)" for v in levels.values()))
+    print(f"reconstruct: wrote {Path(args.out) / 'report.json'}; bake it with `photoimpostor bake {args.out} --out BUNDLE`")
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     import json
 
     from capture import read_model
-    from reconstruct.evaluate import pose_errors, read_middlebury
+    from capture.files import write_json
+    from reconstruct.evaluate import evaluate_reconstruction, pose_errors, read_truth
 
-    truth = Path(args.truth)
-    gt = read_middlebury(truth) if truth.suffix == ".txt" else read_model(truth)
-    report = pose_errors(read_model(args.estimate), gt)
-    print(json.dumps(report, indent=2))
+    estimate = Path(args.estimate)
+    if (estimate / "sparse").is_dir():
+        report = evaluate_reconstruction(estimate, args.truth)
+    else:
+        report = {"poses": pose_errors(read_model(estimate), read_truth(args.truth)[0])}
+    brief = json.loads(json.dumps(report))
+    brief.get("depth", {}).pop("per_view", None)
+    print(json.dumps(brief, indent=2))
     if args.json:
-        from capture.files import write_json
-
         write_json(args.json, report)
     return 0
 
@@ -263,12 +296,49 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "with --gt) to OUT/debug/")
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("evaluate", parents=[quiet], help="pose accuracy of a COLMAP model against ground truth",
-                       description="Registered count, relative rotation and translation-direction errors over all "
-                                   "image pairs (degrees, median and max), and ATE after a similarity alignment. "
-                                   "Images are matched by name.")
-    p.add_argument("--estimate", required=True, metavar="SPARSE_DIR", help="COLMAP text model to judge")
-    p.add_argument("--truth", required=True, help="COLMAP text model folder, or a Middlebury *_par.txt")
+    from reconstruct.pipeline import DEFAULT_PROXY_FACES, POSES
+    from reconstruct.sfm import MAPPERS, MATCHERS
+
+    p = sub.add_parser("reconstruct", parents=[quiet], help="photos or a capture -> calibrated, undistorted views, "
+                                                           "depth maps, dense mesh and proxy LODs (a WORK folder)",
+                       description="Stages: SfM (pycolmap: SIFT, matching, mapping or triangulation from given "
+                                   "poses, refinement), undistortion, plane-sweep MVS depth per view (torch), TSDF "
+                                   "fusion (Open3D), quadric-decimated proxies. Writes WORK/sparse, images, depth, "
+                                   "mesh/dense.ply, proxy/*.ply and report.json; re-running skips stages that are "
+                                   "up to date.")
+    p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of images")
+    p.add_argument("--out", required=True, metavar="WORK", help="WORK folder to write (or resume)")
+    p.add_argument("--poses", choices=POSES, default="auto",
+                   help="given: the capture's calibration, triangulate only; estimate: SfM; auto: given when the "
+                        "capture has poses (default: %(default)s)")
+    p.add_argument("--depth-views", type=int, help="depth maps only for this many views, chosen by coverage of "
+                                                   "the sparse points (default: all registered)")
+    p.add_argument("--matcher", choices=MATCHERS, default="auto",
+                   help="image pairing (default: sequential for hand-held frames, exhaustive up to 300 images)")
+    p.add_argument("--mapper", choices=MAPPERS, default="incremental", help="SfM mapper (default: %(default)s)")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   help="camera model to estimate (default: %(default)s, one camera per image size)")
+    p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
+    p.add_argument("--max-features", type=int, default=16384, help="SIFT features per image (default: %(default)s)")
+    p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
+    p.add_argument("--neighbours", type=int, default=4, help="views compared per depth map (default: %(default)s)")
+    p.add_argument("--planes", type=int, default=96, help="depth planes of the sweep (default: %(default)s)")
+    p.add_argument("--voxels", type=int, default=384, help="TSDF voxels along the scene diagonal (default: %(default)s)")
+    p.add_argument("--proxy-faces", type=int, nargs="+", default=list(DEFAULT_PROXY_FACES),
+                   help="proxy LOD triangle counts (default: %(default)s)")
+    p.add_argument("--proxy-error", type=float, help="also the smallest proxy within this Chamfer distance "
+                                                     "(fraction of the bounding-box diagonal)")
+    p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("evaluate", parents=[quiet], help="a reconstruction (or a COLMAP model) against ground truth",
+                       description="Poses: registered count, relative rotation and translation-direction errors over "
+                                   "all image pairs (degrees, median and max), ATE after a similarity alignment. "
+                                   "For a WORK folder against a synthetic capture also depth (median absolute "
+                                   "relative error, valid and within-1%% fractions of object pixels) and dense mesh "
+                                   "and proxy accuracy, completeness and Chamfer distance (fractions of the GT "
+                                   "bounding-box diagonal). Images are matched by name.")
+    p.add_argument("estimate", help="WORK folder from `photoimpostor reconstruct`, or a COLMAP text model folder")
+    p.add_argument("--truth", required=True, help="capture folder, COLMAP text model folder, or a Middlebury *_par.txt")
     p.add_argument("--json", help="also write the figures to this JSON file")
     p.set_defaults(func=cmd_evaluate)
 

@@ -103,3 +103,105 @@ def pose_errors(estimate: SparseModel, truth: SparseModel) -> dict:
                 "scale": s},
     })
     return out
+
+
+def similarity_to_truth(estimate: SparseModel, truth: SparseModel) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) taking the estimate's world into the truth's, from the common camera centres."""
+    est, gt = _poses(estimate), _poses(truth)
+    common = sorted(set(est) & set(gt))
+    if len(common) < 3:
+        raise ValueError(f"aligning to the truth needs 3 common cameras, found {len(common)}")
+    return umeyama(np.array([est[n].center for n in common]), np.array([gt[n].center for n in common]))
+
+
+def depth_errors(work, truth_capture, scale: float, tolerance: float = 0.01) -> dict:
+    """Depth maps of `work` (depth/<stem>.npy) against the GT depth of the same views, on the GT
+    object pixels; estimated depth is multiplied by `scale` (the similarity's, 1 for given poses).
+    Invalid pixels (0) count against the valid fraction and the within-tolerance fraction."""
+    from capture import read_capture
+
+    estimate = read_capture(work)
+    per_view, pooled, object_pixels, valid_pixels, within = {}, [], 0, 0, 0
+    for view in estimate:
+        if not view.has("depth"):
+            continue
+        gt_view = truth_capture[view.name]
+        gt = gt_view.depth
+        mask = (gt_view.mask > 0) if gt_view.has("mask") else gt > 0
+        mask &= gt > 0
+        d = view.depth.astype(np.float64) * scale
+        valid = mask & (d > 0)
+        relative = np.abs(d[valid] - gt[valid]) / gt[valid]
+        n_obj, n_valid, n_within = int(mask.sum()), int(valid.sum()), int((relative <= tolerance).sum())
+        per_view[view.name] = {"valid": n_valid / max(n_obj, 1), "within_tolerance": n_within / max(n_obj, 1),
+                               "median_abs_relative": float(np.median(relative)) if n_valid else None}
+        pooled.append(relative)
+        object_pixels, valid_pixels, within = object_pixels + n_obj, valid_pixels + n_valid, within + n_within
+    if not per_view:
+        raise CaptureError(f"{work}: no depth maps to evaluate")
+    pooled = np.concatenate(pooled)
+    return {"views": len(per_view), "tolerance": tolerance, "scale": scale,
+            "median_abs_relative": float(np.median(pooled)) if len(pooled) else None,
+            "valid": valid_pixels / max(object_pixels, 1), "within_tolerance": within / max(object_pixels, 1),
+            "worst_view_valid": min(v["valid"] for v in per_view.values()), "per_view": per_view}
+
+
+def mesh_errors(mesh, truth_mesh, samples: int = 100_000, thresholds=(0.005, 0.01)) -> dict:
+    """Accuracy (estimate -> truth), completeness (truth -> estimate) and their mean, the Chamfer
+    distance, as fractions of the truth's bounding-box diagonal; precision/recall: the fraction of
+    each side's samples within each threshold (same unit). `mesh` already in the truth's frame."""
+    from capture.mesh import surface_samples
+
+    diagonal = truth_mesh.diagonal
+    est_points, _ = surface_samples(mesh, samples, seed=2)
+    gt_points, _ = surface_samples(truth_mesh, samples, seed=3)
+    to_truth = truth_mesh.raycasting_scene().compute_distance(est_points.astype(np.float32)).numpy() / diagonal
+    to_estimate = mesh.raycasting_scene().compute_distance(gt_points.astype(np.float32)).numpy() / diagonal
+    return {"triangles": len(mesh.faces), "accuracy_mean": float(to_truth.mean()),
+            "accuracy_median": float(np.median(to_truth)), "completeness_mean": float(to_estimate.mean()),
+            "completeness_median": float(np.median(to_estimate)),
+            "chamfer": float((to_truth.mean() + to_estimate.mean()) / 2),
+            **{f"precision_{t}": float((to_truth <= t).mean()) for t in thresholds},
+            **{f"recall_{t}": float((to_estimate <= t).mean()) for t in thresholds}}
+
+
+def read_truth(path) -> tuple[SparseModel, object | None]:
+    """Ground truth: a Middlebury *_par.txt (poses only) or a capture folder (poses, and a Capture with
+    depth and gt/mesh.ply when it is synthetic)."""
+    from capture import read_capture, read_model
+
+    path = Path(path)
+    if path.is_file() and path.name.endswith("_par.txt"):
+        return read_middlebury(path), None
+    if (path / "sparse").is_dir() and (path / "images").is_dir():
+        return read_model(path / "sparse"), read_capture(path)
+    if (path / "cameras.txt").is_file():
+        return read_model(path), None
+    raise CaptureError(f"{path}: not a Middlebury *_par.txt, a capture folder or a COLMAP text model")
+
+
+def evaluate_reconstruction(work, truth) -> dict:
+    """Every figure `work` can be judged on against `truth` (see read_truth): poses always; depth and
+    mesh/proxy accuracy when the truth is a synthetic capture (GT depth, gt/mesh.ply)."""
+    from capture import read_model
+    from capture.mesh import Mesh, read_mesh
+
+    work = Path(work)
+    truth_model, truth_capture = read_truth(truth)
+    estimate = read_model(work / "sparse")
+    out = {"poses": pose_errors(estimate, truth_model)}
+    if truth_capture is None:
+        return out
+    s, R, t = similarity_to_truth(estimate, truth_model)
+    out["alignment"] = {"scale": s}
+    if any((work / "depth").glob("*.npy")):
+        out["depth"] = depth_errors(work, truth_capture, s)
+    gt_mesh_path = Path(truth) / "gt" / "mesh.ply"
+    if gt_mesh_path.is_file():
+        gt_mesh = read_mesh(gt_mesh_path)
+        aligned = lambda m: Mesh(s * m.vertices @ R.T + t, m.faces)
+        if (work / "mesh" / "dense.ply").is_file():
+            out["mesh"] = mesh_errors(aligned(read_mesh(work / "mesh" / "dense.ply")), gt_mesh)
+        out["proxy"] = {p.name: mesh_errors(aligned(read_mesh(p)), gt_mesh)
+                        for p in sorted((work / "proxy").glob("*.ply"))}
+    return out

@@ -78,7 +78,8 @@ def test_evaluate_poses_against_middlebury(shared_data, tmp_path):
 
     par = shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt"
     write_model(tmp_path / "est", read_middlebury(par))  # the calibration judged against itself
-    out = run("evaluate", "--estimate", str(tmp_path / "est"), "--truth", str(par), "--json",
+    out = run("evaluate", str(tmp_path / "est"), "--truth", str(par), "--json",
               str(tmp_path / "e.json")).stdout
     report = json.loads((tmp_path / "e.json").read_text())
-    assert report["registered"] == 16 and report["relative_rotation_deg"]["max"] < 1e-6 and "registered" in out
+    poses = report["poses"]
+    assert poses["registered"] == 16 and poses["relative_rotation_deg"]["max"] < 1e-6 and "registered" in out

@@ -9,7 +9,9 @@ from capture import Camera, CaptureError, read_capture, write_model
 from capture.colmap import Points3D, SparseModel
 from capture.layouts import ViewSphere, poses_from_directions
 from capture.mesh import read_mesh
-from impostor.bake import bake, choose_views, surface_samples, visibility_matrix
+from capture.coverage import choose_views
+from capture.mesh import surface_samples
+from impostor.bake import bake, visibility_matrix
 from impostor.bundle import read_bundle
 from impostor.methods import METHODS, RenderOptions
 from impostor.metrics import compare
@@ -214,7 +216,7 @@ def test_bad_render_requests_are_refused(bundle):
 def test_reconstruction_folders_bake_with_holes_filled_from_the_dense_mesh(work, tmp_path):
     """A WORK folder as the reconstruct stage writes it: MVS depth with holes, dense mesh, proxy LODs."""
     from capture import Capture, View, write_capture
-    from impostor.bake import simplify_lods
+    from capture.mesh import simplify_lods
 
     capture = read_capture(work / "capture")
     rng = np.random.default_rng(0)

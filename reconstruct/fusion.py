@@ -1,0 +1,110 @@
+"""Fusion and meshing stage: the filtered depth maps integrated into a TSDF (Open3D's scalable
+volume; Curless & Levoy 1996), marching cubes, then only the object kept: connected components
+smaller than a fraction of the largest (floaters) are dropped.
+
+TSDF was chosen over COLMAP stereo fusion + Poisson by measurement (`bench reconstruct`): it needs
+no normals, fills no surface where no view saw one, and its voxel size bounds the error.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from capture import CaptureError, artifact_path
+from capture.files import read_image, read_npy
+from capture.mesh import Mesh
+
+
+@dataclass
+class FusionOptions:
+    voxels: int = 384            # voxels along the diagonal of the depth points' bounding box
+    truncation: float = 4.0      # TSDF truncation distance, in voxels
+    keep_component: float = 0.05 # drop components with fewer triangles than this fraction of the largest
+    min_weight: float = 1.0      # voxels seen by fewer depth maps than this carry no surface
+
+    def __post_init__(self):
+        if self.voxels < 16:
+            raise ValueError(f"voxels must be at least 16, got {self.voxels}")
+        if self.truncation <= 1:
+            raise ValueError(f"truncation must exceed 1 voxel, got {self.truncation}")
+
+
+def _views(work: Path, names: list[str]):
+    import pycolmap
+
+    model = pycolmap.Reconstruction(work / "sparse")
+    by_name = {im.name: im for im in model.images.values()}
+    for name in names:
+        image = by_name[name]
+        camera = model.cameras[image.camera_id]
+        depth = read_npy(artifact_path(work, "depth", name), (camera.height, camera.width))
+        yield name, camera, image.cam_from_world().matrix(), depth
+
+
+def robust_extent(work: Path, names: list[str], percentile: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding box of the depth maps' points, percentile-trimmed per axis (outliers do not set the voxel size)."""
+    chunks = []
+    for _, camera, cam_from_world, depth in _views(work, names):
+        v, u = np.nonzero(depth > 0)
+        if len(v) == 0:
+            continue
+        pick = np.random.default_rng(0).choice(len(v), size=min(len(v), 20_000), replace=False)
+        v, u = v[pick], u[pick]
+        z = depth[v, u].astype(np.float64)
+        K = camera.calibration_matrix()
+        cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
+        R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+        chunks.append((cam - t) @ R)
+    if not chunks:
+        raise CaptureError(f"{work / 'depth'}: every depth map is empty; nothing to fuse")
+    points = np.concatenate(chunks)
+    return np.percentile(points, percentile, axis=0), np.percentile(points, 100 - percentile, axis=0)
+
+
+def fuse(work, names: list[str], options: FusionOptions | None = None, progress: bool = True) -> tuple[Mesh, dict]:
+    """Integrate work/depth/<stem>.npy of `names` (cameras from work/sparse, colours from work/images)
+    into the object's mesh."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    options = options or FusionOptions()
+    work = Path(work)
+    lo, hi = robust_extent(work, names)
+    diagonal = float(np.linalg.norm(hi - lo))
+    voxel = diagonal / options.voxels
+    # the tensor VoxelBlockGrid: the legacy ScalableTSDFVolume of Open3D 0.20 extracts nothing here
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)), voxel_size=voxel, block_resolution=8, block_count=100_000,
+        device=o3c.Device("CPU:0"))
+    for name, camera, cam_from_world, depth in tqdm(list(_views(work, names)), desc="fusion", unit="view",
+                                                    disable=not progress):
+        if not (depth > 0).any():
+            continue
+        K = camera.calibration_matrix().copy()
+        K[:2, 2] -= 0.5  # Open3D's pixel centres are integers; COLMAP's (ours) are at +0.5
+        intrinsic = o3c.Tensor(K)
+        extrinsic = o3c.Tensor(np.vstack([cam_from_world, [0, 0, 0, 1]]))
+        color = read_image(work / "images" / name)[..., :3].astype(np.float32) / 255
+        depth_image = o3d.t.geometry.Image(np.ascontiguousarray(depth, np.float32))
+        depth_max = float(depth.max()) * 1.01
+        blocks = grid.compute_unique_block_coordinates(depth_image, intrinsic, extrinsic, 1.0, depth_max,
+                                                       options.truncation)
+        grid.integrate(blocks, depth_image, o3d.t.geometry.Image(np.ascontiguousarray(color)), intrinsic, intrinsic,
+                       extrinsic, 1.0, depth_max, options.truncation)
+    mesh = grid.extract_triangle_mesh(weight_threshold=options.min_weight).to_legacy()
+    if len(mesh.triangles) == 0:
+        raise CaptureError(f"{work / 'depth'}: the depth maps fused into an empty surface")
+    clusters, counts, _ = mesh.cluster_connected_triangles()
+    clusters, counts = np.asarray(clusters), np.asarray(counts)
+    keep = counts >= options.keep_component * counts.max()
+    mesh.remove_triangles_by_mask(~keep[clusters])
+    mesh.remove_unreferenced_vertices()
+    colors = (np.asarray(mesh.vertex_colors) * 255 + 0.5).astype(np.uint8) if mesh.has_vertex_colors() else None
+    result = Mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), colors=colors).with_normals()
+    return result, {"voxel": voxel, "extent_diagonal": diagonal, "components": int(len(counts)),
+                    "components_kept": int(keep.sum()), "triangles": int(len(result.faces)),
+                    "options": asdict(options)}

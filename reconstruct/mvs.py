@@ -1,0 +1,386 @@
+"""Dense depth per view: a plane-sweep multi-view stereo in torch (CPU, or torch's CUDA device), or
+COLMAP's PatchMatch when pycolmap has CUDA (see `colmap_patch_match`).
+
+Plane sweep (Collins 1996; Gallup et al. 2007): fronto-parallel planes uniform in inverse depth
+between the sparse points' depth range; each neighbour view warped onto each plane by its
+homography; ZNCC over a square window computed with box filters (cost independent of the window
+size); per plane the mean of the best `best_of` neighbour scores (robust to occlusion in the
+others); winner-take-all with a parabola through the three best planes (sub-plane refinement);
+the winning ZNCC as confidence. Then multi-view geometric consistency between the computed
+views rejects depths that another view's depth map sees through.
+
+Tensor shapes: images (H, W) gray or (H, W, C) colour, float32 in [0, 1] (colour windows are
+compared as one vector of per-channel-centred values); K (3, 3); R (3, 3), t (3,) cam_from_world;
+depth and confidence (H, W) float32, depth 0 where invalid.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from capture import CaptureError
+
+_DENOMINATOR_EPS = 1e-6   # ZNCC: variance products below this are untextured
+_RANGE_MARGIN = 0.1       # widen the sparse depth range by this fraction each side
+
+
+@dataclass
+class MvsOptions:
+    neighbours: int = 4        # views compared with each reference view
+    planes: int = 96           # depth planes of the half-resolution sweep
+    refine_steps: int = 9      # per-pixel hypotheses of the full-resolution pass (odd)
+    window: int = 11           # ZNCC window side at full resolution (pixels, odd)
+    coarse_window: int = 7     # ... at half resolution (covers 14 full-resolution pixels)
+    best_of: int = 3           # neighbour scores averaged per plane (the best ones)
+    color: bool = True         # ZNCC over the RGB window (luminance alone loses chroma texture)
+    min_ncc: float = 0.3       # below: no confident match
+    min_texture: float = 1e-4  # window variance of the reference (summed over channels, [0, 1]^2): below, untextured
+    consistency: float = 0.01  # relative depth agreement between views
+    chunk: int = 8             # planes warped at once (memory ~ chunk x neighbours x H x W floats)
+
+    def __post_init__(self):
+        for name in ("window", "coarse_window"):
+            if getattr(self, name) < 3 or getattr(self, name) % 2 == 0:
+                raise ValueError(f"{name} must be odd and at least 3, got {getattr(self, name)}")
+        if self.refine_steps < 3 or self.refine_steps % 2 == 0:
+            raise ValueError(f"refine_steps must be odd and at least 3, got {self.refine_steps}")
+        if not 1 <= self.best_of <= self.neighbours:
+            raise ValueError(f"best_of must be in 1..neighbours ({self.neighbours}), got {self.best_of}")
+        if self.planes < 3:
+            raise ValueError(f"planes must be at least 3, got {self.planes}")
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 or float -> (H, W) float32 luminance in [0, 1]."""
+    image = np.asarray(image)
+    scale = 255.0 if image.dtype == np.uint8 else 1.0
+    if image.ndim == 2:
+        return (image / scale).astype(np.float32)
+    return (image[..., :3].astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)) / scale
+
+
+def _box(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Mean over a window x window square, clipped at the borders, of (B, 1, H, W): separable
+    running sums, so the cost does not grow with the window."""
+    r = window // 2
+    out = x
+    for dim in (-1, -2):
+        n = out.shape[dim]
+        c = torch.cumsum(F.pad(out, (1, 0) if dim == -1 else (0, 0, 1, 0)), dim)
+        idx = torch.arange(n, device=x.device)
+        hi, lo = (idx + r + 1).clamp_max(n), (idx - r).clamp_min(0)
+        out = (c.index_select(dim, hi) - c.index_select(dim, lo)) / (hi - lo).to(x.dtype).reshape(
+            (-1, 1) if dim == -2 else (-1,))
+    return out
+
+
+class _Stereo:
+    """One reference view and its neighbours at one image scale, on one torch device."""
+
+    def __init__(self, reference, K, R, t, neighbours, window, device):
+        self.h, self.w = reference.shape[:2]
+        self.window, self.device = window, device
+        self.ref = _tensor(reference, device)
+        self.mu = _box(self.ref, window)
+        self.var = (_box(self.ref * self.ref, window) - self.mu ** 2).clamp_min(0).sum(1, keepdim=True)
+        v, u = np.mgrid[0:self.h, 0:self.w].astype(np.float64) + 0.5  # pixel centres, COLMAP convention
+        rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(self.h * self.w)])
+        self.views = []
+        for image, Kn, Rn, tn in neighbours:
+            R_rel = Rn @ R.T
+            t_rel = tn - R_rel @ t
+            # x_n ~ K_n R_rel K^-1 p + K_n t_rel / z: the plane-induced homography, per pixel
+            M = torch.from_numpy((Kn @ R_rel @ rays).astype(np.float32)).to(device)
+            e = torch.from_numpy((Kn @ t_rel).astype(np.float32)).to(device)
+            self.views.append((M, e, _tensor(image, device), image.shape[:2]))
+
+    def scores(self, inverse: torch.Tensor, best_of: int) -> torch.Tensor:
+        """ZNCC, mean of the best `best_of` neighbours, for inverse depths (c, 1) (planes) or
+        (c, H*W) (per-pixel hypotheses) -> (c, H, W)."""
+        c, h, w = len(inverse), self.h, self.w
+        per_view = []
+        for M, e, img, (hn, wn) in self.views:
+            q = M[None] + e[None, :, None] * inverse[:, None, :]              # (c, 3, HW)
+            z = q[:, 2]
+            x = q[:, 0] / z.clamp_min(1e-12)
+            y = q[:, 1] / z.clamp_min(1e-12)
+            grid = torch.stack([2 * x / wn - 1, 2 * y / hn - 1], -1).reshape(c, h, w, 2)
+            warped = F.grid_sample(img.expand(c, -1, -1, -1), grid, mode="bilinear",
+                                   padding_mode="zeros", align_corners=False)     # (c, channels, h, w)
+            sums = _box(torch.cat([warped, warped * warped, warped * self.ref]), self.window)
+            mu_w, var_w, cov = sums[:c], sums[c:2 * c], sums[2 * c:]
+            # channels pooled: the window is one vector of its per-channel-centred values
+            var_w = (var_w - mu_w ** 2).clamp_min(0).sum(1, keepdim=True)
+            cov = (cov - mu_w * self.mu).sum(1, keepdim=True)
+            ncc = cov / torch.sqrt(var_w * self.var + _DENOMINATOR_EPS)
+            inside = ((z > 0) & (x >= 0) & (x <= wn) & (y >= 0) & (y <= hn)).reshape(c, 1, h, w)
+            per_view.append(torch.where(inside, ncc, torch.full_like(ncc, -1.0))[:, 0])
+        return torch.stack(per_view).topk(best_of, dim=0).values.mean(0)
+
+
+def _winner(scores: torch.Tensor, inverse: torch.Tensor, step: float) -> tuple[torch.Tensor, ...]:
+    """Best hypothesis per pixel of scores (c, H, W) over inverse depths (c, H*W or 1), refined by a
+    parabola through its neighbours: inverse depth (H, W) float64, score, index."""
+    c, h, w = scores.shape
+    score, best = scores.max(0)
+    inner = best.clamp(1, c - 2)
+    s0, s1, s2 = (scores.gather(0, (inner + k)[None])[0] for k in (-1, 0, 1))
+    curvature = s0 - 2 * s1 + s2
+    offset = torch.where(curvature < -1e-9, 0.5 * (s0 - s2) / curvature.clamp_max(-1e-9), torch.zeros_like(s1))
+    base = inverse.double().expand(c, h * w).gather(0, inner.reshape(1, -1))[0].reshape(h, w)
+    return base + offset.clamp(-0.5, 0.5).double() * step, score, best
+
+
+def _tensor(image: np.ndarray, device) -> torch.Tensor:
+    """(H, W) or (H, W, C) -> (1, C, H, W) float32."""
+    image = np.asarray(image, np.float32)
+    image = image[..., None] if image.ndim == 2 else image
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))).to(device)[None]
+
+
+def _half(image: np.ndarray) -> np.ndarray:
+    h, w = image.shape[0] // 2 * 2, image.shape[1] // 2 * 2
+    return image[:h, :w].reshape(h // 2, 2, w // 2, 2, *image.shape[2:]).mean((1, 3))
+
+
+def plane_sweep(reference: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                neighbours: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                near: float, far: float, options: MvsOptions | None = None,
+                device: torch.device | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and confidence of the reference view (image (H, W[, C]), K, R, t) from `neighbours`,
+    each (image (h, w[, C]), K, R, t), over depths [near, far].
+
+    Two levels: a sweep of options.planes planes at half resolution (its window covers twice the
+    surface, which weakly textured regions need), then at full resolution a local sweep of
+    options.refine_steps per-pixel hypotheses around the upsampled coarse depth. Geometry in float64,
+    images in float32."""
+    options = options or MvsOptions()
+    device = device or default_device()
+    if not 0 < near < far:
+        raise ValueError(f"depth range must satisfy 0 < near < far, got {near}, {far}")
+    h, w = reference.shape[:2]
+    half = np.diag([0.5, 0.5, 1.0])  # corner-origin pixels: halving the image halves K's first two rows
+    coarse = _Stereo(_half(reference), half @ K, R, t, [(_half(i), half @ Kn, Rn, tn) for i, Kn, Rn, tn in neighbours],
+                     options.coarse_window, device)
+    planes = torch.from_numpy(np.linspace(1 / near, 1 / far, options.planes)).to(device)
+    step = float(planes[1] - planes[0])
+    scores = torch.cat([coarse.scores(planes[i:i + options.chunk, None].float(), options.best_of)
+                        for i in range(0, options.planes, options.chunk)])
+    inverse, _, best = _winner(scores, planes[:, None], step)
+    interior = (best > 0) & (best < options.planes - 1)
+    del scores
+
+    # full resolution: hypotheses every half coarse step, +-refine_steps/4 coarse steps around the coarse depth
+    up = lambda x: F.interpolate(x[None, None], size=(h, w), mode="bilinear", align_corners=False)[0, 0]
+    start = up(inverse.float()).reshape(1, -1).double()
+    fine_step = step / 2
+    offsets = (torch.arange(options.refine_steps, device=device, dtype=torch.float64)
+               - (options.refine_steps - 1) / 2) * fine_step
+    hypotheses = start + offsets[:, None]
+    full = _Stereo(reference, K, R, t, neighbours, options.window, device)
+    scores = torch.cat([full.scores(hypotheses[i:i + options.chunk].float(), options.best_of)
+                        for i in range(0, options.refine_steps, options.chunk)])
+    inverse, score, best = _winner(scores, hypotheses, fine_step)
+    valid = ((score >= options.min_ncc) & (inverse > 0) & (up(interior.float()) > 0.5)
+             & (best > 0) & (best < options.refine_steps - 1) & (full.var[0, 0] >= options.min_texture))
+    depth = torch.where(valid, 1.0 / inverse.clamp_min(1e-12), torch.zeros_like(inverse)).float()
+    return depth.cpu().numpy(), torch.where(valid, score, torch.zeros_like(score)).cpu().numpy()
+
+
+def consistency_votes(depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                      others: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                      tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each pixel of `depth` (H, W): how many other views (depth, K, R, t) agree with its 3D point
+    within `tolerance` (relative depth), and how many see *through* it (their surface lies farther
+    along the ray, so the point is in their free space). Occluded points count neither way."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64) + 0.5
+    valid = depth > 0
+    rays = np.linalg.inv(K) @ np.stack([u[valid], v[valid], np.ones(valid.sum())])
+    world = R.T @ (rays * depth[valid].astype(np.float64) - t[:, None])
+    support = np.zeros(valid.sum(), np.int32)
+    against = np.zeros(valid.sum(), np.int32)
+    for depth_o, Ko, Ro, to in others:
+        cam = Ro @ world + to[:, None]
+        z = cam[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px = (Ko @ cam)[:2] / z
+        ho, wo = depth_o.shape
+        col, row = np.floor(px[0]), np.floor(px[1])
+        inside = (z > 0) & (col >= 0) & (row >= 0) & (col < wo) & (row < ho)
+        d = np.zeros_like(z)
+        d[inside] = depth_o[row[inside].astype(np.int64), col[inside].astype(np.int64)]
+        seen = inside & (d > 0)
+        relative = np.where(seen, (z - d) / np.where(seen, d, 1), 0)
+        support += seen & (np.abs(relative) <= tolerance)
+        against += seen & (relative < -tolerance)
+    out_s, out_a = np.zeros((h, w), np.int32), np.zeros((h, w), np.int32)
+    out_s[valid], out_a[valid] = support, against
+    return out_s, out_a
+
+
+def select_neighbours(reconstruction, image_id: int, count: int, min_angle_deg: float = 3.0,
+                      max_angle_deg: float = 60.0) -> list[int]:
+    """The `count` registered images best suited to stereo with `image_id`: most shared sparse points
+    seen at a triangulation angle in [min_angle_deg, max_angle_deg], weighted up to 10 degrees
+    (COLMAP's view selection in spirit); too few of those (sparse tracks from given poses), then the
+    images whose optical axes are closest in angle, within the same bounds."""
+    image = reconstruction.images[image_id]
+    center = image.projection_center()
+    scores: dict[int, float] = {}
+    for p2d in image.points2D:
+        if not p2d.has_point3D():
+            continue
+        point = reconstruction.points3D[p2d.point3D_id]
+        to_ref = center - point.xyz
+        for element in point.track.elements:
+            other = element.image_id
+            if other == image_id:
+                continue
+            to_other = reconstruction.images[other].projection_center() - point.xyz
+            cos = to_ref @ to_other / (np.linalg.norm(to_ref) * np.linalg.norm(to_other))
+            angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+            if min_angle_deg <= angle <= max_angle_deg:
+                scores[other] = scores.get(other, 0.0) + min(1.0, angle / 10.0)
+    chosen = [i for i, _ in sorted(scores.items(), key=lambda kv: -kv[1])[:count]]
+    if len(chosen) < count:
+        axis = image.cam_from_world().rotation.matrix()[2]
+        by_angle = []
+        for other in reconstruction.images.values():
+            if other.image_id == image_id or other.image_id in chosen or not other.has_pose:
+                continue
+            cos = float(np.clip(axis @ other.cam_from_world().rotation.matrix()[2], -1, 1))
+            angle = np.degrees(np.arccos(cos))
+            if min_angle_deg <= angle <= max_angle_deg:
+                by_angle.append((angle, other.image_id))
+        chosen += [i for _, i in sorted(by_angle)[:count - len(chosen)]]
+    return chosen
+
+
+def depth_range(reconstruction, image_id: int) -> tuple[float, float] | None:
+    """Near and far depth of the sparse points the image sees (1st/99th percentile, widened); with
+    fewer than 10 of those, of every sparse point projecting into it."""
+    image = reconstruction.images[image_id]
+    camera = reconstruction.cameras[image.camera_id]
+    R = image.cam_from_world().rotation.matrix()
+    t = np.asarray(image.cam_from_world().translation)
+    seen = [reconstruction.points3D[p.point3D_id].xyz for p in image.points2D if p.has_point3D()]
+    z = np.array(seen).reshape(-1, 3) @ R[2] + t[2]
+    z = z[z > 0]
+    if len(z) < 10:
+        points = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
+        cam = points @ R.T + t
+        K = camera.calibration_matrix()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]
+            v = K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]
+        inside = (cam[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < camera.width) & (v < camera.height)
+        z = cam[inside, 2]
+    if len(z) < 3:
+        return None
+    near, far = np.percentile(z, [1, 99])
+    span = far - near
+    return float(max(near - _RANGE_MARGIN * span - 0.05 * near, 0.2 * near)), float(far + _RANGE_MARGIN * span + 0.05 * far)
+
+
+def coverage_views(reconstruction, count: int | None) -> list[str]:
+    """Names of `count` registered images chosen greedily to cover the sparse points (all if None)."""
+    from capture.coverage import choose_views
+
+    images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: im.name)
+    if count is None or count >= len(images):
+        return [im.name for im in images]
+    row = {im.image_id: i for i, im in enumerate(images)}
+    point_ids = list(reconstruction.points3D.keys())
+    visibility = np.zeros((len(images), len(point_ids)))
+    for j, pid in enumerate(point_ids):
+        for element in reconstruction.points3D[pid].track.elements:
+            if element.image_id in row:
+                visibility[row[element.image_id], j] = 1.0
+    return [images[i].name for i in choose_views(visibility, count)]
+
+
+def _geometry(image, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    pose = image.cam_from_world()
+    return camera.calibration_matrix(), pose.rotation.matrix(), np.asarray(pose.translation)
+
+
+def dense_depth(work, names: list[str], options: MvsOptions | None = None, device: torch.device | None = None,
+                progress: bool = True) -> dict:
+    """Depth for each of `names` (registered images of work/sparse, pictures in work/images):
+    photometric depth and confidence in work/mvs/ (kept, so an interrupted run resumes per view),
+    then the geometric-consistency-filtered depth in work/depth/<stem>.npy."""
+    import pycolmap
+    from tqdm import tqdm
+
+    from capture import artifact_path
+    from capture.files import read_image, read_npy, write_npy
+
+    options = options or MvsOptions()
+    device = device or default_device()
+    work = Path(work)
+    model = pycolmap.Reconstruction(work / "sparse")
+    by_name = {im.name: im for im in model.images.values() if im.has_pose}
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise CaptureError(f"{work / 'sparse'}: not registered, no depth possible: {', '.join(missing)}")
+    pictures: dict[str, np.ndarray] = {}
+
+    def load(name):
+        if name not in pictures:
+            pixels = read_image(work / "images" / name)
+            pictures[name] = (pixels[..., :3].astype(np.float32) / 255) if options.color else to_gray(pixels)
+        return pictures[name]
+
+    per_view, geometry = {}, {}
+    for name in tqdm(names, desc="depth", unit="view", disable=not progress):
+        image = by_name[name]
+        camera = model.cameras[image.camera_id]
+        geometry[name] = _geometry(image, camera)
+        raw, conf = work / "mvs" / f"{Path(name).stem}.depth.npy", work / "mvs" / f"{Path(name).stem}.confidence.npy"
+        neighbours = select_neighbours(model, image.image_id, options.neighbours)
+        span = depth_range(model, image.image_id)
+        info = {"neighbours": [model.images[i].name for i in neighbours],
+                "depth_range": list(span) if span else None}
+        if raw.is_file() and conf.is_file():
+            per_view[name] = info
+            continue
+        if len(neighbours) < options.best_of or span is None:
+            depth = confidence = np.zeros((camera.height, camera.width), np.float32)
+            info["skipped"] = "too few neighbour views or sparse points"
+        else:
+            K, R, t = geometry[name]
+            others = [(load(model.images[i].name),) + _geometry(model.images[i], model.cameras[model.images[i].camera_id])
+                      for i in neighbours]
+            t0 = time.perf_counter()
+            depth, confidence = plane_sweep(load(name), K, R, t, others, span[0], span[1], options, device)
+            info["seconds"] = round(time.perf_counter() - t0, 3)
+        write_npy(raw, depth)
+        write_npy(conf, confidence)
+        per_view[name] = info
+
+    raw_depth = {n: read_npy(work / "mvs" / f"{Path(n).stem}.depth.npy", (model.cameras[by_name[n].camera_id].height,
+                                                                            model.cameras[by_name[n].camera_id].width))
+                 for n in names}
+    for name in tqdm(names, desc="depth: consistency", unit="view", disable=not progress):
+        K, R, t = geometry[name]
+        axis = R[2]
+        others = [(raw_depth[o],) + geometry[o] for o in names
+                  if o != name and geometry[o][1][2] @ axis > 0]  # views facing the same hemisphere
+        support, against = consistency_votes(raw_depth[name], K, R, t, others, options.consistency)
+        depth = np.where(against > support, 0, raw_depth[name]).astype(np.float32)
+        write_npy(artifact_path(work, "depth", name), depth)
+        total = depth.size
+        per_view[name].update({"photometric_valid": float((raw_depth[name] > 0).sum() / total),
+                               "valid": float((depth > 0).sum() / total),
+                               "rejected_by_consistency": int(((raw_depth[name] > 0) & (depth == 0)).sum())})
+    return {"device": str(device), "views": per_view, "options": asdict(options)}

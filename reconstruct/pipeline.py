@@ -1,0 +1,251 @@
+"""`reconstruct`: capture or folder of photos -> WORK folder, as resumable stages.
+
+WORK layout (what `photoimpostor bake` reads): sfm/ (database, model before undistortion),
+images/ (undistorted), sparse/ (pinhole COLMAP text model), mvs/ (photometric depth and
+confidence per view), depth/<stem>.npy (filtered), mesh/dense.ply, proxy/lod_<n>.ply, report.json.
+
+A stage is skipped when report.json records it done with the same key (a hash of its settings and of
+the keys of the stages before it) and its outputs exist. Every file is written atomically, so an
+interrupted or failed run keeps what it finished; the depth stage resumes per view.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from capture import CaptureError, SparseModel, artifact_path, read_capture, read_model
+from capture.files import read_json, write_json
+
+from .fusion import FusionOptions, fuse
+from .mvs import MvsOptions, coverage_views, dense_depth
+from .proxy import proxy_lods
+from .sfm import SfmOptions, run_sfm
+from .undistort import undistort
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+POSES = ("auto", "given", "estimate")
+DEFAULT_PROXY_FACES = (500, 2000, 8000)
+REPORT = "report.json"
+
+
+@dataclass
+class ReconstructOptions:
+    poses: str = "auto"
+    depth_views: int | None = None   # None: every registered image
+    proxy_faces: tuple[int, ...] = DEFAULT_PROXY_FACES
+    proxy_error: float | None = None  # also the smallest proxy within this Chamfer (fraction of the diagonal)
+    proxy_cluster_cells: int = 100    # vertex-clustering grid before decimation (0: none)
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    mvs: MvsOptions = field(default_factory=MvsOptions)
+    fusion: FusionOptions = field(default_factory=FusionOptions)
+
+    def __post_init__(self):
+        if self.poses not in POSES:
+            raise ValueError(f"poses must be one of {', '.join(POSES)}, got {self.poses!r}")
+        if self.depth_views is not None and self.depth_views < 1:
+            raise ValueError(f"depth_views must be at least 1, got {self.depth_views}")
+
+
+@dataclass
+class Source:
+    """What to reconstruct: images (by name in `images_dir`) and, for a capture, its calibration."""
+
+    images_dir: Path
+    names: list[str]
+    prior: SparseModel | None
+    ordered: bool
+
+
+def read_source(path) -> Source:
+    """A capture folder (images/ + sparse/) or a plain folder of images. Every image is decoded now,
+    so an unreadable one is named before any work starts."""
+    path = Path(path)
+    if not path.is_dir():
+        raise CaptureError(f"{path}: folder not found")
+    if (path / "sparse").is_dir() and (path / "images").is_dir():
+        capture = read_capture(path)
+        images_dir, names, prior = path / "images", capture.names, read_model(path / "sparse")
+        ordered = str(capture.metadata.get("settings", {}).get("layout", "")).startswith("handheld")
+    else:
+        images_dir, prior, ordered = path, None, False
+        names = sorted(p.name for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if len(names) < 2:
+        raise CaptureError(f"{images_dir}: need at least two images, found {len(names)}"
+                           + (f" ({', '.join(names)})" if names else ""))
+    unreadable = [n for n in names if cv2.imread(str(images_dir / n), cv2.IMREAD_UNCHANGED) is None]
+    if unreadable:
+        raise CaptureError(f"{images_dir}: unreadable or corrupt images: {', '.join(unreadable)}")
+    return Source(images_dir, names, prior, ordered)
+
+
+class _PeakMemory:
+    """Peak resident memory of this process while the block runs (sampled every 20 ms)."""
+
+    def __enter__(self):
+        import psutil
+
+        self._process, self.peak, self._stop = psutil.Process(), 0, threading.Event()
+        self.peak = self._process.memory_info().rss
+
+        def sample():
+            while not self._stop.wait(0.02):
+                self.peak = max(self.peak, self._process.memory_info().rss)
+
+        self._thread = threading.Thread(target=sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._process.memory_info().rss)
+
+
+class _Report:
+    def __init__(self, work: Path):
+        self.path = work / REPORT
+        self.data = read_json(self.path) if self.path.is_file() else {}
+        self.data.setdefault("stages", {})
+
+    def save(self):
+        write_json(self.path, self.data)
+
+    def run(self, name: str, settings: dict, upstream: str, outputs: list[Path], fn) -> tuple[str, dict]:
+        """Run `fn() -> stats` unless the stage is up to date; returns (key, stats)."""
+        key = hashlib.sha256(json.dumps([settings, upstream], sort_keys=True, default=str).encode()).hexdigest()[:16]
+        entry = self.data["stages"].get(name, {})
+        if entry.get("key") == key and entry.get("status") == "done" and all(p.exists() for p in outputs):
+            entry["skipped"] = True
+            self.save()
+            return key, entry.get("statistics", {})
+        self.data["stages"][name] = {"key": key, "status": "running", "settings": settings}
+        self.save()
+        t0 = time.perf_counter()
+        try:
+            with _PeakMemory() as memory:
+                stats = fn()
+        except Exception as e:
+            self.data["stages"][name].update({"status": "failed", "error": str(e),
+                                              "wall_s": round(time.perf_counter() - t0, 3)})
+            self.save()
+            raise
+        self.data["stages"][name] = {"key": key, "status": "done", "skipped": False, "settings": settings,
+                                     "wall_s": round(time.perf_counter() - t0, 3),
+                                     "peak_rss_mb": round(memory.peak / 2 ** 20, 1), "statistics": stats}
+        self.save()
+        return key, stats
+
+
+def reconstruct(source, work, options: ReconstructOptions | None = None, progress: bool = True) -> dict:
+    """Run (or resume) every stage of `source` (see read_source) into the folder `work`; returns the report."""
+    options = options or ReconstructOptions()
+    work = Path(work)
+    src = read_source(source)
+    poses = options.poses
+    if poses == "auto":
+        poses = "given" if src.prior is not None else "estimate"
+    if poses == "given" and src.prior is None:
+        raise CaptureError(f"{source}: --poses given needs a capture folder with sparse/ (cameras and poses)")
+    work.mkdir(parents=True, exist_ok=True)
+    report = _Report(work)
+    t0 = time.perf_counter()
+    report.data.update({"source": str(Path(source).resolve()), "poses": poses, "images": len(src.names)})
+
+    prior = src.prior if poses == "given" else _intrinsics_prior(src.prior, options.sfm.camera_model)
+    sfm_settings = {"poses": poses, "names": src.names, "prior": _model_digest(prior), **asdict(options.sfm)}
+    key, sfm_stats = report.run("sfm", sfm_settings, "", [work / "sfm" / "model"], lambda: run_sfm(
+        src.images_dir, src.names, work / "sfm", prior, poses, src.ordered, options.sfm, progress))
+    key, _ = report.run("undistort", {}, key, [work / "sparse", work / "images"],
+                        lambda: undistort(src.images_dir, work / "sfm" / "model", work, progress))
+
+    import pycolmap
+
+    model = pycolmap.Reconstruction(work / "sparse")
+    names = coverage_views(model, options.depth_views)
+    depth_outputs = [artifact_path(work, "depth", n) for n in names]
+    depth_settings = {"views": names, **asdict(options.mvs)}
+    key, _ = report.run("depth", depth_settings, key, depth_outputs,
+                        lambda: _depth_stage(work, names, options.mvs, depth_settings, key, progress))
+
+    def fusion_stage():
+        mesh, stats = fuse(work, names, options.fusion, progress)
+        mesh.write_ply(work / "mesh" / "dense.ply")
+        return stats
+
+    key, _ = report.run("fusion", asdict(options.fusion), key, [work / "mesh" / "dense.ply"], fusion_stage)
+
+    def proxy_stage():
+        from capture.mesh import read_mesh
+
+        folder = work / "proxy"
+        shutil.rmtree(folder, ignore_errors=True)  # LODs of an earlier run with other targets must not linger
+        levels = {}
+        for mesh, error in proxy_lods(read_mesh(work / "mesh" / "dense.ply"), options.proxy_faces, options.proxy_error,
+                                      options.proxy_cluster_cells):
+            mesh.write_ply(folder / f"lod_{len(mesh.faces)}.ply")
+            levels[f"lod_{len(mesh.faces)}.ply"] = {"triangles": len(mesh.faces), "error_to_dense": error}
+        return {"levels": levels}
+
+    report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error,
+                         "cluster_cells": options.proxy_cluster_cells}, key,
+               [work / "proxy"], proxy_stage)
+    stages = report.data["stages"]
+    report.data["registered"] = sfm_stats.get("registered")
+    report.data["unregistered"] = sfm_stats.get("unregistered")
+    report.data["depth_views"] = names
+    report.data["wall_s"] = {"this_run": round(time.perf_counter() - t0, 3),
+                             "stages_sum": round(sum(s.get("wall_s", 0) for s in stages.values()), 3)}
+    report.save()
+    return report.data
+
+
+def _depth_stage(work: Path, names: list[str], options: MvsOptions, settings: dict, upstream: str,
+                 progress: bool) -> dict:
+    """Photometric depth in mvs/ is reused per view only if it was made with these settings from
+    this model (an interrupted run resumes); the filtered depth/ is rebuilt."""
+    stamp = work / "mvs" / "settings.json"
+    mine = {"settings": settings, "upstream": upstream}
+    if not stamp.is_file() or json.loads(stamp.read_text()) != json.loads(json.dumps(mine, default=str)):
+        shutil.rmtree(work / "mvs", ignore_errors=True)
+        write_json(stamp, mine)
+    shutil.rmtree(work / "depth", ignore_errors=True)  # depth maps of views no longer chosen must go
+    return dense_depth(work, names, options, progress=progress)
+
+
+def _intrinsics_prior(prior: SparseModel | None, camera_model: str) -> SparseModel | None:
+    """For pose estimation: the capture's intrinsics, converted to the SfM camera model, as the
+    starting point (poses dropped; SfM refines the intrinsics unless told to fix them)."""
+    if prior is None:
+        return None
+    from capture import Camera, Pose
+
+    cameras = {}
+    for cid, camera in prior.cameras.items():
+        (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+        params = {"SIMPLE_PINHOLE": [(fx + fy) / 2, cx, cy], "PINHOLE": [fx, fy, cx, cy],
+                  "SIMPLE_RADIAL": [(fx + fy) / 2, cx, cy, 0.0], "RADIAL": [(fx + fy) / 2, cx, cy, 0.0, 0.0],
+                  "OPENCV": [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]}.get(camera_model)
+        if params is None:
+            raise ValueError(f"camera model {camera_model!r} is not one of SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, "
+                             "RADIAL, OPENCV")
+        cameras[cid] = Camera(camera_model, camera.width, camera.height, params)
+    unknown = Pose.identity()  # placeholder: estimation does not read prior poses
+    return SparseModel(cameras, [(i, n, c, unknown) for i, n, c, _ in prior.images], prior.points)
+
+
+def _model_digest(model: SparseModel | None) -> str | None:
+    if model is None:
+        return None
+    text = json.dumps({"cameras": {k: [c.model, c.width, c.height, list(map(float, c.params))]
+                                   for k, c in model.cameras.items()},
+                       "images": [(i, n, c, None if p is None else [list(map(float, p.R.ravel())), list(map(float, p.t))])
+                                  for i, n, c, p in model.images]})
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

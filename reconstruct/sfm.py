@@ -1,0 +1,339 @@
+"""SfM stage (pycolmap): SIFT features, matching, mapping or triangulation from given poses, and a
+final refinement; writes the COLMAP text model of the largest reconstruction.
+
+Measured choices (`photoimpostor bench reconstruct`): SIFT on the 2x-upsampled image (first octave
+-1) with a low peak threshold, and 3 rounds of "drop observations over 1 px, bundle-adjust with a
+Cauchy loss" after mapping. That refinement is what brings the pose error to the level of the
+features' own bias (on the synthetic torus, bundle adjustment started *at the true poses* settles
+0.02-0.03 deg away from them).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from capture import CaptureError, SparseModel
+
+MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "vocabtree")
+MAPPERS = ("incremental", "global")
+EXHAUSTIVE_MAX_IMAGES = 300   # beyond this, exhaustive matching's n^2 pairs cost more than SfM itself
+_MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
+PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
+
+
+@dataclass
+class SfmOptions:
+    matcher: str = "auto"
+    mapper: str = "incremental"
+    camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per image size
+    fix_intrinsics: bool = False          # keep given intrinsics fixed while estimating poses
+    # principal point in a last bundle adjustment: 'auto' keeps it only where it lowers the mean
+    # reprojection error by more than PRINCIPAL_POINT_GAIN (templeSparseRing's is 18 px off centre;
+    # freeing it on a synthetic capture with a centred one only absorbs feature bias)
+    refine_principal_point: str = "auto"
+    max_features: int = 16384
+    first_octave: int = -1
+    peak_threshold: float = 0.004
+    guided_matching: bool = True
+    sequential_overlap: int = 10
+    vocab_tree: str | None = None
+    refine_rounds: int = 3
+    refine_max_error_px: float = 1.0
+    refine_min_angle_deg: float = 1.5
+    refine_loss_scale_px: float = 0.5
+
+    def __post_init__(self):
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        if self.mapper not in MAPPERS:
+            raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
+        if self.refine_principal_point not in ("auto", "yes", "no"):
+            raise ValueError(f"refine_principal_point must be auto, yes or no, got {self.refine_principal_point!r}")
+        if self.matcher == "vocabtree" and not self.vocab_tree:
+            raise ValueError("matcher 'vocabtree' needs a vocabulary tree file (vocab_tree)")
+
+
+def quiet_colmap() -> None:
+    """COLMAP's glog INFO lines would drown the progress bars; keep warnings and errors."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 1
+
+
+def choose_matcher(count: int, ordered: bool, has_pose_priors: bool, options: SfmOptions) -> str:
+    """The pairing strategy for `count` images (overridable with options.matcher)."""
+    if options.matcher != "auto":
+        return options.matcher
+    if ordered:
+        return "sequential"
+    if count <= EXHAUSTIVE_MAX_IMAGES:
+        return "exhaustive"
+    if has_pose_priors:
+        return "spatial"
+    if options.vocab_tree:
+        return "vocabtree"
+    return "exhaustive"
+
+
+def _extract(database: Path, images_dir: Path, names: list[str], prior: SparseModel | None, options: SfmOptions):
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options.camera_model
+    single = prior is None or len({cid for _, _, cid, _ in prior.images}) == 1
+    if prior is not None and single:
+        camera = prior.cameras[prior.images[0][2]]
+        reader.camera_model, reader.camera_params = camera.model, ",".join(repr(float(p)) for p in camera.params)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.max_num_features = options.max_features
+    extraction.sift.first_octave = options.first_octave
+    extraction.sift.peak_threshold = options.peak_threshold
+    mode = pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.PER_IMAGE
+    pycolmap.extract_features(database, images_dir, image_names=names, camera_mode=mode,
+                              reader_options=reader, extraction_options=extraction)
+    if prior is not None and not single:  # one camera per image: give each its own intrinsics
+        by_name = {name: prior.cameras[cid] for _, name, cid, _ in prior.images}
+        db = pycolmap.Database.open(database)
+        for image in db.read_all_images():
+            camera, known = db.read_camera(image.camera_id), by_name[image.name]
+            db.update_camera(pycolmap.Camera(model=known.model, width=known.width, height=known.height,
+                                             params=list(known.params), camera_id=camera.camera_id))
+        db.close()
+
+
+def _write_pose_priors(database: Path, prior: SparseModel) -> None:
+    import pycolmap
+
+    centers = {name: pose.center for _, name, _, pose in prior.images}
+    db = pycolmap.Database.open(database)
+    for image in db.read_all_images():
+        db.write_pose_prior(image.frame_id if hasattr(image, "frame_id") else image.image_id,
+                            pycolmap.PosePrior(position=centers[image.name]))
+    db.close()
+
+
+def _match(database: Path, matcher: str, options: SfmOptions) -> None:
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.guided_matching = options.guided_matching
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(database, matching_options=matching)
+    elif matcher == "sequential":
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = options.sequential_overlap
+        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing)
+    elif matcher == "spatial":
+        pycolmap.match_spatial(database, matching_options=matching)
+    else:
+        pairing = pycolmap.VocabTreePairingOptions()
+        pairing.vocab_tree_path = options.vocab_tree
+        pycolmap.match_vocabtree(database, matching_options=matching, pairing_options=pairing)
+
+
+def database_statistics(database: Path) -> tuple[dict[str, int], dict[str, dict[str, int]]]:
+    """Features per image name, and per image name the verified inlier counts to other images."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    images = {im.image_id: im.name for im in db.read_all_images()}
+    features = {name: db.num_keypoints_for_image(i) for i, name in images.items()}
+    pair_ids, geometries = db.read_two_view_geometries()
+    db.close()
+    links: dict[str, dict[str, int]] = {name: {} for name in images.values()}
+    for pair_id, geometry in zip(pair_ids, geometries):
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        inliers = len(geometry.inlier_matches)
+        if inliers:
+            links[images[a]][images[b]] = inliers
+            links[images[b]][images[a]] = inliers
+    return features, links
+
+
+def _check_matches(features: dict[str, int], links: dict[str, dict[str, int]]) -> None:
+    featureless = sorted(n for n, c in features.items() if c < _MIN_FEATURES)
+    if len(features) - len(featureless) < 2:
+        raise CaptureError(f"fewer than two images have SIFT features (under {_MIN_FEATURES}): "
+                           f"{', '.join(featureless)}")
+    if not any(links.values()):
+        raise CaptureError("no two images overlap: geometric verification kept no image pair among "
+                           f"{', '.join(sorted(features))}")
+
+
+def _model_from_database(database: Path, prior: SparseModel):
+    """A pycolmap Reconstruction with the database's image/camera ids and the given intrinsics and poses."""
+    import pycolmap
+
+    poses = {name: pose for _, name, _, pose in prior.images}
+    cameras = {name: prior.cameras[cid] for _, name, cid, _ in prior.images}
+    db = pycolmap.Database.open(database)
+    images = db.read_all_images()
+    db_cameras = {c.camera_id: c for c in db.read_all_cameras()}
+    db.close()
+    model = pycolmap.Reconstruction()
+    for camera_id in sorted({im.camera_id for im in images}):
+        known = cameras[next(im.name for im in images if im.camera_id == camera_id)]
+        camera = db_cameras[camera_id]
+        camera.model, camera.params = known.model, list(known.params)
+        model.add_camera_with_trivial_rig(camera)
+    for im in images:
+        pose = poses[im.name]
+        model.add_image_with_trivial_frame(
+            pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id),
+            pycolmap.Rigid3d(pycolmap.Rotation3d(pose.R), pose.t))
+    return model
+
+
+def _bundle_adjust(reconstruction, options: SfmOptions, fix_poses: bool, fix_intrinsics: bool,
+                   principal_point: bool = False) -> None:
+    import pycolmap
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    ba.ceres.loss_function_scale = options.refine_loss_scale_px
+    ba.refine_focal_length = ba.refine_extra_params = not fix_intrinsics
+    ba.refine_principal_point = principal_point and not fix_intrinsics
+    ba.refine_rig_from_world = not fix_poses
+    pycolmap.bundle_adjustment(reconstruction, ba)
+
+
+def refine(reconstruction, options: SfmOptions, fix_poses: bool, fix_intrinsics: bool):
+    """Rounds of: drop observations over options.refine_max_error_px (and points seen at too small an
+    angle), then bundle adjustment with a Cauchy loss; then the principal point question. Returns
+    the refined model (a new object when the principal point was freed) and whether it was."""
+    import pycolmap
+
+    for _ in range(options.refine_rounds):
+        pycolmap.ObservationManager(reconstruction).filter_all_points3D(options.refine_max_error_px,
+                                                                        options.refine_min_angle_deg)
+        _bundle_adjust(reconstruction, options, fix_poses, fix_intrinsics)
+    if fix_intrinsics or options.refine_principal_point == "no":
+        return reconstruction, False
+    freed = pycolmap.Reconstruction(reconstruction)
+    _bundle_adjust(freed, options, fix_poses, fix_intrinsics, principal_point=True)
+    if options.refine_principal_point == "yes":
+        return freed, True
+    gain = 1 - freed.compute_mean_reprojection_error() / max(reconstruction.compute_mean_reprojection_error(), 1e-12)
+    return (freed, True) if gain > PRINCIPAL_POINT_GAIN else (reconstruction, False)
+
+
+def unregistered_reasons(names: list[str], registered: set[str], features: dict[str, int],
+                         links: dict[str, dict[str, int]]) -> dict[str, str]:
+    """Why each image missing from the model is missing."""
+    reasons = {}
+    for name in names:
+        if name in registered:
+            continue
+        if features.get(name, 0) < _MIN_FEATURES:
+            reasons[name] = f"{features.get(name, 0)} SIFT features"
+        elif not links.get(name):
+            reasons[name] = "no verified matches with any other image"
+        else:
+            to_model = {other: n for other, n in links[name].items() if other in registered}
+            reasons[name] = (f"verified matches with {len(to_model)} registered images (best {max(to_model.values())} "
+                             "inliers) but pose estimation failed" if to_model else
+                             "matches only images outside the largest model")
+    return reasons
+
+
+def write_reconstruction(reconstruction, out: Path) -> None:
+    """Text model written to a temporary folder, then swapped in (a crash leaves the old one)."""
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    reconstruction.write_text(tmp)
+    old = out.with_name(out.name + ".old")
+    if out.exists():
+        os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = None, poses: str = "estimate",
+            ordered: bool = False, options: SfmOptions | None = None, progress: bool = True) -> dict:
+    """Calibrate `names` in `images_dir` into `out_dir`/model (COLMAP text); `out_dir`/database.db
+    keeps features and matches. poses='given' triangulates with `prior`'s intrinsics and poses;
+    'estimate' runs SfM (seeding intrinsics from `prior` when there is one). Returns statistics."""
+    import pycolmap
+
+    options = options or SfmOptions()
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    if len(names) < 2:
+        raise CaptureError(f"{images_dir}: SfM needs at least two images, got {len(names)}: {', '.join(names)}")
+    if poses == "given" and prior is None:
+        raise ValueError("poses='given' needs a prior model with the poses")
+    quiet_colmap()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    database = out_dir / "database.db"
+    database.unlink(missing_ok=True)
+    matcher = choose_matcher(len(names), ordered, prior is not None, options)
+    steps = tqdm(total=4, desc="sfm", unit="step", disable=not progress)
+
+    steps.set_postfix_str("SIFT")
+    _extract(database, images_dir, names, prior, options)
+    if matcher == "spatial":
+        if prior is None:
+            raise ValueError("matcher 'spatial' needs pose priors (a capture with poses)")
+        _write_pose_priors(database, prior)
+    steps.update()
+    steps.set_postfix_str(f"{matcher} matching")
+    _match(database, matcher, options)
+    features, links = database_statistics(database)
+    _check_matches(features, links)
+    steps.update()
+
+    mapping_dir = out_dir / "mapping"
+    shutil.rmtree(mapping_dir, ignore_errors=True)
+    mapping_dir.mkdir()
+    if poses == "given":
+        steps.set_postfix_str("triangulation")
+        triangulation = pycolmap.IncrementalPipelineOptions()
+        triangulation.triangulation.ignore_two_view_tracks = False  # poses are known: two views suffice
+        model = pycolmap.triangulate_points(_model_from_database(database, prior), database, images_dir, mapping_dir,
+                                            options=triangulation)
+    else:
+        steps.set_postfix_str(f"{options.mapper} mapping")
+        if options.mapper == "incremental":
+            mapping = pycolmap.IncrementalPipelineOptions()
+            if prior is not None and options.fix_intrinsics:
+                mapping.ba_refine_focal_length = mapping.ba_refine_extra_params = False
+            models = pycolmap.incremental_mapping(database, images_dir, mapping_dir, mapping)
+        else:
+            models = pycolmap.global_mapping(database, images_dir, mapping_dir)
+        if not models:
+            raise CaptureError(f"SfM registered no images (mapper {options.mapper}); images: {', '.join(names)}")
+        model = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))
+    shutil.rmtree(mapping_dir, ignore_errors=True)
+    steps.update()
+
+    steps.set_postfix_str("refinement")
+    error_before = model.compute_mean_reprojection_error()
+    model, principal_point = refine(model, options, fix_poses=poses == "given",
+                                    fix_intrinsics=poses == "given" or (prior is not None and options.fix_intrinsics))
+    write_reconstruction(model, out_dir / "model")
+    steps.update()
+    steps.close()
+
+    registered = {im.name for im in model.images.values() if im.has_pose}
+    if len(registered) < 2:
+        raise CaptureError(f"SfM registered {len(registered)} image(s); a model needs two. Images: {', '.join(names)}")
+    return {
+        "matcher": matcher, "mapper": "triangulation (given poses)" if poses == "given" else options.mapper,
+        "options": asdict(options), "images": len(names), "registered": len(registered),
+        "unregistered": unregistered_reasons(names, registered, features, links),
+        "features_median": int(np.median(list(features.values()))),
+        "verified_pairs": sum(len(v) for v in links.values()) // 2,
+        "points3D": model.num_points3D(),
+        "principal_point_refined": principal_point,
+        "mean_track_length": float(model.compute_mean_track_length()),
+        "reprojection_error_px": {"after_mapping": float(error_before),
+                                  "after_refinement": float(model.compute_mean_reprojection_error())},
+        "cameras": {int(cid): {"model": c.model.name, "params": [float(p) for p in c.params]}
+                    for cid, c in model.cameras.items()},
+    }

@@ -1,0 +1,74 @@
+"""Undistortion stage: the registered images resampled to the pinhole camera with the same size and K
+(what every stage downstream of reconstruct expects), and the model rewritten with those cameras
+and undistorted keypoints, so tracks stay valid."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from capture import Camera, CaptureError
+from capture.files import read_image, write_bytes, write_image
+
+from .sfm import write_reconstruction
+
+
+def _camera(pycolmap_camera) -> Camera:
+    c = pycolmap_camera
+    return Camera(c.model.name, c.width, c.height, np.asarray(c.params, np.float64))
+
+
+def undistortion_maps(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap maps (H, W) float32: for each pixel of the pinhole image, where to sample the
+    distorted one (OpenCV's pixel centres are integers, COLMAP's are at +0.5)."""
+    pinhole = camera.to_pinhole()
+    v, u = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64) + 0.5
+    rays = pinhole.pixel_rays(np.stack([u, v], -1))
+    uv, _ = camera.project(rays)
+    return (uv[..., 0] - 0.5).astype(np.float32), (uv[..., 1] - 0.5).astype(np.float32)
+
+
+def undistort(images_dir, sfm_model_dir, work, progress: bool = True) -> dict:
+    """Write work/images/<name> (undistorted) and work/sparse/ (pinhole cameras) for every registered
+    image of the model in `sfm_model_dir`."""
+    import pycolmap
+
+    images_dir, work = Path(images_dir), Path(work)
+    model = pycolmap.Reconstruction(sfm_model_dir)
+    cameras = {cid: _camera(c) for cid, c in model.cameras.items()}
+    maps = {cid: undistortion_maps(c) for cid, c in cameras.items() if not c.is_pinhole}
+    resampled = 0
+    for image in tqdm(sorted(model.images.values(), key=lambda im: im.name), desc="undistort", unit="image",
+                      disable=not progress):
+        if not image.has_pose:
+            continue
+        src, dst = images_dir / image.name, work / "images" / image.name
+        camera = cameras[image.camera_id]
+        if camera.is_pinhole:
+            write_bytes(dst, src.read_bytes())
+            continue
+        pixels = read_image(src)
+        map_x, map_y = maps[image.camera_id]
+        write_image(dst, cv2.remap(pixels, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT))
+        resampled += 1
+        points = image.points2D  # a view into the model: items are copied out and written back
+        keypoints = np.array([p.xy for p in points], np.float64).reshape(-1, 2)
+        if len(keypoints):
+            (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+            xy = camera.undistort(np.stack([(keypoints[:, 0] - cx) / fx, (keypoints[:, 1] - cy) / fy], -1))
+            undistorted = np.stack([fx * xy[:, 0] + cx, fy * xy[:, 1] + cy], -1)
+            for i, xy_new in enumerate(undistorted):
+                point = points[i]
+                point.xy = xy_new
+                points[i] = point
+    for cid, camera in cameras.items():
+        pinhole = camera.to_pinhole()
+        model.cameras[cid].model = pinhole.model
+        model.cameras[cid].params = list(pinhole.params)
+    if model.num_reg_images() == 0:
+        raise CaptureError(f"{sfm_model_dir}: the model has no registered images to undistort")
+    write_reconstruction(model, work / "sparse")
+    return {"images": model.num_reg_images(), "resampled": resampled,
+            "cameras": {int(cid): cameras[cid].model for cid in cameras}}

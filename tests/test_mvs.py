@@ -1,0 +1,99 @@
+"""The plane-sweep MVS against exact answers: textured planes seen by homography-warped views."""
+import cv2
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from capture import Pose
+from reconstruct.mvs import MvsOptions, _box, consistency_votes, plane_sweep
+
+W, H = 160, 120
+K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("window", [3, 7, 11])
+def test_box_filter_is_the_border_clipped_mean(window, rng):
+    x = torch.from_numpy(rng.random((2, 1, 23, 31)).astype(np.float32))
+    expected = F.avg_pool2d(x, window, stride=1, padding=window // 2, count_include_pad=False)
+    assert torch.allclose(_box(x, window), expected, atol=1e-5)
+
+
+def _plane_views(rng, normal, distance, offsets):
+    """A textured plane n.x = d (world) and cameras at `offsets` around (0, 0, -3) looking at the
+    origin; each view is the texture mapped through the exact plane-induced homography, with the
+    reference's true depth."""
+    texture = cv2.GaussianBlur(rng.random((512, 512)).astype(np.float32), (0, 0), 1.2)
+    texture = (texture - texture.min()) / np.ptp(texture)
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    u_axis = np.cross(n, [0, 1.0, 0])
+    u_axis /= np.linalg.norm(u_axis)
+    v_axis = np.cross(n, u_axis)
+    origin = n * distance
+    scale = 256 / 2.5  # texture pixels per world unit; the texture spans 5 x 5 units
+    # plane point of texture pixel (a, b): origin + (a - 256)/scale u + (b - 256)/scale v
+    T = np.column_stack([u_axis / scale, v_axis / scale, origin - 256 / scale * (u_axis + v_axis)])
+    views = []
+    for offset in offsets:
+        pose = Pose.look_at(np.array([offset[0], offset[1], -3.0]), np.zeros(3), up=np.array([0, -1.0, 0]))
+        H_tex_to_img = K @ (pose.R @ T + np.outer(pose.t, [0, 0, 1]))
+        # OpenCV's pixel centres are integers, ours at +0.5: shift both sides
+        shift = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])
+        image = cv2.warpPerspective(texture, shift @ H_tex_to_img @ np.linalg.inv(shift), (W, H),
+                                    flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT)
+        v, u = np.mgrid[0:H, 0:W] + 0.5
+        rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+        # ray from the centre C: X = C + s R^T ray; n.X = d -> s; depth z = s (ray has z = 1)
+        world_rays = pose.R.T @ rays
+        s = (distance - n @ pose.center) / (n @ world_rays)
+        views.append((image, pose, s.reshape(H, W).astype(np.float32)))
+    return views
+
+
+@pytest.mark.parametrize("normal", [(0, 0, -1.0), (0.5, 0.0, -1.0), (0.0, -0.6, -1.0)])
+def test_plane_sweep_recovers_fronto_parallel_and_slanted_planes(rng, normal):
+    views = _plane_views(rng, normal, -0.2 if normal[2] < 0 else 0.2,
+                         [(0, 0), (0.6, 0), (-0.6, 0), (0, 0.6), (0, -0.6)])
+    (ref, pose, truth), others = views[0], views[1:]
+    depth, confidence = plane_sweep(ref, K, pose.R, pose.t, [(im, K, p.R, p.t) for im, p, _ in others],
+                                    truth.min() * 0.7, truth.max() * 1.3, MvsOptions(planes=64),
+                                    device=torch.device("cpu"))
+    inner = np.zeros_like(truth, bool)
+    inner[12:-12, 12:-12] = True  # the border lacks neighbour coverage
+    valid = (depth > 0) & inner
+    relative = np.abs(depth[valid] - truth[valid]) / truth[valid]
+    print(f"plane {normal}: valid {valid.sum() / inner.sum():.3f}, median relative error {np.median(relative):.2e}")
+    assert valid.sum() > 0.9 * inner.sum()
+    assert np.median(relative) < 2e-3 and np.percentile(relative, 95) < 1e-2
+    assert np.all(confidence[depth > 0] >= MvsOptions().min_ncc) and np.all(confidence[depth == 0] == 0)
+
+
+def test_untextured_views_give_no_depth(rng):
+    flat = np.full((H, W), 0.5, np.float32)
+    pose = Pose.look_at(np.array([0, 0, -3.0]), np.zeros(3), up=np.array([0, -1.0, 0]))
+    other = Pose.look_at(np.array([0.5, 0, -3.0]), np.zeros(3), up=np.array([0, -1.0, 0]))
+    depth, confidence = plane_sweep(flat, K, pose.R, pose.t, [(flat, K, other.R, other.t)] * 2, 2.0, 4.0,
+                                    MvsOptions(neighbours=2, best_of=2, planes=16), device=torch.device("cpu"))
+    assert not depth.any() and not confidence.any()
+
+
+def test_plane_sweep_rejects_bad_ranges_and_options():
+    with pytest.raises(ValueError, match="near < far"):
+        plane_sweep(np.zeros((8, 8), np.float32), K, np.eye(3), np.zeros(3), [], 2.0, 1.0)
+    with pytest.raises(ValueError, match="window"):
+        MvsOptions(window=4)
+    with pytest.raises(ValueError, match="best_of"):
+        MvsOptions(neighbours=2, best_of=3)
+
+
+def test_consistency_votes_count_agreement_and_free_space_violations(rng):
+    views = _plane_views(rng, (0, 0, -1.0), -0.2, [(0, 0), (0.6, 0)])
+    (_, pose_a, depth_a), (_, pose_b, depth_b) = views
+    probe = depth_a.copy()
+    probe[60, 80] *= 0.8   # in front of the plane: B sees the plane behind it -> a violation
+    probe[60, 40] *= 1.2   # behind the plane: occluded for B -> no vote either way
+    support, against = consistency_votes(probe, K, pose_a.R, pose_a.t, [(depth_b, K, pose_b.R, pose_b.t)], 0.01)
+    assert against[60, 80] == 1 and support[60, 80] == 0
+    assert against[60, 40] == 0 and support[60, 40] == 0
+    agree = support[20:100, 20:100]
+    assert agree.mean() > 0.95 and against[20:100, 20:100].sum() == 1

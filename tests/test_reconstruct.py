@@ -1,0 +1,141 @@
+"""The reconstruct pipeline end to end on a small synthetic capture, SfM on the real temple photos,
+resuming, and bad input."""
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from capture import CaptureError, read_capture
+from impostor.bake import bake
+from reconstruct.evaluate import evaluate_reconstruction, pose_errors, read_middlebury
+from reconstruct.mvs import MvsOptions
+from reconstruct.pipeline import ReconstructOptions, reconstruct
+from reconstruct.sfm import SfmOptions, run_sfm
+from sample_synthetic.synth import SynthSettings, synthesize
+
+STAGES = ["sfm", "undistort", "depth", "fusion", "proxy"]
+
+
+@pytest.fixture(scope="module")
+def capture_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reconstruct")
+    synthesize(root / "capture", SynthSettings(scene="torus", layout="octa:1", size=(256, 192)), progress=False)
+    return root / "capture"
+
+
+@pytest.fixture(scope="module")
+def given(capture_dir):
+    work = capture_dir.parent / "work"
+    report = reconstruct(capture_dir, work, ReconstructOptions(proxy_faces=(300, 1200)), progress=False)
+    return work, report
+
+
+def test_given_poses_pipeline_writes_the_work_layout_and_a_full_report(given):
+    work, report = given
+    assert report["poses"] == "given" and report["registered"] == 18 and not report["unregistered"]
+    for name in STAGES:
+        stage = report["stages"][name]
+        assert stage["status"] == "done" and stage["wall_s"] > 0 and stage["peak_rss_mb"] > 50
+    views = read_capture(work)  # sparse/ pinhole + undistorted images/, readable as a capture
+    assert len(views) == 18 and all(v.camera.is_pinhole for v in views)
+    assert all(v.has("depth") and v.depth.shape == (192, 256) for v in views)
+    assert (work / "mesh" / "dense.ply").is_file()
+    assert sorted(p.name for p in (work / "proxy").glob("*.ply")) == ["lod_1200.ply", "lod_300.ply"]
+    levels = report["stages"]["proxy"]["statistics"]["levels"]
+    assert levels["lod_1200.ply"]["error_to_dense"]["chamfer"] < levels["lod_300.ply"]["error_to_dense"]["chamfer"]
+
+
+def test_given_poses_reconstruction_against_ground_truth(given, capture_dir):
+    work, _ = given
+    e = evaluate_reconstruction(work, capture_dir)
+    print({k: v for k, v in e["depth"].items() if k != "per_view"}, e["mesh"])
+    assert e["poses"]["relative_rotation_deg"]["max"] < 1e-6  # given poses are kept exactly
+    assert abs(e["alignment"]["scale"] - 1) < 1e-9
+    assert e["depth"]["median_abs_relative"] < 0.01 and e["depth"]["valid"] > 0.6
+    assert e["mesh"]["accuracy_mean"] < 0.01 and e["mesh"]["chamfer"] < 0.02
+    assert e["proxy"]["lod_1200.ply"]["chamfer"] < 0.03
+
+
+def test_a_reconstruction_bakes_into_an_impostor(given, tmp_path):
+    work, _ = given
+    bundle = bake(work, tmp_path / "bundle", progress=False)
+    assert len(bundle.views) == 18 and [p.faces for p in bundle.proxies] == [300, 1200]
+
+
+def test_rerun_skips_what_is_up_to_date_and_redoes_what_changed(given, capture_dir):
+    work, _ = given
+    stamp = (work / "depth" / "view_000.npy").stat().st_mtime_ns
+    again = reconstruct(capture_dir, work, ReconstructOptions(proxy_faces=(300, 1200)), progress=False)
+    assert all(again["stages"][name]["skipped"] for name in STAGES)
+    assert (work / "depth" / "view_000.npy").stat().st_mtime_ns == stamp
+    coarser = ReconstructOptions(proxy_faces=(300, 1200))
+    coarser.fusion.voxels = 192
+    changed = reconstruct(capture_dir, work, coarser, progress=False)
+    assert [changed["stages"][n]["skipped"] for n in STAGES] == [True, True, True, False, False]
+    assert changed["stages"]["fusion"]["statistics"]["options"]["voxels"] == 192
+
+
+def test_a_failing_stage_keeps_what_came_before_and_the_rerun_resumes(capture_dir, tmp_path):
+    work = tmp_path / "work"
+    impossible = ReconstructOptions(depth_views=4)
+    impossible.mvs.min_ncc = 1.5  # no match can pass: every depth map is empty
+    with pytest.raises(CaptureError, match="depth"):
+        reconstruct(capture_dir, work, impossible, progress=False)
+    report = json.loads((work / "report.json").read_text())
+    assert report["stages"]["depth"]["status"] == "done" and report["stages"]["fusion"]["status"] == "failed"
+    assert (work / "sparse" / "images.txt").is_file() and len(list((work / "images").iterdir())) == 18
+    resumed = reconstruct(capture_dir, work, ReconstructOptions(depth_views=4), progress=False)
+    assert resumed["stages"]["sfm"]["skipped"] and resumed["stages"]["undistort"]["skipped"]
+    assert not resumed["stages"]["depth"]["skipped"] and len(resumed["depth_views"]) == 4
+
+
+def test_sfm_on_the_temple_photographs_against_their_calibration(shared_data, tmp_path):
+    folder = shared_data / "middlebury" / "templeSparseRing"
+    names = sorted(p.name for p in folder.glob("*.png"))
+    stats = run_sfm(folder, names, tmp_path, options=SfmOptions(), progress=False)
+    from capture import read_model
+
+    e = pose_errors(read_model(tmp_path / "model"), read_middlebury(folder / "templeSR_par.txt"))
+    print(e["relative_rotation_deg"], stats["cameras"], stats["principal_point_refined"])
+    assert stats["registered"] == 16 and e["registered"] == 16
+    assert e["relative_rotation_deg"]["median"] < 0.3
+
+
+def _images(folder, pictures):
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, picture in enumerate(pictures):
+        cv2.imwrite(str(folder / f"im_{i}.png"), picture)
+    return folder
+
+
+def test_bad_input_is_named(capture_dir, tmp_path, rng):
+    with pytest.raises(CaptureError, match="at least two images.*im_0.png"):
+        reconstruct(_images(tmp_path / "one", [np.zeros((64, 64), np.uint8)]), tmp_path / "w1", progress=False)
+
+    corrupt = _images(tmp_path / "corrupt", [rng.integers(0, 255, (64, 64), dtype=np.uint8)] * 2)
+    (corrupt / "im_1.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    with pytest.raises(CaptureError, match="unreadable or corrupt images: im_1.png"):
+        reconstruct(corrupt, tmp_path / "w2", progress=False)
+
+    blank = _images(tmp_path / "blank", [np.full((120, 160), 128, np.uint8)] * 3)
+    with pytest.raises(CaptureError, match="SIFT features.*im_0.png, im_1.png, im_2.png"):
+        reconstruct(blank, tmp_path / "w3", progress=False)
+    assert (tmp_path / "w3" / "sfm" / "database.db").is_file()  # what was computed stays
+    assert json.loads((tmp_path / "w3" / "report.json").read_text())["stages"]["sfm"]["status"] == "failed"
+
+    noise = _images(tmp_path / "noise", [cv2.GaussianBlur(rng.integers(0, 255, (240, 320), dtype=np.uint8), (0, 0), 2)
+                                         for _ in range(3)])
+    with pytest.raises(CaptureError, match="no two images overlap"):
+        reconstruct(noise, tmp_path / "w4", progress=False)
+
+    same = _images(tmp_path / "same", [cv2.imread(str(capture_dir / "images" / "view_000.png"))] * 3)
+    with pytest.raises(CaptureError, match="registered no images|registered [01] image"):
+        reconstruct(same, tmp_path / "w5", progress=False)
+
+    with pytest.raises(CaptureError, match="--poses given needs a capture"):
+        reconstruct(_images(tmp_path / "plain", [np.zeros((8, 8), np.uint8)] * 2), tmp_path / "w6",
+                    ReconstructOptions(poses="given"), progress=False)
+    with pytest.raises(ValueError, match="poses must be one of"):
+        ReconstructOptions(poses="guess")
