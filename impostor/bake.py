@@ -133,7 +133,8 @@ def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[Refe
 
 def _given_proxies(source: Path) -> list[Mesh]:
     folder = source / "proxy"
-    return [outward(read_mesh(p).with_normals()) for p in sorted(folder.glob("*.ply"))] if folder.is_dir() else []
+    meshes = [outward(read_mesh(p).with_normals()) for p in folder.glob("*.ply")] if folder.is_dir() else []
+    return sorted(meshes, key=lambda m: len(m.faces))
 
 
 def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,

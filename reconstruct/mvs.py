@@ -16,7 +16,7 @@ depth and confidence (H, W) float32, depth 0 where invalid.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -233,7 +233,7 @@ def select_neighbours(reconstruction, image_id: int, count: int, min_angle_deg: 
     """The `count` registered images best suited to stereo with `image_id`: most shared sparse points
     seen at a triangulation angle in [min_angle_deg, max_angle_deg], weighted up to 10 degrees
     (COLMAP's view selection in spirit); too few of those (sparse tracks from given poses), then the
-    images whose optical axes are closest in angle, within the same bounds."""
+    images whose optical axes are closest in angle, up to 90 degrees."""
     image = reconstruction.images[image_id]
     center = image.projection_center()
     scores: dict[int, float] = {}
@@ -260,31 +260,28 @@ def select_neighbours(reconstruction, image_id: int, count: int, min_angle_deg: 
                 continue
             cos = float(np.clip(axis @ other.cam_from_world().rotation.matrix()[2], -1, 1))
             angle = np.degrees(np.arccos(cos))
-            if min_angle_deg <= angle <= max_angle_deg:
+            if min_angle_deg <= angle <= 90.0:
                 by_angle.append((angle, other.image_id))
         chosen += [i for _, i in sorted(by_angle)[:count - len(chosen)]]
     return chosen
 
 
 def depth_range(reconstruction, image_id: int) -> tuple[float, float] | None:
-    """Near and far depth of the sparse points the image sees (1st/99th percentile, widened); with
-    fewer than 10 of those, of every sparse point projecting into it."""
+    """Near and far depth of the sparse points in the image's view frustum (1st/99th percentile,
+    widened). All of them, not only those it observes: with few tracks (given poses, small images)
+    its own points can cover a sliver of the object's depth."""
     image = reconstruction.images[image_id]
     camera = reconstruction.cameras[image.camera_id]
     R = image.cam_from_world().rotation.matrix()
     t = np.asarray(image.cam_from_world().translation)
-    seen = [reconstruction.points3D[p.point3D_id].xyz for p in image.points2D if p.has_point3D()]
-    z = np.array(seen).reshape(-1, 3) @ R[2] + t[2]
-    z = z[z > 0]
-    if len(z) < 10:
-        points = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
-        cam = points @ R.T + t
-        K = camera.calibration_matrix()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]
-            v = K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]
-        inside = (cam[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < camera.width) & (v < camera.height)
-        z = cam[inside, 2]
+    points = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
+    cam = points @ R.T + t
+    K = camera.calibration_matrix()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]
+        v = K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]
+    inside = (cam[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < camera.width) & (v < camera.height)
+    z = cam[inside, 2]
     if len(z) < 3:
         return None
     near, far = np.percentile(z, [1, 99])
@@ -354,7 +351,7 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
         if raw.is_file() and conf.is_file():
             per_view[name] = info
             continue
-        if len(neighbours) < options.best_of or span is None:
+        if len(neighbours) < 2 or span is None:
             depth = confidence = np.zeros((camera.height, camera.width), np.float32)
             info["skipped"] = "too few neighbour views or sparse points"
         else:
@@ -362,7 +359,8 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
             others = [(load(model.images[i].name),) + _geometry(model.images[i], model.cameras[model.images[i].camera_id])
                       for i in neighbours]
             t0 = time.perf_counter()
-            depth, confidence = plane_sweep(load(name), K, R, t, others, span[0], span[1], options, device)
+            usable = replace(options, best_of=min(options.best_of, len(others)))
+            depth, confidence = plane_sweep(load(name), K, R, t, others, span[0], span[1], usable, device)
             info["seconds"] = round(time.perf_counter() - t0, 3)
         write_npy(raw, depth)
         write_npy(conf, confidence)

@@ -188,10 +188,11 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
         folder = work / "proxy"
         shutil.rmtree(folder, ignore_errors=True)  # LODs of an earlier run with other targets must not linger
         levels = {}
-        for mesh, error in proxy_lods(read_mesh(work / "mesh" / "dense.ply"), options.proxy_faces, options.proxy_error,
-                                      options.proxy_cluster_cells):
-            mesh.write_ply(folder / f"lod_{len(mesh.faces)}.ply")
-            levels[f"lod_{len(mesh.faces)}.ply"] = {"triangles": len(mesh.faces), "error_to_dense": error}
+        lods = proxy_lods(read_mesh(work / "mesh" / "dense.ply"), options.proxy_faces, options.proxy_error,
+                          options.proxy_cluster_cells)
+        for name, (mesh, error) in lods.items():
+            mesh.write_ply(folder / name)
+            levels[name] = {"triangles": len(mesh.faces), "error_to_dense": error}
         return {"levels": levels}
 
     report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error,

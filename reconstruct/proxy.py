@@ -27,10 +27,11 @@ def presimplify(mesh: Mesh, cells: int) -> Mesh:
 
 
 def proxy_lods(dense: Mesh, faces: tuple[int, ...], error_budget: float | None = None,
-               cluster_cells: int = 100) -> list[tuple[Mesh, dict]]:
-    """Levels of detail at `faces` triangles, plus, with `error_budget` (Chamfer distance as a fraction
-    of the bounding-box diagonal), the smallest level within it. Each with its error to `dense`.
-    cluster_cells = 0 decimates the dense mesh directly."""
+               cluster_cells: int = 100) -> dict[str, tuple[Mesh, dict]]:
+    """File name -> (mesh, error to `dense`) of the levels of detail at `faces` triangles
+    (lod_<target>.ply; decimation may land a few triangles short) plus, with `error_budget` (Chamfer
+    distance as a fraction of the bounding-box diagonal), the smallest level within it
+    (lod_budget.ply). cluster_cells = 0 decimates the dense mesh directly."""
     if any(int(n) < 4 for n in faces):
         raise ValueError(f"proxy triangle counts must be at least 4, got {list(faces)}")
     points, _ = surface_samples(dense, _SAMPLES)
@@ -39,10 +40,12 @@ def proxy_lods(dense: Mesh, faces: tuple[int, ...], error_budget: float | None =
         clustered = presimplify(dense, cluster_cells)
         if len(clustered.faces) > 2 * max(faces):  # a coarser grid than the largest level needs: skip it
             base = clustered
-    lods = [(m, surface_error(m, points, dense, dense.diagonal)) for m in simplify_lods(base, tuple(faces))]
+    targets = sorted(int(n) for n in faces)
+    lods = {f"lod_{n}.ply": (m, surface_error(m, points, dense, dense.diagonal))
+            for n, m in zip(targets, simplify_lods(base, tuple(targets)))}
     if error_budget is not None:
-        lods.append(smallest_within(base, points, dense, error_budget))
-    return sorted(lods, key=lambda item: len(item[0].faces))
+        lods["lod_budget.ply"] = smallest_within(base, points, dense, error_budget)
+    return lods
 
 
 def smallest_within(base: Mesh, points: np.ndarray, dense: Mesh, error_budget: float) -> tuple[Mesh, dict]:

@@ -59,10 +59,10 @@ class SfmOptions:
 
 
 def quiet_colmap() -> None:
-    """COLMAP's glog INFO lines would drown the progress bars; keep warnings and errors."""
+    """COLMAP's glog INFO and WARNING lines would drown the progress bars; errors still show."""
     import pycolmap
 
-    pycolmap.logging.minloglevel = 1
+    pycolmap.logging.minloglevel = 2
 
 
 def choose_matcher(count: int, ordered: bool, has_pose_priors: bool, options: SfmOptions) -> str:

@@ -61,7 +61,7 @@ def test_given_poses_reconstruction_against_ground_truth(given, capture_dir):
 def test_a_reconstruction_bakes_into_an_impostor(given, tmp_path):
     work, _ = given
     bundle = bake(work, tmp_path / "bundle", progress=False)
-    assert len(bundle.views) == 18 and [p.faces for p in bundle.proxies] == [300, 1200]
+    assert len(bundle.views) == 18 and [abs(p.faces - n) <= 5 for p, n in zip(bundle.proxies, (300, 1200))] == [True] * 2
 
 
 def test_rerun_skips_what_is_up_to_date_and_redoes_what_changed(given, capture_dir):
