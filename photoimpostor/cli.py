@@ -186,9 +186,11 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench_impostor import bench_impostor
-
-    bench_impostor(Path(args.out), quick=args.quick, progress=not args.quiet)
+    if args.bench == "impostor":
+        from .bench_impostor import bench_impostor as run_bench
+    else:
+        from .bench_reconstruct import bench_reconstruct as run_bench
+    run_bench(Path(args.out), quick=args.quick, progress=not args.quiet)
     return 0
 
 
@@ -208,14 +210,37 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _demo_renders(bundle, truth, rows, label: str) -> list[np.ndarray]:
+    """Render `bundle` at the held-out ground-truth views with each (method, options); print the
+    figures; return one image strip per method."""
+    from impostor.metrics import compare
+    from impostor.render import render
+
+    strips = []
+    for method, options in rows:
+        figures, images = [], []
+        t = time.perf_counter()
+        for v in truth:
+            r = render(bundle, v.camera, v.pose, method, options)
+            figures.append(compare(v.image / 255.0, v.depth, r.color, r.depth))
+            images.append((np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8))
+        ms = (time.perf_counter() - t) * 1e3 / len(truth)
+        strips.append(np.hstack(images))
+        print(f"demo: {label} {method:>8} ({options.proxy_faces}-face proxy) on {len(truth)} held-out views: interior "
+              f"PSNR {np.mean([f['psnr_interior'] for f in figures]):.2f} dB, "
+              f"IoU {np.mean([f['iou'] for f in figures]):.3f}, {ms:.0f} ms/frame")
+    return strips
+
+
 def _demo_impostor(out: Path, args, capture) -> None:
-    """Bake the capture, render held-out cameras with each method, compare with their ground truth."""
+    """Bake the capture (GT depth) and a reconstruction of it (MVS depth, fused mesh, proxies from
+    the reconstruct stage), render held-out cameras with each method, compare with their ground truth."""
     from capture import write_model
     from capture.files import write_image
     from impostor.bake import bake
     from impostor.methods import RenderOptions
-    from impostor.metrics import compare
-    from impostor.render import render
+    from reconstruct.evaluate import evaluate_reconstruction
+    from reconstruct.pipeline import ReconstructOptions, reconstruct
     from sample_synthetic.synth import synthesize
 
     from .bench_impostor import held_out_model
@@ -230,21 +255,24 @@ def _demo_impostor(out: Path, args, capture) -> None:
                        progress=False)
     rows = [("vdtm", RenderOptions(proxy_faces=8000)), ("perpixel", RenderOptions(proxy_faces=8000)),
             ("refine", RenderOptions(proxy_faces=2000))]
-    strip = [np.hstack([v.image for v in truth])]
-    for method, options in rows:
-        figures, images = [], []
-        t = time.perf_counter()
-        for v in truth:
-            r = render(bundle, v.camera, v.pose, method, options)
-            figures.append(compare(v.image / 255.0, v.depth, r.color, r.depth))
-            images.append((np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8))
-        ms = (time.perf_counter() - t) * 1e3 / len(truth)
-        strip.append(np.hstack(images))
-        print(f"demo: {method:>8} ({options.proxy_faces}-face proxy) on {len(truth)} held-out views: interior PSNR "
-              f"{np.mean([f['psnr_interior'] for f in figures]):.2f} dB, IoU {np.mean([f['iou'] for f in figures]):.3f},"
-              f" {ms:.0f} ms/frame")
+    strip = [np.hstack([v.image for v in truth])] + _demo_renders(bundle, truth, rows, "GT depth")
+
+    t = time.perf_counter()
+    report = reconstruct(capture.root, out / "work", ReconstructOptions(proxy_faces=(2000, 8000)),
+                         progress=not args.quiet)
+    e = evaluate_reconstruction(out / "work", capture.root)
+    print(f"demo: reconstructed {report['registered']} views ({report['poses']} poses) in {out / 'work'} "
+          f"({time.perf_counter() - t:.1f} s): depth median error {100 * e['depth']['median_abs_relative']:.2f} %, "
+          f"{100 * e['depth']['valid']:.0f} % of object pixels valid; dense mesh Chamfer "
+          f"{100 * e['mesh']['chamfer']:.3f} % and 2k proxy {100 * e['proxy']['lod_2000.ply']['chamfer']:.3f} % of the "
+          f"GT diagonal")
+    rebuilt = bake(out / "work", out / "bundle_reconstructed", progress=not args.quiet)
+    rows = [("perpixel", RenderOptions(proxy_faces=rebuilt.proxies[-1].faces)),
+            ("refine", RenderOptions(proxy_faces=rebuilt.proxies[0].faces))]
+    strip += _demo_renders(rebuilt, truth, rows, "MVS depth")
     path = write_image(out / "held_out_comparison.png", np.vstack(strip))
-    print(f"demo: ground truth (top row) and vdtm / perpixel / refine below: {path}")
+    print(f"demo: ground truth (top row), vdtm / perpixel / refine from GT depth, then perpixel / refine from "
+          f"the reconstruction: {path}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -315,14 +343,15 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "the sparse points (default: all registered)")
     p.add_argument("--matcher", choices=MATCHERS, default="auto",
                    help="image pairing (default: sequential for hand-held frames, exhaustive up to 300 images)")
-    p.add_argument("--mapper", choices=MAPPERS, default="incremental", help="SfM mapper (default: %(default)s)")
+    p.add_argument("--mapper", choices=MAPPERS, default="incremental",
+                   help="SfM mapper (default: %(default)s, see bench reconstruct)")
     p.add_argument("--camera-model", default="SIMPLE_RADIAL",
                    help="camera model to estimate (default: %(default)s, one camera per image size)")
     p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
     p.add_argument("--max-features", type=int, default=16384, help="SIFT features per image (default: %(default)s)")
     p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
     p.add_argument("--neighbours", type=int, default=4, help="views compared per depth map (default: %(default)s)")
-    p.add_argument("--planes", type=int, default=96, help="depth planes of the sweep (default: %(default)s)")
+    p.add_argument("--planes", type=int, default=48, help="depth planes of the half-resolution sweep (default: %(default)s)")
     p.add_argument("--voxels", type=int, default=384, help="TSDF voxels along the scene diagonal (default: %(default)s)")
     p.add_argument("--proxy-faces", type=int, nargs="+", default=list(DEFAULT_PROXY_FACES),
                    help="proxy LOD triangle counts (default: %(default)s)")
@@ -348,11 +377,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="runs/bench-impostor", help="output folder (default: %(default)s)")
     b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
     b.set_defaults(func=cmd_bench)
+    b = bench.add_parser("reconstruct", parents=[quiet], help="reconstruction stages: run time against pose, depth "
+                                                               "and proxy error (COLMAP defaults as baseline)")
+    b.add_argument("--out", default="runs/bench-reconstruct", help="output folder (default: %(default)s)")
+    b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
+    b.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("demo", parents=[quiet], help="the built-in default run on a synthetic scene: synth, bake, render, compare",
+    p = sub.add_parser("demo", parents=[quiet], help="the built-in default run on a synthetic scene: synth, bake, "
+                                                    "reconstruct, render, compare",
                        description="Generate the default synthetic capture (with a ground-truth summary), bake it "
                                    "into an impostor, render held-out cameras with vdtm, perpixel and refine, and "
-                                   "compare them with the ground truth there. Reconstruction joins as it lands.")
+                                   "compare them with the ground truth there; then reconstruct the capture "
+                                   "(calibrated poses: triangulation, MVS depth, fusion, proxies), bake that and "
+                                   "compare it too.")
     _add_synth_options(p)
     p.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
     p.set_defaults(func=cmd_demo)

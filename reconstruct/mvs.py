@@ -32,9 +32,9 @@ _RANGE_MARGIN = 0.1       # widen the sparse depth range by this fraction each s
 @dataclass
 class MvsOptions:
     neighbours: int = 4        # views compared with each reference view
-    planes: int = 96           # depth planes of the half-resolution sweep
+    planes: int = 48           # depth planes of the half-resolution sweep
     refine_steps: int = 9      # per-pixel hypotheses of the full-resolution pass (odd)
-    window: int = 11           # ZNCC window side at full resolution (pixels, odd)
+    window: int = 9            # ZNCC window side at full resolution (pixels, odd)
     coarse_window: int = 7     # ... at half resolution (covers 14 full-resolution pixels)
     best_of: int = 3           # neighbour scores averaged per plane (the best ones)
     color: bool = True         # ZNCC over the RGB window (luminance alone loses chroma texture)

@@ -31,13 +31,15 @@ def proxy_lods(dense: Mesh, faces: tuple[int, ...], error_budget: float | None =
     """File name -> (mesh, error to `dense`) of the levels of detail at `faces` triangles
     (lod_<target>.ply; decimation may land a few triangles short) plus, with `error_budget` (Chamfer
     distance as a fraction of the bounding-box diagonal), the smallest level within it
-    (lod_budget.ply). cluster_cells = 0 decimates the dense mesh directly."""
+    (lod_budget.ply). The clustering grid is `cluster_cells` for an 8k largest level and grows with
+    its square root above that (a surface's triangle count goes with the grid squared);
+    cluster_cells = 0 decimates the dense mesh directly."""
     if any(int(n) < 4 for n in faces):
         raise ValueError(f"proxy triangle counts must be at least 4, got {list(faces)}")
     points, _ = surface_samples(dense, _SAMPLES)
     base = dense
     if cluster_cells and len(dense.faces) > 10 * max(faces):
-        clustered = presimplify(dense, cluster_cells)
+        clustered = presimplify(dense, int(np.ceil(cluster_cells * max(1.0, np.sqrt(max(faces) / 8000)))))
         if len(clustered.faces) > 2 * max(faces):  # a coarser grid than the largest level needs: skip it
             base = clustered
     targets = sorted(int(n) for n in faces)

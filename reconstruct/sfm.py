@@ -9,8 +9,10 @@ features' own bias (on the synthetic torus, bundle adjustment started *at the tr
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -29,6 +31,9 @@ PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that ju
 @dataclass
 class SfmOptions:
     matcher: str = "auto"
+    # incremental by measurement: on the 18-view torus (45 degrees apart) global mapping "registers"
+    # all views with relative rotations tens of degrees off at sub-pixel reprojection error, where
+    # incremental registers 5 correctly; on the 66-view one both register all, equally accurate
     mapper: str = "incremental"
     camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per image size
     fix_intrinsics: bool = False          # keep given intrinsics fixed while estimating poses
@@ -189,6 +194,21 @@ def _model_from_database(database: Path, prior: SparseModel):
     return model
 
 
+@contextlib.contextmanager
+def _stderr_silenced():
+    """pycolmap.bundle_adjustment logs its INFO heading whatever minloglevel says; glog writes to
+    file descriptor 2, so that is what is muted (failures still raise Python exceptions)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def _bundle_adjust(reconstruction, options: SfmOptions, fix_poses: bool, fix_intrinsics: bool,
                    principal_point: bool = False) -> None:
     import pycolmap
@@ -200,7 +220,8 @@ def _bundle_adjust(reconstruction, options: SfmOptions, fix_poses: bool, fix_int
     ba.refine_focal_length = ba.refine_extra_params = not fix_intrinsics
     ba.refine_principal_point = principal_point and not fix_intrinsics
     ba.refine_rig_from_world = not fix_poses
-    pycolmap.bundle_adjustment(reconstruction, ba)
+    with _stderr_silenced():
+        pycolmap.bundle_adjustment(reconstruction, ba)
 
 
 def refine(reconstruction, options: SfmOptions, fix_poses: bool, fix_intrinsics: bool):
@@ -291,6 +312,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     mapping_dir = out_dir / "mapping"
     shutil.rmtree(mapping_dir, ignore_errors=True)
     mapping_dir.mkdir()
+    mapper_used = "triangulation (given poses)"
     if poses == "given":
         steps.set_postfix_str("triangulation")
         triangulation = pycolmap.IncrementalPipelineOptions()
@@ -309,6 +331,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         if not models:
             raise CaptureError(f"SfM registered no images (mapper {options.mapper}); images: {', '.join(names)}")
         model = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))
+        mapper_used = options.mapper
     shutil.rmtree(mapping_dir, ignore_errors=True)
     steps.update()
 
@@ -324,7 +347,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     if len(registered) < 2:
         raise CaptureError(f"SfM registered {len(registered)} image(s); a model needs two. Images: {', '.join(names)}")
     return {
-        "matcher": matcher, "mapper": "triangulation (given poses)" if poses == "given" else options.mapper,
+        "matcher": matcher, "mapper": mapper_used,
         "options": asdict(options), "images": len(names), "registered": len(registered),
         "unregistered": unregistered_reasons(names, registered, features, links),
         "features_median": int(np.median(list(features.values()))),

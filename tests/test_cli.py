@@ -35,9 +35,11 @@ def test_synth_layout_then_synth_at_its_cameras(tmp_path):
 
 
 def test_demo_prints_a_summary(tmp_path):
-    out = run("demo", "--size", "96x72", "--layout", "octa:0", "--out", str(tmp_path)).stdout
-    assert "6 views" in out and "median relative residual" in out
+    out = run("demo", "--size", "160x120", "--layout", "octa:1", "--out", str(tmp_path)).stdout
+    assert "18 views" in out and "median relative residual" in out
+    assert "reconstructed 18 views (given poses)" in out and "MVS depth" in out
     assert (tmp_path / "capture_preview.png").stat().st_size > 1000
+    assert (tmp_path / "work" / "report.json").is_file() and (tmp_path / "bundle_reconstructed" / "manifest.json").is_file()
 
 
 def test_bad_arguments_name_the_parameter(tmp_path):
@@ -83,3 +85,29 @@ def test_evaluate_poses_against_middlebury(shared_data, tmp_path):
     report = json.loads((tmp_path / "e.json").read_text())
     poses = report["poses"]
     assert poses["registered"] == 16 and poses["relative_rotation_deg"]["max"] < 1e-6 and "registered" in out
+
+
+def test_reconstruct_then_evaluate(tmp_path):
+    run("synth", "--layout", "octa:1", "--size", "192x144", "--out", str(tmp_path / "cap"))
+    out = run("reconstruct", str(tmp_path / "cap"), "--out", str(tmp_path / "work"), "--depth-views", "6",
+              "--proxy-faces", "400", "1600").stdout
+    assert "18/18 images registered (given poses); depth for 6 views" in out and "1600 triangles" in out
+    again = run("reconstruct", str(tmp_path / "cap"), "--out", str(tmp_path / "work"), "--depth-views", "6",
+                "--proxy-faces", "400", "1600").stdout
+    assert again.count("(up to date)") == 5
+    out = run("evaluate", str(tmp_path / "work"), "--truth", str(tmp_path / "cap"), "--json", str(tmp_path / "e.json")).stdout
+    report = json.loads((tmp_path / "e.json").read_text())
+    assert report["depth"]["views"] == 6 and report["depth"]["median_abs_relative"] < 0.01
+    assert set(report["proxy"]) == {"lod_400.ply", "lod_1600.ply"} and "chamfer" in out
+    p = run("reconstruct", str(tmp_path / "cap" / "images" / "view_000.png"), "--out", str(tmp_path / "w2"), check=False)
+    assert p.returncode == 2 and "view_000.png: folder not found" in p.stderr
+
+
+def test_bench_reconstruct_quick_writes_json_and_plots(tmp_path):
+    run("bench", "reconstruct", "--quick", "--out", str(tmp_path))
+    results = json.loads((tmp_path / "bench_reconstruct.json").read_text())
+    assert {r["setting"] for r in results["sfm"]} >= {"COLMAP defaults", "ours"}
+    assert all(r["median_abs_relative"] < 0.02 for r in results["mvs"])
+    assert any(r["variant"].startswith("GT mesh") for r in results["proxy"])
+    for plot in ("time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png"):
+        assert (tmp_path / plot).stat().st_size > 10_000

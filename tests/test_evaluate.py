@@ -64,3 +64,40 @@ def test_middlebury_calibration_reads(shared_data):
     for _, name, cid, pose in m.images:
         uv, z = m.cameras[cid].project(pose.apply(center))
         assert z > 0 and 0 < uv[0] < 640 and 0 < uv[1] < 480, name
+
+
+def test_mesh_errors_of_a_mesh_against_itself_and_a_shifted_copy():
+    import open3d as o3d
+
+    from capture.mesh import Mesh
+    from reconstruct.evaluate import mesh_errors
+
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=40)
+    mesh = Mesh(np.asarray(sphere.vertices), np.asarray(sphere.triangles))
+    same = mesh_errors(mesh, mesh, samples=20_000)
+    assert same["chamfer"] < 1e-6 and same["precision_0.005"] == 1.0 and same["recall_0.005"] == 1.0
+    shift = 0.01 * mesh.diagonal  # 1 % of the diagonal along x
+    moved = mesh_errors(Mesh(mesh.vertices + [shift, 0, 0], mesh.faces), mesh, samples=20_000)
+    # a sphere shifted by d: the mean distance between the surfaces is d * E|cos| = d / 2
+    assert moved["accuracy_mean"] == pytest.approx(0.005, rel=0.05)
+    assert moved["chamfer"] == pytest.approx(0.005, rel=0.05)
+
+
+def test_depth_errors_scale_and_count_invalid_pixels(tmp_path):
+    from capture import Camera, Capture, View, write_capture
+    from reconstruct.evaluate import depth_errors
+
+    camera = Camera.pinhole(50, 50, 16, 12, 32, 24)
+    truth_depth = np.full((24, 32), 2.0, np.float32)
+    truth_depth[:, :4] = 0  # background
+    image = np.zeros((24, 32, 3), np.uint8)
+    estimate = truth_depth / 4  # an SfM world 4x smaller
+    estimate[0, 10] *= 1.02     # one pixel 2 % off
+    estimate[1, 10:15] = 0      # five object pixels without depth
+    truth = Capture([View("a.png", camera, Pose.identity(), image=image, depth=truth_depth)])
+    write_capture(Capture([View("a.png", camera, Pose.identity(), image=image, depth=estimate)]), tmp_path)
+    e = depth_errors(tmp_path, truth, scale=4.0)
+    objects = 24 * 28
+    assert e["valid"] == pytest.approx((objects - 5) / objects)
+    assert e["within_tolerance"] == pytest.approx((objects - 6) / objects)
+    assert e["median_abs_relative"] < 1e-6

@@ -139,3 +139,18 @@ def test_bad_input_is_named(capture_dir, tmp_path, rng):
                     ReconstructOptions(poses="given"), progress=False)
     with pytest.raises(ValueError, match="poses must be one of"):
         ReconstructOptions(poses="guess")
+
+
+def test_the_matcher_follows_the_capture():
+    from reconstruct.sfm import choose_matcher
+
+    auto = SfmOptions()
+    assert choose_matcher(66, ordered=False, has_pose_priors=False, options=auto) == "exhaustive"
+    assert choose_matcher(66, ordered=True, has_pose_priors=False, options=auto) == "sequential"
+    assert choose_matcher(1000, ordered=False, has_pose_priors=True, options=auto) == "spatial"
+    assert choose_matcher(1000, ordered=False, has_pose_priors=False,
+                          options=SfmOptions(vocab_tree="tree.bin")) == "vocabtree"
+    assert choose_matcher(10, ordered=True, has_pose_priors=False,
+                          options=SfmOptions(matcher="exhaustive")) == "exhaustive"
+    with pytest.raises(ValueError, match="vocabulary tree"):
+        SfmOptions(matcher="vocabtree")

@@ -1,0 +1,280 @@
+"""`photoimpostor bench reconstruct`: run time against error for each reconstruction stage.
+
+- SfM (poses estimated): synthetic torus octa:2 (66 views), octa:1 (18), and the real
+  templeSparseRing photographs (16, against their measured calibration); COLMAP's defaults as a
+  baseline row in the same run, then our settings and variations (mapper, features, refinement,
+  image size).
+- MVS: depth for coverage-chosen views of the torus octa:2 at the true poses (so that only the
+  stereo is judged), over planes, refinement steps, neighbours, window and colour.
+- Fusion and proxy: from the default depth of 18 views, TSDF voxel counts, and decimation targets
+  with and without the vertex-clustering pass, against the GT mesh; the GT mesh decimated to the
+  same counts is the floor.
+Writes bench_reconstruct.json and time_vs_pose_error.png, time_vs_depth_error.png,
+triangles_vs_proxy_error.png next to it.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from capture import read_model
+from capture.files import write_json
+from capture.mesh import Mesh, read_mesh, simplify_lods
+from reconstruct.evaluate import depth_errors, mesh_errors, pose_errors, read_middlebury, similarity_to_truth
+from reconstruct.fusion import FusionOptions, fuse
+from reconstruct.mvs import MvsOptions, coverage_views, dense_depth
+from reconstruct.pipeline import read_source
+from reconstruct.proxy import proxy_lods
+from reconstruct.sfm import SfmOptions, quiet_colmap, run_sfm
+from reconstruct.undistort import undistort
+from sample_synthetic.synth import SynthSettings, synthesize
+
+TEMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "middlebury" / "templeSparseRing"
+
+
+def colmap_defaults(images_dir: Path, names: list[str], out: Path):
+    """pycolmap as it comes: default SIFT and matching, incremental mapping, one SIMPLE_RADIAL camera."""
+    import pycolmap
+
+    quiet_colmap()
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    pycolmap.extract_features(out / "database.db", images_dir, image_names=names,
+                              camera_mode=pycolmap.CameraMode.SINGLE)
+    pycolmap.match_exhaustive(out / "database.db")
+    models = pycolmap.incremental_mapping(out / "database.db", images_dir, out / "mapping")
+    if not models:
+        return None
+    best = max(models.values(), key=lambda m: m.num_reg_images())
+    best.write_text(out)
+    return read_model(out)
+
+
+def _sfm_row(dataset: str, setting: str, images_dir: Path, names, truth, out: Path, options: SfmOptions | None,
+             prior=None) -> dict:
+    t = time.perf_counter()
+    if options is None:
+        model = colmap_defaults(images_dir, names, out)
+    else:
+        try:
+            run_sfm(images_dir, names, out, prior, "estimate", options=options, progress=False)
+            model = read_model(out / "model")
+        except Exception as e:  # a failed setting is a result too
+            print(f"  {dataset} {setting}: failed: {e}")
+            model = None
+    seconds = time.perf_counter() - t
+    row = {"dataset": dataset, "setting": setting, "seconds": seconds, "images": len(names)}
+    if model is not None:
+        e = pose_errors(model, truth)
+        row.update({"registered": e["registered"], "rotation_median_deg": e["relative_rotation_deg"]["median"],
+                    "rotation_max_deg": e["relative_rotation_deg"]["max"],
+                    "translation_direction_median_deg": e["relative_translation_direction_deg"]["median"],
+                    "ate_fraction": e["ate"]["rmse_fraction_of_extent"]})
+    else:
+        row["registered"] = 0
+    print(f"  {dataset:>12} {setting:<26} {row['registered']:>3}/{len(names)} registered, median rotation "
+          f"{row.get('rotation_median_deg', float('nan')):.4f} deg (max {row.get('rotation_max_deg', float('nan')):.3f}), "
+          f"{seconds:.1f} s", flush=True)
+    return row
+
+
+def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
+    rows = []
+    ours = SfmOptions()
+    for dataset, cap in captures.items():
+        src = read_source(cap)
+        truth = read_model(cap / "sparse")
+        settings = [("COLMAP defaults", None), ("ours", ours)]
+        if not quick:
+            settings += [("ours, global mapper", replace(ours, mapper="global"))]
+        if dataset == "torus octa:2" and not quick:
+            settings += [("ours, no refinement", replace(ours, refine_rounds=0, refine_principal_point="no")),
+                         ("ours, 8192 feat. octave 0", replace(ours, max_features=8192, first_octave=0,
+                                                                peak_threshold=0.0067))]
+        for setting, options in settings:
+            rows.append(_sfm_row(dataset, setting, src.images_dir, src.names, truth,
+                                 out / "sfm" / dataset.replace(" ", "_").replace(":", "") / setting.replace(" ", "_")
+                                 .replace(",", "").replace(".", ""), options))
+    if not TEMPLE.is_dir():
+        print(f"  temple: skipped, {TEMPLE} not found")
+    elif not quick:
+        names = sorted(p.name for p in TEMPLE.glob("*.png"))
+        truth = read_middlebury(TEMPLE / "templeSR_par.txt")
+        for setting, options in (("COLMAP defaults", None), ("ours", ours),
+                                 ("ours, principal point fixed", replace(ours, refine_principal_point="no"))):
+            rows.append(_sfm_row("temple", setting, TEMPLE, names, truth, out / "sfm" / "temple" /
+                                 setting.replace(" ", "_").replace(",", ""), options))
+    return rows
+
+
+def _true_pose_work(capture: Path, work: Path) -> Path:
+    """A WORK folder with the capture's own poses (triangulated tracks), for judging the stereo alone."""
+    if not (work / "sparse" / "images.txt").is_file():
+        src = read_source(capture)
+        run_sfm(src.images_dir, src.names, work / "sfm", read_model(capture / "sparse"), "given", progress=False)
+        undistort(src.images_dir, work / "sfm" / "model", work, progress=False)
+    return work
+
+
+def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
+    import pycolmap
+
+    from capture import read_capture
+
+    work = _true_pose_work(capture, out / "mvs_work")
+    names = coverage_views(pycolmap.Reconstruction(work / "sparse"), views)
+    truth = read_capture(capture)
+    base = MvsOptions()
+    settings = {"ours": base, "gray": replace(base, color=False)}
+    if not quick:
+        settings.update({
+            "48 planes": replace(base, planes=48), "5 refine steps": replace(base, refine_steps=5),
+            "2 neighbours": replace(base, neighbours=2, best_of=2), "6 neighbours": replace(base, neighbours=6, best_of=4),
+            "window 7": replace(base, window=7), "window 15": replace(base, window=15),
+            "no consistency filter": replace(base, consistency=1.0),
+        })
+    rows = []
+    for setting, options in settings.items():
+        shutil.rmtree(work / "mvs", ignore_errors=True)
+        shutil.rmtree(work / "depth", ignore_errors=True)
+        t = time.perf_counter()
+        dense_depth(work, names, options, progress=False)
+        seconds = (time.perf_counter() - t) / len(names)
+        e = depth_errors(work, truth, 1.0)
+        row = {"setting": setting, "seconds_per_view": seconds, "views": len(names),
+               "median_abs_relative": e["median_abs_relative"], "valid": e["valid"],
+               "within_1_percent": e["within_tolerance"], "worst_view_valid": e["worst_view_valid"]}
+        rows.append(row)
+        print(f"  mvs {setting:<22} median {100 * row['median_abs_relative']:.3f} %, valid {row['valid']:.3f}, "
+              f"within 1 % {row['within_1_percent']:.3f}, {seconds:.2f} s/view", flush=True)
+    return rows
+
+
+def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[list[dict], list[dict]]:
+    """TSDF voxel counts and proxy levels from the default MVS depth of `views` coverage-chosen views."""
+    import pycolmap
+
+    work = out / "mvs_work"
+    names = coverage_views(pycolmap.Reconstruction(work / "sparse"), views)
+    shutil.rmtree(work / "mvs", ignore_errors=True)
+    dense_depth(work, names, MvsOptions(), progress=False)
+    gt = read_mesh(capture / "gt" / "mesh.ply")
+    s, R, t = similarity_to_truth(read_model(work / "sparse"), read_model(capture / "sparse"))
+    aligned = lambda m: Mesh(s * m.vertices @ R.T + t, m.faces)
+    fusion_rows, dense = [], {}
+    for voxels in ((192, 384) if quick else (192, 384, 768)):
+        t0 = time.perf_counter()
+        mesh, stats = fuse(work, names, FusionOptions(voxels=voxels), progress=False)
+        seconds = time.perf_counter() - t0
+        e = mesh_errors(aligned(mesh), gt)
+        fusion_rows.append({"voxels": voxels, "seconds": seconds, "triangles": len(mesh.faces), **e})
+        dense[voxels] = mesh
+        print(f"  fusion {voxels} voxels: {len(mesh.faces)} triangles, Chamfer {100 * e['chamfer']:.3f} % "
+              f"(accuracy {100 * e['accuracy_mean']:.3f}, completeness {100 * e['completeness_mean']:.3f}), "
+              f"{seconds:.1f} s", flush=True)
+    targets = (500, 2000, 8000) if quick else (250, 500, 1000, 2000, 4000, 8000, 16000)
+    proxy_rows = []
+    mesh = dense[FusionOptions().voxels]
+    for variant, cells in (("clustered, then quadric", 100), ("quadric only", 0)):
+        t0 = time.perf_counter()
+        lods = proxy_lods(mesh, targets, cluster_cells=cells)
+        seconds = time.perf_counter() - t0
+        for name, (lod, _) in lods.items():
+            e = mesh_errors(aligned(lod), gt, samples=50_000)
+            proxy_rows.append({"variant": variant, "target": int(name[4:-4]), "triangles": len(lod.faces),
+                               "seconds_all_levels": seconds, **e})
+    for n, lod in zip(targets, simplify_lods(gt, targets)):
+        proxy_rows.append({"variant": "GT mesh decimated (floor)", "target": n, "triangles": len(lod.faces),
+                           **mesh_errors(lod, gt, samples=50_000)})
+    for r in proxy_rows:
+        print(f"  proxy {r['variant']:<26} {r['target']:>6} -> {r['triangles']:>6} triangles, Chamfer "
+              f"{100 * r['chamfer']:.3f} % of the diagonal", flush=True)
+    return fusion_rows, proxy_rows
+
+
+def bench_reconstruct(out: Path, quick: bool = False, progress: bool = True) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    size = (320, 240) if quick else (640, 480)
+    captures = {}
+    for layout in (("octa:1",) if quick else ("octa:2", "octa:1")):
+        folder = out / f"torus_{layout.replace(':', '')}_{size[0]}x{size[1]}"
+        synthesize(folder, SynthSettings(scene="torus", layout=layout, size=size), progress=progress)
+        captures[f"torus {layout}"] = folder
+    if not quick:
+        folder = out / "torus_octa2_320x240"
+        synthesize(folder, SynthSettings(scene="torus", layout="octa:2", size=(320, 240)), progress=progress)
+    t0 = time.perf_counter()
+    print("SfM, poses estimated:", flush=True)
+    sfm_rows = _sfm_axis(out, captures, quick)
+    if not quick:
+        src = read_source(folder)
+        sfm_rows.append(_sfm_row("torus octa:2", "ours, 320x240", src.images_dir, src.names,
+                                 read_model(folder / "sparse"), out / "sfm" / "torus_octa2_320", SfmOptions()))
+    dense_capture = captures["torus octa:1" if quick else "torus octa:2"]
+    print("MVS at the true poses:", flush=True)
+    mvs_rows = _mvs_axis(out, dense_capture, 4 if quick else 6, quick)
+    print("Fusion and proxies:", flush=True)
+    fusion_rows, proxy_rows = _fusion_axis(out, dense_capture, 4 if quick else 18, quick)
+    results = {"quick": quick, "size": list(size), "sfm": sfm_rows, "mvs": mvs_rows, "fusion": fusion_rows,
+               "proxy": proxy_rows, "wall_s": time.perf_counter() - t0}
+    write_json(out / "bench_reconstruct.json", results)
+    _plot(results, out)
+    print(f"bench reconstruct: wrote {out / 'bench_reconstruct.json'} and plots in {out} "
+          f"({results['wall_s']:.0f} s)")
+    return results
+
+
+def _plot(results: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for dataset, marker in zip(sorted({r["dataset"] for r in results["sfm"]}), "osD^v"):
+        rows = [r for r in results["sfm"] if r["dataset"] == dataset and "rotation_median_deg" in r]
+        ax.scatter([r["seconds"] for r in rows], [r["rotation_median_deg"] for r in rows], marker=marker, label=dataset)
+        for r in rows:
+            ax.annotate(f"{r['setting']} ({r['registered']}/{r['images']})", (r["seconds"], r["rotation_median_deg"]),
+                        fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_yscale("log")
+    ax.set_xlabel("SfM wall time, s")
+    ax.set_ylabel("median relative rotation error, deg")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "time_vs_pose_error.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for r in results["mvs"]:
+        ax.scatter(r["seconds_per_view"], 100 * r["median_abs_relative"], s=30 + 200 * r["valid"] ** 4)
+        ax.annotate(f"{r['setting']} (valid {r['valid']:.2f})", (r["seconds_per_view"], 100 * r["median_abs_relative"]),
+                    fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("MVS seconds per view")
+    ax.set_ylabel("median absolute relative depth error, %")
+    ax.set_title("depth against GT (marker size: valid fraction of object pixels)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "time_vs_depth_error.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for variant in dict.fromkeys(r["variant"] for r in results["proxy"]):
+        rows = sorted((r for r in results["proxy"] if r["variant"] == variant), key=lambda r: r["triangles"])
+        ax.plot([r["triangles"] for r in rows], [100 * r["chamfer"] for r in rows], marker="o", label=variant)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("proxy triangles")
+    ax.set_ylabel("Chamfer distance to the GT mesh, % of its diagonal")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(out / "triangles_vs_proxy_error.png", dpi=110)
+    plt.close(fig)
+    print(json.dumps({"plots": ["time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png"]}))
