@@ -133,9 +133,10 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
     settings = {"ours": base, "gray": replace(base, color=False)}
     if not quick:
         settings.update({
-            "48 planes": replace(base, planes=48), "5 refine steps": replace(base, refine_steps=5),
+            "96 planes": replace(base, planes=96), "5 refine steps": replace(base, refine_steps=5),
+            "13 refine steps": replace(base, refine_steps=13),
             "2 neighbours": replace(base, neighbours=2, best_of=2), "6 neighbours": replace(base, neighbours=6, best_of=4),
-            "window 7": replace(base, window=7), "window 15": replace(base, window=15),
+            "window 7": replace(base, window=7), "window 11": replace(base, window=11),
             "no consistency filter": replace(base, consistency=1.0),
         })
     rows = []

@@ -2,8 +2,9 @@
 volume; Curless & Levoy 1996), marching cubes, then only the object kept: connected components
 smaller than a fraction of the largest (floaters) are dropped.
 
-TSDF was chosen over COLMAP stereo fusion + Poisson by measurement (`bench reconstruct`): it needs
-no normals, fills no surface where no view saw one, and its voxel size bounds the error.
+TSDF needs no normals, adds no surface where no view saw one, and its voxel size bounds the
+error; `bench reconstruct` measures its voxel count against the GT mesh. COLMAP's stereo fusion +
+Poisson meshing (which needs COLMAP's own MVS workspace layout) has not been measured against it.
 """
 from __future__ import annotations
 

@@ -283,10 +283,30 @@ def depth_range(reconstruction, image_id: int) -> tuple[float, float] | None:
     inside = (cam[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < camera.width) & (v < camera.height)
     z = cam[inside, 2]
     if len(z) < 3:
-        return None
+        return _range_from_view_axes(reconstruction, image)
     near, far = np.percentile(z, [1, 99])
     span = far - near
     return float(max(near - _RANGE_MARGIN * span - 0.05 * near, 0.2 * near)), float(far + _RANGE_MARGIN * span + 0.05 * far)
+
+
+def _range_from_view_axes(reconstruction, image) -> tuple[float, float] | None:
+    """Without sparse points (given poses, no matches): the point nearest to every optical axis is
+    taken as the object's centre, and depths within half its distance either side are swept."""
+    images = [im for im in reconstruction.images.values() if im.has_pose]
+    if len(images) < 2:
+        return None
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for im in images:
+        axis = im.cam_from_world().rotation.matrix()[2]
+        P = np.eye(3) - np.outer(axis, axis)  # projector orthogonal to the axis
+        A += P
+        b += P @ im.projection_center()
+    if np.linalg.cond(A) > 1e8:  # parallel axes: no common centre
+        return None
+    center = np.linalg.solve(A, b)
+    pose = image.cam_from_world()
+    z = float(pose.rotation.matrix()[2] @ center + pose.translation[2])
+    return (0.5 * z, 1.5 * z) if z > 0 else None
 
 
 def coverage_views(reconstruction, count: int | None) -> list[str]:
@@ -303,7 +323,17 @@ def coverage_views(reconstruction, count: int | None) -> list[str]:
         for element in reconstruction.points3D[pid].track.elements:
             if element.image_id in row:
                 visibility[row[element.image_id], j] = 1.0
-    return [images[i].name for i in choose_views(visibility, count)]
+    chosen = choose_views(visibility, count)
+    # views no sparse point vouches for (few tracks): spread the rest by viewing direction
+    directions = np.array([-im.cam_from_world().rotation.matrix()[2] for im in images])
+    while len(chosen) < count:
+        if chosen:
+            nearest = (directions @ directions[chosen].T).max(axis=1)
+            nearest[chosen] = np.inf
+            chosen.append(int(np.argmin(nearest)))
+        else:
+            chosen.append(0)
+    return [images[i].name for i in sorted(chosen)]
 
 
 def _geometry(image, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -46,6 +46,7 @@ class SfmOptions:
     peak_threshold: float = 0.004
     guided_matching: bool = True
     sequential_overlap: int = 10
+    spatial_neighbours: int = 30
     vocab_tree: str | None = None
     refine_rounds: int = 3
     refine_max_error_px: float = 1.0
@@ -117,8 +118,8 @@ def _write_pose_priors(database: Path, prior: SparseModel) -> None:
     centers = {name: pose.center for _, name, _, pose in prior.images}
     db = pycolmap.Database.open(database)
     for image in db.read_all_images():
-        db.write_pose_prior(image.frame_id if hasattr(image, "frame_id") else image.image_id,
-                            pycolmap.PosePrior(position=centers[image.name]))
+        db.write_pose_prior(pycolmap.PosePrior(position=centers[image.name], corr_data_id=image.data_id,
+                                               coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
     db.close()
 
 
@@ -134,7 +135,10 @@ def _match(database: Path, matcher: str, options: SfmOptions) -> None:
         pairing.overlap = options.sequential_overlap
         pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing)
     elif matcher == "spatial":
-        pycolmap.match_spatial(database, matching_options=matching)
+        pairing = pycolmap.SpatialPairingOptions()
+        pairing.ignore_z, pairing.max_distance = False, 1e30  # object captures: 3D positions, nearest by count
+        pairing.max_num_neighbors = options.spatial_neighbours
+        pycolmap.match_spatial(database, matching_options=matching, pairing_options=pairing)
     else:
         pairing = pycolmap.VocabTreePairingOptions()
         pairing.vocab_tree_path = options.vocab_tree
@@ -293,20 +297,22 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     out_dir.mkdir(parents=True, exist_ok=True)
     database = out_dir / "database.db"
     database.unlink(missing_ok=True)
-    matcher = choose_matcher(len(names), ordered, prior is not None, options)
+    # the poses of a prior are only real with poses="given" (estimation passes placeholders)
+    matcher = choose_matcher(len(names), ordered, poses == "given", options)
     steps = tqdm(total=4, desc="sfm", unit="step", disable=not progress)
 
     steps.set_postfix_str("SIFT")
     _extract(database, images_dir, names, prior, options)
     if matcher == "spatial":
-        if prior is None:
-            raise ValueError("matcher 'spatial' needs pose priors (a capture with poses)")
+        if poses != "given":
+            raise ValueError("matcher 'spatial' needs pose priors: a capture with poses, and --poses given")
         _write_pose_priors(database, prior)
     steps.update()
     steps.set_postfix_str(f"{matcher} matching")
     _match(database, matcher, options)
     features, links = database_statistics(database)
-    _check_matches(features, links)
+    if poses != "given":  # with given poses, matches only add sparse points (MVS has a fallback)
+        _check_matches(features, links)
     steps.update()
 
     mapping_dir = out_dir / "mapping"

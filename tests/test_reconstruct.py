@@ -154,3 +154,18 @@ def test_the_matcher_follows_the_capture():
                           options=SfmOptions(matcher="exhaustive")) == "exhaustive"
     with pytest.raises(ValueError, match="vocabulary tree"):
         SfmOptions(matcher="vocabtree")
+
+
+def test_spatial_matching_from_given_poses(capture_dir, tmp_path):
+    from capture import read_model
+
+    src_names = sorted(p.name for p in (capture_dir / "images").iterdir())
+    stats = run_sfm(capture_dir / "images", src_names, tmp_path, read_model(capture_dir / "sparse"), "given",
+                    options=SfmOptions(matcher="spatial", spatial_neighbours=6), progress=False)
+    assert stats["matcher"] == "spatial" and stats["registered"] == 18 and stats["points3D"] > 50
+    import pycolmap
+
+    db = pycolmap.Database.open(tmp_path / "database.db")
+    pairs = db.num_matched_image_pairs()
+    db.close()
+    assert pairs <= 18 * 6 < 18 * 17 // 2  # only each image's 6 nearest were paired, not all 153 pairs
