@@ -23,6 +23,7 @@ _SURFACE_SAMPLES = 40_000
 _VISIBILITY_TOLERANCE = 0.005  # of the bounding radius: a sample is seen if it is this close to the view's depth
 _SHELL_MARGIN = 0.002          # of the bounding radius, added to the largest outside distance
 _FIELD_RESOLUTION = 96         # grid nodes along the longest side of the distance field
+_MVS_AGREEMENT = 0.01          # relative depth difference under which MVS depth is kept over the fused mesh's
 
 
 
@@ -97,14 +98,16 @@ def _synthetic_source(source: Path, capture) -> tuple[Mesh, Path, list[Reference
 
 
 def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[ReferenceView], dict]:
-    """Reconstruction WORK folder: MVS depth where it exists, holes filled by ray casting the dense
-    mesh; normals from the dense mesh (smoother than differentiated MVS depth)."""
+    """Reconstruction WORK folder: MVS depth where the dense mesh (ray cast) agrees with it, the mesh's
+    depth elsewhere, no depth off the mesh or where a ray meets it from behind (through a hole);
+    normals from the dense mesh (smoother than differentiated MVS depth)."""
     from .cpu import _Rays
 
     mesh_path = source / "mesh" / "dense.ply"
-    dense = read_mesh(mesh_path)
+    dense = outward(read_mesh(mesh_path))
     if dense.normals is None:
         dense = dense.with_normals()
+    face_normals = dense.face_normals()
     views, filled, total = [], 0, 0
     for v in capture:
         if not v.has("depth"):
@@ -112,9 +115,15 @@ def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[Refe
         rays = _Rays(v.camera, v.pose)
         t, prim, buv = rays.cast(dense)
         hit = np.isfinite(t)
-        depth = v.depth.astype(np.float32).copy()
-        hole = (depth.reshape(-1) <= 0) & hit
-        depth.reshape(-1)[hole] = t[hole]
+        # a ray through a hole of the fused surface meets the inside of the far wall: back-facing
+        hit[hit] = np.einsum("nd,nd->n", face_normals[prim[hit]], rays.dirs[hit]) < 0
+        # MVS depth where the fused mesh confirms it (it keeps sub-voxel relief), the mesh's depth
+        # elsewhere (holes, outliers), none where the mesh is missed (MVS windows bleed past silhouettes)
+        mvs = v.depth.astype(np.float32).reshape(-1)
+        mesh_z = np.where(hit, t, 0).astype(np.float32)
+        agrees = hit & (mvs > 0) & (np.abs(mvs - mesh_z) <= _MVS_AGREEMENT * mesh_z)
+        hole = hit & ~agrees
+        depth = np.where(agrees, mvs, mesh_z).reshape(v.depth.shape).astype(np.float32)
         f = dense.faces[prim[hit]]
         b = np.stack([1 - buv[hit].sum(1), buv[hit, 0], buv[hit, 1]], 1)
         n = np.einsum("nk,nkc->nc", b, dense.normals[f])

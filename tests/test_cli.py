@@ -91,7 +91,9 @@ def test_reconstruct_then_evaluate(tmp_path):
     run("synth", "--layout", "octa:1", "--size", "192x144", "--out", str(tmp_path / "cap"))
     out = run("reconstruct", str(tmp_path / "cap"), "--out", str(tmp_path / "work"), "--depth-views", "6",
               "--proxy-faces", "400", "1600").stdout
-    assert "18/18 images registered (given poses); depth for 6 views" in out and "1600 triangles" in out
+    assert "18/18 images registered (given poses); depth for 6 views" in out and "triangles (Chamfer" in out
+    levels = json.loads((tmp_path / "work" / "report.json").read_text())["stages"]["proxy"]["statistics"]["levels"]
+    assert set(levels) == {"lod_400.ply", "lod_1600.ply"}
     again = run("reconstruct", str(tmp_path / "cap"), "--out", str(tmp_path / "work"), "--depth-views", "6",
                 "--proxy-faces", "400", "1600").stdout
     assert again.count("(up to date)") == 5
