@@ -20,8 +20,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 from capture import read_model
 from capture.files import write_json
 from capture.mesh import Mesh, read_mesh, simplify_lods

@@ -19,7 +19,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 from capture import CaptureError, SparseModel, artifact_path, read_capture, read_model
 from capture.files import read_json, write_json
