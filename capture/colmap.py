@@ -188,11 +188,14 @@ def to_pycolmap(model: SparseModel):
         return pycolmap.Reconstruction(tmp)
 
 
+def camera_from_pycolmap(camera) -> Camera:
+    """pycolmap.Camera -> Camera (same model and parameters)."""
+    return Camera(camera.model.name, camera.width, camera.height, np.array(camera.params, np.float64))
+
+
 def from_pycolmap(reconstruction) -> SparseModel:
     """pycolmap.Reconstruction -> SparseModel (registered images only)."""
-    cameras = {}
-    for cid, cam in reconstruction.cameras.items():
-        cameras[int(cid)] = Camera(cam.model.name, cam.width, cam.height, np.array(cam.params))
+    cameras = {int(cid): camera_from_pycolmap(cam) for cid, cam in reconstruction.cameras.items()}
     images = []
     for iid, im in sorted(reconstruction.images.items()):
         if not im.has_pose:

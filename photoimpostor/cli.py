@@ -373,15 +373,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks that print and save their figures (JSON + plots)")
     bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
-    b = bench.add_parser("impostor", parents=[quiet], help="impostor renderers: quality vs time over methods, LODs, K, views")
-    b.add_argument("--out", default="runs/bench-impostor", help="output folder (default: %(default)s)")
-    b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
-    b.set_defaults(func=cmd_bench)
-    b = bench.add_parser("reconstruct", parents=[quiet], help="reconstruction stages: run time against pose, depth "
-                                                               "and proxy error (COLMAP defaults as baseline)")
-    b.add_argument("--out", default="runs/bench-reconstruct", help="output folder (default: %(default)s)")
-    b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
-    b.set_defaults(func=cmd_bench)
+    for what, help_text in (("impostor", "impostor renderers: quality vs time over methods, LODs, K, views"),
+                            ("reconstruct", "reconstruction stages: run time against pose, depth and proxy error "
+                                            "(COLMAP defaults as baseline)")):
+        b = bench.add_parser(what, parents=[quiet], help=help_text)
+        b.add_argument("--out", default=f"runs/bench-{what}", help="output folder (default: %(default)s)")
+        b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
+        b.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", parents=[quiet], help="the built-in default run on a synthetic scene: synth, bake, "
                                                     "reconstruct, render, compare",

@@ -10,14 +10,10 @@ import numpy as np
 from tqdm import tqdm
 
 from capture import Camera, CaptureError
+from capture.colmap import camera_from_pycolmap
 from capture.files import read_image, write_bytes, write_image
 
 from .sfm import write_reconstruction
-
-
-def _camera(pycolmap_camera) -> Camera:
-    c = pycolmap_camera
-    return Camera(c.model.name, c.width, c.height, np.asarray(c.params, np.float64))
 
 
 def undistortion_maps(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -37,7 +33,7 @@ def undistort(images_dir, sfm_model_dir, work, progress: bool = True) -> dict:
 
     images_dir, work = Path(images_dir), Path(work)
     model = pycolmap.Reconstruction(sfm_model_dir)
-    cameras = {cid: _camera(c) for cid, c in model.cameras.items()}
+    cameras = {cid: camera_from_pycolmap(c) for cid, c in model.cameras.items()}
     maps = {cid: undistortion_maps(c) for cid, c in cameras.items() if not c.is_pinhole}
     resampled = 0
     for image in tqdm(sorted(model.images.values(), key=lambda im: im.name), desc="undistort", unit="image",

@@ -169,3 +169,23 @@ def test_spatial_matching_from_given_poses(capture_dir, tmp_path):
     pairs = db.num_matched_image_pairs()
     db.close()
     assert pairs <= 18 * 6 < 18 * 17 // 2  # only each image's 6 nearest were paired, not all 153 pairs
+
+
+def test_undistortion_maps_invert_the_camera_distortion(rng):
+    from capture import Camera
+    from reconstruct.undistort import undistortion_maps
+
+    camera = Camera("SIMPLE_RADIAL", 160, 120, np.array([150.0, 80.0, 60.0, -0.15]))
+    pinhole = camera.to_pinhole()
+    sharp = cv2.GaussianBlur(rng.random((120, 160)).astype(np.float32), (0, 0), 2.0)
+    # the distorted photograph: each distorted pixel shows what its ray hits in the pinhole image
+    v, u = np.mgrid[0:120, 0:160].astype(np.float64) + 0.5
+    uv, _ = pinhole.project(camera.pixel_rays(np.stack([u, v], -1)))
+    photo = cv2.remap(sharp, (uv[..., 0] - 0.5).astype(np.float32), (uv[..., 1] - 0.5).astype(np.float32),
+                      cv2.INTER_CUBIC)
+    map_x, map_y = undistortion_maps(camera)
+    back = cv2.remap(photo, map_x, map_y, cv2.INTER_CUBIC)
+    inner = (slice(20, 100), slice(25, 135))
+    restored, distorted = np.abs(back[inner] - sharp[inner]).mean(), np.abs(photo[inner] - sharp[inner]).mean()
+    print(f"mean error: distorted {distorted:.4f}, undistorted {restored:.4f}")
+    assert restored < 0.01 * np.ptp(sharp) and restored < distorted / 4
