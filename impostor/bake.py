@@ -1,18 +1,23 @@
-"""The bake stage: a capture (synthetic, with GT depth and mesh) -> an impostor bundle.
+"""The bake stage: a synthetic capture (GT depth and mesh) or a reconstruction WORK folder -> an
+impostor bundle.
 
 Reference views: all, or a greedy surface-coverage choice (the thesis's manual coverage aid of
-§4.3.2, automated). Proxies: Open3D quadric decimation into LODs, each with its measured
-distance to the source surface, plus a conservative shell per LOD for the `refine` renderer.
+§4.3.2, automated); from photographs, their colours equalized by per-view gains fitted where they
+overlap. Proxies: the reconstruction's closed LODs, or Open3D quadric decimations of a synthetic
+source, each with its measured distance to the source surface, plus a conservative shell per LOD
+for the `refine` renderer.
 """
 from __future__ import annotations
 
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from capture import CaptureError, read_capture
+from capture.geometry import sample_bilinear
 from capture.coverage import choose_views
 from capture.mesh import Mesh, outward, read_mesh, simplify_lods, surface_error, surface_samples
 
@@ -23,7 +28,10 @@ _SURFACE_SAMPLES = 40_000
 _VISIBILITY_TOLERANCE = 0.005  # of the bounding radius: a sample is seen if it is this close to the view's depth
 _SHELL_MARGIN = 0.002          # of the bounding radius, added to the largest outside distance
 _FIELD_RESOLUTION = 96         # grid nodes along the longest side of the distance field
-_MVS_AGREEMENT = 0.01          # relative depth difference under which MVS depth is kept over the fused mesh's
+_GAIN_DARKEST, _GAIN_BRIGHTEST = 8, 247  # 8-bit colours outside this range (noise, clipping) fit no gain
+_GAIN_MAX_ROUNDS = 50
+_GAIN_TOLERANCE = 1e-4         # log-gain change at which the fit stops
+_GAIN_MIN_SAMPLES = 50         # shared samples a view needs for a gain of its own
 
 
 
@@ -98,46 +106,53 @@ def _synthetic_source(source: Path, capture) -> tuple[Mesh, Path, list[Reference
 
 
 def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[ReferenceView], dict]:
-    """Reconstruction WORK folder: MVS depth where the dense mesh (ray cast) agrees with it, the mesh's
-    depth elsewhere, no depth off the mesh or where a ray meets it from behind (through a hole);
-    normals from the dense mesh (smoother than differentiated MVS depth)."""
-    from .cpu import _Rays
-
-    mesh_path = source / "mesh" / "dense.ply"
-    dense = outward(read_mesh(mesh_path))
-    if dense.normals is None:
-        dense = dense.with_normals()
-    face_normals = dense.face_normals()
-    views, filled, total = [], 0, 0
-    for v in capture:
-        if not v.has("depth"):
-            continue  # only the views the reconstruction made depth for become references
-        rays = _Rays(v.camera, v.pose)
-        t, prim, buv = rays.cast(dense)
-        hit = np.isfinite(t)
-        # a ray through a hole of the fused surface meets the inside of the far wall: back-facing
-        hit[hit] = np.einsum("nd,nd->n", face_normals[prim[hit]], rays.dirs[hit]) < 0
-        # MVS depth where the fused mesh confirms it (it keeps sub-voxel relief), the mesh's depth
-        # elsewhere (holes, outliers), none where the mesh is missed (MVS windows bleed past silhouettes)
-        mvs = v.depth.astype(np.float32).reshape(-1)
-        mesh_z = np.where(hit, t, 0).astype(np.float32)
-        agrees = hit & (mvs > 0) & (np.abs(mvs - mesh_z) <= _MVS_AGREEMENT * mesh_z)
-        hole = hit & ~agrees
-        depth = np.where(agrees, mvs, mesh_z).reshape(v.depth.shape).astype(np.float32)
-        f = dense.faces[prim[hit]]
-        b = np.stack([1 - buv[hit].sum(1), buv[hit, 0], buv[hit, 1]], 1)
-        n = np.einsum("nk,nkc->nc", b, dense.normals[f])
-        normals = np.zeros((v.camera.height * v.camera.width, 3), np.float32)
-        normals[hit] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        normals[depth.reshape(-1) <= 0] = 0
-        views.append(ReferenceView(v.name, v.camera, v.pose, v.image, depth, normals.reshape(depth.shape + (3,))))
-        filled += int(hole.sum())
-        total += int((depth > 0).sum())
+    """Reconstruction WORK folder: the reference depth and normals of its depth views (already made
+    consistent with the closed surface by the reconstruct stage `reference`), the closed surface
+    (mesh/closed.ply) as the surface proxies and shells must hold, and the textured fused mesh
+    (mesh/dense.ply) as the `mesh` baseline."""
+    closed_path = source / "mesh" / "closed.ply"
+    if not closed_path.is_file():
+        raise CaptureError(f"{closed_path}: not found; re-run `photoimpostor reconstruct` (its closure stage "
+                           "writes it)")
+    views = [ReferenceView(v.name, v.camera, v.pose, v.image, v.depth, v.normals) for v in capture
+             if v.has("depth") and v.has("normals")]
     if not views:
-        raise CaptureError(f"{source / 'depth'}: no depth maps; the reconstruction has no views to bake")
+        raise CaptureError(f"{source / 'depth'}: no reference depth and normals; re-run `photoimpostor reconstruct`")
+    textured = source / "mesh" / "dense.ply"
     # photographs carry their own lighting: the bundle is not relightable
-    return dense, mesh_path, views, {"shading": {"lit": True, "source": "photographs"},
-                                     "depth_filled_from_mesh": filled / max(total, 1)}
+    return outward(read_mesh(closed_path)).with_normals(), textured if textured.is_file() else closed_path, views, \
+        {"shading": {"lit": True, "source": "photographs"}}
+
+
+def exposure_gains(views: list[ReferenceView], points: np.ndarray, visibility: np.ndarray) -> np.ndarray:
+    """(views, 3) per-channel gains that make the views agree on the colour of the surface points they
+    share (least squares in log colour, by median: robust to specular highlights and occlusion
+    errors); their geometric mean is 1, so the overall exposure is kept."""
+    logs = np.full((len(views), len(points), 3), np.nan)
+    for i, view in enumerate(views):
+        seen = visibility[i] > 0
+        uv, _ = view.camera.project(view.pose.apply(points[seen]))
+        c = sample_bilinear(view.color[..., :3], uv)  # NaN off the image
+        with np.errstate(invalid="ignore"):
+            usable = np.all((c > _GAIN_DARKEST) & (c < _GAIN_BRIGHTEST), axis=1)
+        rows = np.flatnonzero(seen)[usable]
+        logs[i, rows] = np.log(c[usable])
+    shared = np.sum(np.isfinite(logs[..., 0]), axis=0) >= 2
+    logs = logs[:, shared]
+    gains = np.zeros((len(views), 3))
+    for _ in range(_GAIN_MAX_ROUNDS):  # alternate: the points' mean colour, then each view's offset to it
+        corrected = logs + gains[:, None]
+        residual = corrected - np.nanmean(corrected, axis=0)
+        counts = np.isfinite(residual[..., 0]).sum(axis=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # views that share no sample: all-NaN rows
+            offset = np.nanmedian(residual, axis=1)
+        offset[counts < _GAIN_MIN_SAMPLES] = 0
+        gains -= offset
+        gains -= gains.mean(axis=0)
+        if np.abs(offset).max() < _GAIN_TOLERANCE:  # gains spread from view to view through the overlaps
+            break
+    return np.exp(gains)
 
 
 def _given_proxies(source: Path) -> list[Mesh]:
@@ -147,12 +162,15 @@ def _given_proxies(source: Path) -> list[Mesh]:
 
 
 def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,
-         coverage: float | None = None, progress: bool = True) -> Bundle:
+         coverage: float | None = None, exclude: tuple[str, ...] = (), proxies: list[Mesh] | None = None,
+         progress: bool = True) -> Bundle:
     """Bake `source` into the bundle folder `out`.
 
     `source` is a synthetic capture (images/, sparse/, depth/, normals/, gt/mesh.ply) or a
     reconstruction WORK folder (images/ undistorted, sparse/ pinhole cameras, depth/<stem>.npy from
-    MVS, mesh/dense.ply, and optionally proxy/*.ply LODs, used as given instead of decimating).
+    MVS, mesh/closed.ply and mesh/dense.ply, and optionally proxy/*.ply LODs, used as given instead of
+    decimating). Views named in `exclude` are left out (leave-one-out evaluation); `proxies`, when
+    given, replace the source's LODs (to compare proxy constructions).
     """
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
@@ -167,12 +185,20 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     if (source / "gt" / "mesh.ply").is_file():
         dense, mesh_path, all_views, info = _synthetic_source(source, capture)
         given = []
-    elif (source / "mesh" / "dense.ply").is_file():
+    elif (source / "mesh").is_dir():
         dense, mesh_path, all_views, info = _reconstruction_source(source, capture)
         given = _given_proxies(source)
     else:
-        raise CaptureError(f"{source}: neither gt/mesh.ply (a synthetic capture) nor mesh/dense.ply "
-                           "(a reconstruction) found")
+        raise CaptureError(f"{source}: neither gt/mesh.ply (a synthetic capture) nor mesh/ (a reconstruction) "
+                           "found")
+    if proxies is not None:
+        given = sorted((outward(m).with_normals() for m in proxies), key=lambda m: len(m.faces))
+    unknown = sorted(set(exclude) - {v.name for v in all_views})
+    if unknown:
+        raise ValueError(f"exclude: not reference views of {source}: {', '.join(unknown)}")
+    all_views = [v for v in all_views if v.name not in set(exclude)]
+    if not all_views:
+        raise ValueError(f"exclude: leaves no reference view of {source}")
 
     center, radius = dense.bounding_sphere()
     points, normals = surface_samples(dense, _SURFACE_SAMPLES)
@@ -180,6 +206,12 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
 
     t = time.perf_counter()
     vis = visibility_matrix(all_views, points, normals, _VISIBILITY_TOLERANCE * radius)
+    if info["shading"].get("source") == "photographs":  # photos differ in exposure and white balance
+        gains = exposure_gains(all_views, points, vis)
+        for view, gain in zip(all_views, gains):
+            view.color = np.clip(view.color[..., :3] * gain + 0.5, 0, 255).astype(np.uint8)
+        info["exposure_gains"] = {v.name: [round(float(g), 4) for g in gain] for v, gain in zip(all_views, gains)}
+    timings["exposure"] = time.perf_counter() - t
     if reference_views is None and coverage is None:
         chosen = list(range(len(all_views)))
     else:

@@ -11,6 +11,7 @@ from capture import Camera, Pose
 from capture.mesh import Mesh
 
 from .bundle import Bundle
+from .lighting import mesh_shading
 from .methods import RenderOptions, RenderResult
 
 _MAX_LAYERS = 6  # shell layers a refine ray may enter
@@ -432,14 +433,13 @@ def render_mesh(mesh: Mesh, camera, pose, shading: dict | None) -> RenderResult:
     b = np.stack([1 - buv[hit].sum(1), buv[hit, 0], buv[hit, 1]], 1)
     colors = mesh.colors.astype(np.float64) / 255 if mesh.colors is not None else np.full((len(mesh.vertices), 3), 0.7)
     c = np.einsum("nk,nkc->nc", b, colors[f])
-    if shading and shading.get("lit", True):
+    lit = mesh_shading(shading)
+    if lit is not None:
         n = np.einsum("nk,nkc->nc", b, mesh.normals[f])
         n /= np.linalg.norm(n, axis=1, keepdims=True)
         P = rays.origin + t[hit, None] * rays.dirs[hit]
         n *= np.sign(np.einsum("nd,nd->n", n, pose.center - P))[:, None]
-        light = np.asarray(shading["light_direction"], float)
-        light /= np.linalg.norm(light)
-        amb = shading["ambient"]
+        light, amb = lit
         c = c * (amb + (1 - amb) * np.maximum(n @ light, 0))[:, None]
     n = np.einsum("nk,nkc->nc", b, mesh.normals[f])
     covered = np.ones(hit.sum(), dtype=bool)

@@ -14,6 +14,7 @@ from capture import Camera, Pose, gl_projection
 
 from . import gl
 from .bundle import Bundle
+from .lighting import mesh_shading
 from .methods import MAX_CANDIDATES, RenderOptions, RenderResult
 
 _CLIP_MARGIN = 1.05
@@ -120,12 +121,11 @@ class GLRenderer:
             ibo = self.ctx.buffer(mesh.faces.astype("u4").tobytes())
             self._cache["mesh"] = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_position", "in_normal",
                                                                "in_color")], ibo, index_element_size=4)
-            shading = self.bundle.provenance.get("shading") or {"lit": False}
-            self._mesh_lit = bool(shading.get("lit", False))
-            if shading.get("lit", False):
-                light = np.asarray(shading["light_direction"], float)
-                _set(prog, "u_light_dir", tuple(light / np.linalg.norm(light)))
-                _set(prog, "u_ambient", float(shading["ambient"]))
+            shading = mesh_shading(self.bundle.provenance.get("shading"))
+            self._mesh_lit = shading is not None
+            if shading is not None:
+                _set(prog, "u_light_dir", tuple(shading[0]))
+                _set(prog, "u_ambient", shading[1])
         return self._cache["mesh"]
 
     def _target(self, size):

@@ -20,6 +20,14 @@ def light_direction(light) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
+def mesh_shading(shading: dict | None) -> tuple[np.ndarray, float] | None:
+    """(unit light direction, ambient) with which the `mesh` baseline shades its vertex albedo, or None:
+    for an unlit capture, and for photographs, whose vertex colours already hold their lighting."""
+    if not shading or not shading.get("lit", False) or "light_direction" not in shading:
+        return None
+    return light_direction(shading["light_direction"]), float(shading["ambient"])
+
+
 def light_view(bundle: Bundle, light, size: int) -> tuple[Camera, Pose]:
     """A narrow pinhole far along the light direction, framing the bounding sphere."""
     d = _LIGHT_DISTANCE * bundle.radius

@@ -6,11 +6,13 @@
   image size).
 - MVS: depth for coverage-chosen views of the torus octa:2 at the true poses (so that only the
   stereo is judged), over planes, refinement steps, neighbours, window and colour.
-- Fusion and proxy: from the default depth of 18 views, TSDF voxel counts, and decimation targets
-  with and without the vertex-clustering pass, against the GT mesh; the GT mesh decimated to the
-  same counts is the floor.
+- Fusion and proxy: from the default depth of 18 views, TSDF voxel counts; then proxy method x LOD
+  (the closed surface with given or estimated masks, screened Poisson on the fused points, and the
+  fused mesh decimated as before): watertight, Chamfer against the GT mesh, conservative fraction (GT
+  surface inside the proxy), and held-out PSNR of the impostor baked with each; the GT mesh decimated
+  to the same counts is the floor.
 Writes bench_reconstruct.json and time_vs_pose_error.png, time_vs_depth_error.png,
-triangles_vs_proxy_error.png next to it.
+triangles_vs_proxy_error.png, proxy_method_vs_held_out_psnr.png next to it.
 """
 from __future__ import annotations
 
@@ -20,14 +22,19 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from capture import read_model
-from capture.files import write_json
+import numpy as np
+
+from capture import read_capture, read_model
+from capture.files import read_npy, write_json
 from capture.mesh import Mesh, read_mesh, simplify_lods
 from reconstruct.evaluate import depth_errors, mesh_errors, pose_errors, read_middlebury, similarity_to_truth
 from reconstruct.fusion import FusionOptions, fuse
 from reconstruct.mvs import MvsOptions, coverage_views, dense_depth
 from reconstruct.pipeline import read_source
+from reconstruct.closure import close, manifold_check
+from reconstruct.mvs import filtered_depth_path
 from reconstruct.proxy import proxy_lods
+from reconstruct.reference import reference_depth
 from reconstruct.sfm import SfmOptions, quiet_colmap, run_sfm
 from reconstruct.undistort import undistort
 from sample_synthetic.synth import SynthSettings, synthesize
@@ -155,13 +162,18 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
 
 
 def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[list[dict], list[dict]]:
-    """TSDF voxel counts and proxy levels from the default MVS depth of `views` coverage-chosen views."""
+    """TSDF voxel counts, then proxy constructions, from the default MVS depth of `views`
+    coverage-chosen views at the true poses."""
     import pycolmap
 
     work = out / "mvs_work"
     names = coverage_views(pycolmap.Reconstruction(work / "sparse"), views)
     shutil.rmtree(work / "mvs", ignore_errors=True)
     dense_depth(work, names, MvsOptions(), progress=False)
+    t0 = time.perf_counter()
+    close(work, names, capture, "given", progress=False)
+    closure_s = time.perf_counter() - t0
+    reference_depth(work, names, progress=False)
     gt = read_mesh(capture / "gt" / "mesh.ply")
     s, R, t = similarity_to_truth(read_model(work / "sparse"), read_model(capture / "sparse"))
     aligned = lambda m: Mesh(s * m.vertices @ R.T + t, m.faces)
@@ -176,24 +188,120 @@ def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[lis
         print(f"  fusion {voxels} voxels: {len(mesh.faces)} triangles, Chamfer {100 * e['chamfer']:.3f} % "
               f"(accuracy {100 * e['accuracy_mean']:.3f}, completeness {100 * e['completeness_mean']:.3f}), "
               f"{seconds:.1f} s", flush=True)
-    targets = (500, 2000, 8000) if quick else (250, 500, 1000, 2000, 4000, 8000, 16000)
-    proxy_rows = []
-    mesh = dense[FusionOptions().voxels]
-    for variant, cells in (("clustered, then quadric", 100), ("quadric only", 0)):
+    dense[FusionOptions().voxels].write_ply(work / "mesh" / "dense.ply")
+    return fusion_rows, _proxy_axis(out, work, capture, names, dense[FusionOptions().voxels], closure_s, quick)
+
+
+def _poisson(dense: Mesh, depth: int = 8) -> Mesh:
+    """Screened Poisson (Kazhdan & Hoppe 2013, Open3D) on the fused mesh's oriented vertices: closed
+    by construction, but it closes holes with smooth guesses, not with what the views carved."""
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(dense.vertices))
+    cloud.normals = o3d.utility.Vector3dVector(dense.with_normals().normals)
+    mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=depth)
+    return Mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+
+
+def _conservative_fraction(proxy: Mesh, points: np.ndarray, tolerance: float) -> float | None:
+    """Fraction of the truth's surface samples inside the proxy (or within `tolerance` outside it);
+    None for a proxy that is not closed, where inside has no meaning."""
+    if not manifold_check(proxy)["watertight"]:
+        return None
+    signed = proxy.raycasting_scene().compute_signed_distance(points.astype(np.float32)).numpy()
+    return float((signed <= tolerance).mean())
+
+
+def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: Mesh, closure_s: float,
+                quick: bool) -> list[dict]:
+    """Proxy method x LOD against the GT mesh: watertight, Chamfer, conservative fraction, and the
+    held-out PSNR of the impostor baked with it (perpixel on the largest level, refine on the next)."""
+    from capture.mesh import surface_samples
+    from impostor.bake import bake
+    from reconstruct.closure import ClosureOptions, DepthView, close_surface
+    from reconstruct.masks import backdrop
+
+    from .heldout import score, synthetic_cases
+    from .run import render_rows
+
+    targets = (500, 2000, 8000)
+    gt = read_mesh(capture / "gt" / "mesh.ply")
+    gt_points, _ = surface_samples(gt, 50_000, seed=4)
+    cases = synthetic_cases(capture, work, out / "proxy_held_out", 4 if quick else 8)
+    views = read_capture(work)
+    estimated = [DepthView(v.name, v.camera, v.pose, read_npy(filtered_depth_path(work, v.name), v.depth.shape),
+                           backdrop(v.image, v.depth)) for v in views if v.has("depth")]
+    t0 = time.perf_counter()
+    closed_estimated, _ = close_surface(estimated, ClosureOptions())
+    estimated_s = time.perf_counter() - t0
+    closed = read_mesh(work / "mesh" / "closed.ply")
+    builders = {
+        "closed: carving + TSDF grid, given masks (ours)": (lambda: closed, closure_s),
+        "closed: carving + TSDF grid, estimated masks": (lambda: closed_estimated, estimated_s),
+        "screened Poisson on the fused points": (lambda: _poisson(dense), 0.0),
+    }
+    aligned = aligned_to_truth(work, capture)
+    rows, meshes = [], {}
+    for variant, (build, base_s) in builders.items():
         t0 = time.perf_counter()
-        lods = proxy_lods(mesh, targets, cluster_cells=cells)
-        seconds = time.perf_counter() - t0
-        for name, (lod, _) in lods.items():
-            e = mesh_errors(aligned(lod), gt, samples=50_000)
-            proxy_rows.append({"variant": variant, "target": int(name[4:-4]), "triangles": len(lod.faces),
-                               "seconds_all_levels": seconds, **e})
+        lods, failures = proxy_lods(build(), targets)
+        meshes[variant] = [m for m, _ in lods.values()]
+        rows += _proxy_rows(variant, meshes[variant], base_s + time.perf_counter() - t0, failures, gt, gt_points,
+                            aligned)
+    t0 = time.perf_counter()
+    variant = "fused TSDF mesh, quadric (before)"  # the previous proxies: the fused surface decimated, holes and all
+    meshes[variant] = simplify_lods(dense, targets)
+    rows += _proxy_rows(variant, meshes[variant], time.perf_counter() - t0, {}, gt, gt_points, aligned)
     for n, lod in zip(targets, simplify_lods(gt, targets)):
-        proxy_rows.append({"variant": "GT mesh decimated (floor)", "target": n, "triangles": len(lod.faces),
-                           **mesh_errors(lod, gt, samples=50_000)})
-    for r in proxy_rows:
-        print(f"  proxy {r['variant']:<26} {r['target']:>6} -> {r['triangles']:>6} triangles, Chamfer "
-              f"{100 * r['chamfer']:.3f} % of the diagonal", flush=True)
-    return fusion_rows, proxy_rows
+        rows.append({"variant": "GT mesh decimated (floor)", "target": n, "triangles": len(lod.faces),
+                     **mesh_errors(lod, gt, samples=50_000), **manifold_check(lod, self_intersection=True),
+                     "conservative": _conservative_fraction(lod, gt_points, 0.002 * gt.diagonal)})
+    for variant, lods in meshes.items():
+        if not lods:
+            continue
+        bundle = bake(work, out / "proxy_bundles" / _slug(variant), proxies=lods, progress=False)
+        results, _ = score(bundle, cases, render_rows(bundle, ("perpixel", "refine")))
+        held = {x["method"]: {k: x[k] for k in ("proxy_faces", "psnr_interior", "psnr_union", "iou")} for x in results}
+        for r in rows:
+            if r["variant"] == variant:
+                r["held_out"] = held
+    for r in rows:
+        held = r.get("held_out", {})
+        conservative = "-" if r.get("conservative") is None else format(r["conservative"], ".3f")
+        print(f"  proxy {r['variant']:<48} {r['target']:>5} -> {r['triangles']:>5} triangles, watertight "
+              f"{r['watertight']!s:>5}, Chamfer {100 * r['chamfer']:.3f} %, conservative {conservative}"
+              + "".join(f", {m} {h['psnr_interior']:.2f} dB (IoU {h['iou']:.3f})" for m, h in held.items()), flush=True)
+    return rows
+
+
+def aligned_to_truth(work: Path, capture: Path):
+    s, R, t = similarity_to_truth(read_model(work / "sparse"), read_model(capture / "sparse"))
+    return lambda m: Mesh(s * m.vertices @ R.T + t, m.faces)
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in text).strip("_")[:48]
+
+
+def _proxy_rows(variant: str, lods: list[Mesh], seconds: float, failures: dict, gt: Mesh, gt_points, aligned
+                ) -> list[dict]:
+    """One row per level: topology, error against the GT mesh and the conservative fraction."""
+    rows = []
+    for lod in lods:
+        moved = aligned(lod)
+        rows.append({"variant": variant, "target": _nearest_target(len(lod.faces)), "triangles": len(lod.faces),
+                     "seconds_all_levels": seconds, **mesh_errors(moved, gt, samples=50_000),
+                     **manifold_check(lod, self_intersection=True),
+                     "conservative": _conservative_fraction(moved, gt_points, 0.002 * gt.diagonal)})
+    for name, reasons in failures.items():
+        if reasons and not any(r["target"] == int(name[4:-4]) for r in rows):
+            rows.append({"variant": variant, "target": int(name[4:-4]), "triangles": 0, "watertight": False,
+                         "chamfer": float("nan"), "rejected": reasons})
+    return rows
+
+
+def _nearest_target(triangles: int, targets=(500, 2000, 8000)) -> int:
+    return min(targets, key=lambda n: abs(np.log(triangles / n)))
 
 
 def bench_reconstruct(out: Path, quick: bool = False, progress: bool = True) -> dict:
@@ -265,7 +373,8 @@ def _plot(results: dict, out: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 5))
     for variant in dict.fromkeys(r["variant"] for r in results["proxy"]):
-        rows = sorted((r for r in results["proxy"] if r["variant"] == variant), key=lambda r: r["triangles"])
+        rows = sorted((r for r in results["proxy"] if r["variant"] == variant and r["triangles"] > 0),
+                      key=lambda r: r["triangles"])
         ax.plot([r["triangles"] for r in rows], [100 * r["chamfer"] for r in rows], marker="o", label=variant)
     ax.set_xscale("log")
     ax.set_yscale("log")
@@ -276,4 +385,21 @@ def _plot(results: dict, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "triangles_vs_proxy_error.png", dpi=110)
     plt.close(fig)
-    print(json.dumps({"plots": ["time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png"]}))
+
+    held = {r["variant"]: r["held_out"] for r in results["proxy"] if r.get("held_out")}
+    if held:
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        methods = sorted({m for h in held.values() for m in h})
+        for j, method in enumerate(methods):
+            ax.barh(np.arange(len(held)) + 0.4 * j, [h[method]["psnr_interior"] for h in held.values()], height=0.4,
+                    label=f"{method} (largest level)" if method != "refine" else "refine (next level)")
+        ax.set_yticks(np.arange(len(held)) + 0.2)
+        ax.set_yticklabels(list(held), fontsize=8)
+        ax.set_xlabel("held-out interior PSNR of the impostor baked with these proxies, dB")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3, axis="x")
+        fig.tight_layout()
+        fig.savefig(out / "proxy_method_vs_held_out_psnr.png", dpi=110)
+        plt.close(fig)
+    print(json.dumps({"plots": ["time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png",
+                                "proxy_method_vs_held_out_psnr.png"]}))

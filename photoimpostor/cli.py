@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +13,8 @@ Turn photographs of an object (or a synthetic capture) into a real-time impostor
 
 Stages: synth (ground-truth synthetic captures), bake (capture -> impostor bundle),
 render (bundle -> images at COLMAP cameras), reconstruct (photos -> depth, mesh, proxies),
-evaluate (a reconstruction against ground truth),
-bench (benchmarks), demo (the built-in default run).
+evaluate (a reconstruction against ground truth, or leave-one-out on photos),
+run (photos -> impostor + report in one command), bench (benchmarks), demo (run on the built-in scene).
 Run `photoimpostor SUBCOMMAND --help` for each one's options."""
 
 
@@ -42,6 +41,7 @@ def _floats(count: int):
 
 
 def _add_synth_options(p: argparse.ArgumentParser) -> None:
+    from sample_synthetic.background import BACKGROUNDS
     from sample_synthetic.scenes import SCENES
 
     p.add_argument("--scene", default="torus",
@@ -67,6 +67,12 @@ def _add_synth_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise", type=float, default=0.0, help="sensor noise std in 8-bit levels (default: 0)")
     p.add_argument("--blur", type=float, default=0.0, help="Gaussian blur sigma in pixels (default: 0)")
     p.add_argument("--exposure", type=float, default=0.0, help="per-view exposure spread, log-gain std (default: 0)")
+    p.add_argument("--background", choices=BACKGROUNDS, default="none",
+                   help="what images/ show behind the object (ground truth stays the object's): none = black; "
+                        "room = a textured sphere around the object, static in the world (SfM can use it, MVS "
+                        "must mask it); turntable = a textured backdrop fixed to the camera, the same in every "
+                        "view (it matches across views with the wrong geometry: SfM needs it masked) "
+                        "(default: %(default)s)")
 
 
 def _synth_settings(args):
@@ -84,7 +90,8 @@ def _synth_settings(args):
         scene=args.scene, layout=args.layout, cameras=args.cameras, size=args.size, fov_deg=args.fov,
         distance=args.distance, seed=args.seed, supersample=args.supersample,
         shading=Shading(lit=not args.unlit, light_direction=args.light, texture_seed=args.seed),
-        photographic=Photographic(args.distortion, args.noise, args.blur, args.exposure))
+        photographic=Photographic(args.distortion, args.noise, args.blur, args.exposure),
+        background=args.background)
 
 
 def cmd_synth(args) -> int:
@@ -136,20 +143,28 @@ def cmd_render(args) -> int:
     return 0
 
 
-def cmd_reconstruct(args) -> int:
+def _reconstruct_options(args):
+    from reconstruct.closure import ClosureOptions
     from reconstruct.fusion import FusionOptions
     from reconstruct.mvs import MvsOptions
-    from reconstruct.pipeline import ReconstructOptions, reconstruct
+    from reconstruct.pipeline import ReconstructOptions
     from reconstruct.sfm import SfmOptions
 
-    options = ReconstructOptions(
+    return ReconstructOptions(
         poses=args.poses, depth_views=args.depth_views, proxy_faces=tuple(args.proxy_faces),
-        proxy_error=args.proxy_error,
+        proxy_error=args.proxy_error, masks=args.masks,
         sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, camera_model=args.camera_model,
                        fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
                        vocab_tree=args.vocab_tree),
         mvs=MvsOptions(neighbours=args.neighbours, planes=args.planes, best_of=min(3, args.neighbours)),
+        closure=ClosureOptions(voxels=args.closure_voxels),
         fusion=FusionOptions(voxels=args.voxels))
+
+
+def cmd_reconstruct(args) -> int:
+    from reconstruct.pipeline import reconstruct
+
+    options = _reconstruct_options(args)
     report = reconstruct(args.capture, args.out, options, progress=not args.quiet)
     stages = report["stages"]
     times = ", ".join(f"{name} {s['wall_s']:.1f} s" + (" (up to date)" if s.get("skipped") else "")
@@ -159,14 +174,19 @@ def cmd_reconstruct(args) -> int:
     for name, why in (report["unregistered"] or {}).items():
         print(f"reconstruct: not registered: {name}: {why}")
     levels = stages["proxy"]["statistics"]["levels"]
-    print("reconstruct: proxies " + ", ".join(f"{v['triangles']} triangles (Chamfer {100 * v['error_to_dense']['chamfer']:.3f}% "
-                                             "of the diagonal to the dense mesh)" for v in levels.values()))
+    print("reconstruct: closed proxies " + ", ".join(f"{v['triangles']} triangles (Chamfer {100 * v['chamfer']:.3f}% "
+                                                    "of the diagonal to the closed surface)" for v in levels.values()))
+    for name, reasons in stages["proxy"]["statistics"].get("rejected", {}).items():
+        print(f"reconstruct: proxy {name} rejected (no decimation stayed watertight): {'; '.join(reasons)}")
     print(f"reconstruct: wrote {Path(args.out) / 'report.json'}; bake it with `photoimpostor bake {args.out} --out BUNDLE`")
     return 0
 
 
 def cmd_evaluate(args) -> int:
     import json
+
+    if args.leave_one_out is not None:
+        return _leave_one_out(args)
 
     from capture import read_model
     from capture.files import write_json
@@ -178,10 +198,50 @@ def cmd_evaluate(args) -> int:
     else:
         report = {"poses": pose_errors(read_model(estimate), read_truth(args.truth)[0])}
     brief = json.loads(json.dumps(report))
-    brief.get("depth", {}).pop("per_view", None)
+    for section in ("depth", "masks"):
+        brief.get(section, {}).pop("per_view", None)
     print(json.dumps(brief, indent=2))
     if args.json:
         write_json(args.json, report)
+    return 0
+
+
+def _print_held_out(label: str, results: list[dict]) -> None:
+    for r in results:
+        print(f"{label}: {r['method']:>8} ({r['proxy_faces']}-face proxy): interior PSNR {r['psnr_interior']:.2f} dB, "
+              f"union {r['psnr_union']:.2f} dB, SSIM {r['ssim_interior']:.3f}, IoU {r['iou']:.3f}, "
+              f"{r['ms_per_frame']:.0f} ms/frame")
+
+
+def _leave_one_out(args) -> int:
+    from capture.files import write_json
+    from impostor.bundle import read_bundle
+
+    from .heldout import leave_one_out_cases
+    from .run import render_rows
+
+    work = Path(args.estimate)
+    bundle_dir = work / "bundle"
+    if not (bundle_dir / "manifest.json").is_file():
+        raise FileNotFoundError(f"{bundle_dir}: no bundle; run `photoimpostor run` first (or bake WORK --out WORK/bundle)")
+    rows = render_rows(read_bundle(bundle_dir), ("vdtm", "perpixel", "refine", "mesh"))
+    cases, results, _ = leave_one_out_cases(work, args.leave_one_out, rows, progress=not args.quiet)
+    _print_held_out(f"leave-one-out ({', '.join(c.name for c in cases)})", results)
+    if args.json:
+        write_json(args.json, {"views": [c.name for c in cases], "results": results})
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .run import RunOptions, run
+
+    summary = run(args.capture, args.out, RunOptions(_reconstruct_options(args), args.held_out, args.folds),
+                  progress=not args.quiet)
+    print(f"run: {summary['registered']}/{summary['images']} images registered, bundle of "
+          f"{summary['bundle']['views']} views and proxies {summary['bundle']['proxies']}, {summary['wall_s']:.0f} s")
+    for name, results in summary["held_out"].items():
+        _print_held_out(f"run: held-out, {name}", results)
+    print(f"run: report in {Path(args.out) / 'report' / 'report.md'}")
     return 0
 
 
@@ -206,73 +266,47 @@ def cmd_demo(args) -> int:
           f"{capture[0].camera.width}x{capture[0].camera.height}, in {out / 'capture'} ({elapsed:.1f} s)")
     print(consistency_summary(capture))
     print(f"demo: views and depth maps at a glance: {contact_sheet(capture, out / 'capture_preview.png')}")
-    _demo_impostor(out, args, capture)
+    from .run import run
+
+    summary = run(capture.root, out / "run", progress=not args.quiet)
+    for name, results in summary["held_out"].items():
+        _print_held_out(f"demo: held-out, {name}", results)
+    print(f"demo: reconstructed, baked and judged in {summary['wall_s']:.0f} s; report (tables, the held-out views "
+          f"side by side, plots) in {out / 'run' / 'report' / 'report.md'}")
     return 0
 
 
-def _demo_renders(bundle, truth, rows, label: str) -> list[np.ndarray]:
-    """Render `bundle` at the held-out ground-truth views with each (method, options); print the
-    figures; return one image strip per method."""
-    from impostor.metrics import compare
-    from impostor.render import render
+def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
+    from reconstruct.closure import MASK_MODES
+    from reconstruct.pipeline import DEFAULT_PROXY_FACES, POSES
+    from reconstruct.sfm import MAPPERS, MATCHERS
 
-    strips = []
-    for method, options in rows:
-        figures, images = [], []
-        t = time.perf_counter()
-        for v in truth:
-            r = render(bundle, v.camera, v.pose, method, options)
-            figures.append(compare(v.image / 255.0, v.depth, r.color, r.depth))
-            images.append((np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8))
-        ms = (time.perf_counter() - t) * 1e3 / len(truth)
-        strips.append(np.hstack(images))
-        print(f"demo: {label} {method:>8} ({options.proxy_faces}-face proxy) on {len(truth)} held-out views: interior "
-              f"PSNR {np.mean([f['psnr_interior'] for f in figures]):.2f} dB, "
-              f"IoU {np.mean([f['iou'] for f in figures]):.3f}, {ms:.0f} ms/frame")
-    return strips
-
-
-def _demo_impostor(out: Path, args, capture) -> None:
-    """Bake the capture (GT depth) and a reconstruction of it (MVS depth, fused mesh, proxies from
-    the reconstruct stage), render held-out cameras with each method, compare with their ground truth."""
-    from capture import write_model
-    from capture.files import write_image
-    from impostor.bake import bake
-    from impostor.methods import RenderOptions
-    from reconstruct.evaluate import evaluate_reconstruction
-    from reconstruct.pipeline import ReconstructOptions, reconstruct
-    from sample_synthetic.synth import synthesize
-
-    from .bench_impostor import held_out_model
-
-    t = time.perf_counter()
-    bundle = bake(capture.root, out / "bundle", (2000, 8000), progress=not args.quiet)
-    print(f"demo: baked {len(bundle.views)} reference views and proxies of 2000/8000 faces into "
-          f"{out / 'bundle'} ({time.perf_counter() - t:.1f} s)")
-    size = min(capture[0].camera.width, capture[0].camera.height)
-    write_model(out / "held_out_cameras", held_out_model(size, bundle.radius, 4, bundle.center))
-    truth = synthesize(out / "held_out_gt", replace(_synth_settings(args), cameras=str(out / "held_out_cameras")),
-                       progress=False)
-    rows = [("vdtm", RenderOptions(proxy_faces=8000)), ("perpixel", RenderOptions(proxy_faces=8000)),
-            ("refine", RenderOptions(proxy_faces=2000))]
-    strip = [np.hstack([v.image for v in truth])] + _demo_renders(bundle, truth, rows, "GT depth")
-
-    t = time.perf_counter()
-    report = reconstruct(capture.root, out / "work", ReconstructOptions(proxy_faces=(2000, 8000)),
-                         progress=not args.quiet)
-    e = evaluate_reconstruction(out / "work", capture.root)
-    print(f"demo: reconstructed {report['registered']} views ({report['poses']} poses) in {out / 'work'} "
-          f"({time.perf_counter() - t:.1f} s): depth median error {100 * e['depth']['median_abs_relative']:.2f} %, "
-          f"{100 * e['depth']['valid']:.0f} % of object pixels valid; dense mesh Chamfer "
-          f"{100 * e['mesh']['chamfer']:.3f} % and 2k proxy {100 * e['proxy']['lod_2000.ply']['chamfer']:.3f} % of the "
-          f"GT diagonal")
-    rebuilt = bake(out / "work", out / "bundle_reconstructed", progress=not args.quiet)
-    rows = [("perpixel", RenderOptions(proxy_faces=rebuilt.proxies[-1].faces)),
-            ("refine", RenderOptions(proxy_faces=rebuilt.proxies[0].faces))]
-    strip += _demo_renders(rebuilt, truth, rows, "MVS depth")
-    path = write_image(out / "held_out_comparison.png", np.vstack(strip))
-    print(f"demo: ground truth (top row), vdtm / perpixel / refine from GT depth, then perpixel / refine from "
-          f"the reconstruction: {path}")
+    p.add_argument("--poses", choices=POSES, default="auto",
+                   help="given: the capture's calibration, triangulate only; estimate: SfM; auto: given when the "
+                        "capture has poses (default: %(default)s)")
+    p.add_argument("--depth-views", type=int, help="depth maps only for this many views, chosen by coverage of "
+                                                   "the sparse points (default: all registered)")
+    p.add_argument("--matcher", choices=MATCHERS, default="auto",
+                   help="image pairing (default: sequential for hand-held frames, exhaustive up to 300 images)")
+    p.add_argument("--mapper", choices=MAPPERS, default="incremental",
+                   help="SfM mapper (default: %(default)s, see bench reconstruct)")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   help="camera model to estimate (default: %(default)s, one camera per image size)")
+    p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
+    p.add_argument("--max-features", type=int, default=16384, help="SIFT features per image (default: %(default)s)")
+    p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
+    p.add_argument("--neighbours", type=int, default=4, help="views compared per depth map (default: %(default)s)")
+    p.add_argument("--planes", type=int, default=48, help="depth planes of the half-resolution sweep (default: %(default)s)")
+    p.add_argument("--voxels", type=int, default=384, help="TSDF voxels along the scene diagonal (default: %(default)s)")
+    p.add_argument("--proxy-faces", type=int, nargs="+", default=list(DEFAULT_PROXY_FACES),
+                   help="proxy LOD triangle counts (default: %(default)s)")
+    p.add_argument("--proxy-error", type=float, help="also the smallest proxy within this Chamfer distance "
+                                                     "(fraction of the bounding-box diagonal)")
+    p.add_argument("--masks", choices=MASK_MODES, default="auto",
+                   help="object masks: given (the capture's masks/), estimate (carved from depth and a uniform "
+                        "backdrop), auto: given when the capture has them (default: %(default)s)")
+    p.add_argument("--closure-voxels", type=int, default=200,
+                   help="voxels along the longest side of the closed surface's grid (default: %(default)s)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -324,40 +358,34 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "with --gt) to OUT/debug/")
     p.set_defaults(func=cmd_render)
 
-    from reconstruct.pipeline import DEFAULT_PROXY_FACES, POSES
-    from reconstruct.sfm import MAPPERS, MATCHERS
-
     p = sub.add_parser("reconstruct", parents=[quiet], help="photos or a capture -> calibrated, undistorted views, "
                                                            "depth maps, dense mesh and proxy LODs (a WORK folder)",
                        description="Stages: SfM (pycolmap: SIFT, matching, mapping or triangulation from given "
-                                   "poses, refinement), undistortion, plane-sweep MVS depth per view (torch), TSDF "
-                                   "fusion (Open3D), quadric-decimated proxies. Writes WORK/sparse, images, depth, "
+                                   "poses, refinement), undistortion, plane-sweep MVS depth per view (torch), a "
+                                   "closed surface carved from the depth maps and masks (given or estimated), "
+                                   "reference depth refined around it, TSDF fusion (Open3D), watertight proxy LODs. "
+                                   "Writes WORK/sparse, images, masks, depth, normals, mesh/closed.ply, "
                                    "mesh/dense.ply, proxy/*.ply and report.json; re-running skips stages that are "
                                    "up to date.")
     p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of images")
     p.add_argument("--out", required=True, metavar="WORK", help="WORK folder to write (or resume)")
-    p.add_argument("--poses", choices=POSES, default="auto",
-                   help="given: the capture's calibration, triangulate only; estimate: SfM; auto: given when the "
-                        "capture has poses (default: %(default)s)")
-    p.add_argument("--depth-views", type=int, help="depth maps only for this many views, chosen by coverage of "
-                                                   "the sparse points (default: all registered)")
-    p.add_argument("--matcher", choices=MATCHERS, default="auto",
-                   help="image pairing (default: sequential for hand-held frames, exhaustive up to 300 images)")
-    p.add_argument("--mapper", choices=MAPPERS, default="incremental",
-                   help="SfM mapper (default: %(default)s, see bench reconstruct)")
-    p.add_argument("--camera-model", default="SIMPLE_RADIAL",
-                   help="camera model to estimate (default: %(default)s, one camera per image size)")
-    p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
-    p.add_argument("--max-features", type=int, default=16384, help="SIFT features per image (default: %(default)s)")
-    p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
-    p.add_argument("--neighbours", type=int, default=4, help="views compared per depth map (default: %(default)s)")
-    p.add_argument("--planes", type=int, default=48, help="depth planes of the half-resolution sweep (default: %(default)s)")
-    p.add_argument("--voxels", type=int, default=384, help="TSDF voxels along the scene diagonal (default: %(default)s)")
-    p.add_argument("--proxy-faces", type=int, nargs="+", default=list(DEFAULT_PROXY_FACES),
-                   help="proxy LOD triangle counts (default: %(default)s)")
-    p.add_argument("--proxy-error", type=float, help="also the smallest proxy within this Chamfer distance "
-                                                     "(fraction of the bounding-box diagonal)")
+    _add_reconstruct_options(p)
     p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("run", parents=[quiet], help="photos or a capture -> impostor, in one resumable command: "
+                                                   "reconstruct, bake, held-out renders, report",
+                       description="reconstruct SOURCE into OUT (its WORK layout: OUT/sparse is the final COLMAP "
+                                   "model), bake OUT/bundle, render held-out views with every method (new cameras "
+                                   "of a synthetic capture, against its re-rendered ground truth; or leave-one-out "
+                                   "photos), and write OUT/report/ (report.md, report.json, images, plots).")
+    p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of photos")
+    p.add_argument("--out", required=True, help="output folder (created, or resumed)")
+    p.add_argument("--held-out", type=int, default=8, help="new cameras rendered for a synthetic capture "
+                                                          "(default: %(default)s)")
+    p.add_argument("--folds", type=int, default=2, help="leave-one-out photos rendered for a real capture "
+                                                       "(default: %(default)s; 0: none)")
+    _add_reconstruct_options(p)
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("evaluate", parents=[quiet], help="a reconstruction (or a COLMAP model) against ground truth",
                        description="Poses: registered count, relative rotation and translation-direction errors over "
@@ -367,7 +395,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "and proxy accuracy, completeness and Chamfer distance (fractions of the GT "
                                    "bounding-box diagonal). Images are matched by name.")
     p.add_argument("estimate", help="WORK folder from `photoimpostor reconstruct`, or a COLMAP text model folder")
-    p.add_argument("--truth", required=True, help="capture folder, COLMAP text model folder, or a Middlebury *_par.txt")
+    truth = p.add_mutually_exclusive_group(required=True)
+    truth.add_argument("--truth", help="capture folder, COLMAP text model folder, or a Middlebury *_par.txt")
+    truth.add_argument("--leave-one-out", type=int, metavar="K",
+                       help="virtual rephotography: bake without each of K photos spread over the capture, render "
+                            "at its pose, compare with it inside its mask (PSNR, SSIM, IoU per method)")
     p.add_argument("--json", help="also write the figures to this JSON file")
     p.set_defaults(func=cmd_evaluate)
 
@@ -383,11 +415,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", parents=[quiet], help="the built-in default run on a synthetic scene: synth, bake, "
                                                     "reconstruct, render, compare",
-                       description="Generate the default synthetic capture (with a ground-truth summary), bake it "
-                                   "into an impostor, render held-out cameras with vdtm, perpixel and refine, and "
-                                   "compare them with the ground truth there; then reconstruct the capture "
-                                   "(calibrated poses: triangulation, MVS depth, fusion, proxies), bake that and "
-                                   "compare it too.")
+                       description="Generate the default synthetic capture (with a ground-truth summary), then "
+                                   "`photoimpostor run` on it: reconstruct (calibrated poses), bake, render 8 held-out "
+                                   "cameras with every method and compare them with the ground truth there, beside "
+                                   "a bundle baked from the capture's exact depth; report in OUT/run/report/.")
     _add_synth_options(p)
     p.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
     p.set_defaults(func=cmd_demo)

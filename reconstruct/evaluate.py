@@ -180,9 +180,30 @@ def read_truth(path) -> tuple[SparseModel, object | None]:
     raise CaptureError(f"{path}: not a Middlebury *_par.txt, a capture folder or a COLMAP text model")
 
 
+def mask_errors(work, truth_capture) -> dict:
+    """IoU of the masks of `work` (masks/<stem>.png, given or estimated) against the truth's, per view
+    (views with a GT mask of the same size), with the worst and the mean."""
+    from capture import read_capture
+
+    from .masks import mask_iou
+
+    per_view = {}
+    for view in read_capture(work):
+        if not view.has("mask") or view.name not in truth_capture.names or not truth_capture[view.name].has("mask"):
+            continue
+        truth = truth_capture[view.name].mask
+        if truth.shape == view.mask.shape:
+            per_view[view.name] = mask_iou(view.mask, truth)
+    if not per_view:
+        return {}
+    return {"iou_min": min(per_view.values()), "iou_mean": float(np.mean(list(per_view.values()))),
+            "per_view": per_view}
+
+
 def evaluate_reconstruction(work, truth) -> dict:
     """Every figure `work` can be judged on against `truth` (see read_truth): poses always; depth and
-    mesh/proxy accuracy when the truth is a synthetic capture (GT depth, gt/mesh.ply)."""
+    mesh, closed-surface, proxy and mask accuracy when the truth is a synthetic capture (GT depth,
+    gt/mesh.ply, masks/)."""
     from capture import read_model
     from capture.mesh import Mesh, read_mesh
 
@@ -202,6 +223,9 @@ def evaluate_reconstruction(work, truth) -> dict:
         aligned = lambda m: Mesh(s * m.vertices @ R.T + t, m.faces)
         if (work / "mesh" / "dense.ply").is_file():
             out["mesh"] = mesh_errors(aligned(read_mesh(work / "mesh" / "dense.ply")), gt_mesh)
+        if (work / "mesh" / "closed.ply").is_file():
+            out["closed_surface"] = mesh_errors(aligned(read_mesh(work / "mesh" / "closed.ply")), gt_mesh)
+            out["masks"] = mask_errors(work, truth_capture)
         out["proxy"] = {p.name: mesh_errors(aligned(read_mesh(p)), gt_mesh)
                         for p in sorted((work / "proxy").glob("*.ply"))}
     return out

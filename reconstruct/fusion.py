@@ -42,6 +42,9 @@ def _views(work: Path, names: list[str]):
         image = by_name[name]
         camera = model.cameras[image.camera_id]
         depth = read_npy(artifact_path(work, "depth", name), (camera.height, camera.width))
+        mask_path = artifact_path(work, "mask", name)
+        if mask_path.is_file():  # depth off the object (background, window bleed) is not fused
+            depth = np.where(read_image(mask_path) > 127, depth, 0).astype(np.float32)
         yield name, camera, image.cam_from_world().matrix(), depth
 
 

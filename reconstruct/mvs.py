@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, replace
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import torch
@@ -127,9 +127,10 @@ class _Stereo:
         return torch.stack(per_view).topk(best_of, dim=0).values.mean(0)
 
 
-def _winner(scores: torch.Tensor, inverse: torch.Tensor, step: float) -> tuple[torch.Tensor, ...]:
+def _winner(scores: torch.Tensor, inverse: torch.Tensor, step) -> tuple[torch.Tensor, ...]:
     """Best hypothesis per pixel of scores (c, H, W) over inverse depths (c, H*W or 1), refined by a
-    parabola through its neighbours: inverse depth (H, W) float64, score, index."""
+    parabola through its neighbours (hypotheses `step` apart: a float, or per pixel (H, W)): inverse
+    depth (H, W) float64, score, index."""
     c, h, w = scores.shape
     score, best = scores.max(0)
     inner = best.clamp(1, c - 2)
@@ -192,6 +193,33 @@ def plane_sweep(reference: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     inverse, score, best = _winner(scores, hypotheses, fine_step)
     valid = ((score >= options.min_ncc) & (inverse > 0) & (up(interior.float()) > 0.5)
              & (best > 0) & (best < options.refine_steps - 1) & (full.var[0, 0] >= options.min_texture))
+    depth = torch.where(valid, 1.0 / inverse.clamp_min(1e-12), torch.zeros_like(inverse)).float()
+    return depth.cpu().numpy(), torch.where(valid, score, torch.zeros_like(score)).cpu().numpy()
+
+
+def refine_around(reference: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                  neighbours: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], prior: np.ndarray,
+                  span: float, steps: int, options: MvsOptions | None = None,
+                  device: torch.device | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel sweep around a prior depth (H, W) (0 = none): `steps` hypotheses over a relative
+    depth span of +-`span`, scored like plane_sweep's full-resolution pass. Returns (depth, score):
+    the best hypothesis (parabola-refined) where it is confident and not at the span's ends, else 0."""
+    options = options or MvsOptions()
+    device = device or default_device()
+    if steps < 3 or steps % 2 == 0:
+        raise ValueError(f"steps must be odd and at least 3, got {steps}")
+    known = prior > 0
+    inverse0 = torch.from_numpy(np.where(known, 1 / np.where(known, prior, 1), 0).astype(np.float64).reshape(1, -1))
+    inverse0 = inverse0.to(device)
+    offsets = torch.linspace(-span, span, steps, dtype=torch.float64, device=device)
+    hypotheses = inverse0 * (1 + offsets[:, None])  # (steps, H*W): relative steps in inverse depth
+    stereo = _Stereo(reference, K, R, t, neighbours, options.window, device)
+    scores = torch.cat([stereo.scores(hypotheses[i:i + options.chunk].float(), options.best_of)
+                        for i in range(0, steps, options.chunk)])
+    step = (inverse0 * (2 * span / (steps - 1))).reshape(prior.shape)
+    inverse, score, best = _winner(scores, hypotheses, step)
+    valid = (torch.from_numpy(known).to(device) & (score >= options.min_ncc) & (best > 0) & (best < steps - 1)
+             & (stereo.var[0, 0] >= options.min_texture))
     depth = torch.where(valid, 1.0 / inverse.clamp_min(1e-12), torch.zeros_like(inverse)).float()
     return depth.cpu().numpy(), torch.where(valid, score, torch.zeros_like(score)).cpu().numpy()
 
@@ -341,15 +369,19 @@ def _geometry(image, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return camera.calibration_matrix(), pose.rotation.matrix(), np.asarray(pose.translation)
 
 
+def filtered_depth_path(work, name: str) -> Path:
+    """Where dense_depth writes a view's consistency-filtered depth (sub-folders of names kept)."""
+    return Path(work) / "mvs" / "filtered" / (str(PurePosixPath(name).with_suffix("")) + ".npy")
+
+
 def dense_depth(work, names: list[str], options: MvsOptions | None = None, device: torch.device | None = None,
                 progress: bool = True) -> dict:
     """Depth for each of `names` (registered images of work/sparse, pictures in work/images):
     photometric depth and confidence in work/mvs/ (kept, so an interrupted run resumes per view),
-    then the geometric-consistency-filtered depth in work/depth/<stem>.npy."""
+    then the geometric-consistency-filtered depth in work/mvs/filtered/<stem>.npy."""
     import pycolmap
     from tqdm import tqdm
 
-    from capture import artifact_path
     from capture.files import read_image, read_npy, write_npy
 
     options = options or MvsOptions()
@@ -406,7 +438,7 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
                   if o != name and geometry[o][1][2] @ axis > 0]  # views facing the same hemisphere
         support, against = consistency_votes(raw_depth[name], K, R, t, others, options.consistency)
         depth = np.where(against > support, 0, raw_depth[name]).astype(np.float32)
-        write_npy(artifact_path(work, "depth", name), depth)
+        write_npy(filtered_depth_path(work, name), depth)
         total = depth.size
         per_view[name].update({"photometric_valid": float((raw_depth[name] > 0).sum() / total),
                                "valid": float((depth > 0).sum() / total),

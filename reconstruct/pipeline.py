@@ -1,8 +1,11 @@
 """`reconstruct`: capture or folder of photos -> WORK folder, as resumable stages.
 
 WORK layout (what `photoimpostor bake` reads): sfm/ (database, model before undistortion),
-images/ (undistorted), sparse/ (pinhole COLMAP text model), mvs/ (photometric depth and
-confidence per view), depth/<stem>.npy (filtered), mesh/dense.ply, proxy/lod_<n>.ply, report.json.
+images/ (undistorted), sparse/ (pinhole COLMAP text model), mvs/ (photometric depth and confidence
+per view, filtered/ by multi-view consistency), masks/<stem>.png (given or estimated, every registered
+image), mesh/closed.ply (the closed surface), depth/<stem>.npy and normals/<stem>.npy (the reference
+depth: the closed surface refined photometrically), mesh/dense.ply (TSDF fusion, textured),
+proxy/lod_<n>.ply (closed LODs), report.json.
 
 A stage is skipped when report.json records it done with the same key (a hash of its settings and of
 the keys of the stages before it) and its outputs exist. Every file is written atomically, so an
@@ -18,13 +21,13 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
-
 from capture import CaptureError, SparseModel, artifact_path, read_capture, read_model
 from capture.files import read_json, write_json
 
+from .closure import MASK_MODES, ClosureOptions, close
 from .fusion import FusionOptions, fuse
-from .mvs import MvsOptions, coverage_views, dense_depth
+from .mvs import MvsOptions, coverage_views, dense_depth, filtered_depth_path
+from .reference import ReferenceOptions, reference_depth
 from .proxy import proxy_lods
 from .sfm import SfmOptions, run_sfm
 from .undistort import undistort
@@ -41,9 +44,11 @@ class ReconstructOptions:
     depth_views: int | None = None   # None: every registered image
     proxy_faces: tuple[int, ...] = DEFAULT_PROXY_FACES
     proxy_error: float | None = None  # also the smallest proxy within this Chamfer (fraction of the diagonal)
-    proxy_cluster_cells: int = 100    # vertex-clustering grid before decimation (0: none)
+    masks: str = "auto"               # auto | given (the capture's masks/) | estimate
     sfm: SfmOptions = field(default_factory=SfmOptions)
     mvs: MvsOptions = field(default_factory=MvsOptions)
+    closure: ClosureOptions = field(default_factory=ClosureOptions)
+    reference: ReferenceOptions = field(default_factory=ReferenceOptions)
     fusion: FusionOptions = field(default_factory=FusionOptions)
 
     def __post_init__(self):
@@ -51,6 +56,8 @@ class ReconstructOptions:
             raise ValueError(f"poses must be one of {', '.join(POSES)}, got {self.poses!r}")
         if self.depth_views is not None and self.depth_views < 1:
             raise ValueError(f"depth_views must be at least 1, got {self.depth_views}")
+        if self.masks not in MASK_MODES:
+            raise ValueError(f"masks must be one of {', '.join(MASK_MODES)}, got {self.masks!r}")
 
 
 @dataclass
@@ -64,8 +71,9 @@ class Source:
 
 
 def read_source(path) -> Source:
-    """A capture folder (images/ + sparse/) or a plain folder of images. Every image is decoded now,
-    so an unreadable one is named before any work starts."""
+    """A capture folder (images/ + sparse/) or a plain folder of images (by extension). The SfM stage
+    decodes them (reconstruct.ingest): an unreadable one is skipped with its reason in the report, or
+    is an error naming it with SfmOptions(strict=True)."""
     path = Path(path)
     if not path.is_dir():
         raise CaptureError(f"{path}: folder not found")
@@ -79,9 +87,6 @@ def read_source(path) -> Source:
     if len(names) < 2:
         raise CaptureError(f"{images_dir}: need at least two images, found {len(names)}"
                            + (f" ({', '.join(names)})" if names else ""))
-    unreadable = [n for n in names if cv2.imread(str(images_dir / n), cv2.IMREAD_UNCHANGED) is None]
-    if unreadable:
-        raise CaptureError(f"{images_dir}: unreadable or corrupt images: {', '.join(unreadable)}")
     return Source(images_dir, names, prior, ordered)
 
 
@@ -163,16 +168,24 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     key, sfm_stats = report.run("sfm", sfm_settings, "", [work / "sfm" / "model"], lambda: run_sfm(
         src.images_dir, src.names, work / "sfm", prior, poses, src.ordered, options.sfm, progress))
     key, _ = report.run("undistort", {}, key, [work / "sparse", work / "images"],
-                        lambda: undistort(src.images_dir, work / "sfm" / "model", work, progress))
+                        lambda: undistort(work / "sfm" / "images", work / "sfm" / "model", work, progress))
 
     import pycolmap
 
     model = pycolmap.Reconstruction(work / "sparse")
     names = coverage_views(model, options.depth_views)
-    depth_outputs = [artifact_path(work, "depth", n) for n in names]
+    depth_outputs = [filtered_depth_path(work, n) for n in names]
     depth_settings = {"views": names, **asdict(options.mvs)}
     key, _ = report.run("depth", depth_settings, key, depth_outputs,
                         lambda: _depth_stage(work, names, options.mvs, depth_settings, key, progress))
+
+    capture_root = Path(source) if src.prior is not None else None
+    key, _ = report.run("closure", {"masks": options.masks, **asdict(options.closure)}, key,
+                        [work / "mesh" / "closed.ply", work / "masks"],
+                        lambda: close(work, names, capture_root, options.masks, options.closure, progress))
+    key, _ = report.run("reference", {**asdict(options.reference), "mvs": asdict(options.mvs)}, key,
+                        [artifact_path(work, k, n) for n in names for k in ("depth", "normals")],
+                        lambda: _reference_stage(work, names, options, progress))
 
     def fusion_stage():
         mesh, stats = fuse(work, names, options.fusion, progress)
@@ -186,16 +199,17 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
 
         folder = work / "proxy"
         shutil.rmtree(folder, ignore_errors=True)  # LODs of an earlier run with other targets must not linger
-        levels = {}
-        lods = proxy_lods(read_mesh(work / "mesh" / "dense.ply"), options.proxy_faces, options.proxy_error,
-                          options.proxy_cluster_cells)
-        for name, (mesh, error) in lods.items():
+        lods, failures = proxy_lods(read_mesh(work / "mesh" / "closed.ply"), options.proxy_faces, options.proxy_error)
+        for name, (mesh, figures) in lods.items():
             mesh.write_ply(folder / name)
-            levels[name] = {"triangles": len(mesh.faces), "error_to_dense": error}
-        return {"levels": levels}
+        levels = {name: {"triangles": len(mesh.faces), **figures} for name, (mesh, figures) in lods.items()}
+        rejected = {name: reasons for name, reasons in failures.items() if name not in lods}
+        if not lods:
+            raise CaptureError(f"{work / 'mesh' / 'closed.ply'}: no proxy level stayed watertight: {rejected}")
+        return {"levels": levels, "rejected": rejected,
+                "retried": {name: reasons for name, reasons in failures.items() if reasons and name in lods}}
 
-    report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error,
-                         "cluster_cells": options.proxy_cluster_cells}, key,
+    report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error}, key,
                [work / "proxy"], proxy_stage)
     stages = report.data["stages"]
     report.data["registered"] = sfm_stats.get("registered")
@@ -216,8 +230,14 @@ def _depth_stage(work: Path, names: list[str], options: MvsOptions, settings: di
     if not stamp.is_file() or json.loads(stamp.read_text()) != json.loads(json.dumps(mine, default=str)):
         shutil.rmtree(work / "mvs", ignore_errors=True)
         write_json(stamp, mine)
-    shutil.rmtree(work / "depth", ignore_errors=True)  # depth maps of views no longer chosen must go
+    shutil.rmtree(work / "mvs" / "filtered", ignore_errors=True)  # depth maps of views no longer chosen must go
     return dense_depth(work, names, options, progress=progress)
+
+
+def _reference_stage(work: Path, names: list[str], options: ReconstructOptions, progress: bool) -> dict:
+    for folder in ("depth", "normals"):  # maps of views no longer chosen must go
+        shutil.rmtree(work / folder, ignore_errors=True)
+    return reference_depth(work, names, options.reference, options.mvs, progress)
 
 
 def _intrinsics_prior(prior: SparseModel | None, camera_model: str) -> SparseModel | None:

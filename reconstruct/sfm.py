@@ -1,9 +1,15 @@
 """SfM stage (pycolmap): SIFT features, matching, mapping or triangulation from given poses, and a
 final refinement; writes the COLMAP text model of the largest reconstruction.
 
+SfM reads the working images that `ingest` prepares in sfm/images (upright, longest side capped at
+`max_image_size`, one camera per device with its EXIF focal length as prior); the model refers to
+them, and so does every stage downstream.
+
 Measured choices (`photoimpostor bench reconstruct`): SIFT on the 2x-upsampled image (first octave
--1) with a low peak threshold, and 3 rounds of "drop observations over 1 px, bundle-adjust with a
-Cauchy loss" after mapping. That refinement is what brings the pose error to the level of the
+-1) with a low peak threshold and guided matching for small images (up to UPSAMPLED_MAX_SIZE px),
+on the image itself with fewer features and plain matching beyond (large photos register without
+them, at a fraction of the time), and 3 rounds of "drop observations over 1 px, bundle-adjust with
+a Cauchy loss" after mapping. That refinement is what brings the pose error to the level of the
 features' own bias (on the synthetic torus, bundle adjustment started *at the true poses* settles
 0.02-0.03 deg away from them).
 """
@@ -19,13 +25,20 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from capture import CaptureError, SparseModel
+from capture import Camera, CaptureError, SparseModel
+from capture.camera import CAMERA_MODELS
+
+from .ingest import DEFAULT_MAX_SIZE, WorkingImages, ingest
 
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "vocabtree")
 MAPPERS = ("incremental", "global")
 EXHAUSTIVE_MAX_IMAGES = 300   # beyond this, exhaustive matching's n^2 pairs cost more than SfM itself
 _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
+# SIFT on the 2x-upsampled image helps small images (templeSparseRing and the torus at 640x480);
+# beyond this longest side it runs on the image itself, with fewer features
+UPSAMPLED_MAX_SIZE = 1000
+UPSAMPLED_FEATURES, LARGE_IMAGE_FEATURES = 16384, 8192
 
 
 @dataclass
@@ -41,10 +54,14 @@ class SfmOptions:
     # reprojection error by more than PRINCIPAL_POINT_GAIN (templeSparseRing's is 18 px off centre;
     # freeing it on a synthetic capture with a centred one only absorbs feature bias)
     refine_principal_point: str = "auto"
-    max_features: int = 16384
-    first_octave: int = -1
+    max_image_size: int = DEFAULT_MAX_SIZE   # longest side of the working images SfM and later stages see
+    max_features: int | None = None   # None: by image size (UPSAMPLED_FEATURES / LARGE_IMAGE_FEATURES)
+    first_octave: int | None = None   # None: -1 (2x upsampled) up to UPSAMPLED_MAX_SIZE px, else 0
+    strict: bool = False              # an unreadable image is an error instead of being skipped
     peak_threshold: float = 0.004
-    guided_matching: bool = True
+    # None: only when every working image is at most UPSAMPLED_MAX_SIZE px; on 6 monstree photos at 1600 px
+    # (8k features) COLMAP's CPU guided matching took 100 s against 5.5 s without
+    guided_matching: bool | None = None
     sequential_overlap: int = 10
     spatial_neighbours: int = 30
     vocab_tree: str | None = None
@@ -86,30 +103,96 @@ def choose_matcher(count: int, ordered: bool, has_pose_priors: bool, options: Sf
     return "exhaustive"
 
 
-def _extract(database: Path, images_dir: Path, names: list[str], prior: SparseModel | None, options: SfmOptions):
+def sift_settings(size: tuple[int, int], options: SfmOptions) -> tuple[int, int]:
+    """(first octave, max features) for images of `size`; explicit options win."""
+    upsampled = max(size) <= UPSAMPLED_MAX_SIZE
+    first_octave = options.first_octave if options.first_octave is not None else (-1 if upsampled else 0)
+    features = options.max_features or (UPSAMPLED_FEATURES if upsampled else LARGE_IMAGE_FEATURES)
+    return first_octave, features
+
+
+@dataclass
+class CameraPlan:
+    """One camera of the database: its images, intrinsics (at the working size) and where its focal
+    length comes from: "exif", "fallback" (no EXIF: COLMAP's 1.2 x longest side) or "given" (a capture)."""
+
+    names: list[str]
+    camera: Camera
+    focal_source: str
+    label: str
+
+
+def camera_plans(working: WorkingImages, prior: SparseModel | None, camera_model: str) -> list[CameraPlan]:
+    """A capture's cameras (scaled to the working size), else one camera per EXIF device group."""
+    if prior is None:
+        return [CameraPlan(g.names, _camera_with_focal(camera_model, g.width, g.height, g.focal_px),
+                           g.focal_source, g.label) for g in working.groups]
+    by_camera: dict[int, list[str]] = {}
+    prior_camera = {name: cid for _, name, cid, _ in prior.images}
+    for name in working.names:
+        if name not in prior_camera:
+            raise CaptureError(f"{name}: not in the capture's model (sparse/images.txt)")
+        by_camera.setdefault(prior_camera[name], []).append(name)
+    plans = []
+    for cid, names in by_camera.items():
+        size = _working_size_of(working, names[0])
+        plans.append(CameraPlan(names, _scaled_camera(prior.cameras[cid], size, names[0]), "given",
+                                f"capture camera {cid}"))
+    return plans
+
+
+def _working_size_of(working: WorkingImages, name: str) -> tuple[int, int]:
+    return next((g.width, g.height) for g in working.groups if name in g.names)
+
+
+def _camera_with_focal(model: str, width: int, height: int, focal: float) -> Camera:
+    """`model` with this focal length, the principal point at the centre and no distortion."""
+    defaults = {"f": focal, "fx": focal, "fy": focal, "cx": width / 2, "cy": height / 2}
+    return Camera(model, width, height, np.array([defaults.get(n, 0.0) for n in CAMERA_MODELS[model]]))
+
+
+def _scaled_camera(camera: Camera, size: tuple[int, int], name: str) -> Camera:
+    """`camera` for its image resized to `size` (a single focal length takes the mean scale: the
+    rounding of the working size makes the two differ by under 1/size)."""
+    if camera.size == size:
+        return camera
+    sx, sy = size[0] / camera.width, size[1] / camera.height
+    if abs(sx / sy - 1) > 0.01:
+        raise CaptureError(f"{name}: the capture's camera is {camera.width}x{camera.height}, its upright image "
+                           f"{size[0]}x{size[1]} at the working resolution (rotated by EXIF?)")
+    factors = {"f": (sx + sy) / 2, "fx": sx, "cx": sx, "fy": sy, "cy": sy}
+    params = [p * factors.get(n, 1.0) for n, p in zip(CAMERA_MODELS[camera.model], camera.params)]
+    return Camera(camera.model, size[0], size[1], np.array(params))
+
+
+def _extract(database: Path, working: WorkingImages, plans: list[CameraPlan], options: SfmOptions) -> None:
+    """SIFT per camera (its settings follow its image size), then each database camera set to its plan."""
     import pycolmap
 
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = options.camera_model
-    single = prior is None or len({cid for _, _, cid, _ in prior.images}) == 1
-    if prior is not None and single:
-        camera = prior.cameras[prior.images[0][2]]
-        reader.camera_model, reader.camera_params = camera.model, ",".join(repr(float(p)) for p in camera.params)
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.sift.max_num_features = options.max_features
-    extraction.sift.first_octave = options.first_octave
-    extraction.sift.peak_threshold = options.peak_threshold
-    mode = pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.PER_IMAGE
-    pycolmap.extract_features(database, images_dir, image_names=names, camera_mode=mode,
-                              reader_options=reader, extraction_options=extraction)
-    if prior is not None and not single:  # one camera per image: give each its own intrinsics
-        by_name = {name: prior.cameras[cid] for _, name, cid, _ in prior.images}
-        db = pycolmap.Database.open(database)
-        for image in db.read_all_images():
-            camera, known = db.read_camera(image.camera_id), by_name[image.name]
-            db.update_camera(pycolmap.Camera(model=known.model, width=known.width, height=known.height,
-                                             params=list(known.params), camera_id=camera.camera_id))
-        db.close()
+    for plan in plans:
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = plan.camera.model
+        if working.masks_dir is not None:
+            reader.mask_path = str(working.masks_dir)
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.sift.first_octave, extraction.sift.max_num_features = sift_settings(plan.camera.size, options)
+        extraction.sift.peak_threshold = options.peak_threshold
+        pycolmap.extract_features(database, working.images_dir, image_names=plan.names,
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction)
+    db = pycolmap.Database.open(database)
+    camera_of = {image.name: image.camera_id for image in db.read_all_images()}
+    for plan in plans:
+        missing = [n for n in plan.names if n not in camera_of]
+        if missing:
+            db.close()
+            raise CaptureError(f"{working.images_dir}: COLMAP could not read {', '.join(missing)}")
+        camera = pycolmap.Camera(model=plan.camera.model, width=plan.camera.width, height=plan.camera.height,
+                                 params=list(plan.camera.params), camera_id=camera_of[plan.names[0]])
+        # COLMAP trusts a prior focal length (calibrated two-view geometry, no focal in absolute pose)
+        camera.has_prior_focal_length = plan.focal_source != "fallback"
+        db.update_camera(camera)
+    db.close()
 
 
 def _write_pose_priors(database: Path, prior: SparseModel) -> None:
@@ -123,11 +206,17 @@ def _write_pose_priors(database: Path, prior: SparseModel) -> None:
     db.close()
 
 
-def _match(database: Path, matcher: str, options: SfmOptions) -> None:
+def guided_matching(plans: list[CameraPlan], options: SfmOptions) -> bool:
+    if options.guided_matching is not None:
+        return options.guided_matching
+    return all(max(plan.camera.size) <= UPSAMPLED_MAX_SIZE for plan in plans)
+
+
+def _match(database: Path, matcher: str, guided: bool, options: SfmOptions) -> None:
     import pycolmap
 
     matching = pycolmap.FeatureMatchingOptions()
-    matching.guided_matching = options.guided_matching
+    matching.guided_matching = guided
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(database, matching_options=matching)
     elif matcher == "sequential":
@@ -175,21 +264,18 @@ def _check_matches(features: dict[str, int], links: dict[str, dict[str, int]]) -
 
 
 def _model_from_database(database: Path, prior: SparseModel):
-    """A pycolmap Reconstruction with the database's image/camera ids and the given intrinsics and poses."""
+    """A pycolmap Reconstruction with the database's images and cameras (`_extract` gave them the
+    capture's intrinsics) and the capture's poses."""
     import pycolmap
 
     poses = {name: pose for _, name, _, pose in prior.images}
-    cameras = {name: prior.cameras[cid] for _, name, cid, _ in prior.images}
     db = pycolmap.Database.open(database)
     images = db.read_all_images()
     db_cameras = {c.camera_id: c for c in db.read_all_cameras()}
     db.close()
     model = pycolmap.Reconstruction()
     for camera_id in sorted({im.camera_id for im in images}):
-        known = cameras[next(im.name for im in images if im.camera_id == camera_id)]
-        camera = db_cameras[camera_id]
-        camera.model, camera.params = known.model, list(known.params)
-        model.add_camera_with_trivial_rig(camera)
+        model.add_camera_with_trivial_rig(db_cameras[camera_id])
     for im in images:
         pose = poses[im.name]
         model.add_image_with_trivial_frame(
@@ -280,36 +366,44 @@ def write_reconstruction(reconstruction, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def capture_masks_dir(images_dir: Path) -> Path | None:
+    """A capture folder's masks/ beside its images/ (white = object), if it has one."""
+    masks = images_dir.parent / "masks"
+    return masks if images_dir.name == "images" and masks.is_dir() else None
+
+
 def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = None, poses: str = "estimate",
             ordered: bool = False, options: SfmOptions | None = None, progress: bool = True) -> dict:
-    """Calibrate `names` in `images_dir` into `out_dir`/model (COLMAP text); `out_dir`/database.db
-    keeps features and matches. poses='given' triangulates with `prior`'s intrinsics and poses;
-    'estimate' runs SfM (seeding intrinsics from `prior` when there is one). Returns statistics."""
+    """Calibrate `names` in `images_dir` into `out_dir`/model (COLMAP text), whose images are the
+    working images in `out_dir`/images (see ingest); `out_dir`/database.db keeps features and matches.
+    poses='given' triangulates with `prior`'s intrinsics and poses; 'estimate' runs SfM (seeding
+    intrinsics from `prior` when there is one). Returns statistics."""
     import pycolmap
 
     options = options or SfmOptions()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
-    if len(names) < 2:
-        raise CaptureError(f"{images_dir}: SfM needs at least two images, got {len(names)}: {', '.join(names)}")
     if poses == "given" and prior is None:
         raise ValueError("poses='given' needs a prior model with the poses")
+    working = ingest(images_dir, names, out_dir, options.max_image_size, options.strict, capture_masks_dir(images_dir))
+    _check_readable(images_dir, working)
+    plans = camera_plans(working, prior, options.camera_model)
     quiet_colmap()
-    out_dir.mkdir(parents=True, exist_ok=True)
     database = out_dir / "database.db"
     database.unlink(missing_ok=True)
     # the poses of a prior are only real with poses="given" (estimation passes placeholders)
-    matcher = choose_matcher(len(names), ordered, poses == "given", options)
+    matcher = choose_matcher(len(working.names), ordered, poses == "given", options)
     steps = tqdm(total=4, desc="sfm", unit="step", disable=not progress)
 
     steps.set_postfix_str("SIFT")
-    _extract(database, images_dir, names, prior, options)
+    _extract(database, working, plans, options)
     if matcher == "spatial":
         if poses != "given":
             raise ValueError("matcher 'spatial' needs pose priors: a capture with poses, and --poses given")
         _write_pose_priors(database, prior)
     steps.update()
     steps.set_postfix_str(f"{matcher} matching")
-    _match(database, matcher, options)
+    guided = guided_matching(plans, options)
+    _match(database, matcher, guided, options)
     features, links = database_statistics(database)
     if poses != "given":  # with given poses, matches only add sparse points (MVS has a fallback)
         _check_matches(features, links)
@@ -323,19 +417,20 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         steps.set_postfix_str("triangulation")
         triangulation = pycolmap.IncrementalPipelineOptions()
         triangulation.triangulation.ignore_two_view_tracks = False  # poses are known: two views suffice
-        model = pycolmap.triangulate_points(_model_from_database(database, prior), database, images_dir, mapping_dir,
-                                            options=triangulation)
+        model = pycolmap.triangulate_points(_model_from_database(database, prior), database, working.images_dir,
+                                            mapping_dir, options=triangulation)
     else:
         steps.set_postfix_str(f"{options.mapper} mapping")
         if options.mapper == "incremental":
             mapping = pycolmap.IncrementalPipelineOptions()
             if prior is not None and options.fix_intrinsics:
                 mapping.ba_refine_focal_length = mapping.ba_refine_extra_params = False
-            models = pycolmap.incremental_mapping(database, images_dir, mapping_dir, mapping)
+            models = pycolmap.incremental_mapping(database, working.images_dir, mapping_dir, mapping)
         else:
-            models = pycolmap.global_mapping(database, images_dir, mapping_dir)
+            models = pycolmap.global_mapping(database, working.images_dir, mapping_dir)
         if not models:
-            raise CaptureError(f"SfM registered no images (mapper {options.mapper}); images: {', '.join(names)}")
+            raise CaptureError(f"SfM registered no images (mapper {options.mapper}); images: "
+                               f"{', '.join(working.names)}")
         model = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))
         mapper_used = options.mapper
     shutil.rmtree(mapping_dir, ignore_errors=True)
@@ -351,11 +446,16 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
 
     registered = {im.name for im in model.images.values() if im.has_pose}
     if len(registered) < 2:
-        raise CaptureError(f"SfM registered {len(registered)} image(s); a model needs two. Images: {', '.join(names)}")
+        raise CaptureError(f"SfM registered {len(registered)} image(s); a model needs two. Images: "
+                           f"{', '.join(working.names)}")
+    unregistered = {s["name"]: f"skipped: {s['reason']}" for s in working.skipped}
+    unregistered.update(unregistered_reasons(working.names, registered, features, links))
     return {
-        "matcher": matcher, "mapper": mapper_used,
+        "matcher": matcher, "guided_matching": guided, "mapper": mapper_used,
         "options": asdict(options), "images": len(names), "registered": len(registered),
-        "unregistered": unregistered_reasons(names, registered, features, links),
+        "unregistered": unregistered, "skipped": working.skipped,
+        "working_images": str(working.images_dir), "masks": working.masks_dir is not None,
+        "camera_groups": _group_statistics(plans, working, options),
         "features_median": int(np.median(list(features.values()))),
         "verified_pairs": sum(len(v) for v in links.values()) // 2,
         "points3D": model.num_points3D(),
@@ -366,3 +466,25 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         "cameras": {int(cid): {"model": c.model.name, "params": [float(p) for p in c.params]}
                     for cid, c in model.cameras.items()},
     }
+
+
+def _check_readable(images_dir: Path, working: WorkingImages) -> None:
+    if len(working.names) >= 2:
+        return
+    skipped = ", ".join(f"{s['name']} ({s['reason']})" for s in working.skipped)
+    raise CaptureError(f"{images_dir}: SfM needs at least two readable images, got {len(working.names)}"
+                       + (f" ({', '.join(working.names)})" if working.names else "")
+                       + (f"; unreadable or corrupt images: {skipped}" if skipped else ""))
+
+
+def _group_statistics(plans: list[CameraPlan], working: WorkingImages, options: SfmOptions) -> list[dict]:
+    """Per database camera: its device, working size, scale from the originals, focal prior and source,
+    and the SIFT settings its size chose."""
+    rows = []
+    for plan in plans:
+        first_octave, features = sift_settings(plan.camera.size, options)
+        rows.append({"camera": plan.label, "images": len(plan.names), "size": list(plan.camera.size),
+                     "scale": sorted({round(working.scale[n], 6) for n in plan.names}),
+                     "focal_px": float(plan.camera.focal[0]), "focal_source": plan.focal_source,
+                     "sift_first_octave": first_octave, "sift_max_features": features})
+    return rows

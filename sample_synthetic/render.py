@@ -6,6 +6,7 @@ at the pixel centers of COLMAP's corner convention (see capture.geometry.gl_proj
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import moderngl
 import numpy as np
@@ -13,6 +14,9 @@ import numpy as np
 from capture import Camera, Pose, gl_projection, sample_bilinear
 from capture.mesh import Mesh
 from impostor import gl
+
+if TYPE_CHECKING:
+    from .background import BackgroundRenderer
 
 _CLIP_MARGIN = 1.02  # near/far bracket the bounding sphere with this margin
 _ALBEDO_COLUMNS = 1024
@@ -102,9 +106,11 @@ class SceneRenderer:
         normals[~mask] = 0.0
         return {"color": rgba[..., :3], "depth": depth, "normals": normals, "mask": mask}
 
-    def render(self, camera: Camera, pose: Pose, supersample: int = 2) -> dict[str, np.ndarray]:
+    def render(self, camera: Camera, pose: Pose, supersample: int = 2,
+               background: BackgroundRenderer | None = None) -> dict[str, np.ndarray]:
         """Ground truth at `camera` (any supported model): color anti-aliased by `supersample`^2
-        samples per pixel; depth, normals and mask exact at pixel centers.
+        samples per pixel, over `background` (black if None); depth, normals and mask of the object
+        only, exact at pixel centers.
 
         Distorted cameras render a pinhole canvas covering their field of view and resample it:
         color bilinearly, depth as bilinear inverse depth (exact on planes), mask where all four
@@ -113,11 +119,14 @@ class SceneRenderer:
         if camera.is_pinhole:
             out = self.render_pinhole(camera, pose)
             if supersample > 1:
-                out["color"] = _box_downsample(self.render_pinhole(camera.scaled(supersample), pose)["color"],
+                fine = camera.scaled(supersample)
+                out["color"] = _box_downsample(_over(self.render_pinhole(fine, pose), background, fine, pose),
                                                supersample)
+            else:
+                out["color"] = _over(out, background, camera, pose)
             return out
         canvas, offset = _pinhole_canvas(camera)
-        src = self.render(canvas, pose, supersample)
+        src = self.render(canvas, pose, supersample, background)
         (fx, fy), (cx, cy) = camera.focal, camera.principal_point
         xy = camera.pixel_rays(camera.pixel_centers())[..., :2]
         uv = np.stack([fx * xy[..., 0] + cx, fy * xy[..., 1] + cy], axis=-1) - offset
@@ -161,6 +170,14 @@ class SceneRenderer:
         for obj in (self.vao, self.vbo, self.ibo, self.program):
             obj.release()
         self._targets.clear()
+
+
+def _over(pinhole: dict[str, np.ndarray], background: BackgroundRenderer | None, camera: Camera,
+          pose: Pose) -> np.ndarray:
+    """The color of a pinhole render over the background; per supersample, so silhouettes blend by coverage."""
+    if background is None:
+        return pinhole["color"]
+    return np.where(pinhole["mask"][..., None], pinhole["color"], background.render(camera, pose))
 
 
 def _box_downsample(image: np.ndarray, factor: int) -> np.ndarray:

@@ -20,6 +20,7 @@ from capture.layouts import layout_poses
 from capture.model import METADATA_FILE, artifact_path
 from impostor import gl
 
+from .background import BackgroundRenderer, fit_background
 from .render import SceneRenderer, Shading
 from .scenes import load_scene
 
@@ -67,10 +68,13 @@ class SynthSettings:
     supersample: int = 2
     shading: Shading = field(default_factory=Shading)
     photographic: Photographic = field(default_factory=Photographic)
+    background: str = "none"  # sample_synthetic.background.BACKGROUNDS
 
     def describe(self) -> dict:
         d = {"scene": self.scene, "seed": self.seed, "shading": self.shading.to_dict(),
              "supersample": self.supersample, "photographic": vars(self.photographic)}
+        if self.background != "none":  # absent when none, so earlier captures still resume
+            d["background"] = self.background
         if self.cameras is None:
             d.update(layout=self.layout, size=list(self.size), fov_deg=self.fov_deg, distance=self.distance)
         else:
@@ -130,6 +134,9 @@ def synthesize(out, settings: SynthSettings = SynthSettings(), progress: bool = 
 
     mesh, scene_info = load_scene(settings.scene, settings.seed)
     renderer = SceneRenderer(mesh, settings.shading)
+    todo = _views_to_render(settings, renderer.radius, renderer.center)
+    background = fit_background(settings.background, renderer.center, renderer.radius,
+                                np.array([pose.center for _, _, pose in todo]))
     write_json(meta_path, {**config, "complete": False})
     timings = {"scene": time.perf_counter() - t0}
 
@@ -139,6 +146,8 @@ def synthesize(out, settings: SynthSettings = SynthSettings(), progress: bool = 
                "bounding_radius": renderer.radius,
                "albedo": "procedural solid texture (sample_synthetic/albedo.glsl) at world position; "
                          "mesh.ply vertex colors are it sampled at the vertices"}
+    if background is not None:
+        gt_info["background"] = background.to_dict()
     if not (resume and (out / "gt" / "mesh.ply").exists()):
         mesh.colors = renderer.vertex_albedo()
         mesh.write_ply(out / "gt" / "mesh.ply")
@@ -147,14 +156,14 @@ def synthesize(out, settings: SynthSettings = SynthSettings(), progress: bool = 
 
     t = time.perf_counter()
     views = []
-    todo = _views_to_render(settings, renderer.radius, renderer.center)
+    backdrop = BackgroundRenderer(background, settings.shading) if background is not None else None
     for index, (name, camera, pose) in enumerate(tqdm(todo, desc="synth: rendering views", unit="view",
                                                        disable=not progress)):
         view = View(name, camera, pose, root=out)
         if resume and all(artifact_path(out, k, name).exists() for k in ("image", "depth", "normals", "mask")):
             views.append(view)
             continue
-        r = renderer.render(camera, pose, settings.supersample)
+        r = renderer.render(camera, pose, settings.supersample, backdrop)
         rng = np.random.default_rng([settings.seed, index])
         color = settings.photographic.apply(r["color"], rng)
         image = (np.clip(color, 0, 1) * 255 + 0.5).astype(np.uint8)
@@ -164,6 +173,8 @@ def synthesize(out, settings: SynthSettings = SynthSettings(), progress: bool = 
         views[-1] = view  # drop the arrays; they are on disk
     timings["render"] = time.perf_counter() - t
     renderer.release()
+    if backdrop is not None:
+        backdrop.release()
 
     capture = Capture(views, metadata={**config, "complete": True, "gl_renderer": gl.renderer_name(),
                                         "timings_s": {k: round(v, 3) for k, v in timings.items()}})

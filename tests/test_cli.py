@@ -34,12 +34,28 @@ def test_synth_layout_then_synth_at_its_cameras(tmp_path):
         np.testing.assert_array_equal(va.image, vb.image)
 
 
-def test_demo_prints_a_summary(tmp_path):
+def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     out = run("demo", "--size", "160x120", "--layout", "octa:1", "--out", str(tmp_path)).stdout
     assert "18 views" in out and "median relative residual" in out
-    assert "reconstructed 18 views (given poses)" in out and "MVS depth" in out
+    for method in ("vdtm", "perpixel", "refine", "mesh"):
+        assert f"demo: held-out, reconstruction: {method:>8}" in out and "exact depth" in out
     assert (tmp_path / "capture_preview.png").stat().st_size > 1000
-    assert (tmp_path / "work" / "report.json").is_file() and (tmp_path / "bundle_reconstructed" / "manifest.json").is_file()
+    report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    assert report["registered"] == 18 and set(report["held_out"]) == {"reconstruction",
+                                                                      "exact depth (the synthetic capture's own)"}
+    md = (tmp_path / "run" / "report" / "report.md").read_text()
+    assert "| perpixel |" in md and "comparison_0.png" in md and (tmp_path / "run" / "report" / "comparison_0.png").is_file()
+    # leave-one-out on the run's output: bundles without each photo, judged against it
+    out = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "2", "--json", str(tmp_path / "loo.json")).stdout
+    loo = json.loads((tmp_path / "loo.json").read_text())
+    assert len(loo["views"]) == 2 and {r["method"] for r in loo["results"]} == {"vdtm", "perpixel", "refine", "mesh"}
+    assert all(np.isfinite(r["psnr_interior"]) and 0 < r["iou"] <= 1 for r in loo["results"])
+    assert "leave-one-out" in out
+    for view in loo["views"]:
+        manifest = json.loads((tmp_path / "run" / "leave_one_out" / view.replace(".png", "") / "manifest.json").read_text())
+        assert view not in [v["name"] for v in manifest["views"]]  # the photo judged is not in its bundle
+    p = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "40", check=False)
+    assert p.returncode == 2 and "--leave-one-out must be between 1 and" in p.stderr
 
 
 def test_bad_arguments_name_the_parameter(tmp_path):
@@ -91,12 +107,12 @@ def test_reconstruct_then_evaluate(tmp_path):
     run("synth", "--layout", "octa:1", "--size", "192x144", "--out", str(tmp_path / "cap"))
     out = run("reconstruct", str(tmp_path / "cap"), "--out", str(tmp_path / "work"), "--depth-views", "6",
               "--proxy-faces", "400", "1600").stdout
-    assert "18/18 images registered (given poses); depth for 6 views" in out and "triangles (Chamfer" in out
+    assert "18/18 images registered (given poses); depth for 6 views" in out and "closed proxies" in out
     levels = json.loads((tmp_path / "work" / "report.json").read_text())["stages"]["proxy"]["statistics"]["levels"]
     assert set(levels) == {"lod_400.ply", "lod_1600.ply"}
     again = run("reconstruct", str(tmp_path / "cap"), "--out", str(tmp_path / "work"), "--depth-views", "6",
                 "--proxy-faces", "400", "1600").stdout
-    assert again.count("(up to date)") == 5
+    assert again.count("(up to date)") == 7
     out = run("evaluate", str(tmp_path / "work"), "--truth", str(tmp_path / "cap"), "--json", str(tmp_path / "e.json")).stdout
     report = json.loads((tmp_path / "e.json").read_text())
     assert report["depth"]["views"] == 6 and report["depth"]["median_abs_relative"] < 0.01
@@ -111,5 +127,8 @@ def test_bench_reconstruct_quick_writes_json_and_plots(tmp_path):
     assert {r["setting"] for r in results["sfm"]} >= {"COLMAP defaults", "ours"}
     assert all(r["median_abs_relative"] < 0.02 for r in results["mvs"])
     assert any(r["variant"].startswith("GT mesh") for r in results["proxy"])
-    for plot in ("time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png"):
+    closed = [r for r in results["proxy"] if r["variant"].startswith("closed") and r["triangles"] > 0]
+    assert closed and all(r["watertight"] and r["held_out"]["refine"]["iou"] > 0.8 for r in closed)
+    for plot in ("time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png",
+                 "proxy_method_vs_held_out_psnr.png"):
         assert (tmp_path / plot).stat().st_size > 10_000

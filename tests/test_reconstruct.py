@@ -8,14 +8,16 @@ import numpy as np
 import pytest
 
 from capture import CaptureError, read_capture
+from capture.mesh import read_mesh
 from impostor.bake import bake
+from reconstruct.closure import manifold_check
 from reconstruct.evaluate import evaluate_reconstruction, pose_errors, read_middlebury
 from reconstruct.mvs import MvsOptions
 from reconstruct.pipeline import ReconstructOptions, reconstruct
 from reconstruct.sfm import SfmOptions, run_sfm
 from sample_synthetic.synth import SynthSettings, synthesize
 
-STAGES = ["sfm", "undistort", "depth", "fusion", "proxy"]
+STAGES = ["sfm", "undistort", "depth", "closure", "reference", "fusion", "proxy"]
 
 
 @pytest.fixture(scope="module")
@@ -40,11 +42,15 @@ def test_given_poses_pipeline_writes_the_work_layout_and_a_full_report(given):
         assert stage["status"] == "done" and stage["wall_s"] > 0 and stage["peak_rss_mb"] > 50
     views = read_capture(work)  # sparse/ pinhole + undistorted images/, readable as a capture
     assert len(views) == 18 and all(v.camera.is_pinhole for v in views)
-    assert all(v.has("depth") and v.depth.shape == (192, 256) for v in views)
-    assert (work / "mesh" / "dense.ply").is_file()
+    assert all(v.has("depth") and v.depth.shape == (192, 256) and v.has("normals") and v.has("mask") for v in views)
+    assert (work / "mesh" / "dense.ply").is_file() and (work / "mesh" / "closed.ply").is_file()
+    assert report["stages"]["closure"]["statistics"]["masks"] == "given"  # the capture has masks/
     assert sorted(p.name for p in (work / "proxy").glob("*.ply")) == ["lod_1200.ply", "lod_300.ply"]
     levels = report["stages"]["proxy"]["statistics"]["levels"]
-    assert levels["lod_1200.ply"]["error_to_dense"]["chamfer"] < levels["lod_300.ply"]["error_to_dense"]["chamfer"]
+    assert levels["lod_1200.ply"]["chamfer"] < levels["lod_300.ply"]["chamfer"]
+    for name in levels:  # every level written is closed, and checked so on the file itself
+        assert levels[name]["watertight"] and not levels[name]["self_intersecting"]
+        assert manifold_check(read_mesh(work / "proxy" / name), self_intersection=True)["watertight"]
 
 
 def test_given_poses_reconstruction_against_ground_truth(given, capture_dir):
@@ -73,7 +79,7 @@ def test_rerun_skips_what_is_up_to_date_and_redoes_what_changed(given, capture_d
     coarser = ReconstructOptions(proxy_faces=(300, 1200))
     coarser.fusion.voxels = 192
     changed = reconstruct(capture_dir, work, coarser, progress=False)
-    assert [changed["stages"][n]["skipped"] for n in STAGES] == [True, True, True, False, False]
+    assert [changed["stages"][n]["skipped"] for n in STAGES] == [True] * 5 + [False, False]
     assert changed["stages"]["fusion"]["statistics"]["options"]["voxels"] == 192
 
 
@@ -81,10 +87,10 @@ def test_a_failing_stage_keeps_what_came_before_and_the_rerun_resumes(capture_di
     work = tmp_path / "work"
     impossible = ReconstructOptions(depth_views=4)
     impossible.mvs.min_ncc = 1.5  # no match can pass: every depth map is empty
-    with pytest.raises(CaptureError, match="depth"):
+    with pytest.raises(CaptureError, match="depth map is empty"):
         reconstruct(capture_dir, work, impossible, progress=False)
     report = json.loads((work / "report.json").read_text())
-    assert report["stages"]["depth"]["status"] == "done" and report["stages"]["fusion"]["status"] == "failed"
+    assert report["stages"]["depth"]["status"] == "done" and report["stages"]["closure"]["status"] == "failed"
     assert (work / "sparse" / "images.txt").is_file() and len(list((work / "images").iterdir())) == 18
     resumed = reconstruct(capture_dir, work, ReconstructOptions(depth_views=4), progress=False)
     assert resumed["stages"]["sfm"]["skipped"] and resumed["stages"]["undistort"]["skipped"]

@@ -1,15 +1,21 @@
 """The synthetic ground truth is exact: depth against independent ray casting, depth maps
 against each other, normals against depth, and renders reproducible at given cameras."""
 
+import subprocess
+import sys
+
 import cv2
 import numpy as np
 import open3d as o3d
 import pycolmap
 import pytest
 
-from capture import CaptureError, normals_from_depth, reprojection_residuals
+from capture import Camera, CaptureError, normals_from_depth, reprojection_residuals, sample_bilinear
+from capture.layouts import poses_from_directions, ring_directions
 from capture.mesh import read_mesh
-from sample_synthetic.render import Shading
+from photoimpostor.cli import _synth_settings, build_parser
+from sample_synthetic.background import BACKGROUNDS, BackgroundRenderer, fit_background
+from sample_synthetic.render import Shading, _box_downsample
 from sample_synthetic.scenes import displaced_torus, icosphere, load_scene
 from sample_synthetic.summary import depth_consistency, neighbour_pairs
 from sample_synthetic.synth import Photographic, SynthSettings, synthesize
@@ -210,3 +216,129 @@ def test_mesh_files_load_by_path(shared_data):
     assert info["normalization"]["scale"] > 0
     with pytest.raises(ValueError, match="not a built-in scene"):
         load_scene("teapot")
+
+
+# --- backgrounds: only images/ show them, the ground truth stays the object's ---
+
+BACKGROUND_SIZE = (128, 96)
+
+
+@pytest.fixture(scope="module")
+def backgrounds(tmp_path_factory):
+    """The same torus capture with each background."""
+    root = tmp_path_factory.mktemp("backgrounds")
+    return {kind: synthesize(root / kind, SynthSettings(layout="octa:0", size=BACKGROUND_SIZE, background=kind),
+                             progress=False)
+            for kind in BACKGROUNDS}
+
+
+def _grown(mask, pixels):
+    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * pixels + 1,) * 2, np.uint8)) > 0
+
+
+def _shrunk(mask, pixels):
+    return cv2.erode(mask.astype(np.uint8), np.ones((2 * pixels + 1,) * 2, np.uint8)) > 0
+
+
+def test_background_none_is_the_default_capture(torus):
+    assert SynthSettings(background="none").describe() == SynthSettings().describe()
+    before = {p: p.stat().st_mtime_ns for p in (torus.root / "images").iterdir()}
+    synthesize(torus.root, SynthSettings(scene="torus", layout="octa:1", size=SMALL, background="none"),
+               progress=False)
+    assert {p: p.stat().st_mtime_ns for p in (torus.root / "images").iterdir()} == before  # resumed
+
+
+@pytest.mark.parametrize("kind", ["room", "turntable"])
+def test_background_shows_only_in_the_images_outside_the_object(backgrounds, kind):
+    plain, capture = backgrounds["none"], backgrounds[kind]
+    assert capture.metadata["settings"]["background"] == kind
+    assert (capture.root / "gt" / "mesh.ply").read_bytes() == (plain.root / "gt" / "mesh.ply").read_bytes()
+    for a, b in zip(plain, capture):
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_array_equal(a.normals, b.normals)
+        np.testing.assert_array_equal(a.mask, b.mask)
+        inside = _shrunk(a.mask, 2)  # beyond the anti-aliased silhouette
+        np.testing.assert_array_equal(a.image[inside], b.image[inside])
+        outside = ~_grown(a.mask, 1)
+        gray = cv2.cvtColor(b.image, cv2.COLOR_RGB2GRAY)[outside]
+        assert np.mean(gray > 0) > 0.99 and gray.std() > 25  # textured everywhere behind the object
+
+
+def test_background_blends_into_the_silhouette_without_a_black_fringe(backgrounds):
+    for plain, view in zip(backgrounds["none"], backgrounds["room"]):
+        rim = view.mask & ~_shrunk(view.mask, 1)  # object pixels partly covering the background
+        lift = view.image[rim].astype(int) - plain.image[rim].astype(int)
+        print(f"{view.name}: silhouette pixels lifted by the background by {lift.mean():.1f} levels on average")
+        assert lift.min() >= 0 and lift.mean() > 3
+
+
+def test_turntable_background_is_the_same_in_every_view(backgrounds):
+    views = list(backgrounds["turntable"])
+    for a, b in zip(views, views[1:]):
+        shared = ~_grown(a.mask, 1) & ~_grown(b.mask, 1)
+        assert shared.mean() > 0.3
+        np.testing.assert_array_equal(a.image[shared], b.image[shared])
+
+
+def test_room_background_differs_between_views(backgrounds):
+    a, b = backgrounds["room"][0], backgrounds["room"][1]
+    shared = ~_grown(a.mask, 1) & ~_grown(b.mask, 1)
+    assert np.abs(a.image[shared].astype(int) - b.image[shared].astype(int)).mean() > 20
+
+
+def _room_points(camera, pose, background, radius):
+    """Where the rays of `camera`'s pixels leave a sphere of `radius` around the room center (world)."""
+    d = camera.pixel_rays(camera.pixel_centers()) @ pose.R
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    o = pose.center - np.asarray(background.center)
+    b = d @ o
+    return pose.center + (-b + np.sqrt(b * b - (o @ o - radius ** 2)))[..., None] * d
+
+
+def test_room_is_a_static_scene_consistent_with_the_poses():
+    camera, supersample = Camera.from_fov(160, 120, 50), 4
+    a, b = poses_from_directions(ring_directions(24, [20]), 3.3)[:2]  # 15 degrees apart
+    room = fit_background("room", np.zeros(3), 1.0, np.array([a.center, b.center]))
+    renderer = BackgroundRenderer(room)
+    fine = camera.scaled(supersample)
+    image_a, image_b = (_box_downsample(renderer.render(fine, pose), supersample) for pose in (a, b))
+    renderer.release()
+
+    def median_error(radius):  # view a's pixels on a sphere of `radius`, looked up in view b
+        uv, _ = camera.project(b.apply(_room_points(camera, a, room, radius)))
+        seen = sample_bilinear(image_b, uv)
+        ok = np.isfinite(seen).all(axis=-1)
+        assert ok.mean() > 0.5
+        return np.median(np.abs(seen[ok] - image_a[ok]))
+
+    error, wrong = median_error(room.extent), median_error(0.8 * room.extent)
+    print(f"room reprojected between views 15 deg apart: median color error {error:.4f} (radius 20 % off: {wrong:.4f})")
+    assert error < 0.02 and error < 0.2 * wrong
+
+
+def test_room_encloses_every_camera():
+    center = np.zeros(3)
+    assert fit_background("none", center, 1.0, np.ones((1, 3))) is None
+    assert fit_background("room", center, 1.0, np.array([[3.3, 0, 0]])).extent == pytest.approx(5.0)
+    far = fit_background("room", center, 1.0, np.array([[0, 0, 3.3], [0, 10.0, 0]]))
+    assert far.extent >= 1.5 * 10.0
+    with pytest.raises(ValueError, match="background 'forest'"):
+        fit_background("forest", center, 1.0, np.ones((1, 3)))
+
+
+def test_distorted_images_show_the_background_to_their_borders(tmp_path):
+    capture = synthesize(tmp_path, SynthSettings(layout="octa:0", size=BACKGROUND_SIZE, background="room",
+                                                 photographic=Photographic(distortion=(-0.12, 0.02))),
+                         progress=False)
+    view = capture[0]
+    border = np.ones(view.mask.shape, bool)
+    border[1:-1, 1:-1] = False
+    assert np.all(view.image[border & ~view.mask].max(axis=-1) > 0)
+
+
+def test_synth_cli_documents_and_passes_the_background():
+    help_text = subprocess.run([sys.executable, "-m", "photoimpostor", "synth", "--help"], capture_output=True,
+                               text=True, check=True).stdout
+    assert "--background {none,room,turntable}" in help_text
+    args = build_parser().parse_args(["synth", "--background", "turntable", "--out", "unused"])
+    assert _synth_settings(args).background == "turntable"

@@ -1,0 +1,157 @@
+"""Held-out views to judge an impostor by: new cameras of a synthetic capture (its scene re-rendered
+there, exact ground truth), or the photos themselves left out of the bundle one at a time
+("virtual rephotography", Waechter et al. 2017).
+
+A case is a camera and pose in the bundle's frame plus the image it must reproduce; `score` renders
+every method at every case and compares inside the masks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from capture import Camera, Pose, SparseModel, read_capture, read_model, write_model
+from capture.colmap import Points3D
+from capture.files import read_json
+from capture.layouts import ViewSphere, poses_from_directions
+
+METHODS = ("vdtm", "perpixel", "refine", "mesh")
+
+
+@dataclass
+class Case:
+    name: str
+    camera: Camera
+    pose: Pose                 # in the bundle's frame
+    image: np.ndarray          # (H, W, 3) float [0, 1], what the render must reproduce
+    mask: np.ndarray           # (H, W) bool, the object in it
+    depth_scale: float = 1.0   # bundle depth times this = the truth's depth units
+
+
+def held_out_directions(count: int) -> np.ndarray:
+    """Midpoints of octa:1 sphere edges (the level-2 vertices that are not level-1 ones), spread out:
+    each is between two neighbouring views of an octa:1 capture."""
+    mids = ViewSphere.octahedron(2).vertices[18:]
+    return mids[np.linspace(0, len(mids) - 1, count).round().astype(int)]
+
+
+def held_out_model(camera: Camera, distance: float, count: int, center) -> SparseModel:
+    poses = poses_from_directions(held_out_directions(count), distance, center)
+    return SparseModel({1: camera}, [(i + 1, f"held_{i:02d}.png", 1, p) for i, p in enumerate(poses)], Points3D())
+
+
+def synthetic_cases(capture_root, work, out, count: int = 8, progress: bool = False) -> list[Case]:
+    """`count` new cameras between the views of the synthetic capture at `capture_root`, at its views'
+    distance, rendered with its settings into `out` (the ground truth), and brought into the frame of
+    the reconstruction `work` (the inverse of the similarity of its camera centres to the truth's)."""
+    from reconstruct.evaluate import similarity_to_truth
+    from sample_synthetic.synth import SynthSettings, synthesize
+
+    capture_root, out = Path(capture_root), Path(out)
+    truth = read_capture(capture_root)
+    settings = truth.metadata["settings"]
+    center = np.asarray(read_json(capture_root / "gt" / "scene.json")["bounding_center"], float)
+    distance = float(np.median([np.linalg.norm(v.pose.center - center) for v in truth]))
+    camera = truth[0].camera.to_pinhole()
+    write_model(out / "cameras", held_out_model(camera, distance, count, center))
+    synth = SynthSettings(**_synth_fields(settings))
+    rendered = synthesize(out / "truth", replace(synth, cameras=str(out / "cameras")), progress=progress)
+    s, R, t = similarity_to_truth(read_model(Path(work) / "sparse"), truth.sparse_model())
+    cases = []
+    for v in rendered:
+        # x_cam = R_c (s R x + t) + t_c = s (R_c R x + (R_c t + t_c) / s)
+        pose = Pose(v.pose.R @ R, (v.pose.R @ t + v.pose.t) / s)
+        cases.append(Case(v.name, v.camera, pose, v.image / 255.0, v.mask, s))
+    return cases
+
+
+def _synth_fields(settings: dict) -> dict:
+    """SynthSettings keyword arguments from a capture.json 'settings' entry (what re-renders its scene)."""
+    from sample_synthetic.render import Shading
+    from sample_synthetic.synth import Photographic, SynthSettings
+
+    known = set(SynthSettings.__dataclass_fields__)
+    fields = {k: v for k, v in settings.items() if k in known and k not in ("shading", "photographic", "cameras")}
+    if "size" in fields:
+        fields["size"] = tuple(fields["size"])
+    shading = settings.get("shading") or {}
+    fields["shading"] = Shading(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in shading.items()
+                                   if k in Shading.__dataclass_fields__})
+    photographic = settings.get("photographic") or {}
+    fields["photographic"] = Photographic(**{k: (tuple(v) if isinstance(v, list) else v)
+                                             for k, v in photographic.items()})
+    return fields
+
+
+def score(bundle, cases: list[Case], rows: list[tuple[str, object]], backend: str = "gl") -> tuple[list[dict], dict]:
+    """Render each (method, RenderOptions) row at every case; per-row mean figures and per-case images."""
+    import time
+
+    from impostor.metrics import compare
+    from impostor.render import render
+
+    results, images = [], {}
+    for method, options in rows:
+        figures, t0 = [], time.perf_counter()
+        for case in cases:
+            r = render(bundle, case.camera, case.pose, method, options, backend)
+            truth_depth = np.where(case.mask, 1.0, 0.0)  # masks only: the truth's depth units do not matter here
+            f = compare(case.image, truth_depth, r.color, np.where(r.depth > 0, 1.0, 0.0))
+            figures.append({k: f[k] for k in ("psnr_interior", "ssim_interior", "psnr_union", "ssim_union", "iou")})
+            images[(method, options.proxy_faces, case.name)] = (np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8)
+        ms = (time.perf_counter() - t0) * 1e3 / max(len(cases), 1)
+        mean = {k: float(np.mean([f[k] for f in figures])) for k in figures[0]}
+        results.append({"method": method, "proxy_faces": options.proxy_faces, **mean, "ms_per_frame": ms,
+                        "per_view": {c.name: f for c, f in zip(cases, figures)}})
+    return results, images
+
+
+def spread_views(centres: np.ndarray, count: int) -> list[int]:
+    """Indices of `count` cameras spread over the capture (farthest-point order from the first)."""
+    chosen = [0]
+    distance = np.linalg.norm(centres - centres[0], axis=1)
+    while len(chosen) < min(count, len(centres)):
+        chosen.append(int(np.argmax(distance)))
+        distance = np.minimum(distance, np.linalg.norm(centres - centres[chosen[-1]], axis=1))
+    return chosen
+
+
+def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple[list[Case], list[dict], dict]:
+    """Virtual rephotography: for each of `folds` reference photos spread over the capture, a bundle
+    baked from `work` without it (no depth map, no colour of it) is rendered at its calibrated pose and
+    compared with the undistorted photo inside its mask. The closed surface, the proxies and the other
+    views' depth were made with every photo, so geometry still owes it a little; colour does not.
+    Returns the cases and score()'s (results, images) pooled over the folds."""
+    import shutil
+
+    from tqdm import tqdm
+
+    from impostor.bake import bake
+
+    work = Path(work)
+    capture = read_capture(work)
+    references = [v for v in capture if v.has("depth")]
+    if len(references) < 3:
+        raise ValueError(f"--leave-one-out needs at least 3 reference views in {work}, found {len(references)}")
+    if not 1 <= folds < len(references):
+        raise ValueError(f"--leave-one-out must be between 1 and {len(references) - 1} here, got {folds}")
+    picked = [references[i] for i in spread_views(np.array([v.pose.center for v in references]), folds)]
+    cases, per_fold = [], []
+    for view in tqdm(picked, desc="leave-one-out", unit="fold", disable=not progress):
+        folder = work / "leave_one_out" / str(PurePosixPath(view.name).with_suffix("")).replace("/", "__")
+        shutil.rmtree(folder, ignore_errors=True)
+        bundle = bake(work, folder, exclude=(view.name,), progress=False)
+        case = Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
+        cases.append(case)
+        per_fold.append(score(bundle, [case], rows))
+    images = {k: v for _, fold_images in per_fold for k, v in fold_images.items()}
+    results = []
+    for i, (method, options) in enumerate(rows):
+        fold_rows = [fold[0][i] for fold in per_fold]
+        keys = [k for k in fold_rows[0] if k not in ("method", "proxy_faces", "per_view")]
+        results.append({"method": method, "proxy_faces": options.proxy_faces,
+                        **{k: float(np.mean([r[k] for r in fold_rows])) for k in keys},
+                        "per_view": {c.name: r["per_view"][c.name] for c, r in zip(cases, fold_rows)}})
+    return cases, results, images

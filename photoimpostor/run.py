@@ -1,0 +1,167 @@
+"""`photoimpostor run`: photos (or a capture) -> impostor, in one resumable command.
+
+reconstruct (OUT keeps its WORK layout: OUT/sparse/ is the final COLMAP model) -> bake (OUT/bundle/)
+-> renders of held-out views -> OUT/report/ (report.md, report.json, comparison.png,
+held_out_psnr.png). Held-out views: for a synthetic capture, new cameras between its views with the
+scene re-rendered there (and the same figures from a bundle baked from its exact depth, for the gap);
+for photographs, leave-one-out folds (photoimpostor.heldout).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from capture.files import read_json, write_image, write_json, write_text
+
+from .heldout import Case, leave_one_out_cases, score, synthetic_cases
+
+DEFAULT_HELD_OUT = 8
+DEFAULT_FOLDS = 2
+
+
+@dataclass
+class RunOptions:
+    reconstruct: object = None          # reconstruct.pipeline.ReconstructOptions (None: defaults)
+    held_out: int = DEFAULT_HELD_OUT    # new cameras of a synthetic capture
+    folds: int = DEFAULT_FOLDS          # leave-one-out folds for photographs (0: none)
+    methods: tuple[str, ...] = ("vdtm", "perpixel", "refine", "mesh")
+
+
+def render_rows(bundle, methods) -> list[tuple[str, object]]:
+    """(method, RenderOptions) to judge a bundle by: perpixel, vdtm and mesh on the largest proxy, refine
+    on the next one (its march makes up for the proxy: `bench impostor` measured it best at 2k)."""
+    from impostor.methods import RenderOptions
+
+    faces = sorted(p.faces for p in bundle.proxies)
+    largest, second = faces[-1], faces[-2] if len(faces) > 1 else faces[-1]
+    return [(m, RenderOptions(proxy_faces=second if m == "refine" else largest)) for m in methods]
+
+
+def _bake_if_stale(out: Path, progress: bool):
+    """OUT/bundle baked from OUT unless it was baked from these reconstruct stage keys already."""
+    from impostor.bake import bake
+    from impostor.bundle import read_bundle
+
+    stages = read_json(out / "report.json")["stages"]
+    key = hashlib.sha256(json.dumps({k: v.get("key") for k, v in stages.items()}, sort_keys=True).encode()).hexdigest()[:16]
+    stamp = out / "bundle" / "run_key.txt"
+    if stamp.is_file() and stamp.read_text().strip() == key and (out / "bundle" / "manifest.json").is_file():
+        return read_bundle(out / "bundle"), True
+    bundle = bake(out, out / "bundle", progress=progress)
+    write_text(stamp, key + "\n")
+    return bundle, False
+
+
+def run(source, out, options: RunOptions | None = None, progress: bool = True) -> dict:
+    """Reconstruct `source` into `out`, bake, render held-out views, write out/report/."""
+    from impostor.bake import bake
+    from reconstruct.pipeline import ReconstructOptions, reconstruct
+
+    options = options or RunOptions()
+    source, out = Path(source), Path(out)
+    t0 = time.perf_counter()
+    recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress)
+    t_bake = time.perf_counter()
+    bundle, reused = _bake_if_stale(out, progress)
+    bake_s = time.perf_counter() - t_bake
+    t_held = time.perf_counter()
+    synthetic = (source / "gt" / "mesh.ply").is_file()
+    rows = render_rows(bundle, options.methods)
+    sections = []
+    if synthetic:
+        cases = synthetic_cases(source, out, out / "held_out", options.held_out)
+        results, images = score(bundle, cases, rows)
+        sections.append(("reconstruction", results, images, cases))
+        truth_bundle = bake(source, out / "held_out" / "bundle_from_gt_depth", progress=False)
+        gt_results, gt_images = score(truth_bundle, cases, render_rows(truth_bundle, options.methods))
+        sections.append(("exact depth (the synthetic capture's own)", gt_results, gt_images, cases))
+    elif options.folds > 0:
+        cases, results, images = leave_one_out_cases(out, options.folds, rows, progress)
+        sections.append(("leave-one-out", results, images, cases))
+    held_s = time.perf_counter() - t_held
+    summary = {"source": str(source.resolve()), "synthetic": synthetic, "registered": recon.get("registered"),
+               "images": recon.get("images"), "unregistered": recon.get("unregistered"),
+               "bundle": {"views": len(bundle.views), "proxies": [p.faces for p in bundle.proxies],
+                          "reused": reused, "exposure_gains": bundle.provenance.get("exposure_gains")},
+               "stages_s": {k: v.get("wall_s") for k, v in recon["stages"].items()},
+               "bake_s": round(bake_s, 3), "held_out_s": round(held_s, 3),
+               "wall_s": round(time.perf_counter() - t0, 3),
+               "held_out": {name: results for name, results, _, _ in sections}}
+    write_report(out / "report", summary, recon, sections)
+    return summary
+
+
+def _sheet(cases: list[Case], images: dict, rows: list[tuple[str, int]], width: int = 240) -> np.ndarray:
+    """Rows: the truth, then each (method, proxy faces); columns: the cases, scaled to `width`."""
+    import cv2
+
+    def fit(img):
+        h, w = img.shape[:2]
+        return cv2.resize(img, (width, int(round(h * width / w))), interpolation=cv2.INTER_AREA)
+
+    strips = [np.hstack([fit((np.clip(c.image, 0, 1) * 255 + 0.5).astype(np.uint8)) for c in cases])]
+    for method, faces in rows:
+        strips.append(np.hstack([fit(images[(method, faces, c.name)]) for c in cases]))
+    return np.vstack(strips)
+
+
+def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
+    """report.json (everything), report.md (the tables), comparison sheets and a PSNR plot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(folder / "report.json", {**summary, "reconstruct": recon})
+    lines = [f"# photoimpostor run: {Path(summary['source']).name}", "",
+             f"- source: `{summary['source']}`",
+             f"- registered: {summary['registered']}/{summary['images']} images"]
+    for item in summary.get("unregistered") or []:
+        lines.append(f"  - not registered: {item}")
+    closure = recon["stages"].get("closure", {}).get("statistics", {})
+    lines.append(f"- masks: {closure.get('masks')}; closed surface {closure.get('triangles')} triangles, "
+                 f"watertight {closure.get('watertight')}")
+    proxy = recon["stages"].get("proxy", {}).get("statistics", {})
+    for name, level in proxy.get("levels", {}).items():
+        lines.append(f"- proxy {name}: {level['triangles']} triangles, watertight {level['watertight']}, "
+                     f"Chamfer to the closed surface {100 * level['chamfer']:.3f} % of its diagonal")
+    for name, reasons in proxy.get("rejected", {}).items():
+        lines.append(f"- proxy {name} rejected: {'; '.join(reasons)}")
+    gains = summary["bundle"].get("exposure_gains")
+    if gains:
+        g = np.array(list(gains.values()))
+        lines.append(f"- exposure gains (per view, per channel): {g.min():.3f} .. {g.max():.3f}")
+    lines.append("- time: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["stages_s"].items() if v is not None)
+                 + f", bake {summary['bake_s']:.1f} s, held-out renders {summary['held_out_s']:.1f} s; "
+                   f"total this run {summary['wall_s']:.1f} s")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for index, (name, results, images, cases) in enumerate(sections):
+        lines += ["", f"## Held-out views: {name} ({len(cases)} views)", "",
+                  "| method | proxy | interior PSNR | union PSNR | interior SSIM | IoU | ms/frame |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in results:
+            lines.append(f"| {r['method']} | {r['proxy_faces']} | {r['psnr_interior']:.2f} dB | {r['psnr_union']:.2f} dB "
+                         f"| {r['ssim_interior']:.3f} | {r['iou']:.3f} | {r['ms_per_frame']:.0f} |")
+        sheet = f"comparison_{index}.png"
+        write_image(folder / sheet, _sheet(cases, images, [(r["method"], r["proxy_faces"]) for r in results]))
+        lines += ["", f"![{name}: the truth (top row), then " + ", ".join(r["method"] for r in results)
+                  + f"]({sheet})"]
+        x = np.arange(len(results)) + 0.4 * index
+        ax.bar(x, [r["psnr_interior"] for r in results], width=0.4, label=name)
+        ax.set_xticks(np.arange(len(results)) + 0.2 * (len(sections) - 1))
+        ax.set_xticklabels([r["method"] for r in results])
+    if sections:
+        ax.set_ylabel("interior PSNR, dB")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3, axis="y")
+        fig.tight_layout()
+        fig.savefig(folder / "held_out_psnr.png", dpi=110)
+        lines += ["", "![interior PSNR per method](held_out_psnr.png)"]
+    plt.close(fig)
+    write_text(folder / "report.md", "\n".join(lines) + "\n")

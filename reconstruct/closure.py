@@ -1,0 +1,275 @@
+"""Closed-surface stage: the object's surface closed by construction, from free-space carving and a
+truncated signed distance of the depth maps in one dense voxel grid, meshed by marching cubes.
+
+Why not the fused TSDF mesh: it has holes wherever no depth map had valid depth, so proxies decimated
+from it let rays through and `refine`'s inside tests fail. Here every voxel gets a value:
+- free (+1) where at least `free_votes` views see through it: it projects onto known background
+  (a mask's 0 or a uniform backdrop) or lies in front of that view's depth by more than the truncation;
+- otherwise, near a depth map's surface, the mean truncated signed distance (sub-voxel surface);
+- otherwise inside (-1): space no view could carve is not free space (Kutulakos & Seitz 2000).
+The grid is padded with free voxels, so the zero level set is closed; Lewiner marching cubes gives a
+watertight 2-manifold mesh (checked). Space outside every view's frustum is free: no reference view
+could texture it. Tensor shapes: depth (H, W) float32 camera z (0 invalid), background (H, W) bool.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from capture import Camera, CaptureError, Pose
+from capture.mesh import Mesh, outward
+
+_FRUSTUM_FRACTION = 0.8   # a depth point belongs to the object's region if this fraction of the views frame it
+_REGION_PERCENTILE = 0.5  # per axis, of those points (outliers do not set the region)
+_REGION_MARGIN = 0.08     # of the region's extent, added each side
+_CHUNK = 1 << 19          # points projected at once (memory ~ 200 bytes each)
+_COARSE = 4               # coarse-to-fine factor of the occupancy grid
+
+
+@dataclass
+class ClosureOptions:
+    voxels: int = 200          # voxels along the longest side of the object's region
+    truncation: float = 3.0    # signed-distance truncation, in voxels
+    free_votes: int = 2        # views that must see through a voxel to carve it (one outlier cannot)
+    smoothing: float = 1.0     # Gaussian sigma of the field, in voxels: without it, depth noise leaves
+                               # hundreds of tiny handles (genus 490 on the torus) that decimation folds
+                               # into self-intersections; at 1 voxel the torus comes out of genus 1
+    keep_component: float = 0.05  # drop closed components smaller than this fraction of the largest
+
+    def __post_init__(self):
+        if self.voxels < 16:
+            raise ValueError(f"closure voxels must be at least 16, got {self.voxels}")
+        if self.truncation < 1:
+            raise ValueError(f"closure truncation must be at least 1 voxel, got {self.truncation}")
+        if self.smoothing < 0:
+            raise ValueError(f"closure smoothing must be non-negative, got {self.smoothing}")
+        if self.free_votes < 1:
+            raise ValueError(f"closure free_votes must be at least 1, got {self.free_votes}")
+
+
+@dataclass
+class DepthView:
+    """What carving needs of one view: camera, pose, depth and the pixels known to be background."""
+
+    name: str
+    camera: Camera
+    pose: Pose
+    depth: np.ndarray
+    background: np.ndarray | None = None
+
+
+def _project(view: DepthView, X: np.ndarray):
+    """Pixel (row, col) of world points X (N, 3), camera z, and whether they land in the image."""
+    x = X @ view.pose.R.T + view.pose.t
+    z = x[:, 2]
+    K = view.camera.K
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * x[:, 0] / z + K[0, 2]
+        v = K[1, 1] * x[:, 1] / z + K[1, 2]
+    inside = (z > 0) & (u >= 0) & (v >= 0) & (u < view.camera.width) & (v < view.camera.height)
+    col = np.where(inside, u, 0).astype(np.int64)
+    row = np.where(inside, v, 0).astype(np.int64)
+    return row, col, z, inside
+
+
+def object_region(views: list[DepthView], samples_per_view: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
+    """Box (lo, hi) around the object: depth points framed by most views (a background behind the
+    object, seen by the views facing it, lies outside the others' frusta), trimmed and padded."""
+    rng = np.random.default_rng(0)
+    chunks = []
+    for view in views:
+        v, u = np.nonzero(view.depth > 0)
+        if len(v) == 0:
+            continue
+        pick = rng.choice(len(v), size=min(len(v), samples_per_view), replace=False)
+        uv = np.stack([u[pick] + 0.5, v[pick] + 0.5], -1)
+        cam = view.camera.unproject(uv, view.depth[v[pick], u[pick]].astype(np.float64))
+        chunks.append(view.pose.inverse().apply(cam))
+    if not chunks:
+        raise CaptureError("every depth map is empty: no object to close")
+    points = np.concatenate(chunks)
+    framed = np.zeros(len(points))
+    for view in views:
+        framed += _project(view, points)[3]
+    kept = points[framed >= _FRUSTUM_FRACTION * len(views)]
+    if len(kept) < 100:
+        kept = points  # views that do not share a common field: fall back to every depth point
+    lo = np.percentile(kept, _REGION_PERCENTILE, axis=0)
+    hi = np.percentile(kept, 100 - _REGION_PERCENTILE, axis=0)
+    pad = _REGION_MARGIN * (hi - lo).max()
+    return lo - pad, hi + pad
+
+
+def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: int) -> np.ndarray:
+    """The field's value (see the module docstring) at world points X (N, 3), in chunks."""
+    out = np.empty(len(X), np.float32)
+    for start in range(0, len(X), _CHUNK):
+        P = X[start:start + _CHUNK]
+        free = np.zeros(len(P), np.int32)
+        framed = np.zeros(len(P), np.int32)
+        sdf_sum = np.zeros(len(P))
+        sdf_weight = np.zeros(len(P), np.int32)
+        for view in views:
+            row, col, z, inside = _project(view, P)
+            d = np.where(inside, view.depth[row, col], 0).astype(np.float64)
+            background = inside & (view.background[row, col] if view.background is not None else False)
+            near = inside & ~background & (d > 0) & (np.abs(z - d) <= trunc)
+            free += background | (inside & (d > 0) & (z < d - trunc))
+            framed += inside
+            sdf_sum += np.where(near, (d - z) / trunc, 0)
+            sdf_weight += near
+        value = np.where(sdf_weight > 0, sdf_sum / np.maximum(sdf_weight, 1), -1.0)
+        value[(free >= free_votes) | (framed == 0)] = 1.0
+        out[start:start + len(P)] = value
+    return out
+
+
+def _centres(origin: np.ndarray, spacing: float, shape) -> np.ndarray:
+    """(Z*Y*X, 3) world centres of a (Z, Y, X) grid, x varying fastest."""
+    z, y, x = np.meshgrid(*(origin[k] + spacing * np.arange(shape[2 - k]) for k in (2, 1, 0)), indexing="ij")
+    return np.stack([x.ravel(), y.ravel(), z.ravel()], -1)
+
+
+def occupancy_field(views: list[DepthView], lo: np.ndarray, hi: np.ndarray, options: ClosureOptions):
+    """Signed field (Z, Y, X) float32 on the voxel centres of the box: > 0 outside, < 0 inside; and
+    the grid's origin (first centre) and spacing.
+
+    Coarse to fine: the field is evaluated on a grid _COARSE times coarser, and at full resolution only
+    in the coarse cells whose neighbourhood is not uniformly free or uniformly inside."""
+    spacing = float((hi - lo).max()) / options.voxels
+    coarse_shape = np.maximum(np.ceil((hi - lo) / (spacing * _COARSE)).astype(int), 2)[::-1]  # (Z, Y, X)
+    origin = lo + 0.5 * spacing
+    trunc = options.truncation * spacing
+    coarse_origin = lo + 0.5 * spacing * _COARSE
+    coarse = _field_at(views, _centres(coarse_origin, spacing * _COARSE, coarse_shape), trunc,
+                       options.free_votes).reshape(coarse_shape)
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    uniform = (minimum_filter(coarse, 3, mode="nearest") == maximum_filter(coarse, 3, mode="nearest")) \
+        & (np.abs(coarse) == 1)
+    field = np.repeat(np.repeat(np.repeat(coarse, _COARSE, 0), _COARSE, 1), _COARSE, 2)
+    mixed = ~np.repeat(np.repeat(np.repeat(uniform, _COARSE, 0), _COARSE, 1), _COARSE, 2)
+    iz, iy, ix = np.nonzero(mixed)
+    field[mixed] = _field_at(views, origin + spacing * np.stack([ix, iy, iz], -1), trunc, options.free_votes)
+    return field, origin, spacing
+
+
+def close_surface(views: list[DepthView], options: ClosureOptions | None = None) -> tuple[Mesh, dict]:
+    """The closed surface of the object the views' depth maps (and background pixels) describe."""
+    from skimage.measure import marching_cubes
+
+    options = options or ClosureOptions()
+    lo, hi = object_region(views)
+    field, origin, spacing = occupancy_field(views, lo, hi, options)
+    inside, surface = float((field < 0).mean()), float((np.abs(field) < 1).mean())
+    if options.smoothing > 0:
+        from scipy.ndimage import gaussian_filter
+
+        field = gaussian_filter(field, options.smoothing, mode="nearest")
+    padded = _solid(np.pad(field, 1, constant_values=1.0))  # free all around: the level set cannot leave the grid open
+    if not (padded < 0).any():
+        raise CaptureError("the views carved the whole region: no surface left to close "
+                           "(masks or depth maps all background?)")
+    verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(spacing,) * 3, allow_degenerate=False,
+                                     method="lorensen")  # lewiner left non-manifold edges here
+    verts = verts[:, ::-1] + (origin - spacing)  # (z, y, x) -> (x, y, z), undo the padding
+    mesh = _largest_components(Mesh(verts, faces), options.keep_component)
+    check = manifold_check(mesh)
+    if not check["watertight"]:
+        raise CaptureError(f"the closed surface is not watertight: {check}")
+    return mesh, {"region": [lo.tolist(), hi.tolist()], "voxel": spacing, "grid": list(field.shape[::-1]),
+                  "inside_fraction": inside, "surface_fraction": surface,
+                  "triangles": int(len(mesh.faces)), **check, "options": asdict(options)}
+
+
+def _solid(field: np.ndarray) -> np.ndarray:
+    """The field with its cavities filled: free space not connected to the grid's border (a pocket
+    no view could reach) is inside, so the surface has no inner shells."""
+    from scipy.ndimage import label
+
+    labels, _ = label(field > 0)
+    outside = labels == labels[0, 0, 0]
+    return np.where(outside | (field <= 0), field, -field).astype(np.float32)
+
+
+def _largest_components(mesh: Mesh, keep: float) -> Mesh:
+    from capture.mesh import to_open3d
+
+    m = to_open3d(mesh)
+    clusters, counts, _ = m.cluster_connected_triangles()
+    clusters, counts = np.asarray(clusters), np.asarray(counts)
+    m.remove_triangles_by_mask(~(counts >= keep * counts.max())[clusters])
+    m.remove_unreferenced_vertices()
+    return outward(Mesh(np.asarray(m.vertices), np.asarray(m.triangles))).with_normals()
+
+
+def manifold_check(mesh: Mesh, self_intersection: bool = False) -> dict:
+    """Open3D's topology checks: every edge shared by exactly two triangles (no boundary, no fins),
+    every vertex a single fan; optionally no self-intersections (slow on large meshes)."""
+    from capture.mesh import to_open3d
+
+    m = to_open3d(mesh)
+    edge = bool(m.is_edge_manifold(allow_boundary_edges=False))
+    vertex = bool(m.is_vertex_manifold())
+    result = {"edge_manifold": edge, "vertex_manifold": vertex, "watertight": edge and vertex}
+    if self_intersection:
+        result["self_intersecting"] = bool(m.is_self_intersecting())
+        result["watertight"] = result["watertight"] and not result["self_intersecting"]
+    return result
+
+
+MASK_MODES = ("auto", "given", "estimate")
+
+
+def close(work, names: list[str], capture_root=None, masks: str = "auto", options: ClosureOptions | None = None,
+          progress: bool = True) -> dict:
+    """Stage entry: the closed surface of the filtered MVS depth of `names` into work/mesh/closed.ply,
+    and a mask per registered image into work/masks/<stem>.png. masks='given' reads them from the
+    capture folder `capture_root` (its masks/, in the original image geometry); 'estimate' carves a
+    uniform backdrop and writes the closed surface's silhouettes; 'auto' is 'given' when the capture
+    has every depth view's mask."""
+    import pycolmap
+    from tqdm import tqdm
+
+    from capture import artifact_path, read_capture
+    from capture.colmap import camera_from_pycolmap
+    from capture.files import write_image
+
+    from capture.files import read_npy
+
+    from .masks import backdrop, read_given_mask, silhouette
+    from .mvs import filtered_depth_path
+
+    if masks not in MASK_MODES:
+        raise ValueError(f"masks must be one of {', '.join(MASK_MODES)}, got {masks!r}")
+    work = Path(work)
+    have_given = capture_root is not None and all(artifact_path(capture_root, "mask", n).is_file() for n in names)
+    if masks == "given" and not have_given:
+        raise CaptureError(f"{capture_root or 'the source'}: --masks given needs masks/<stem>.png for every depth view")
+    mode = "given" if masks == "given" or (masks == "auto" and have_given) else "estimate"
+    capture = read_capture(work)
+    sfm_model = pycolmap.Reconstruction(work / "sfm" / "model")
+    sfm_cameras = {im.name: camera_from_pycolmap(sfm_model.cameras[im.camera_id]) for im in sfm_model.images.values()}
+
+    def given(view):
+        return read_given_mask(artifact_path(capture_root, "mask", view.name), view.camera, sfm_cameras.get(view.name))
+
+    views, per_view = [], {}
+    for view in tqdm([capture[n] for n in names], desc="closure: masks", unit="view", disable=not progress):
+        depth = read_npy(filtered_depth_path(work, view.name), (view.camera.height, view.camera.width))
+        if mode == "given":
+            background = ~given(view)
+        else:
+            background = backdrop(view.image, depth)
+        per_view[view.name] = {"background": None if background is None else float(background.mean())}
+        views.append(DepthView(view.name, view.camera, view.pose, depth, background))
+    mesh, stats = close_surface(views, options)
+    mesh.write_ply(work / "mesh" / "closed.ply")
+    for view in tqdm(list(capture), desc="closure: silhouettes", unit="view", disable=not progress):
+        mask = given(view) if mode == "given" else silhouette(mesh, view.camera, view.pose)
+        write_image(artifact_path(work, "mask", view.name), mask)
+    backdrops = [v["background"] for v in per_view.values()]
+    return {**stats, "masks": mode, "backdrop_views": sum(b is not None for b in backdrops) if mode == "estimate" else None,
+            "views": per_view}

@@ -1,0 +1,216 @@
+"""Photos as cameras give them -> SfM input: every image upright (EXIF orientation applied), at a working
+resolution, with a focal length prior per camera from EXIF, and unreadable files set aside with the
+reason. Originals are never modified: the working images are written (atomically) to a folder of their
+own, under the same names, and SfM and every stage after it read them there.
+
+Why a working resolution: SIFT time grows with the pixel count and COLMAP's defaults run it on the
+2x-upsampled image (up to 6400 px across), while registration does not need it: on the 23 monstree
+photos (4032x3024) 1600 px registered all 23 with SIFT about 15x faster (see README, "Measured").
+"""
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from capture import CaptureError
+from capture.files import write_bytes, write_image
+
+DEFAULT_MAX_SIZE = 1600          # longest side of a working image, in pixels
+FALLBACK_FOCAL_FACTOR = 1.2      # focal = 1.2 x longest side without EXIF: COLMAP's default_focal_length_factor
+FILM_WIDTH_MM = 36.0             # a 35 mm film frame is 36 mm wide: FocalLengthIn35mmFilm's reference
+_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}   # EXIF FocalPlaneResolutionUnit: inch, cm, mm, um
+_ORIENTATION, _MAKE, _MODEL = 0x0112, 0x010F, 0x0110   # EXIF tags of the main image directory
+
+
+@dataclass
+class CameraGroup:
+    """Images taken by one device at one focal length, at one working size: one camera for SfM."""
+
+    make: str | None
+    model: str | None
+    width: int                   # working size
+    height: int
+    focal_px: float              # prior focal length at the working size
+    focal_source: str            # "exif" or "fallback" (FALLBACK_FOCAL_FACTOR x longest side)
+    names: list[str] = field(default_factory=list)
+
+    @property
+    def label(self) -> str:
+        device = " ".join(p for p in (self.make, self.model) if p) or "no EXIF camera"
+        return f"{device}, {self.width}x{self.height}"
+
+
+@dataclass
+class WorkingImages:
+    """What `ingest` prepared: `names` (readable, in input order) in `images_dir`, their masks in
+    `masks_dir` when the capture has masks, the scale working / original per image, the camera groups
+    and the files skipped, each {"name", "reason"}."""
+
+    images_dir: Path
+    masks_dir: Path | None
+    names: list[str]
+    scale: dict[str, float]
+    groups: list[CameraGroup]
+    skipped: list[dict[str, str]]
+
+
+def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SIZE, strict: bool = False,
+           masks_dir=None) -> WorkingImages:
+    """Prepare `names` of `source_dir` for SfM into `out_dir`/images (and `out_dir`/masks from the
+    capture masks `masks_dir`/<stem>.png, white = object, when that folder exists). An unreadable
+    image is skipped with its reason, or raises CaptureError naming it when `strict`."""
+    source_dir, out_dir = Path(source_dir), Path(out_dir)
+    if max_size < 64:
+        raise ValueError(f"max_size (longest side of the working images) must be at least 64 px, got {max_size}")
+    images_out, masks_out = out_dir / "images", out_dir / "masks"
+    if images_out.resolve() == source_dir.resolve():
+        raise ValueError(f"{source_dir}: the working images cannot overwrite the originals")
+    _clear(images_out, masks_out)  # files of an earlier run (other names, other masks) must not linger
+    masks_dir = Path(masks_dir) if masks_dir is not None and Path(masks_dir).is_dir() else None
+    kept, scale, skipped, groups = [], {}, [], {}
+    for name in names:
+        try:
+            data, image = _decode(source_dir / name)
+        except _Unreadable as e:
+            if strict:
+                raise CaptureError(f"{source_dir / name}: {e}") from None
+            skipped.append({"name": name, "reason": str(e)})
+            continue
+        exif, stored_size = image.getexif(), image.size
+        orientation = exif.get(_ORIENTATION, 1)
+        upright = _upright(image, orientation)
+        size, factor = working_size(upright.size, max_size)
+        if upright is image and size == stored_size:
+            write_bytes(images_out / name, data)  # nothing to change: no re-encoding
+        else:
+            write_image(images_out / name, _resized(upright, size))
+        if masks_dir is not None:
+            _write_working_mask(masks_dir, name, stored_size, orientation, size, masks_out)
+        focal = _exif_focal_px(exif, stored_size)
+        key = (_text(exif.get(_MAKE)), _text(exif.get(_MODEL)), size,
+               None if focal is None else round(focal * factor, 2))  # a zoom lens: one camera per focal
+        if key not in groups:
+            groups[key] = CameraGroup(key[0], key[1], size[0], size[1],
+                                      focal * factor if focal is not None else FALLBACK_FOCAL_FACTOR * max(size),
+                                      "exif" if focal is not None else "fallback")
+        groups[key].names.append(name)
+        kept.append(name)
+        scale[name] = factor
+    return WorkingImages(images_out, masks_out if masks_dir is not None else None, kept, scale,
+                         list(groups.values()), skipped)
+
+
+def working_size(size: tuple[int, int], max_size: int) -> tuple[tuple[int, int], float]:
+    """(width, height) of the working image and the scale working / original (longest side capped)."""
+    longest = max(size)
+    if longest <= max_size:
+        return tuple(size), 1.0
+    factor = max_size / longest
+    return (max(1, round(size[0] * factor)), max(1, round(size[1] * factor))), factor
+
+
+class _Unreadable(Exception):
+    """Why a file cannot be used as a photo."""
+
+
+def _decode(path: Path):
+    """The file's bytes and its fully decoded image (PIL): a truncated file fails here, not in SIFT."""
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise _Unreadable("file not found")
+    data = path.read_bytes()
+    if not data:
+        raise _Unreadable("empty file")
+    try:
+        image = Image.open(io.BytesIO(data))
+        image.load()
+    except UnidentifiedImageError as e:
+        raise _Unreadable(f"not an image ({e})") from None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+        raise _Unreadable(f"truncated or corrupt image ({e})") from None
+    return data, image
+
+
+def _upright(image, orientation: int):
+    """`image` turned as EXIF `orientation` says (the same object when it is already upright). The
+    orientation is set explicitly so that a mask turns exactly as its photo."""
+    from PIL import ImageOps
+
+    if orientation in (None, 1):
+        return image
+    image.getexif()[_ORIENTATION] = orientation
+    return ImageOps.exif_transpose(image)
+
+
+def _resized(image, size: tuple[int, int]) -> np.ndarray:
+    from PIL import Image
+
+    if image.mode not in ("L", "RGB"):
+        image = image.convert("RGB")
+    if image.size != size:
+        image = image.resize(size, Image.Resampling.LANCZOS, reducing_gap=3.0)
+    return np.asarray(image)
+
+
+def _write_working_mask(masks_dir: Path, name: str, stored_size: tuple[int, int], orientation: int,
+                        size: tuple[int, int], out_dir: Path) -> None:
+    """COLMAP's mask for `name`: <name>.png, 0 = no features there. A view without a mask gets an
+    all-white one: COLMAP drops an image whose mask file is missing."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = masks_dir / (Path(name).stem + ".png")
+    if not path.is_file():
+        mask = Image.new("L", stored_size, 255)
+    else:
+        try:
+            with Image.open(path) as opened:
+                mask = opened.convert("L")
+        except (UnidentifiedImageError, OSError, SyntaxError) as e:
+            raise CaptureError(f"{path}: unreadable or corrupt mask ({e})") from None
+        if mask.size != stored_size:
+            raise CaptureError(f"{path}: mask is {mask.size[0]}x{mask.size[1]}, its image {name} is "
+                               f"{stored_size[0]}x{stored_size[1]}")
+    mask = _upright(mask, orientation).resize(size, Image.Resampling.NEAREST)
+    write_image(out_dir / (name + ".png"), np.where(np.asarray(mask) >= 128, 255, 0).astype(np.uint8))
+
+
+def _exif_focal_px(exif, stored_size: tuple[int, int]) -> float | None:
+    """Focal length in pixels of the stored image from EXIF: the 35 mm equivalent, else the focal
+    length in mm over the sensor's pixel pitch (FocalPlaneXResolution); None when EXIF says neither."""
+    tags = exif.get_ifd(0x8769)  # the Exif sub-IFD holds the focal tags
+    f35 = _number(tags.get(0xA405))  # FocalLengthIn35mmFilm
+    if f35:
+        return f35 / FILM_WIDTH_MM * max(stored_size)
+    f_mm, per_unit = _number(tags.get(0x920A)), _number(tags.get(0xA20E))  # FocalLength, FocalPlaneXResolution
+    unit_mm = _UNIT_MM.get(tags.get(0xA210, 2))  # FocalPlaneResolutionUnit, inches by default
+    if f_mm and per_unit and unit_mm:
+        # FocalPlaneXResolution counts pixels at ExifImageWidth across; the file may have been resized since
+        exif_width = _number(tags.get(0xA002)) or stored_size[0]
+        return f_mm * per_unit / unit_mm * stored_size[0] / exif_width
+    return None
+
+
+def _number(value) -> float | None:
+    """A positive finite EXIF number, else None (missing, zero or a 0/0 rational)."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return number if math.isfinite(number) and number > 0 else None
+
+
+def _text(value) -> str | None:
+    text = str(value).strip("\x00 ") if value is not None else ""
+    return text or None
+
+
+def _clear(*folders: Path) -> None:
+    import shutil
+
+    for folder in folders:
+        shutil.rmtree(folder, ignore_errors=True)

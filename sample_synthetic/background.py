@@ -1,0 +1,92 @@
+"""Textured backgrounds for synthetic captures, rendered as their own pass (background.glsl)
+and composited under the object per supersample, so only images/ show them.
+
+room: a static world-frame sphere around the object, a real scene SfM can use and MVS must mask;
+turntable: a backdrop fixed to the camera, the same pixels in every view (wrong geometry for SfM).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import moderngl
+import numpy as np
+
+from capture import Camera, Pose
+from impostor import gl
+
+from .render import Shading
+
+BACKGROUNDS = ("none", "room", "turntable")
+_MIN_EXTENT = 5.0  # object radii: far enough behind the object to read as scenery
+_CAMERA_CLEARANCE = 1.5  # the room encloses the farthest camera with this margin
+_TEXTURE_DENSITY = 2.0  # albedo units across one extent: features a few pixels wide at usual sizes
+_SEED_OFFSET = 1009  # the background's pattern differs from the object's
+
+
+@dataclass(frozen=True)
+class Background:
+    """A textured background: `kind` ("room" or "turntable"), the room's `center` and `extent`
+    (room: sphere radius; turntable: distance of the backdrop plane fixed to the camera)."""
+
+    kind: str
+    center: tuple[float, float, float]
+    extent: float
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "center": list(self.center), "extent": self.extent,
+                "texture": f"procedural albedo (albedo.glsl) with seed + {_SEED_OFFSET}, unlit"}
+
+
+def fit_background(kind: str, center: np.ndarray, radius: float, camera_centers: np.ndarray) -> Background | None:
+    """The background of `kind` sized from the object and the cameras (None for "none").
+
+    The extent depends only on the object unless a camera is far, so captures and renders at
+    other cameras at similar distances share the same room.
+    """
+    if kind not in BACKGROUNDS:
+        raise ValueError(f"background {kind!r}: use one of {', '.join(BACKGROUNDS)}")
+    if kind == "none":
+        return None
+    farthest = float(np.max(np.linalg.norm(np.asarray(camera_centers) - center, axis=-1)))
+    extent = max(_MIN_EXTENT * radius, _CAMERA_CLEARANCE * farthest)
+    return Background(kind, tuple(float(c) for c in center), extent)
+
+
+class BackgroundRenderer:
+    """Renders a `Background` at pinhole cameras; reuse it for every view of a capture."""
+
+    def __init__(self, background: Background, shading: Shading = Shading()):
+        self.background = background
+        source = gl.load_shader(__file__, "albedo.glsl") + gl.load_shader(__file__, "background.glsl")
+        ctx = gl.context()
+        self.program = ctx.program(vertex_shader="#version 330\n#define VERTEX_SHADER\n" + source,
+                                   fragment_shader="#version 330\n" + source)
+        self.program["u_texture_scale"].value = shading.texture_scale * _TEXTURE_DENSITY / background.extent
+        self.program["u_texture_seed"].value = shading.texture_seed + _SEED_OFFSET
+        self.program["u_extent"].value = background.extent
+        self.program["u_room"].value = background.kind == "room"
+        self.vao = ctx.vertex_array(self.program, [])
+        self._targets: dict[tuple[int, int], tuple] = {}
+
+    def render(self, camera: Camera, pose: Pose) -> np.ndarray:
+        """The background seen by a pinhole camera, (H, W, 3) float32 in [0, 1]."""
+        (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+        self.program["u_intrinsics"].value = (fx, fy, cx, cy)
+        self.program["u_world_from_cam"].write(pose.R.astype("f4").tobytes())  # column-major: R^T
+        self.program["u_camera_center"].value = tuple(pose.center - np.asarray(self.background.center))
+        if camera.size not in self._targets:
+            self._targets[camera.size] = gl.float_target(camera.size, (4,))
+        fbo, (color,) = self._targets[camera.size]
+        fbo.use()
+        gl.context().disable(moderngl.DEPTH_TEST)
+        self.vao.render(moderngl.TRIANGLES, vertices=3)
+        return gl.read_texture(color)[..., :3]
+
+    def release(self) -> None:
+        for fbo, textures in self._targets.values():
+            fbo.release()
+            for t in textures:
+                t.release()
+        for obj in (self.vao, self.program):
+            obj.release()
+        self._targets.clear()

@@ -1,0 +1,164 @@
+"""Closed conservative surfaces and proxies from depth maps, object masks, reference depth and
+exposure gains: each against exact synthetic ground truth."""
+import numpy as np
+import pytest
+
+from capture import Camera, CaptureError, Pose, read_capture
+from capture.layouts import layout_poses
+from capture.mesh import Mesh, read_mesh, surface_samples
+from reconstruct.closure import ClosureOptions, DepthView, close_surface, manifold_check
+from reconstruct.masks import backdrop, mask_iou, silhouette
+from reconstruct.proxy import decimate_closed, proxy_lods
+from reconstruct.reference import surface_depth
+from sample_synthetic.scenes import icosphere
+from sample_synthetic.synth import SynthSettings, synthesize
+
+
+@pytest.fixture(scope="module")
+def torus(tmp_path_factory):
+    root = tmp_path_factory.mktemp("closure") / "torus"
+    synthesize(root, SynthSettings(scene="torus", layout="octa:1", size=(160, 120)), progress=False)
+    return read_capture(root)
+
+
+def _views(capture, background=True):
+    return [DepthView(v.name, v.camera, v.pose, v.depth, ~v.mask if background else None) for v in capture]
+
+
+def _inside(mesh: Mesh, points: np.ndarray) -> np.ndarray:
+    return mesh.raycasting_scene().compute_signed_distance(points.astype(np.float32)).numpy() < 0
+
+
+def test_exact_depth_closes_into_a_watertight_surface_near_the_truth(torus):
+    mesh, stats = close_surface(_views(torus), ClosureOptions(voxels=96))
+    gt = read_mesh(torus.root / "gt" / "mesh.ply")
+    points, _ = surface_samples(gt, 20_000)
+    distance = mesh.raycasting_scene().compute_distance(points.astype(np.float32)).numpy()
+    print(f"closed: {stats['triangles']} triangles, GT samples to it: median {np.median(distance) / gt.diagonal:.5f}, "
+          f"p99 {np.percentile(distance, 99) / gt.diagonal:.4f} of the diagonal")
+    assert stats["watertight"] and manifold_check(mesh)["watertight"]
+    # depth is sampled at the nearest pixel, whose footprint (0.9 voxel here at 160x120) bounds the accuracy
+    assert np.median(distance) < 0.5 * stats["voxel"]
+    assert np.percentile(distance, 99) < 1.5 * stats["voxel"]
+    # the torus's hole is carved: its centre is outside
+    assert not _inside(mesh, gt.bounding_sphere()[0][None])[0]
+
+
+def test_space_no_view_carves_stays_inside():
+    """Views from above only: the underside is never seen, so the closed surface keeps it solid."""
+    sphere = icosphere(4)
+    camera = Camera.from_fov(96, 96, 40.0)
+    poses = [p for p in layout_poses("octa:1", 4.0) if p.center[2] > 0.5]  # upper views only
+    views = [DepthView(f"v{i}", camera, pose, *_render(sphere, camera, pose)) for i, pose in enumerate(poses)]
+    mesh, _ = close_surface(views, ClosureOptions(voxels=64))
+    # the sphere's core, behind every depth map, is never carved (were unseen space free, the closed
+    # surface would be a cap); it stays solid down to the region's floor (the seen points' box + margin)
+    below = np.array([[0.0, 0.0, -0.4], [0.3, 0.1, -0.35]])
+    beside = np.array([[1.5, 0.0, 0.3]])  # beside it, seen against the background
+    assert _inside(mesh, below).all() and not _inside(mesh, beside).any()
+    points, _ = surface_samples(sphere, 5000)
+    seen_side = points[points[:, 2] > 0.2]
+    distance = mesh.raycasting_scene().compute_distance(seen_side.astype(np.float32)).numpy()
+    assert np.median(distance) < 0.02
+
+
+def _render(mesh, camera, pose):
+    depth, _ = surface_depth(mesh.with_normals(), camera, pose)
+    return depth, depth <= 0
+
+
+def test_one_view_seeing_through_the_object_does_not_carve_it(torus):
+    views = _views(torus, background=False)
+    liar = views[0]
+    views[0] = DepthView(liar.name, liar.camera, liar.pose, np.where(liar.depth > 0, liar.depth * 1.5, 0))
+    mesh, _ = close_surface(views, ClosureOptions(voxels=80, free_votes=2))
+    gt = read_mesh(torus.root / "gt" / "mesh.ply")
+    points, normals = surface_samples(gt, 5000)
+    inner = points - 0.03 * normals  # just under the true surface: must stay inside
+    assert _inside(mesh, inner).mean() > 0.97
+
+
+def test_proxy_levels_are_watertight_and_a_broken_decimation_is_rejected(torus):
+    closed, _ = close_surface(_views(torus), ClosureOptions(voxels=80))
+    lods, failures = proxy_lods(closed, (100, 800))
+    assert sorted(lods) == ["lod_100.ply", "lod_800.ply"]
+    for name, (mesh, figures) in lods.items():
+        assert figures["watertight"] and not figures["self_intersecting"] and manifold_check(mesh, True)["watertight"]
+        assert abs(len(mesh.faces) - int(name[4:-4])) <= 0.25 * int(name[4:-4])
+    assert lods["lod_800.ply"][1]["chamfer"] < lods["lod_100.ply"][1]["chamfer"] < 0.02
+    # an open surface (a grid patch) cannot be decimated into a closed one: rejected with reasons
+    v, u = np.mgrid[0:10, 0:10]
+    verts = np.stack([u.ravel(), v.ravel(), np.zeros(100)], -1).astype(float)
+    quads = (np.arange(9)[:, None] * 10 + np.arange(9)[None]).ravel()
+    faces = np.concatenate([np.stack([quads, quads + 1, quads + 10], -1), np.stack([quads + 1, quads + 11, quads + 10], -1)])
+    mesh, reasons = decimate_closed(Mesh(verts, faces), 40)
+    assert mesh is None and reasons and all("boundary or non-manifold edges" in r for r in reasons)
+
+
+def test_closing_nothing_is_a_clear_error():
+    camera = Camera.from_fov(32, 32, 40.0)
+    empty = [DepthView("a", camera, Pose.look_at((0, 0, 3), (0, 0, 0)), np.zeros((32, 32), np.float32))]
+    with pytest.raises(CaptureError, match="every depth map is empty"):
+        close_surface(empty)
+
+
+def test_backdrop_masks_a_uniform_background_and_holes_without_depth(rng):
+    image = np.full((120, 160, 3), 12, np.uint8)
+    image += rng.integers(0, 6, image.shape, dtype=np.uint8)          # sensor noise on a black sheet
+    image[20:100, 30:130] = rng.integers(80, 255, (80, 100, 3))       # a textured object ...
+    image[50:70, 70:90] = 10                                          # ... with a hole through it
+    depth = np.zeros((120, 160), np.float32)
+    depth[20:100, 30:130] = 2.0
+    depth[50:70, 70:90] = 0
+    truth = np.zeros((120, 160), bool)
+    truth[20:100, 30:130] = True
+    truth[50:70, 70:90] = False
+    background = backdrop(image, depth)
+    import cv2
+
+    near_truth = cv2.dilate(truth.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    assert background is not None and not (background & truth).any()  # eroded: never bites into the object
+    assert (background | near_truth).all()  # and misses only a safety band along the silhouettes
+    assert backdrop(image, None)[60, 80] == False  # noqa: E712 (without depth, an enclosed region is kept)
+    textured = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    assert backdrop(textured) is None
+
+
+def test_estimated_masks_match_the_truth(torus):
+    """Carving from exact depth with a backdrop model (no GT masks): silhouettes against GT masks."""
+    views = [DepthView(v.name, v.camera, v.pose, v.depth, backdrop(v.image, v.depth)) for v in torus]
+    mesh, _ = close_surface(views, ClosureOptions(voxels=96))
+    ious = [mask_iou(silhouette(mesh, v.camera, v.pose), v.mask) for v in torus]
+    print(f"estimated masks: IoU min {min(ious):.3f}, mean {np.mean(ious):.3f}")
+    assert min(ious) > 0.95
+
+
+def test_surface_depth_is_the_capture_depth(torus):
+    gt = read_mesh(torus.root / "gt" / "mesh.ply").with_normals()
+    view = torus[3]
+    depth, normals = surface_depth(gt, view.camera, view.pose)
+    both = (depth > 0) & (view.depth > 0)
+    assert mask_iou(depth > 0, view.depth > 0) > 0.99
+    assert np.median(np.abs(depth[both] - view.depth[both]) / view.depth[both]) < 1e-5
+    cos = np.einsum("hwc,hwc->hw", normals, view.normals)[both]
+    assert np.median(cos) > 0.999
+
+
+def test_exposure_gains_undo_per_view_gains(torus):
+    from impostor.bake import exposure_gains, visibility_matrix
+    from impostor.bundle import ReferenceView
+
+    gt = read_mesh(torus.root / "gt" / "mesh.ply")
+    points, normals = surface_samples(gt, 20_000)
+    truth = np.array([[1.0, 1.0, 1.0], [1.25, 1.1, 0.9], [0.8, 0.85, 1.0]] * 6)
+    views = []
+    for v, gain in zip(torus, truth):
+        color = np.clip(v.image[..., :3] * gain, 0, 255).astype(np.uint8)
+        views.append(ReferenceView(v.name, v.camera, v.pose, color, v.depth, v.normals))
+    vis = visibility_matrix(views, points, normals, 0.01)
+    gains = exposure_gains(views, points, vis)
+    recovered = gains * truth  # gain x truth is the same for every view up to the global exposure
+    spread = recovered / recovered.mean(axis=0)
+    print(f"gains recovered: worst relative error {np.abs(spread - 1).max():.4f}")
+    assert np.abs(spread - 1).max() < 0.03
+    assert np.allclose(np.exp(np.log(gains).mean(axis=0)), 1, atol=1e-9)

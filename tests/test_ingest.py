@@ -1,0 +1,135 @@
+"""Photos as cameras give them: EXIF orientation, focal length priors, working resolution, unreadable
+files skipped with their reason; and SfM on real phone photos stored sideways."""
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from capture import CaptureError
+from capture.files import read_image
+from reconstruct.ingest import FALLBACK_FOCAL_FACTOR, ingest, working_size
+
+MONSTREE = Path(__file__).resolve().parents[2] / "shared" / "data" / "monstree"
+EXIF_IFD, ORIENTATION, MAKE, MODEL = 0x8769, 0x0112, 0x010F, 0x0110
+FOCAL_35MM, FOCAL_MM, FOCAL_PLANE_X, FOCAL_PLANE_UNIT = 0xA405, 0x920A, 0xA20E, 0xA210
+
+
+def _photo(path: Path, size=(64, 48), orientation=None, device=None, exif_tags=None) -> Path:
+    """A JPEG with a red top-left corner (to see where it turns) and the given EXIF."""
+    pixels = np.full((size[1], size[0], 3), 90, np.uint8)
+    pixels[: size[1] // 4, : size[0] // 4] = (255, 0, 0)
+    exif = Image.Exif()
+    if orientation is not None:
+        exif[ORIENTATION] = orientation
+    if device is not None:
+        exif[MAKE], exif[MODEL] = device
+    for tag, value in (exif_tags or {}).items():
+        exif.get_ifd(EXIF_IFD)[tag] = value
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(pixels).save(path, quality=95, exif=exif)
+    return path
+
+
+def test_exif_orientation_6_is_applied_and_the_original_kept(tmp_path):
+    original = _photo(tmp_path / "src" / "a.jpg", (64, 48), orientation=6)
+    before = original.read_bytes()
+    working = ingest(tmp_path / "src", ["a.jpg"], tmp_path / "sfm")
+    upright = read_image(working.images_dir / "a.jpg")
+    assert upright.shape[:2] == (64, 48)  # stored landscape, shown portrait
+    assert upright[2, -3, 0] > 200 and upright[2, 2, 0] < 150  # the top-left turned to the top-right
+    assert original.read_bytes() == before and working.scale == {"a.jpg": 1.0}
+
+
+def test_focal_length_from_the_35mm_equivalent_at_the_working_resolution(tmp_path):
+    _photo(tmp_path / "src" / "a.jpg", (800, 600), device=("Apple", "iPhone 7"), exif_tags={FOCAL_35MM: 28})
+    working = ingest(tmp_path / "src", ["a.jpg"], tmp_path / "sfm", max_size=400)
+    (group,) = working.groups
+    assert (group.width, group.height) == (400, 300) and working.scale["a.jpg"] == 0.5
+    assert group.focal_source == "exif" and group.focal_px == pytest.approx(28 / 36 * 800 * 0.5)
+    assert (group.make, group.model) == ("Apple", "iPhone 7")
+    assert Image.open(working.images_dir / "a.jpg").size == (400, 300)
+
+
+def test_focal_length_from_the_sensor_pixel_pitch(tmp_path):
+    # 4 mm lens, 2500 pixels per cm on the sensor (FocalPlaneResolutionUnit 3 = cm): 1000 px
+    _photo(tmp_path / "src" / "a.jpg", exif_tags={FOCAL_MM: 4.0, FOCAL_PLANE_X: 2500.0, FOCAL_PLANE_UNIT: 3})
+    (group,) = ingest(tmp_path / "src", ["a.jpg"], tmp_path / "sfm").groups
+    assert group.focal_source == "exif" and group.focal_px == pytest.approx(1000.0)
+
+
+def test_without_exif_the_fallback_focal_is_reported_and_the_file_copied(tmp_path):
+    source = tmp_path / "src" / "plain.png"
+    source.parent.mkdir()
+    Image.fromarray(np.zeros((48, 64), np.uint8)).save(source)
+    working = ingest(tmp_path / "src", ["plain.png"], tmp_path / "sfm")
+    (group,) = working.groups
+    assert group.focal_source == "fallback" and group.focal_px == FALLBACK_FOCAL_FACTOR * 64
+    assert (working.images_dir / "plain.png").read_bytes() == source.read_bytes()  # nothing to change
+
+
+def test_one_camera_per_device_and_size(tmp_path):
+    src = tmp_path / "src"
+    _photo(src / "a.jpg", device=("Canon", "EOS"), exif_tags={FOCAL_35MM: 50})
+    _photo(src / "b.jpg", device=("Canon", "EOS"), exif_tags={FOCAL_35MM: 50})
+    _photo(src / "c.jpg", device=("Nikon", "D70"), exif_tags={FOCAL_35MM: 50})
+    _photo(src / "d.jpg", (64, 48))
+    _photo(src / "e.jpg", (80, 60))
+    groups = ingest(src, ["a.jpg", "b.jpg", "c.jpg", "d.jpg", "e.jpg"], tmp_path / "sfm").groups
+    assert sorted(g.names for g in groups) == [["a.jpg", "b.jpg"], ["c.jpg"], ["d.jpg"], ["e.jpg"]]
+
+
+def test_truncated_and_non_image_files_are_skipped_with_their_reason(tmp_path):
+    src = tmp_path / "src"
+    good = _photo(src / "good.jpg", (256, 192))
+    (src / "truncated.jpg").write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    (src / "notes.jpg").write_text("not a photo\n")
+    working = ingest(src, ["good.jpg", "truncated.jpg", "notes.jpg"], tmp_path / "sfm")
+    assert working.names == ["good.jpg"]
+    reasons = {s["name"]: s["reason"] for s in working.skipped}
+    assert reasons["truncated.jpg"].startswith("truncated or corrupt image")
+    assert reasons["notes.jpg"].startswith("not an image")
+    with pytest.raises(CaptureError, match="truncated.jpg: truncated or corrupt"):
+        ingest(src, ["good.jpg", "truncated.jpg"], tmp_path / "strict", strict=True)
+
+
+def test_working_size_caps_the_longest_side():
+    assert working_size((4032, 3024), 1600) == ((1600, 1200), 1600 / 4032)
+    assert working_size((3024, 4032), 1600) == ((1200, 1600), 1600 / 4032)
+    assert working_size((640, 480), 1600) == ((640, 480), 1.0)
+
+
+def test_capture_masks_turn_and_shrink_with_their_photo(tmp_path):
+    _photo(tmp_path / "capture" / "images" / "a.jpg", (200, 100), orientation=6)
+    _photo(tmp_path / "capture" / "images" / "b.jpg", (200, 100))
+    mask = np.zeros((100, 200), np.uint8)
+    mask[:50, :100] = 255  # the object fills the stored top-left quarter
+    masks = tmp_path / "capture" / "masks"
+    masks.mkdir()
+    Image.fromarray(mask).save(masks / "a.png")
+    working = ingest(tmp_path / "capture" / "images", ["a.jpg", "b.jpg"], tmp_path / "sfm", max_size=100,
+                     masks_dir=masks)
+    turned = read_image(working.masks_dir / "a.jpg.png")  # COLMAP's naming: <image name>.png
+    assert turned.shape == (100, 50) and set(np.unique(turned)) == {0, 255}
+    assert turned[:50, 25:].all() and not turned[50:].any() and not turned[:, :25].any()
+    assert read_image(working.masks_dir / "b.jpg.png").all()  # no mask: every feature counts
+
+
+def test_sfm_registers_sideways_phone_photos_upright(tmp_path):
+    """6 of the monstree photos (4032x3024 stored landscape, EXIF orientation 6): about 20 s on 2 cores."""
+    if not MONSTREE.is_dir():
+        pytest.skip(f"monstree photos not found at {MONSTREE} (the shared data folder beside the repository)")
+    from reconstruct.sfm import run_sfm
+
+    names = sorted(p.name for p in MONSTREE.glob("*.JPG"))[:6]
+    t0 = time.perf_counter()
+    stats = run_sfm(MONSTREE, names, tmp_path, progress=False)
+    print(f"monstree, 6 photos: {time.perf_counter() - t0:.1f} s", stats["camera_groups"], stats["reprojection_error_px"])
+    assert stats["registered"] == 6 and not stats["skipped"]
+    (group,) = stats["camera_groups"]
+    assert group["size"] == [1200, 1600] and group["focal_source"] == "exif"
+    (camera,) = stats["cameras"].values()
+    assert 0.8 < camera["params"][0] / group["focal_px"] < 1.25  # the EXIF prior was close
+    assert Image.open(tmp_path / "images" / names[0]).size == (1200, 1600)
