@@ -122,7 +122,7 @@ def _true_pose_work(capture: Path, work: Path) -> Path:
     if not (work / "sparse" / "images.txt").is_file():
         src = read_source(capture)
         run_sfm(src.images_dir, src.names, work / "sfm", read_model(capture / "sparse"), "given", progress=False)
-        undistort(src.images_dir, work / "sfm" / "model", work, progress=False)
+        undistort(work / "sfm" / "images", work / "sfm" / "model", work, progress=False)
     return work
 
 

@@ -152,10 +152,10 @@ def _reconstruct_options(args):
 
     return ReconstructOptions(
         poses=args.poses, depth_views=args.depth_views, proxy_faces=tuple(args.proxy_faces),
-        proxy_error=args.proxy_error, masks=args.masks,
+        proxy_error=args.proxy_error, masks=args.masks, dense_max_size=args.dense_max_size,
         sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, camera_model=args.camera_model,
                        fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
-                       vocab_tree=args.vocab_tree),
+                       vocab_tree=args.vocab_tree, max_image_size=args.max_image_size, strict=args.strict),
         mvs=MvsOptions(neighbours=args.neighbours, planes=args.planes, best_of=min(3, args.neighbours)),
         closure=ClosureOptions(voxels=args.closure_voxels),
         fusion=FusionOptions(voxels=args.voxels))
@@ -293,7 +293,14 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-model", default="SIMPLE_RADIAL",
                    help="camera model to estimate (default: %(default)s, one camera per image size)")
     p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
-    p.add_argument("--max-features", type=int, default=16384, help="SIFT features per image (default: %(default)s)")
+    p.add_argument("--max-features", type=int, help="SIFT features per image (default: 16384 up to 1000 px, "
+                                                    "8192 beyond)")
+    p.add_argument("--max-image-size", type=int, default=1600,
+                   help="longest side of the photos SfM works on (EXIF-rotated, downscaled; default: %(default)s)")
+    p.add_argument("--dense-max-size", type=int, default=1024,
+                   help="longest side of the undistorted images for depth and reference views (default: %(default)s)")
+    p.add_argument("--strict", action="store_true",
+                   help="an unreadable or corrupt photo is an error (default: skipped and named in the report)")
     p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
     p.add_argument("--neighbours", type=int, default=4, help="views compared per depth map (default: %(default)s)")
     p.add_argument("--planes", type=int, default=48, help="depth planes of the half-resolution sweep (default: %(default)s)")

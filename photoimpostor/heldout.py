@@ -45,7 +45,8 @@ def held_out_model(camera: Camera, distance: float, count: int, center) -> Spars
 def synthetic_cases(capture_root, work, out, count: int = 8, progress: bool = False) -> list[Case]:
     """`count` new cameras between the views of the synthetic capture at `capture_root`, at its views'
     distance, rendered with its settings into `out` (the ground truth), and brought into the frame of
-    the reconstruction `work` (the inverse of the similarity of its camera centres to the truth's)."""
+    the reconstruction `work` (the inverse of the similarity of its camera centres to the truth's);
+    work=None keeps them in the capture's frame."""
     from reconstruct.evaluate import similarity_to_truth
     from sample_synthetic.synth import SynthSettings, synthesize
 
@@ -58,6 +59,8 @@ def synthetic_cases(capture_root, work, out, count: int = 8, progress: bool = Fa
     write_model(out / "cameras", held_out_model(camera, distance, count, center))
     synth = SynthSettings(**_synth_fields(settings))
     rendered = synthesize(out / "truth", replace(synth, cameras=str(out / "cameras")), progress=progress)
+    if work is None:
+        return [Case(v.name, v.camera, v.pose, v.image / 255.0, v.mask) for v in rendered]
     s, R, t = similarity_to_truth(read_model(Path(work) / "sparse"), truth.sparse_model())
     cases = []
     for v in rendered:

@@ -78,8 +78,9 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True) -
         results, images = score(bundle, cases, rows)
         sections.append(("reconstruction", results, images, cases))
         truth_bundle = bake(source, out / "held_out" / "bundle_from_gt_depth", progress=False)
-        gt_results, gt_images = score(truth_bundle, cases, render_rows(truth_bundle, options.methods))
-        sections.append(("exact depth (the synthetic capture's own)", gt_results, gt_images, cases))
+        truth_cases = synthetic_cases(source, None, out / "held_out", options.held_out)  # the capture's frame
+        gt_results, gt_images = score(truth_bundle, truth_cases, render_rows(truth_bundle, options.methods))
+        sections.append(("exact depth (the synthetic capture's own)", gt_results, gt_images, truth_cases))
     elif options.folds > 0:
         cases, results, images = leave_one_out_cases(out, options.folds, rows, progress)
         sections.append(("leave-one-out", results, images, cases))

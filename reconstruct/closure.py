@@ -3,8 +3,9 @@ truncated signed distance of the depth maps in one dense voxel grid, meshed by m
 
 Why not the fused TSDF mesh: it has holes wherever no depth map had valid depth, so proxies decimated
 from it let rays through and `refine`'s inside tests fail. Here every voxel gets a value:
-- free (+1) where at least `free_votes` views see through it: it projects onto known background
-  (a mask's 0 or a uniform backdrop) or lies in front of that view's depth by more than the truncation;
+- free (+1, or its signed distance where that is positive) where at least `free_votes` views see
+  through it: it projects onto known background (a mask's 0 or a uniform backdrop) or lies in front of
+  that view's depth by more than the truncation;
 - otherwise, near a depth map's surface, the mean truncated signed distance (sub-voxel surface);
 - otherwise inside (-1): space no view could carve is not free space (Kutulakos & Seitz 2000).
 The grid is padded with free voxels, so the zero level set is closed; Lewiner marching cubes gives a
@@ -120,8 +121,11 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: i
             framed += inside
             sdf_sum += np.where(near, (d - z) / trunc, 0)
             sdf_weight += near
-        value = np.where(sdf_weight > 0, sdf_sum / np.maximum(sdf_weight, 1), -1.0)
-        value[(free >= free_votes) | (framed == 0)] = 1.0
+        sdf = np.where(sdf_weight > 0, sdf_sum / np.maximum(sdf_weight, 1), -1.0)
+        # carved: outside, but a voxel just in front of a surface keeps its distance, or the level set
+        # would be pulled inwards there (carving sets +1 on one side of it, never -1 on the other)
+        carved = (free >= free_votes) | (framed == 0)
+        value = np.where(carved, np.where(sdf > 0, sdf, 1.0), sdf)
         out[start:start + len(P)] = value
     return out
 
@@ -254,7 +258,10 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
     sfm_cameras = {im.name: camera_from_pycolmap(sfm_model.cameras[im.camera_id]) for im in sfm_model.images.values()}
 
     def given(view):
-        return read_given_mask(artifact_path(capture_root, "mask", view.name), view.camera, sfm_cameras.get(view.name))
+        # SfM's copy is upright and at its working size (ingest); the capture's own otherwise
+        working = work / "sfm" / "masks" / (view.name + ".png")
+        path = working if working.is_file() else artifact_path(capture_root, "mask", view.name)
+        return read_given_mask(path, view.camera, sfm_cameras.get(view.name))
 
     views, per_view = [], {}
     for view in tqdm([capture[n] for n in names], desc="closure: masks", unit="view", disable=not progress):

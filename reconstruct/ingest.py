@@ -3,14 +3,16 @@ resolution, with a focal length prior per camera from EXIF, and unreadable files
 reason. Originals are never modified: the working images are written (atomically) to a folder of their
 own, under the same names, and SfM and every stage after it read them there.
 
-Why a working resolution: SIFT time grows with the pixel count and COLMAP's defaults run it on the
-2x-upsampled image (up to 6400 px across), while registration does not need it: on the 23 monstree
-photos (4032x3024) 1600 px registered all 23 with SIFT about 15x faster (see README, "Measured").
+Why 1600 px: COLMAP's defaults run SIFT on the 2x-upsampled image (6400 px across for a 4032x3024
+photo). On the 23 monstree photos (2 busy cores) that took 817 s; at 1600 px with first octave 0
+(sfm.sift_settings) 45 s, and all 23 registered with both. Per photo, at first octave 0: 1000 px
+0.5 s but 3300 features, 1600 px 1.2 s and the 8192 that SfM keeps, 2400 px 3.2 s for no more.
 """
 from __future__ import annotations
 
 import io
 import math
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,26 +82,13 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
                 raise CaptureError(f"{source_dir / name}: {e}") from None
             skipped.append({"name": name, "reason": str(e)})
             continue
-        exif, stored_size = image.getexif(), image.size
+        exif = image.getexif()
         orientation = exif.get(_ORIENTATION, 1)
-        upright = _upright(image, orientation)
-        size, factor = working_size(upright.size, max_size)
-        if upright is image and size == stored_size:
-            write_bytes(images_out / name, data)  # nothing to change: no re-encoding
-        else:
-            write_image(images_out / name, _resized(upright, size))
+        size, scale[name] = _write_working_image(data, image, orientation, max_size, images_out / name)
         if masks_dir is not None:
-            _write_working_mask(masks_dir, name, stored_size, orientation, size, masks_out)
-        focal = _exif_focal_px(exif, stored_size)
-        key = (_text(exif.get(_MAKE)), _text(exif.get(_MODEL)), size,
-               None if focal is None else round(focal * factor, 2))  # a zoom lens: one camera per focal
-        if key not in groups:
-            groups[key] = CameraGroup(key[0], key[1], size[0], size[1],
-                                      focal * factor if focal is not None else FALLBACK_FOCAL_FACTOR * max(size),
-                                      "exif" if focal is not None else "fallback")
-        groups[key].names.append(name)
+            _write_working_mask(masks_dir, name, image.size, orientation, size, masks_out)
+        _group(groups, exif, image.size, size, scale[name]).names.append(name)
         kept.append(name)
-        scale[name] = factor
     return WorkingImages(images_out, masks_out if masks_dir is not None else None, kept, scale,
                          list(groups.values()), skipped)
 
@@ -147,14 +136,33 @@ def _upright(image, orientation: int):
     return ImageOps.exif_transpose(image)
 
 
-def _resized(image, size: tuple[int, int]) -> np.ndarray:
+def _write_working_image(data: bytes, image, orientation: int, max_size: int, out: Path):
+    """Upright and at most `max_size` px; a file that needs neither is copied as it is (no re-encoding).
+    Returns the working size and the scale working / original."""
     from PIL import Image
 
-    if image.mode not in ("L", "RGB"):
-        image = image.convert("RGB")
-    if image.size != size:
-        image = image.resize(size, Image.Resampling.LANCZOS, reducing_gap=3.0)
-    return np.asarray(image)
+    upright = _upright(image, orientation)
+    size, factor = working_size(upright.size, max_size)
+    if upright is image and size == image.size:
+        write_bytes(out, data)
+        return size, factor
+    if upright.mode not in ("L", "RGB"):
+        upright = upright.convert("RGB")
+    if upright.size != size:
+        upright = upright.resize(size, Image.Resampling.LANCZOS, reducing_gap=3.0)
+    write_image(out, np.asarray(upright))
+    return size, factor
+
+
+def _group(groups: dict, exif, stored_size: tuple[int, int], size: tuple[int, int], factor: float) -> CameraGroup:
+    """The camera group of a photo: same EXIF device, working size and focal length (a zoom lens is
+    one camera per focal length); created with its focal prior on first sight."""
+    focal = _exif_focal_px(exif, stored_size)
+    key = (_text(exif.get(_MAKE)), _text(exif.get(_MODEL)), size, None if focal is None else round(focal * factor, 2))
+    if key not in groups:
+        prior = (focal * factor, "exif") if focal is not None else (FALLBACK_FOCAL_FACTOR * max(size), "fallback")
+        groups[key] = CameraGroup(key[0], key[1], size[0], size[1], *prior)
+    return groups[key]
 
 
 def _write_working_mask(masks_dir: Path, name: str, stored_size: tuple[int, int], orientation: int,
@@ -210,7 +218,5 @@ def _text(value) -> str | None:
 
 
 def _clear(*folders: Path) -> None:
-    import shutil
-
     for folder in folders:
         shutil.rmtree(folder, ignore_errors=True)

@@ -18,7 +18,7 @@ import json
 import shutil
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from capture import CaptureError, SparseModel, artifact_path, read_capture, read_model
@@ -45,6 +45,7 @@ class ReconstructOptions:
     proxy_faces: tuple[int, ...] = DEFAULT_PROXY_FACES
     proxy_error: float | None = None  # also the smallest proxy within this Chamfer (fraction of the diagonal)
     masks: str = "auto"               # auto | given (the capture's masks/) | estimate
+    dense_max_size: int | None = 1024 # longest side of the undistorted images (depth, reference views)
     sfm: SfmOptions = field(default_factory=SfmOptions)
     mvs: MvsOptions = field(default_factory=MvsOptions)
     closure: ClosureOptions = field(default_factory=ClosureOptions)
@@ -163,12 +164,15 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     t0 = time.perf_counter()
     report.data.update({"source": str(Path(source).resolve()), "poses": poses, "images": len(src.names)})
 
+    if options.masks == "estimate":  # judged without the capture's masks: SfM must not see them either
+        options = replace(options, sfm=replace(options.sfm, feature_masks=False))
     prior = src.prior if poses == "given" else _intrinsics_prior(src.prior, options.sfm.camera_model)
     sfm_settings = {"poses": poses, "names": src.names, "prior": _model_digest(prior), **asdict(options.sfm)}
     key, sfm_stats = report.run("sfm", sfm_settings, "", [work / "sfm" / "model"], lambda: run_sfm(
         src.images_dir, src.names, work / "sfm", prior, poses, src.ordered, options.sfm, progress))
-    key, _ = report.run("undistort", {}, key, [work / "sparse", work / "images"],
-                        lambda: undistort(work / "sfm" / "images", work / "sfm" / "model", work, progress))
+    key, _ = report.run("undistort", {"max_size": options.dense_max_size}, key, [work / "sparse", work / "images"],
+                        lambda: undistort(work / "sfm" / "images", work / "sfm" / "model", work, progress,
+                                          options.dense_max_size))
 
     import pycolmap
 

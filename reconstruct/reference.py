@@ -6,8 +6,9 @@ Per pixel inside the view's mask: the closed surface's depth (ray cast), then re
 by a per-pixel sweep of +-`span` around it against the MVS neighbours (mvs.refine_around): the
 closed surface fills every MVS hole and bounds the search, so no outlier survives and no stereo
 window bleeds past the silhouette, while the sweep restores the relief the voxel grid smooths away.
-Measured on the demo capture (torus octa:1, given poses): median depth error 0.31 % (closed surface)
--> 0.17 % refined. Normals come from the closed surface.
+Measured on the demo capture (torus octa:1, given poses), two views: median depth error 0.34 / 0.24 %
+(closed surface) -> 0.15 / 0.09 % refined -> 0.13 / 0.09 % with the offsets averaged over 7 x 7
+(p90 1.0 / 0.54 -> 0.75 / 0.45 %). Normals come from the closed surface.
 """
 from __future__ import annotations
 
@@ -25,12 +26,17 @@ class ReferenceOptions:
     span: float = 0.01   # relative depth searched each side of the closed surface
     steps: int = 11      # hypotheses over the span (odd)
     min_ncc: float = 0.5 # below: the closed surface's depth is kept
+    window: int = 7      # the refinement's offsets from the closed surface are averaged over this window
+                         # (where refined): per-pixel ZNCC noise goes, the relief stays, holes in the
+                         # refinement take their neighbours' offset (demo views: p90 error 1.0 -> 0.75 %)
 
     def __post_init__(self):
         if not 0 < self.span < 0.5:
             raise ValueError(f"reference span must be in (0, 0.5), got {self.span}")
         if self.steps < 3 or self.steps % 2 == 0:
             raise ValueError(f"reference steps must be odd and at least 3, got {self.steps}")
+        if self.window < 1 or self.window % 2 == 0:
+            raise ValueError(f"reference window must be odd and positive, got {self.window}")
 
 
 def surface_depth(mesh, camera, pose) -> tuple[np.ndarray, np.ndarray]:
@@ -49,6 +55,19 @@ def surface_depth(mesh, camera, pose) -> tuple[np.ndarray, np.ndarray]:
     normals[hit] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     shape = (camera.height, camera.width)
     return np.where(hit, t, 0).astype(np.float32).reshape(shape), normals.astype(np.float32).reshape(shape + (3,))
+
+
+def smoothed_offsets(prior: np.ndarray, refined: np.ndarray, window: int) -> np.ndarray:
+    """prior (H, W) plus the mean, over a window, of refined - prior where refined > 0; 0 stays 0."""
+    import cv2
+
+    known = (refined > 0) & (prior > 0)
+    offset = np.where(known, refined - prior, 0).astype(np.float32)
+    total = cv2.boxFilter(offset, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    count = cv2.boxFilter(known.astype(np.float32), -1, (window, window), normalize=False,
+                          borderType=cv2.BORDER_CONSTANT)
+    mean = np.where(count > 0, total / np.maximum(count, 1), 0)
+    return np.where(prior > 0, prior + mean, 0).astype(np.float32)
 
 
 def reference_depth(work, names: list[str], options: ReferenceOptions | None = None, mvs=None,
@@ -97,7 +116,7 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
                       for i in neighbours]
             usable = MvsOptions(**{**asdict(settings), "best_of": min(settings.best_of, len(others))})
             refined, _ = refine_around(picture(name), K, R, t, others, depth, options.span, options.steps, usable)
-            depth = np.where(refined > 0, refined, depth).astype(np.float32)
+            depth = smoothed_offsets(depth, refined, options.window)
             refined_fraction = float((refined > 0).sum() / max((depth > 0).sum(), 1))
         write_npy(artifact_path(work, "depth", name), depth)
         write_npy(artifact_path(work, "normals", name), normals)

@@ -58,6 +58,7 @@ class SfmOptions:
     max_features: int | None = None   # None: by image size (UPSAMPLED_FEATURES / LARGE_IMAGE_FEATURES)
     first_octave: int | None = None   # None: -1 (2x upsampled) up to UPSAMPLED_MAX_SIZE px, else 0
     strict: bool = False              # an unreadable image is an error instead of being skipped
+    feature_masks: bool = True        # a capture's masks/ (white = object): no SIFT features elsewhere
     peak_threshold: float = 0.004
     # None: only when every working image is at most UPSAMPLED_MAX_SIZE px; on 6 monstree photos at 1600 px
     # (8k features) COLMAP's CPU guided matching took 100 s against 5.5 s without
@@ -384,7 +385,8 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     if poses == "given" and prior is None:
         raise ValueError("poses='given' needs a prior model with the poses")
-    working = ingest(images_dir, names, out_dir, options.max_image_size, options.strict, capture_masks_dir(images_dir))
+    working = ingest(images_dir, names, out_dir, options.max_image_size, options.strict,
+                     capture_masks_dir(images_dir) if options.feature_masks else None)
     _check_readable(images_dir, working)
     plans = camera_plans(working, prior, options.camera_model)
     quiet_colmap()

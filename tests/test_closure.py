@@ -162,3 +162,19 @@ def test_exposure_gains_undo_per_view_gains(torus):
     print(f"gains recovered: worst relative error {np.abs(spread - 1).max():.4f}")
     assert np.abs(spread - 1).max() < 0.03
     assert np.allclose(np.exp(np.log(gains).mean(axis=0)), 1, atol=1e-9)
+
+
+def test_smoothed_offsets_average_the_refinement_and_fill_its_holes():
+    from reconstruct.reference import smoothed_offsets
+
+    prior = np.full((20, 20), 2.0, np.float32)
+    prior[:, :3] = 0  # off the object
+    refined = np.where(np.arange(20)[None] % 2 == 0, 2.02, 1.98).astype(np.float32) * np.ones((20, 1), np.float32)
+    refined[8:12, 8:12] = 0  # the sweep found nothing here
+    refined[:, :3] = 0
+    out = smoothed_offsets(prior, refined, 7)
+    assert (out[:, :3] == 0).all()                              # no depth appears off the object
+    assert np.abs(out[:, 8:17] - 2.0).max() < 0.004            # +-1 % alternating noise averages out ...
+    assert np.abs(out[9, 9] - 2.0) < 0.004                      # ... and the hole takes its neighbours' offset
+    step = smoothed_offsets(prior, np.where(prior > 0, 2.1, 0).astype(np.float32), 7)
+    assert np.allclose(step[:, 3:], 2.1)                        # a consistent offset (relief) is kept whole

@@ -1,6 +1,5 @@
 """Photos as cameras give them: EXIF orientation, focal length priors, working resolution, unreadable
 files skipped with their reason; and SfM on real phone photos stored sideways."""
-import io
 import time
 from pathlib import Path
 
@@ -126,10 +125,34 @@ def test_sfm_registers_sideways_phone_photos_upright(tmp_path):
     names = sorted(p.name for p in MONSTREE.glob("*.JPG"))[:6]
     t0 = time.perf_counter()
     stats = run_sfm(MONSTREE, names, tmp_path, progress=False)
-    print(f"monstree, 6 photos: {time.perf_counter() - t0:.1f} s", stats["camera_groups"], stats["reprojection_error_px"])
+    print(f"monstree, 6 photos: {time.perf_counter() - t0:.1f} s", stats["camera_groups"],
+          stats["reprojection_error_px"])
     assert stats["registered"] == 6 and not stats["skipped"]
     (group,) = stats["camera_groups"]
     assert group["size"] == [1200, 1600] and group["focal_source"] == "exif"
     (camera,) = stats["cameras"].values()
     assert 0.8 < camera["params"][0] / group["focal_px"] < 1.25  # the EXIF prior was close
     assert Image.open(tmp_path / "images" / names[0]).size == (1200, 1600)
+
+
+def test_sfm_skips_an_unreadable_photo_and_says_why(shared_data, tmp_path):
+    import shutil
+
+    from reconstruct.sfm import SfmOptions, run_sfm
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    temple = sorted((shared_data / "middlebury" / "templeSparseRing").glob("*.png"))[:5]
+    for path in temple:
+        shutil.copy(path, photos / path.name)
+    (photos / "broken.png").write_text("not a photo\n")
+    names = sorted(p.name for p in photos.iterdir())
+    with pytest.raises(CaptureError, match="broken.png: not an image"):
+        run_sfm(photos, names, tmp_path / "strict", options=SfmOptions(strict=True), progress=False)
+    stats = run_sfm(photos, names, tmp_path / "sfm", progress=False)
+    assert stats["images"] == 6 and stats["registered"] + len(stats["unregistered"]) == 6  # every photo accounted for
+    assert [s["name"] for s in stats["skipped"]] == ["broken.png"]
+    assert stats["unregistered"]["broken.png"].startswith("skipped: not an image")
+    (group,) = stats["camera_groups"]  # 640x480 without EXIF: as before, upsampled SIFT and the fallback focal
+    assert group["size"] == [640, 480] and group["scale"] == [1.0] and group["focal_source"] == "fallback"
+    assert (group["sift_first_octave"], group["sift_max_features"]) == (-1, 16384) and stats["guided_matching"]

@@ -4,7 +4,6 @@ behind a synthetic object (masks estimated, judged against the exact ones), and 
 import json
 
 import numpy as np
-import pytest
 
 from capture.mesh import read_mesh
 from reconstruct.closure import manifold_check

@@ -1,7 +1,6 @@
 """The reconstruct pipeline end to end on a small synthetic capture, SfM on the real temple photos,
 resuming, and bad input."""
 import json
-import shutil
 
 import cv2
 import numpy as np
@@ -12,7 +11,6 @@ from capture.mesh import read_mesh
 from impostor.bake import bake
 from reconstruct.closure import manifold_check
 from reconstruct.evaluate import evaluate_reconstruction, pose_errors, read_middlebury
-from reconstruct.mvs import MvsOptions
 from reconstruct.pipeline import ReconstructOptions, reconstruct
 from reconstruct.sfm import SfmOptions, run_sfm
 from sample_synthetic.synth import SynthSettings, synthesize
