@@ -17,7 +17,7 @@ import numpy as np
 from capture import Camera, SparseModel, write_model
 from capture.colmap import Points3D
 from capture.files import write_json
-from capture.layouts import ViewSphere, poses_from_directions
+from capture.layouts import poses_from_directions
 from impostor import gl
 from impostor.bake import bake
 from impostor.bundle import read_bundle
@@ -26,14 +26,10 @@ from impostor.metrics import compare
 from impostor.render import render
 from sample_synthetic.synth import SynthSettings, frame_distance, synthesize
 
+from .heldout import held_out_directions
+
 FOV_DEG = 50.0
 TIMING_REPEATS = 5
-
-
-def held_out_directions(count: int) -> np.ndarray:
-    """Midpoints of octa:1 sphere edges (the level-2 vertices that are not level-1 ones), spread out."""
-    mids = ViewSphere.octahedron(2).vertices[18:]
-    return mids[np.linspace(0, len(mids) - 1, count).round().astype(int)]
 
 
 def held_out_model(size: int, radius_fit: float, count: int, center) -> SparseModel:

@@ -3,7 +3,8 @@
 - SfM (poses estimated): synthetic torus octa:2 (66 views), octa:1 (18), and the real
   templeSparseRing photographs (16, against their measured calibration); COLMAP's defaults as a
   baseline row in the same run, then our settings and variations (mapper, features, refinement,
-  image size).
+  image size); the monstree phone photos (23 x 12 Mpx, no calibration: registered count and the
+  time ratio to COLMAP's defaults).
 - MVS: depth for coverage-chosen views of the torus octa:2 at the true poses (so that only the
   stereo is judged), over planes, refinement steps, neighbours, window and colour.
 - Fusion and proxy: from the default depth of 18 views, TSDF voxel counts; then proxy method x LOD
@@ -39,7 +40,9 @@ from reconstruct.sfm import SfmOptions, quiet_colmap, run_sfm
 from reconstruct.undistort import undistort
 from sample_synthetic.synth import SynthSettings, synthesize
 
-TEMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "middlebury" / "templeSparseRing"
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+TEMPLE = SHARED_DATA / "middlebury" / "templeSparseRing"
+MONSTREE = SHARED_DATA / "monstree"
 
 
 def colmap_defaults(images_dir: Path, names: list[str], out: Path):
@@ -74,7 +77,9 @@ def _sfm_row(dataset: str, setting: str, images_dir: Path, names, truth, out: Pa
             model = None
     seconds = time.perf_counter() - t
     row = {"dataset": dataset, "setting": setting, "seconds": seconds, "images": len(names)}
-    if model is not None:
+    if model is not None and truth is None:  # photos without calibration: registration alone
+        row["registered"] = len(model.images)
+    elif model is not None:
         e = pose_errors(model, truth)
         row.update({"registered": e["registered"], "rotation_median_deg": e["relative_rotation_deg"]["median"],
                     "rotation_max_deg": e["relative_rotation_deg"]["max"],
@@ -114,6 +119,16 @@ def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
                                  ("ours, principal point fixed", replace(ours, refine_principal_point="no"))):
             rows.append(_sfm_row("temple", setting, TEMPLE, names, truth, out / "sfm" / "temple" /
                                  setting.replace(" ", "_").replace(",", ""), options))
+    if not MONSTREE.is_dir():
+        print(f"  monstree: skipped, {MONSTREE} not found")
+    elif not quick:  # 23 hand-held 12 Mpx phone photos: the time ratio to COLMAP's defaults is the figure
+        names = sorted(p.name for p in MONSTREE.glob("*.JPG"))
+        for setting, options in (("COLMAP defaults", None), ("ours", ours)):
+            rows.append(_sfm_row("monstree", setting, MONSTREE, names, None, out / "sfm" / "monstree" /
+                                 setting.replace(" ", "_"), options))
+    for row in rows:
+        baseline = next(r for r in rows if r["dataset"] == row["dataset"] and r["setting"] == "COLMAP defaults")
+        row["time_ratio_to_colmap_defaults"] = row["seconds"] / baseline["seconds"]
     return rows
 
 

@@ -37,14 +37,33 @@ def held_out_directions(count: int) -> np.ndarray:
     return mids[np.linspace(0, len(mids) - 1, count).round().astype(int)]
 
 
-def held_out_model(camera: Camera, distance: float, count: int, center) -> SparseModel:
-    poses = poses_from_directions(held_out_directions(count), distance, center)
+def between_views(directions: np.ndarray, count: int, neighbours: int = 4) -> np.ndarray:
+    """`count` unit directions midway between neighbouring capture directions (N, 3), as far from
+    every capture view as such midpoints get, spread over the sphere (farthest-point order)."""
+    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    nearest = np.argsort(-(d @ d.T), axis=1)[:, 1:neighbours + 1]
+    mids = (d[:, None] + d[nearest]).reshape(-1, 3)
+    mids = mids[np.linalg.norm(mids, axis=1) > 1e-6]
+    mids /= np.linalg.norm(mids, axis=1, keepdims=True)
+    clearance = np.arccos(np.clip(mids @ d.T, -1, 1)).min(axis=1)
+    mids = mids[clearance >= 0.9 * clearance.max()]
+    picked = [0]
+    gap = np.arccos(np.clip(mids @ mids[0], -1, 1))
+    while len(picked) < min(count, len(mids)):
+        picked.append(int(np.argmax(gap)))
+        gap = np.minimum(gap, np.arccos(np.clip(mids @ mids[picked[-1]], -1, 1)))
+    return mids[picked]
+
+
+def held_out_cameras(camera: Camera, distance: float, directions: np.ndarray, center) -> SparseModel:
+    poses = poses_from_directions(directions, distance, center)
     return SparseModel({1: camera}, [(i + 1, f"held_{i:02d}.png", 1, p) for i, p in enumerate(poses)], Points3D())
 
 
-def synthetic_cases(capture_root, work, out, count: int = 8, progress: bool = False) -> list[Case]:
-    """`count` new cameras between the views of the synthetic capture at `capture_root`, at its views'
-    distance, rendered with its settings into `out` (the ground truth), and brought into the frame of
+def synthetic_cases(capture_root, work, out, count: int = 8, references: list[str] | None = None,
+                    progress: bool = False) -> list[Case]:
+    """`count` new cameras midway between neighbouring views of the synthetic capture at `capture_root`
+    (those named in `references`, the bundle's, when given), at its views' distance, rendered with its settings into `out` (the ground truth), and brought into the frame of
     the reconstruction `work` (the inverse of the similarity of its camera centres to the truth's);
     work=None keeps them in the capture's frame."""
     from reconstruct.evaluate import similarity_to_truth
@@ -56,7 +75,9 @@ def synthetic_cases(capture_root, work, out, count: int = 8, progress: bool = Fa
     center = np.asarray(read_json(capture_root / "gt" / "scene.json")["bounding_center"], float)
     distance = float(np.median([np.linalg.norm(v.pose.center - center) for v in truth]))
     camera = truth[0].camera.to_pinhole()
-    write_model(out / "cameras", held_out_model(camera, distance, count, center))
+    around = [truth[n] for n in references] if references else list(truth)
+    directions = between_views(np.array([v.pose.center - center for v in around]), count)
+    write_model(out / "cameras", held_out_cameras(camera, distance, directions, center))
     synth = SynthSettings(**_synth_fields(settings))
     rendered = synthesize(out / "truth", replace(synth, cameras=str(out / "cameras")), progress=progress)
     if work is None:

@@ -3,7 +3,8 @@
 reconstruct (OUT keeps its WORK layout: OUT/sparse/ is the final COLMAP model) -> bake (OUT/bundle/)
 -> renders of held-out views -> OUT/report/ (report.md, report.json, comparison.png,
 held_out_psnr.png). Held-out views: for a synthetic capture, new cameras between its views with the
-scene re-rendered there (and the same figures from a bundle baked from its exact depth, for the gap);
+scene re-rendered there (and the same figures from a bundle of the same reference views baked from
+their exact depth, for the gap);
 for photographs, leave-one-out folds (photoimpostor.heldout).
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capture import read_capture
 from capture.files import read_json, write_image, write_json, write_text
 
 from .heldout import Case, leave_one_out_cases, score, synthetic_cases
@@ -74,11 +76,13 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True) -
     rows = render_rows(bundle, options.methods)
     sections = []
     if synthetic:
-        cases = synthetic_cases(source, out, out / "held_out", options.held_out)
+        references = [v.name for v in bundle.views]  # held-out cameras midway between these
+        cases = synthetic_cases(source, out, out / "held_out", options.held_out, references)
         results, images = score(bundle, cases, rows)
         sections.append(("reconstruction", results, images, cases))
-        truth_bundle = bake(source, out / "held_out" / "bundle_from_gt_depth", progress=False)
-        truth_cases = synthetic_cases(source, None, out / "held_out", options.held_out)  # the capture's frame
+        others = tuple(v.name for v in read_capture(source) if v.name not in set(references))  # same references
+        truth_bundle = bake(source, out / "held_out" / "bundle_from_gt_depth", exclude=others, progress=False)
+        truth_cases = synthetic_cases(source, None, out / "held_out", options.held_out, references)  # its frame
         gt_results, gt_images = score(truth_bundle, truth_cases, render_rows(truth_bundle, options.methods))
         sections.append(("exact depth (the synthetic capture's own)", gt_results, gt_images, truth_cases))
     elif options.folds > 0:

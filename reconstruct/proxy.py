@@ -3,8 +3,11 @@ and 2-manifold, checked after decimation, with its measured distance to the surf
 
 Open3D's quadric decimation does not preserve topology (FIELD-NOTES: Open3D#4083): a level that
 fails the check (boundary or non-manifold edges, non-manifold vertices, self-intersections) is
-decimated again from the full surface rather than from the next finer level, then at nearby triangle
-counts; a level that no attempt makes closed is rejected with the reasons, never written.
+decimated again from the full surface rather than from the next finer level, then rebuilt: the
+surface re-extracted by marching cubes from its signed distance on coarser grids (4x, 2x, 1x the
+target's triangle count) and decimated from there (on templeSparseRing's thin columns every direct
+decimation self-intersected); a level that no attempt makes closed is rejected with the reasons,
+never written.
 """
 from __future__ import annotations
 
@@ -16,26 +19,50 @@ from .closure import manifold_check
 
 _SAMPLES = 40_000
 _BUDGET_SEARCH_STEPS = 10
-_RETRY_SCALES = (1.0, 0.9, 1.1, 0.8, 1.25)  # target multipliers tried when a decimation breaks the topology
+_REMESH_RATIOS = (4, 2, 1)  # coarser surfaces tried, in triangles per target triangle, when decimation breaks it
+
+
+def remeshed(closed: Mesh, triangles: int) -> Mesh:
+    """`closed` re-extracted by marching cubes from its signed distance on a grid sized to give about
+    `triangles` triangles (a watertight surface of area A on spacing h has about 2 A / h^2 of them):
+    thin parts that quadric decimation folds into self-intersections at high ratios survive a
+    coarser grid whole."""
+    from skimage.measure import marching_cubes
+
+    from .closure import _largest_components
+
+    area = float(np.linalg.norm(closed.face_normals(unit=False), axis=1).sum() / 2)
+    spacing = np.sqrt(2 * area / triangles)
+    lo, hi = closed.bounds
+    lo, hi = lo - 2 * spacing, hi + 2 * spacing
+    axes = [lo[k] + spacing * np.arange(int(np.ceil((hi[k] - lo[k]) / spacing)) + 1) for k in range(3)]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    grid = np.stack([x.ravel(), y.ravel(), z.ravel()], -1).astype(np.float32)
+    sdf = closed.raycasting_scene().compute_signed_distance(grid).numpy().reshape(z.shape)
+    verts, faces, _, _ = marching_cubes(sdf, 0.0, spacing=(spacing,) * 3, allow_degenerate=False, method="lorensen")
+    return _largest_components(Mesh(verts[:, ::-1] + lo, faces), 0.05)
 
 
 def decimate_closed(source: Mesh, target: int, finer: Mesh | None = None) -> tuple[Mesh | None, list[str]]:
-    """Quadric decimation of `source` (or of `finer`, a closed level above, which is faster) to about
-    `target` triangles, checked closed; (None, failures) when no attempt is."""
+    """Quadric decimation to about `target` triangles, checked closed: from `finer` (a closed level
+    above, faster) or the full `source`, then from `source` re-extracted on coarser grids (see
+    `remeshed`); (None, failures) when no attempt is closed."""
     failures = []
-    starts = [finer, source] if finer is not None else [source]
-    for scale in _RETRY_SCALES:
-        for start in starts:
-            n = max(4, int(round(target * scale)))
-            m = to_open3d(start).simplify_quadric_decimation(target_number_of_triangles=n)
-            m.remove_degenerate_triangles()
-            m.remove_unreferenced_vertices()
-            candidate = Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
-            check = manifold_check(candidate, self_intersection=True)
-            if check["watertight"] and len(candidate.faces) >= 4:
-                return outward(candidate).with_normals(), failures
-            failures.append(f"{n} triangles from {len(start.faces)}: {_broken(check)}")
-        starts = [source]
+    starts = [("the level above", lambda: finer)] if finer is not None else []
+    starts += [("the closed surface", lambda: source)]
+    starts += [(f"the surface remeshed to ~{k}x", lambda k=k: remeshed(source, k * target)) for k in _REMESH_RATIOS]
+    for label, start in starts:
+        base = start()
+        n = max(4, int(target))
+        m = to_open3d(base).simplify_quadric_decimation(target_number_of_triangles=n) if len(base.faces) > n \
+            else to_open3d(base)
+        m.remove_degenerate_triangles()
+        m.remove_unreferenced_vertices()
+        candidate = Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
+        check = manifold_check(candidate, self_intersection=True)
+        if check["watertight"] and len(candidate.faces) >= 4:
+            return outward(candidate).with_normals(), failures
+        failures.append(f"{n} triangles from {label} ({len(base.faces)}): {_broken(check)}")
     return None, failures
 
 

@@ -2,7 +2,8 @@
 the one closed surface (reconstruct.closure) so that `perpixel`'s choice and `refine`'s march see
 the same object in every view.
 
-Per pixel inside the view's mask: the closed surface's depth (ray cast), then refined photometrically
+Per pixel inside the view's mask: the closed surface's depth (ray cast; extended to the mask's edge
+where the silhouette falls a few pixels short), then refined photometrically
 by a per-pixel sweep of +-`span` around it against the MVS neighbours (mvs.refine_around): the
 closed surface fills every MVS hole and bounds the search, so no outlier survives and no stereo
 window bleeds past the silhouette, while the sweep restores the relief the voxel grid smooths away.
@@ -19,6 +20,9 @@ import numpy as np
 
 from capture import CaptureError, artifact_path, read_capture
 from capture.mesh import outward, read_mesh
+
+
+_RIM_REACH_PX = 4  # a mask wider than the closed surface's silhouette by more than this is not trusted there
 
 
 @dataclass
@@ -55,6 +59,22 @@ def surface_depth(mesh, camera, pose) -> tuple[np.ndarray, np.ndarray]:
     normals[hit] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     shape = (camera.height, camera.width)
     return np.where(hit, t, 0).astype(np.float32).reshape(shape), normals.astype(np.float32).reshape(shape + (3,))
+
+
+def fit_to_mask(depth: np.ndarray, normals: np.ndarray, mask: np.ndarray, reach: int = _RIM_REACH_PX):
+    """Depth (H, W) and normals (H, W, 3) cut to the mask (H, W) bool, and extended to it where the
+    closed surface's silhouette falls short by at most `reach` pixels (nearest pixel's values): a
+    reference's silhouette is what `refine` carves with, and a given mask is exact."""
+    from scipy.ndimage import distance_transform_edt
+
+    depth, normals = np.where(mask, depth, 0), np.where(mask[..., None], normals, 0)
+    missing = mask & (depth <= 0)
+    if not missing.any() or not (depth > 0).any():
+        return depth, normals
+    distance, (rows, cols) = distance_transform_edt(depth <= 0, return_indices=True)
+    fill = missing & (distance <= reach)
+    depth[fill], normals[fill] = depth[rows[fill], cols[fill]], normals[rows[fill], cols[fill]]
+    return depth, normals
 
 
 def smoothed_offsets(prior: np.ndarray, refined: np.ndarray, window: int) -> np.ndarray:
@@ -106,8 +126,7 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
         depth, normals = surface_depth(closed, capture[name].camera, capture[name].pose)
         mask_path = artifact_path(work, "mask", name)
         if mask_path.is_file():
-            inside = read_image(mask_path) > 127
-            depth, normals = np.where(inside, depth, 0), np.where(inside[..., None], normals, 0)
+            depth, normals = fit_to_mask(depth, normals, read_image(mask_path) > 127)
         neighbours = select_neighbours(model, image.image_id, mvs.neighbours)
         refined_fraction = 0.0
         if len(neighbours) >= 2:

@@ -178,3 +178,18 @@ def test_smoothed_offsets_average_the_refinement_and_fill_its_holes():
     assert np.abs(out[9, 9] - 2.0) < 0.004                      # ... and the hole takes its neighbours' offset
     step = smoothed_offsets(prior, np.where(prior > 0, 2.1, 0).astype(np.float32), 7)
     assert np.allclose(step[:, 3:], 2.1)                        # a consistent offset (relief) is kept whole
+
+
+def test_reference_silhouettes_reach_the_mask_but_no_further():
+    from reconstruct.reference import fit_to_mask
+
+    depth = np.zeros((30, 30), np.float32)
+    depth[10:20, 10:20] = 3.0
+    normals = np.zeros((30, 30, 3), np.float32)
+    normals[depth > 0] = (0, 0, 1)
+    mask = np.zeros((30, 30), bool)
+    mask[8:22, 8:22] = True      # two pixels wider than the surface's silhouette: filled
+    mask[0:2, 0:2] = True        # far from any surface: not trusted
+    d, n = fit_to_mask(depth, normals, mask)
+    assert (d[8:22, 8:22] == 3.0).all() and (n[8:22, 8:22, 2] == 1).all()
+    assert (d[0:2, 0:2] == 0).all() and (d[~mask] == 0).all()
