@@ -175,9 +175,6 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
     capture = read_capture(source)
-    sizes = {v.camera.size for v in capture}
-    if len(sizes) != 1:
-        raise CaptureError(f"{source}: reference views must share one image size, found {sorted(sizes)}")
     if any(not v.camera.is_pinhole for v in capture):
         raise CaptureError(f"{source}: reference views must be undistorted (pinhole) images")
     if any(int(n) < 4 for n in proxy_faces):
@@ -199,6 +196,13 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     all_views = [v for v in all_views if v.name not in set(exclude)]
     if not all_views:
         raise ValueError(f"exclude: leaves no reference view of {source}")
+    # the renderers hold the references in one texture array: the most common image size is kept
+    # (a phone capture with a few landscape photos among portrait ones loses those few)
+    sizes = [v.camera.size for v in all_views]
+    size = max(set(sizes), key=sizes.count)
+    if len(set(sizes)) > 1:
+        info["left_out_for_image_size"] = [v.name for v in all_views if v.camera.size != size]
+        all_views = [v for v in all_views if v.camera.size == size]
 
     center, radius = dense.bounding_sphere()
     points, normals = surface_samples(dense, _SURFACE_SAMPLES)

@@ -166,7 +166,7 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
         t = time.perf_counter()
         dense_depth(work, names, options, progress=False)
         seconds = (time.perf_counter() - t) / len(names)
-        e = depth_errors(work, truth, 1.0)
+        e = depth_errors(work, truth, 1.0, stereo_only=True)
         row = {"setting": setting, "seconds_per_view": seconds, "views": len(names),
                "median_abs_relative": e["median_abs_relative"], "valid": e["valid"],
                "within_1_percent": e["within_tolerance"], "worst_view_valid": e["worst_view_valid"]}

@@ -92,7 +92,8 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True) -
     summary = {"source": str(source.resolve()), "synthetic": synthetic, "registered": recon.get("registered"),
                "images": recon.get("images"), "unregistered": recon.get("unregistered"),
                "bundle": {"views": len(bundle.views), "proxies": [p.faces for p in bundle.proxies],
-                          "reused": reused, "exposure_gains": bundle.provenance.get("exposure_gains")},
+                          "reused": reused, "exposure_gains": bundle.provenance.get("exposure_gains"),
+                          "left_out_for_image_size": bundle.provenance.get("left_out_for_image_size", [])},
                "stages_s": {k: v.get("wall_s") for k, v in recon["stages"].items()},
                "bake_s": round(bake_s, 3), "held_out_s": round(held_s, 3),
                "wall_s": round(time.perf_counter() - t0, 3),
@@ -138,6 +139,9 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
                      f"Chamfer to the closed surface {100 * level['chamfer']:.3f} % of its diagonal")
     for name, reasons in proxy.get("rejected", {}).items():
         lines.append(f"- proxy {name} rejected: {'; '.join(reasons)}")
+    if summary["bundle"]["left_out_for_image_size"]:
+        lines.append("- not reference views (another image size than the others): "
+                     + ", ".join(summary["bundle"]["left_out_for_image_size"]))
     gains = summary["bundle"].get("exposure_gains")
     if gains:
         g = np.array(list(gains.values()))

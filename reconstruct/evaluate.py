@@ -114,22 +114,29 @@ def similarity_to_truth(estimate: SparseModel, truth: SparseModel) -> tuple[floa
     return umeyama(np.array([est[n].center for n in common]), np.array([gt[n].center for n in common]))
 
 
-def depth_errors(work, truth_capture, scale: float, tolerance: float = 0.01) -> dict:
+def depth_errors(work, truth_capture, scale: float, tolerance: float = 0.01, stereo_only: bool = False) -> dict:
     """Depth maps of `work` (depth/<stem>.npy) against the GT depth of the same views, on the GT
     object pixels; estimated depth is multiplied by `scale` (the similarity's, 1 for given poses).
-    Invalid pixels (0) count against the valid fraction and the within-tolerance fraction."""
+    Invalid pixels (0) count against the valid fraction and the within-tolerance fraction.
+    stereo_only: judge the consistency-filtered MVS depth (mvs/filtered/) instead of the reference depth."""
     from capture import read_capture
+
+    from capture.files import read_npy
+
+    from .mvs import filtered_depth_path
 
     estimate = read_capture(work)
     per_view, pooled, object_pixels, valid_pixels, within = {}, [], 0, 0, 0
     for view in estimate:
-        if not view.has("depth"):
+        stereo = filtered_depth_path(work, view.name)
+        if not (stereo.is_file() if stereo_only else view.has("depth")):
             continue
+        depth = read_npy(stereo, (view.camera.height, view.camera.width)) if stereo_only else view.depth
         gt_view = truth_capture[view.name]
         gt = gt_view.depth
         mask = (gt_view.mask > 0) if gt_view.has("mask") else gt > 0
         mask &= gt > 0
-        d = view.depth.astype(np.float64) * scale
+        d = depth.astype(np.float64) * scale
         valid = mask & (d > 0)
         relative = np.abs(d[valid] - gt[valid]) / gt[valid]
         n_obj, n_valid, n_within = int(mask.sum()), int(valid.sum()), int((relative <= tolerance).sum())

@@ -213,40 +213,34 @@ def test_bad_render_requests_are_refused(bundle):
         render(bundle, camera, poses[0], "perpixel", RenderOptions(proxy_faces=999))
 
 
-def test_reconstruction_folders_bake_with_holes_filled_from_the_dense_mesh(work, tmp_path):
-    """A WORK folder as the reconstruct stage writes it: MVS depth with holes, dense mesh, proxy LODs."""
-    from capture import Capture, View, write_capture
+def test_reconstruction_folders_bake_and_every_method_renders_them(work, tmp_path):
+    """A WORK folder as the reconstruct stage writes it: reference depth and normals for the depth views,
+    the closed surface, the textured fused mesh and closed proxy LODs; its bundle is of photographs."""
+    from capture import Capture, CaptureError, View, write_capture
     from capture.mesh import simplify_lods
 
     capture = read_capture(work / "capture")
-    rng = np.random.default_rng(0)
-    views, holes = [], {}
-    for v in list(capture)[:6]:  # depth for some views only, as `--depth-views` leaves it
-        depth = v.depth.copy()
-        hole = (rng.random(depth.shape) < 0.2) & (depth > 0)
-        depth[hole] = 0
-        holes[v.name] = hole
-        views.append(View(v.name, v.camera, v.pose, image=v.image, depth=depth))
+    views = [View(v.name, v.camera, v.pose, image=v.image, depth=v.depth, normals=v.normals)
+             for v in list(capture)[:6]]  # depth for some views only, as `--depth-views` leaves it
     views += [View(v.name, v.camera, v.pose, image=v.image) for v in list(capture)[6:]]
     work_dir = tmp_path / "WORK"
     write_capture(Capture(views), work_dir)
-    dense = read_mesh(work / "capture" / "gt" / "mesh.ply")
-    (work_dir / "mesh").mkdir()
-    dense.write_ply(work_dir / "mesh" / "dense.ply")
-    simplify_lods(dense, (700,))[0].write_ply(work_dir / "proxy" / "proxy_700.ply")
+    surface = read_mesh(work / "capture" / "gt" / "mesh.ply")
+    surface.write_ply(work_dir / "mesh" / "dense.ply")
+    with pytest.raises(CaptureError, match="closed.ply: not found"):
+        bake(work_dir, tmp_path / "nothing", progress=False)
+    surface.write_ply(work_dir / "mesh" / "closed.ply")
+    simplify_lods(surface, (700,))[0].write_ply(work_dir / "proxy" / "lod_700.ply")
     bundle = bake(work_dir, tmp_path / "bundle", progress=False)
     assert [v.name for v in bundle.views] == [v.name for v in views[:6]]
-    assert [p.faces for p in bundle.proxies] == [len(read_mesh(work_dir / "proxy" / "proxy_700.ply").faces)]
-    assert 0.1 < bundle.provenance["depth_filled_from_mesh"] < 0.3
+    assert [p.faces for p in bundle.proxies] == [len(read_mesh(work_dir / "proxy" / "lod_700.ply").faces)]
+    gains = np.array(list(bundle.provenance["exposure_gains"].values()))
+    # one exposure: nothing to equalize, up to the aliasing of the texture at this size (0.2 % at 640x480)
+    assert gains.shape == (6, 3) and np.abs(gains - 1).max() < 0.05
     for ref in bundle.views:
-        truth = capture[ref.name]
-        hole = holes[ref.name]
-        rel = np.abs(ref.depth[hole] - truth.depth[hole]) / truth.depth[hole]
-        assert np.median(rel) < 1e-5  # the dense mesh is the GT mesh here: filling is exact
-        m = ref.depth > 0
-        np.testing.assert_allclose(np.linalg.norm(ref.normals[m], axis=-1), 1, atol=1e-4)
+        np.testing.assert_array_equal(ref.depth, capture[ref.name].depth)
     camera, poses = held_out(bundle, 1)
+    for method in ("vdtm", "perpixel", "refine", "mesh"):  # mesh: photographs record no light, and need none
+        assert render(read_bundle(tmp_path / "bundle"), camera, poses[0], method).mask.mean() > 0.05, method
     with pytest.raises(ValueError, match="unlit capture"):
         render(read_bundle(tmp_path / "bundle"), camera, poses[0], "refine", RenderOptions(light=(0, 0, 1)))
-    r = render(read_bundle(tmp_path / "bundle"), camera, poses[0], "refine")
-    assert r.mask.mean() > 0.05
