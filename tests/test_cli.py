@@ -128,7 +128,10 @@ def test_bench_reconstruct_quick_writes_json_and_plots(tmp_path):
     assert all(r["median_abs_relative"] < 0.02 for r in results["mvs"])
     assert any(r["variant"].startswith("GT mesh") for r in results["proxy"])
     closed = [r for r in results["proxy"] if r["variant"].startswith("closed") and r["triangles"] > 0]
-    assert closed and all(r["watertight"] and r["held_out"]["refine"]["iou"] > 0.8 for r in closed)
+    before = [r for r in results["proxy"] if r["variant"].startswith("fused TSDF mesh")]
+    assert closed and all(r["watertight"] for r in closed) and not any(r["watertight"] for r in before)
+    # the point of closing: refine keeps its silhouettes (4 depth views at 320x240 here: far from GT)
+    assert min(r["held_out"]["refine"]["iou"] for r in closed) > before[0]["held_out"]["refine"]["iou"] + 0.3
     for plot in ("time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png",
                  "proxy_method_vs_held_out_psnr.png"):
         assert (tmp_path / plot).stat().st_size > 10_000

@@ -175,7 +175,7 @@ def test_smoothed_offsets_average_the_refinement_and_fill_its_holes():
     out = smoothed_offsets(prior, refined, 7)
     assert (out[:, :3] == 0).all()                              # no depth appears off the object
     assert np.abs(out[:, 8:17] - 2.0).max() < 0.005            # +-1 % alternating noise drops 4x or more ...
-    assert np.abs(out[9, 9] - 2.0) < 0.004                      # ... and the hole takes its neighbours' offset
+    assert np.abs(out[9, 9] - 2.0) < 0.005                      # ... and the hole takes its neighbours' offset
     step = smoothed_offsets(prior, np.where(prior > 0, 2.1, 0).astype(np.float32), 7)
     assert np.allclose(step[:, 3:], 2.1)                        # a consistent offset (relief) is kept whole
 

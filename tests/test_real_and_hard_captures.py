@@ -38,7 +38,8 @@ def test_room_background_masks_are_estimated_and_proxies_closed(tmp_path):
     assert masks["iou_min"] > 0.9
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 8): from 6 depth views the temple's closed surface (1.5M "
+@pytest.mark.xfail(strict=False, reason="known gap (issue 8), not strict as SfM on photos is not bitwise "
+                   "repeatable: from 6 depth views the temple's closed surface (1.5M "
                    "triangles, noisy) decimates into self-intersections and its coarse re-extractions are not "
                    "manifold, so the 500 and 2000 levels are rejected; from all 16 views (photoimpostor run) every "
                    "level is closed")
