@@ -190,8 +190,7 @@ def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[lis
     closure_s = time.perf_counter() - t0
     reference_depth(work, names, progress=False)
     gt = read_mesh(capture / "gt" / "mesh.ply")
-    s, R, t = similarity_to_truth(read_model(work / "sparse"), read_model(capture / "sparse"))
-    aligned = lambda m: Mesh(s * m.vertices @ R.T + t, m.faces)
+    aligned = aligned_to_truth(work, capture)
     fusion_rows, dense = [], {}
     for voxels in ((192, 384) if quick else (192, 384, 768)):
         t0 = time.perf_counter()
