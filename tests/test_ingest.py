@@ -11,7 +11,6 @@ from capture import CaptureError
 from capture.files import read_image
 from reconstruct.ingest import FALLBACK_FOCAL_FACTOR, ingest, working_size
 
-MONSTREE = Path(__file__).resolve().parents[2] / "shared" / "data" / "monstree"
 EXIF_IFD, ORIENTATION, MAKE, MODEL = 0x8769, 0x0112, 0x010F, 0x0110
 FOCAL_35MM, FOCAL_MM, FOCAL_PLANE_X, FOCAL_PLANE_UNIT = 0xA405, 0x920A, 0xA20E, 0xA210
 
@@ -116,15 +115,15 @@ def test_capture_masks_turn_and_shrink_with_their_photo(tmp_path):
     assert read_image(working.masks_dir / "b.jpg.png").all()  # no mask: every feature counts
 
 
-def test_sfm_registers_sideways_phone_photos_upright(tmp_path):
+def test_sfm_registers_sideways_phone_photos_upright(shared_data, tmp_path):
     """6 of the monstree photos (4032x3024 stored landscape, EXIF orientation 6): about 20 s on 2 cores."""
-    if not MONSTREE.is_dir():
-        pytest.skip(f"monstree photos not found at {MONSTREE} (the shared data folder beside the repository)")
     from reconstruct.sfm import run_sfm
 
-    names = sorted(p.name for p in MONSTREE.glob("*.JPG"))[:6]
+    monstree = shared_data / "monstree"
+
+    names = sorted(p.name for p in monstree.glob("*.JPG"))[:6]
     t0 = time.perf_counter()
-    stats = run_sfm(MONSTREE, names, tmp_path, progress=False)
+    stats = run_sfm(monstree, names, tmp_path, progress=False)
     print(f"monstree, 6 photos: {time.perf_counter() - t0:.1f} s", stats["camera_groups"],
           stats["reprojection_error_px"])
     assert stats["registered"] == 6 and not stats["skipped"]
