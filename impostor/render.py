@@ -77,8 +77,21 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
         result = gl_renderer(bundle).render(camera, pose, method, options)
     else:
         raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
+    if method == "refine" and options.refine_fallback:
+        _fill_from(result, render(bundle, camera, pose, "perpixel", options, backend))
     result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
     return result
+
+
+def _fill_from(result: RenderResult, fallback: RenderResult) -> None:
+    """Where `result` is empty, `fallback`'s pixels (blend weights zero: its candidates differ)."""
+    fill = ~result.mask & fallback.mask
+    result.color[fill], result.depth[fill], result.source[fill] = fallback.color[fill], fallback.depth[fill], \
+        fallback.source[fill]
+    result.weights[fill] = 0
+    if result.normals is not None and fallback.normals is not None:
+        result.normals[fill] = fallback.normals[fill]
+    result.timings_ms["fallback"] = fallback.timings_ms.get("total", 0.0)
 
 
 def _supersampled(bundle, camera, pose, method, options, backend) -> RenderResult:
@@ -129,4 +142,7 @@ def _render_unlit_with_normals(bundle, camera, pose, method, options, backend) -
         return render(bundle, camera, pose, method, replace(options, light=None), "cpu")  # CPU always blends normals
     from .glbackend import gl_renderer
 
-    return gl_renderer(bundle).render(camera, pose, method, options)
+    result = gl_renderer(bundle).render(camera, pose, method, options)
+    if method == "refine" and options.refine_fallback:
+        _fill_from(result, _render_unlit_with_normals(bundle, camera, pose, "perpixel", options, backend))
+    return result

@@ -340,7 +340,7 @@ def bench_reconstruct(out: Path, quick: bool = False, progress: bool = True) -> 
     print("MVS at the true poses:", flush=True)
     mvs_rows = _mvs_axis(out, dense_capture, 4 if quick else 6, quick)
     print("Fusion and proxies:", flush=True)
-    fusion_rows, proxy_rows = _fusion_axis(out, dense_capture, 4 if quick else 18, quick)
+    fusion_rows, proxy_rows = _fusion_axis(out, dense_capture, 6 if quick else 18, quick)
     results = {"quick": quick, "size": list(size), "sfm": sfm_rows, "mvs": mvs_rows, "fusion": fusion_rows,
                "proxy": proxy_rows, "wall_s": time.perf_counter() - t0}
     write_json(out / "bench_reconstruct.json", results)

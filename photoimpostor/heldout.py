@@ -38,18 +38,20 @@ def held_out_directions(count: int) -> np.ndarray:
 
 
 def between_views(directions: np.ndarray, count: int, neighbours: int = 4) -> np.ndarray:
-    """`count` unit directions midway between neighbouring capture directions (N, 3), as far from
-    every capture view as such midpoints get, spread over the sphere (farthest-point order)."""
+    """`count` distinct unit directions midway between neighbouring capture directions (N, 3), among
+    the midpoints at least half as far from every capture view as the farthest one, spread over the
+    sphere (farthest-point order from that farthest one)."""
     d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
     nearest = np.argsort(-(d @ d.T), axis=1)[:, 1:neighbours + 1]
     mids = (d[:, None] + d[nearest]).reshape(-1, 3)
     mids = mids[np.linalg.norm(mids, axis=1) > 1e-6]
     mids /= np.linalg.norm(mids, axis=1, keepdims=True)
     clearance = np.arccos(np.clip(mids @ d.T, -1, 1)).min(axis=1)
-    mids = mids[clearance >= 0.9 * clearance.max()]
-    picked = [0]
-    gap = np.arccos(np.clip(mids @ mids[0], -1, 1))
-    while len(picked) < min(count, len(mids)):
+    keep = clearance >= 0.5 * clearance.max()
+    mids, clearance = mids[keep], clearance[keep]
+    picked = [int(np.argmax(clearance))]
+    gap = np.arccos(np.clip(mids @ mids[picked[0]], -1, 1))
+    while len(picked) < count and gap.max() > 1e-3:  # a duplicate midpoint is no new view
         picked.append(int(np.argmax(gap)))
         gap = np.minimum(gap, np.arccos(np.clip(mids @ mids[picked[-1]], -1, 1)))
     return mids[picked]

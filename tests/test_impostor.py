@@ -244,3 +244,19 @@ def test_reconstruction_folders_bake_and_every_method_renders_them(work, tmp_pat
         assert render(read_bundle(tmp_path / "bundle"), camera, poses[0], method).mask.mean() > 0.05, method
     with pytest.raises(ValueError, match="unlit capture"):
         render(read_bundle(tmp_path / "bundle"), camera, poses[0], "refine", RenderOptions(light=(0, 0, 1)))
+
+
+@pytest.mark.parametrize("backend", ("gl", "cpu"))
+def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
+    # a reference whose depth map lost the object (a failed MVS view) carves every ray refine marches
+    bundle = read_bundle(work / "bundle")
+    camera, poses = held_out(bundle, 1)
+    ids, _ = candidate_views(bundle, poses[0], RenderOptions().refine_candidates)
+    bundle.views[ids[0]].depth[:] = 0
+    holes = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_fallback=False), backend)
+    filled = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300), backend)
+    perpixel = render(bundle, camera, poses[0], "perpixel", RenderOptions(proxy_faces=300), backend)
+    assert holes.mask.sum() < 0.2 * perpixel.mask.sum()
+    assert np.array_equal(filled.mask, holes.mask | perpixel.mask)
+    fill = filled.mask & ~holes.mask
+    assert np.array_equal(filled.color[fill], perpixel.color[fill]) and not filled.weights[fill].any()
