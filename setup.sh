@@ -12,7 +12,8 @@ mode=${1:-}
 [ $# -gt 0 ] && shift
 case "$mode" in demo|test) ;; *) die "usage: bash setup.sh demo|test [args...]";; esac
 
-# --- system libraries: Open3D needs libusb; headless GL needs Mesa's EGL + llvmpipe ---
+# --- system libraries: Open3D needs libusb; headless GL needs Mesa's EGL + llvmpipe; the viewer's
+#     window needs GLX; the tests open that window under Xvfb ---
 missing=()
 have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
 have_lib 'libusb-1.0.so.0' || missing+=(libusb-1.0-0)
@@ -20,6 +21,12 @@ have_lib 'libgomp.so.1' || missing+=(libgomp1)
 have_lib 'libEGL.so.1' || missing+=(libegl1)
 have_lib 'libEGL_mesa.so.0' || missing+=(libegl-mesa0)
 compgen -G '/usr/lib/*/dri/swrast_dri.so' >/dev/null || missing+=(libgl1-mesa-dri)
+have_lib 'libGL.so.1' || missing+=(libgl1)
+have_lib 'libGLX_mesa.so.0' || missing+=(libglx-mesa0)
+if [ "$mode" = test ]; then
+  command -v Xvfb >/dev/null || missing+=(xvfb)
+  command -v xauth >/dev/null || missing+=(xauth)
+fi
 if [ ${#missing[@]} -gt 0 ]; then
   [ "$(id -u)" -eq 0 ] || die "missing system packages: ${missing[*]} (run as root, or apt-get install them)"
   echo "setup.sh: installing system packages: ${missing[*]}"

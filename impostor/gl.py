@@ -25,6 +25,14 @@ def context() -> moderngl.Context:
     return _CONTEXT
 
 
+def adopt_context(ctx: moderngl.Context) -> None:
+    """Make a window's context the process's one context (the viewer), before anything rendered."""
+    global _CONTEXT
+    if _CONTEXT is not None and _CONTEXT is not ctx:
+        raise RuntimeError("a GL context is in use already: adopt the window's context before the first render")
+    _CONTEXT = ctx
+
+
 def renderer_name() -> str:
     return context().info["GL_RENDERER"]
 

@@ -1,3 +1,6 @@
+"""`python -m photoimpostor`: the same as the `photoimpostor` command."""
+import sys
+
 from .cli import main
 
-raise SystemExit(main())
+sys.exit(main())

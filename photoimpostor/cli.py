@@ -14,7 +14,8 @@ Turn photographs of an object (or a synthetic capture) into a real-time impostor
 Stages: synth (ground-truth synthetic captures), bake (capture -> impostor bundle),
 render (bundle -> images at COLMAP cameras), reconstruct (photos -> depth, mesh, proxies),
 evaluate (a reconstruction against ground truth, or leave-one-out on photos),
-run (photos -> impostor + report in one command), bench (benchmarks), demo (run on the built-in scene).
+run (photos -> impostor + report in one command), bench (benchmarks), demo (run on the built-in scene),
+view (the interactive window on any of these folders), turntable (an orbit or camera path to video).
 Run `photoimpostor SUBCOMMAND --help` for each one's options."""
 
 
@@ -129,10 +130,14 @@ def _render_options(args):
 
 
 def cmd_render(args) -> int:
+    import tempfile
+
     from impostor.render_cameras import render_cameras
 
-    report = render_cameras(args.bundle, args.cameras, args.out, args.method, _render_options(args),
-                            args.backend, args.gt, args.debug, progress=not args.quiet)
+    with tempfile.TemporaryDirectory(prefix="photoimpostor-path-") as tmp:
+        cameras = args.cameras if args.path is None else _path_cameras(args.path, args.frames, args.size, Path(tmp))
+        report = render_cameras(args.bundle, cameras, args.out, args.method, _render_options(args),
+                                args.backend, args.gt, args.debug, progress=not args.quiet)
     ms = [v["ms"] for v in report["views"].values()]
     line = f"render: {len(ms)} views with {args.method} ({args.backend}) to {args.out}, median {np.median(ms):.1f} ms/view"
     if args.gt:
@@ -140,6 +145,55 @@ def cmd_render(args) -> int:
             np.mean([v["psnr_interior"] for v in report["views"].values()]),
             np.mean([v["iou"] for v in report["views"].values()]))
     print(line)
+    return 0
+
+
+def _path_cameras(path, frames: int, size, folder: Path) -> Path:
+    """A COLMAP model of `frames` cameras along a camera path file, for `render --path`."""
+    from capture import write_model
+    from capture.colmap import Points3D, SparseModel
+    from viewer.camera import CameraPath
+    from viewer.frames import view_camera
+
+    poses = CameraPath.read(path).poses(frames)
+    model = SparseModel({1: view_camera(size)}, [(i + 1, f"path_{i:04d}.png", 1, p) for i, p in enumerate(poses)],
+                        Points3D())
+    write_model(folder, model)
+    return folder
+
+
+def _load_scene(source, quiet: bool):
+    from viewer.scene import load_scene
+
+    return load_scene(source, progress=not quiet)
+
+
+def cmd_view(args) -> int:
+    from viewer.window import Viewer, read_script
+
+    script = read_script(args.script) if args.script else None
+    scene = _load_scene(args.source, args.quiet)  # a folder that fails to load fails here, before any window
+    size = tuple((script or {}).get("size") or args.size)
+    viewer = Viewer(scene, size, args.method, title=f"photoimpostor: {Path(args.source).resolve().name}")
+    viewer.record_to = Path(args.record) if args.record else None
+    if args.path:
+        from dataclasses import replace
+
+        from viewer.camera import CameraPath
+
+        viewer.state = replace(viewer.state, keyframes=[k.pose for k in CameraPath.read(args.path).keyframes])
+    viewer.run(script, args.frames, Path(args.save) if args.save else None)
+    return 0
+
+
+def cmd_turntable(args) -> int:
+    from viewer.camera import CameraPath
+    from viewer.turntable import render_turntable
+
+    path = CameraPath.read(args.path) if args.path else None
+    scene = _load_scene(args.source, args.quiet)
+    out = render_turntable(scene, args.out, args.frames, args.size, args.method, path, progress=not args.quiet)
+    print(f"turntable: {args.frames} frames of {args.method} at {args.size[0]}x{args.size[1]} to {out}")
     return 0
 
 
@@ -350,7 +404,12 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Render BUNDLE at every camera of a COLMAP text model; writes a capture folder "
                                    "(images/, depth/, masks/, sparse/) named after the model's images.")
     p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
-    p.add_argument("--cameras", required=True, metavar="SPARSE_DIR", help="COLMAP text model with the cameras")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--cameras", metavar="SPARSE_DIR", help="COLMAP text model with the cameras")
+    where.add_argument("--path", metavar="FILE", help="a camera path (JSON, recorded in `view`) instead: --frames "
+                                                      "cameras along it at --size")
+    p.add_argument("--frames", type=int, default=60, help="with --path: cameras along it (default: %(default)s)")
+    p.add_argument("--size", type=_size, default=(640, 480), help="with --path: image size (default: 640x480)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
     p.add_argument("--backend", choices=("gl", "cpu"), default="gl", help="GL shaders or the CPU reference")
@@ -419,6 +478,38 @@ def build_parser() -> argparse.ArgumentParser:
         b.add_argument("--out", default=f"runs/bench-{what}", help="output folder (default: %(default)s)")
         b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
         b.set_defaults(func=cmd_bench)
+
+    viewable = ("a bundle, a `run` output, a reconstruct WORK folder or a capture (the last two baked in memory "
+                "with the defaults)")
+    p = sub.add_parser("view", parents=[quiet], help="the interactive window on a bundle, run output, WORK folder "
+                                                    "or capture",
+                       description=f"Open a window on SOURCE, {viewable}. Orbit, pan and zoom with the mouse; "
+                                   "switch method, LOD and K, snap to reference and held-out cameras, compare "
+                                   "with their images, relight, record and play camera paths: press h in the "
+                                   "window for the keys. --script drives the window without a person.")
+    p.add_argument("source", help="folder to look at")
+    p.add_argument("--size", type=_size, default=(960, 720), help="window size (default: 960x720)")
+    p.add_argument("--method", choices=METHODS, help="renderer to start with (default: perpixel)")
+    p.add_argument("--script", metavar="FILE", help="JSON steps (keys, drags, orbits, screenshots; see viewer/window.py), "
+                                                   "then exit")
+    p.add_argument("--frames", type=int, help="draw this many frames (after the script), then exit")
+    p.add_argument("--save", metavar="DIR", help="screenshots of the script's save steps (or of every --frames frame) "
+                                                "go here, each with its camera as JSON")
+    p.add_argument("--record", metavar="FILE", help="keyframes added with space are saved to this camera path file")
+    p.add_argument("--path", metavar="FILE", help="a camera path to play with enter")
+    p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("turntable", parents=[quiet], help="an orbit (or a camera path) rendered headless to "
+                                                         "MP4, GIF or PNG frames",
+                       description=f"Render SOURCE, {viewable}, along a closed orbit around its up axis (or "
+                                   "a camera path recorded in `view`) with a progress bar.")
+    p.add_argument("source", help="folder to render")
+    p.add_argument("--out", required=True, help="FILE.mp4, FILE.gif or a folder for frame_NNNN.png")
+    p.add_argument("--frames", type=int, default=60, help="frames (default: %(default)s)")
+    p.add_argument("--size", type=_size, default=(480, 360), help="frame size (default: 480x360)")
+    p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
+    p.add_argument("--path", metavar="FILE", help="camera path file instead of the orbit")
+    p.set_defaults(func=cmd_turntable)
 
     p = sub.add_parser("demo", parents=[quiet], help="the built-in default run on a synthetic scene: synth, bake, "
                                                     "reconstruct, render, compare",

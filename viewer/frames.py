@@ -1,0 +1,295 @@
+"""The viewer's state and its frames, with no window: what a key does, what the camera is, and the
+image shown (the impostor through `impostor.render.render`, the one rendering API, then the
+overlays). The window, the scripted mode and `turntable` all draw through `draw`."""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from capture import Camera, Pose
+from impostor.methods import MAX_CANDIDATES, RenderOptions
+from impostor.render import render
+
+from .camera import Orbit, world_up
+from .scene import Scene, Shot
+
+VERTICAL_FOV_DEG = 40.0
+ORBIT_STEP = np.radians(10.0)
+LIGHT_STEP = np.radians(15.0)
+AUTO_LOD_PIXELS = 1.0  # auto LOD: the coarsest proxy whose mean error projects under this many pixels
+COMPARE_MODES = ("off", "split", "blend", "reference")
+
+KEY_MAP = (
+    ("drag left", "orbit"), ("drag right / shift+drag", "pan"), ("scroll", "zoom"),
+    ("ctrl+drag", "move the light"), ("r", "reset the view"),
+    ("m", "next method (vdtm, perpixel, refine, mesh)"), (", .", "coarser / finer proxy LOD"),
+    ("a", "automatic LOD (screen-space error)"), ("- =", "fewer / more candidate views K"),
+    ("[ ]", "previous / next reference camera"), ("b n", "previous / next held-out camera"),
+    ("c", "compare: off, split, blend, reference image only"), ("l", "relight on / off"),
+    ("arrows", "move the light"), ("s", "shadows on / off"), ("v", "colour by source view (fig. 4.5)"),
+    ("f", "reference camera frusta"), ("w", "proxy wireframe"), ("space", "add a keyframe to the path"),
+    ("enter", "play / stop the camera path"), ("o", "overlay"), ("h", "this help"), ("esc", "quit"),
+)
+
+
+def methods_of(scene: Scene) -> tuple[str, ...]:
+    has_mesh = scene.bundle.source_mesh_path() is not None
+    return ("vdtm", "perpixel", "refine") + (("mesh",) if has_mesh else ())
+
+
+def relightable(scene: Scene) -> bool:
+    return not (scene.bundle.provenance.get("shading") or {}).get("lit", False)
+
+
+def home_orbit(scene: Scene, size) -> Orbit:
+    poses = [v.pose for v in scene.bundle.views]
+    d = np.mean([p.center for p in poses], axis=0) - scene.bundle.center
+    up = world_up(poses)
+    horizontal = d - (d @ up) * up
+    direction = horizontal / np.linalg.norm(horizontal) + 0.5 * up if np.linalg.norm(horizontal) > 1e-9 else None
+    return Orbit.around(scene.bundle.center, scene.bundle.radius, up, view_camera(size), direction)
+
+
+def view_camera(size) -> Camera:
+    w, h = int(size[0]), int(size[1])
+    f = 0.5 * h / np.tan(np.radians(VERTICAL_FOV_DEG) / 2)
+    return Camera.pinhole(f, f, w / 2, h / 2, w, h)
+
+
+def fitted(camera: Camera, size) -> tuple[Camera, tuple[int, int]]:
+    """`camera` scaled to fit inside `size` (w, h), and its offset there (letterboxing)."""
+    s = min(size[0] / camera.width, size[1] / camera.height)
+    c = camera.scaled(s) if abs(s - 1) > 1e-9 else camera
+    return c, ((size[0] - c.width) // 2, (size[1] - c.height) // 2)
+
+
+@dataclass
+class ViewState:
+    orbit: Orbit
+    method: str = "perpixel"
+    proxy_faces: int | None = None      # None = the largest
+    auto_lod: bool = False
+    k: int = 3
+    lit: bool = False
+    light: tuple[float, float] = (np.radians(45.0), np.radians(40.0))  # azimuth, elevation in the orbit frame
+    shadows: bool = True
+    source_colors: bool = False
+    frusta: bool = False
+    wireframe: bool = False
+    compare: str = "off"
+    pinned: Shot | None = None          # at a reference or held-out camera until the view moves
+    reference_index: int = -1
+    held_out_index: int = -1
+    overlay: bool = True
+    help: bool = False
+    keyframes: list[Pose] = field(default_factory=list)
+    playing: float | None = None        # the path fraction being played
+    draw_ms: deque = field(default_factory=lambda: deque(maxlen=30))   # the renderer's, per frame
+    frame_ms: deque = field(default_factory=lambda: deque(maxlen=30))  # frame to frame, in the window
+
+
+def initial_state(scene: Scene, size, method: str | None = None) -> ViewState:
+    methods = methods_of(scene)
+    if method is not None and method not in methods:
+        raise ValueError(f"method must be one of {', '.join(methods)} for {scene.source}, got {method!r}")
+    return ViewState(home_orbit(scene, size), method or "perpixel")
+
+
+def light_direction(state: ViewState) -> tuple[float, float, float]:
+    az, el = state.light
+    o = state.orbit
+    side = np.cross(o.up, o.forward)
+    d = np.cos(el) * (np.cos(az) * o.forward + np.sin(az) * side) + np.sin(el) * o.up
+    return tuple(float(x) for x in d)
+
+
+def proxy_faces(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> int:
+    """The LOD to draw: the chosen one, or (auto) the coarsest whose mean error is under
+    AUTO_LOD_PIXELS on screen at this distance."""
+    faces = sorted(p.faces for p in scene.bundle.proxies)
+    if not state.auto_lod:
+        return state.proxy_faces if state.proxy_faces in faces else faces[-1]
+    b = scene.bundle
+    distance = max(float(np.linalg.norm(pose.center - b.center)) - b.radius, 1e-9 * b.radius)
+    for f in faces:
+        error = b.proxy(f).error.get("chamfer", np.inf) * 2 * b.radius  # fractions of the diagonal
+        if camera.focal[0] * error / distance <= AUTO_LOD_PIXELS:
+            return f
+    return faces[-1]
+
+
+def render_options(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> RenderOptions:
+    k = min(state.k, len(scene.bundle.views), MAX_CANDIDATES)
+    light = light_direction(state) if state.lit and relightable(scene) else None
+    return RenderOptions(proxy_faces=proxy_faces(scene, state, camera, pose), candidates=k, refine_candidates=k,
+                         light=light, shadows=state.shadows)
+
+
+def camera_and_pose(scene: Scene, state: ViewState, size) -> tuple[Camera, Pose, tuple[int, int]]:
+    if state.pinned is not None:
+        camera, offset = fitted(state.pinned.camera, size)
+        return camera, state.pinned.pose, offset
+    if state.playing is not None and len(state.keyframes) >= 2:
+        from .camera import CameraPath, Keyframe
+
+        path = CameraPath(tuple(Keyframe.of(p) for p in state.keyframes))
+        return view_camera(size), path.pose(state.playing), (0, 0)
+    return view_camera(size), state.orbit.pose, (0, 0)
+
+
+@dataclass
+class Frame:
+    image: np.ndarray        # (H, W, 3) uint8, what the window shows
+    camera: Camera           # the render camera (inside the image at `offset`)
+    pose: Pose
+    offset: tuple[int, int]
+    options: RenderOptions
+    draw_ms: float           # the renderer's own time (`bench impostor` reports the same figure)
+    triangles: int
+
+
+def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose | None = None) -> Frame:
+    """The frame at window `size` (w, h): render, then the overlays the state asks for; `pose`, when
+    given, replaces the state's camera (turntables, `render --path`)."""
+    camera, pose, offset = camera_and_pose(scene, state, size) if pose is None else (view_camera(size), pose, (0, 0))
+    options = render_options(scene, state, camera, pose)
+    result = render(scene.bundle, camera, pose, state.method, options, backend)
+    key = "total" if options.light is not None else "draw"
+    draw_ms = result.timings_ms.get(key, result.timings_ms.get("total", 0.0))
+    rgb = np.clip(result.color, 0, 1)
+    if state.source_colors and state.method != "mesh":
+        rgb = np.where(result.mask[..., None], source_palette(len(scene.bundle.views))[result.source], 0)
+    image = np.zeros((size[1], size[0], 3), np.float32)
+    image[offset[1]:offset[1] + camera.height, offset[0]:offset[0] + camera.width] = rgb
+    image = (image * 255 + 0.5).astype(np.uint8)
+    if state.compare != "off" and state.pinned is not None:
+        image = _compared(image, state, offset, camera)
+    view = image[offset[1]:offset[1] + camera.height, offset[0]:offset[0] + camera.width]
+    if state.wireframe:
+        from .overlays import draw_wireframe
+
+        draw_wireframe(view, scene.bundle.proxy(options.proxy_faces).mesh, camera, pose)
+    if state.frusta:
+        from .overlays import draw_frusta
+
+        draw_frusta(view, scene.bundle, camera, pose)
+    state.draw_ms.append(draw_ms)
+    frame = Frame(image, camera, pose, offset, options, draw_ms, len(scene.bundle.proxy(options.proxy_faces).mesh.faces))
+    if state.overlay or state.help:
+        from .overlays import draw_text
+
+        draw_text(image, overlay_lines(scene, state, frame) if state.overlay else [], state.help)
+    return frame
+
+
+def _compared(image: np.ndarray, state: ViewState, offset, camera: Camera) -> np.ndarray:
+    import cv2
+
+    photo = (np.clip(state.pinned.image, 0, 1) * 255 + 0.5).astype(np.uint8)
+    if photo.shape[:2] != (camera.height, camera.width):
+        photo = cv2.resize(photo, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+    region = image[offset[1]:offset[1] + camera.height, offset[0]:offset[0] + camera.width]
+    if state.compare == "split":
+        region[:, camera.width // 2:] = photo[:, camera.width // 2:]
+        region[:, camera.width // 2] = (255, 255, 0)
+    elif state.compare == "blend":
+        region[:] = ((region.astype(np.uint16) + photo) // 2).astype(np.uint8)
+    else:
+        region[:] = photo
+    return image
+
+
+def source_palette(count: int) -> np.ndarray:
+    """(count + 1, 3) distinct colours per reference view; the last row (index -1) is black."""
+    hues = (np.arange(count) * 0.618034) % 1.0
+    import colorsys
+
+    colors = [colorsys.hsv_to_rgb(h, 0.75, 0.95) for h in hues]
+    return np.array(colors + [(0.0, 0.0, 0.0)], np.float32)
+
+
+def overlay_lines(scene: Scene, state: ViewState, frame: Frame) -> list[str]:
+    b = scene.bundle
+    at = ""
+    if state.pinned is not None:
+        kind = "reference" if state.reference_index >= 0 else "held-out"
+        at = f"  at {kind} {state.pinned.name}"
+    light = ("light on" + (", shadows" if state.shadows else "")) if frame.options.light is not None else \
+        ("baked lighting" if not relightable(scene) else "unlit albedo (l: relight)")
+    lod = f"{frame.options.proxy_faces}{' (auto)' if state.auto_lod else ''}"
+    return [f"{state.method}  K={frame.options.candidates}  proxy {lod}: {frame.triangles} triangles",
+            f"render {np.mean(state.draw_ms):.1f} ms"
+            + (f"  frame {np.mean(state.frame_ms):.1f} ms" if state.frame_ms else "")
+            + f"  {frame.camera.width}x{frame.camera.height}",
+            f"{len(b.views)} reference views, {len(scene.held_out)} held-out; {light}{at}",
+            f"compare: {state.compare}" + ("" if state.pinned is not None or state.compare == "off"
+                                            else " (snap to a camera: [ ] b n)") + "   h: keys"]
+
+
+def handle_key(scene: Scene, state: ViewState, key: str, size) -> ViewState:
+    """The state after `key` (a name: letters, digits, 'left', 'space', ...); unknown keys do nothing."""
+    s = state
+    faces = sorted(p.faces for p in scene.bundle.proxies)
+    current = s.proxy_faces if s.proxy_faces in faces else faces[-1]
+    if key == "m":
+        methods = methods_of(scene)
+        s = replace(s, method=methods[(methods.index(s.method) + 1) % len(methods)])
+    elif key in (",", "."):
+        i = faces.index(current) + (1 if key == "." else -1)
+        s = replace(s, proxy_faces=faces[min(max(i, 0), len(faces) - 1)], auto_lod=False)
+    elif key == "a":
+        s = replace(s, auto_lod=not s.auto_lod)
+    elif key in ("-", "="):
+        s = replace(s, k=min(max(s.k + (1 if key == "=" else -1), 1), min(MAX_CANDIDATES, len(scene.bundle.views))))
+    elif key == "r":
+        s = replace(s, orbit=home_orbit(scene, size), pinned=None, reference_index=-1, held_out_index=-1,
+                    playing=None)
+    elif key in ("[", "]"):
+        n = len(scene.bundle.views)
+        i = (s.reference_index + (1 if key == "]" else -1)) % n if s.reference_index >= 0 else (0 if key == "]" else n - 1)
+        s = _pinned(s, scene.references[i], reference_index=i, held_out_index=-1)
+    elif key in ("b", "n") and scene.held_out:
+        n = len(scene.held_out)
+        i = (s.held_out_index + (1 if key == "n" else -1)) % n if s.held_out_index >= 0 else (0 if key == "n" else n - 1)
+        s = _pinned(s, scene.held_out[i], reference_index=-1, held_out_index=i)
+    elif key == "c":
+        s = replace(s, compare=COMPARE_MODES[(COMPARE_MODES.index(s.compare) + 1) % len(COMPARE_MODES)])
+    elif key == "l":
+        s = replace(s, lit=not s.lit)
+    elif key in ("left", "right", "up", "down"):
+        az, el = s.light
+        az += {"left": -LIGHT_STEP, "right": LIGHT_STEP}.get(key, 0.0)
+        el = float(np.clip(el + {"up": LIGHT_STEP, "down": -LIGHT_STEP}.get(key, 0.0), -np.pi / 2, np.pi / 2))
+        s = replace(s, light=(az, el))
+    elif key == "s":
+        s = replace(s, shadows=not s.shadows)
+    elif key == "v":
+        s = replace(s, source_colors=not s.source_colors)
+    elif key == "f":
+        s = replace(s, frusta=not s.frusta)
+    elif key == "w":
+        s = replace(s, wireframe=not s.wireframe)
+    elif key == "o":
+        s = replace(s, overlay=not s.overlay)
+    elif key == "h":
+        s = replace(s, help=not s.help)
+    elif key == "space":
+        s = replace(s, keyframes=s.keyframes + [camera_and_pose(scene, s, size)[1]])
+    elif key == "enter":
+        s = replace(s, playing=None if s.playing is not None or len(s.keyframes) < 2 else 0.0, pinned=None)
+    return s
+
+
+def _pinned(state: ViewState, shot: Shot, **indices) -> ViewState:
+    """At `shot`'s camera; the orbit follows, so that moving on starts from there."""
+    o = state.orbit
+    direction = shot.pose.center - o.target
+    orbit = replace(o.looking_from(direction), distance=float(np.linalg.norm(direction)))
+    return replace(state, pinned=shot, orbit=orbit, playing=None, **indices)
+
+
+def moved(state: ViewState, orbit: Orbit) -> ViewState:
+    """The state after the user moved the camera: off any pinned camera."""
+    return replace(state, orbit=orbit, pinned=None, reference_index=-1, held_out_index=-1, playing=None)
