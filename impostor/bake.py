@@ -28,6 +28,7 @@ _SURFACE_SAMPLES = 40_000
 _VISIBILITY_TOLERANCE = 0.005  # of the bounding radius: a sample is seen if it is this close to the view's depth
 _SHELL_MARGIN = 0.002          # of the bounding radius, added to the largest outside distance
 _FIELD_RESOLUTION = 96         # grid nodes along the longest side of the distance field
+_SHELL_ROUNDS = 4              # rounds of pushes along the proxy's normals before the iso-surface
 _GAIN_DARKEST, _GAIN_BRIGHTEST = 8, 247  # 8-bit colours outside this range (noise, clipping) fit no gain
 _GAIN_MAX_ROUNDS = 50
 _GAIN_TOLERANCE = 1e-4         # log-gain change at which the fit stops
@@ -60,34 +61,84 @@ def visibility_matrix(views, points: np.ndarray, normals: np.ndarray, tolerance:
 
 
 
-def conservative_shell(proxy: Mesh, source_points: np.ndarray, radius: float, faces: int) -> Shell:
-    """The proxy pushed out along its vertex normals until every source sample is inside it, with
-    the band depth below the proxy that holds the source, and the proxy's signed distance field."""
-    normals = proxy.vertex_normals()
-    offset = 0.0
-    for _ in range(4):
-        shell = Mesh(proxy.vertices + offset * normals, proxy.faces)
-        outside = shell.raycasting_scene().compute_signed_distance(source_points.astype(np.float32)).numpy()
-        if outside.max() <= 0:
-            break
-        offset += float(outside.max()) + _SHELL_MARGIN * radius
-    shell = Mesh(proxy.vertices + offset * normals, proxy.faces).with_normals()
+def conservative_shell(proxy: Mesh, source: Mesh, source_points: np.ndarray, radius: float, faces: int) -> Shell:
+    """A closed mesh that holds the source surface, for `refine`: the proxy pushed out along its vertex
+    normals, each vertex as far as the source samples near it need (thin where the proxy is close, so
+    refine marches little empty space); where normals cannot get there (thin parts the LOD lost,
+    concavities), the iso-surface a few grid cells out of the union of the proxy and the source. With
+    the band depth below the proxy that holds the source and the proxy's signed distance field.
+    Checked: every source sample is inside, or this raises."""
+    points = source_points.astype(np.float32)
+    margin = _SHELL_MARGIN * radius
     proxy_scene = proxy.raycasting_scene()
-    inner = float(max(0.0, -proxy_scene.compute_signed_distance(source_points.astype(np.float32)).numpy().min()))
-    lo, hi = shell.bounds
-    spacing = float((hi - lo).max()) / (_FIELD_RESOLUTION - 5)
-    origin = lo - 2 * spacing
-    shape = np.ceil((hi - lo) / spacing).astype(int) + 5
-    axes = [origin[k] + spacing * np.arange(shape[k]) for k in range(3)]
-    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-    grid = np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32)
+    shell = _pushed_along_normals(proxy, points, margin)
+    if shell is None:
+        shell = _union_isosurface(proxy, source, points, margin, faces)
+    offset = float(max(0.0, proxy_scene.compute_signed_distance(shell.vertices.astype(np.float32)).numpy().max()))
+    inner = float(max(0.0, -proxy_scene.compute_signed_distance(points).numpy().min()))
+    origin, spacing, shape, grid = _grid(*shell.bounds)
     field = proxy_scene.compute_signed_distance(grid).numpy().reshape(shape[2], shape[1], shape[0])
-    return Shell(shell, offset, inner + _SHELL_MARGIN * radius, field.astype(np.float32), origin, spacing,
+    return Shell(shell, offset, inner + margin, field.astype(np.float32), origin, spacing,
                  f"proxy/shell_{faces}.ply", f"proxy/field_{faces}.npy")
 
 
+def _outside(mesh: Mesh, points: np.ndarray) -> np.ndarray:
+    return mesh.raycasting_scene().compute_signed_distance(points).numpy()
 
 
+def _pushed_along_normals(proxy: Mesh, points: np.ndarray, margin: float) -> Mesh | None:
+    """Each vertex pushed out along its normal by what the samples escaping its triangles (and its
+    neighbours') need, round after round; None when that does not enclose them all."""
+    normals = proxy.vertex_normals()
+    edges = proxy.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    offsets = np.zeros(len(proxy.vertices))
+    for _ in range(_SHELL_ROUNDS):
+        scene = Mesh(proxy.vertices + offsets[:, None] * normals, proxy.faces).raycasting_scene()
+        outside = scene.compute_signed_distance(points).numpy()
+        if outside.max() <= 0:
+            offsets += margin  # the surface between the samples bulges a little past what they enclose
+            return Mesh(proxy.vertices + offsets[:, None] * normals, proxy.faces).with_normals()
+        out = np.flatnonzero(outside > 0)
+        prim = scene.compute_closest_points(points[out])["primitive_ids"].numpy()
+        push = np.zeros(len(offsets))
+        np.maximum.at(push, proxy.faces[prim].ravel(), np.repeat(outside[out] + margin, 3))
+        ring = push.copy()  # and their neighbours, so a pushed vertex does not leave a spike between them
+        np.maximum.at(ring, edges[:, 0], push[edges[:, 1]])
+        offsets += ring
+    return None
+
+
+def _union_isosurface(proxy: Mesh, source: Mesh, points: np.ndarray, margin: float, faces: int) -> Mesh:
+    """Marching cubes of min(distance to the proxy, distance to the source) at a level of a few grid
+    cells: closed, and holding both; the level grows until every sample is inside."""
+    from skimage.measure import marching_cubes
+
+    lo = np.minimum(points.min(axis=0), proxy.vertices.min(axis=0)) - 4 * margin
+    hi = np.maximum(points.max(axis=0), proxy.vertices.max(axis=0)) + 4 * margin
+    origin, spacing, shape, grid = _grid(lo, hi, pad=12)  # room for the level's cells on every side
+    union = np.minimum(proxy.raycasting_scene().compute_signed_distance(grid).numpy(),
+                       source.raycasting_scene().compute_signed_distance(grid).numpy()).reshape(shape[2], shape[1],
+                                                                                                shape[0])
+    for cells in (1.0, 1.5, 2.0, 3.0):
+        level = cells * spacing + margin
+        verts, tris, _, _ = marching_cubes(union, level=level, spacing=(spacing,) * 3)
+        shell = outward(Mesh(verts[:, ::-1] + origin, tris[:, ::-1].astype(np.int64))).with_normals()
+        outside = _outside(shell, points)
+        if outside.max() <= 0:
+            return shell
+    raise RuntimeError(f"proxy LOD {faces}: no shell encloses the source surface ({int((outside > 0).sum())} samples "
+                       f"stay up to {outside.max():.3g} outside)")
+
+
+def _grid(lo, hi, pad: int = 5):
+    """A cubic-cell grid over [lo, hi] with `pad` cells around it: origin, spacing, shape (x, y, z) and
+    its nodes (z-major, float32)."""
+    spacing = float((hi - lo).max()) / (_FIELD_RESOLUTION - pad)
+    origin = lo - (pad // 2) * spacing
+    shape = np.ceil((hi - lo) / spacing).astype(int) + pad
+    axes = [origin[k] + spacing * np.arange(shape[k]) for k in range(3)]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    return origin, spacing, shape, np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32)
 
 
 def _octa_level(metadata: dict) -> int | None:
@@ -228,7 +279,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     lods = given or simplify_lods(dense, tuple(proxy_faces))
     keys = [len(m.faces) for m in given] if given else sorted(int(n) for n in proxy_faces)
     proxies = [Proxy(n, lod, f"proxy/lod_{n}.ply", surface_error(lod, points, dense, dense.diagonal),
-                     conservative_shell(lod, points, radius, n))
+                     conservative_shell(lod, dense, points, radius, n))
                for n, lod in tqdm(list(zip(keys, lods)), desc="bake: proxies", disable=not progress)]
     timings["proxies"] = time.perf_counter() - t
 

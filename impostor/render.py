@@ -92,6 +92,8 @@ def _fill_from(result: RenderResult, fallback: RenderResult) -> None:
     if result.normals is not None and fallback.normals is not None:
         result.normals[fill] = fallback.normals[fill]
     result.timings_ms["fallback"] = fallback.timings_ms.get("total", 0.0)
+    if "draw" in result.timings_ms:  # refine's cost includes its fallback pass
+        result.timings_ms["draw"] += fallback.timings_ms.get("draw", 0.0)
 
 
 def _supersampled(bundle, camera, pose, method, options, backend) -> RenderResult:

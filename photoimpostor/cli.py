@@ -173,6 +173,10 @@ def cmd_view(args) -> int:
 
     script = read_script(args.script) if args.script else None
     scene = _load_scene(args.source, args.quiet)  # a folder that fails to load fails here, before any window
+    if args.held_out:
+        from viewer.scene import held_out_shots
+
+        scene.held_out = held_out_shots(Path(args.held_out))
     size = tuple((script or {}).get("size") or args.size)
     viewer = Viewer(scene, size, args.method, title=f"photoimpostor: {Path(args.source).resolve().name}")
     viewer.record_to = Path(args.record) if args.record else None
@@ -495,6 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, help="draw this many frames (after the script), then exit")
     p.add_argument("--save", metavar="DIR", help="screenshots of the script's save steps (or of every --frames frame) "
                                                 "go here, each with its camera as JSON")
+    p.add_argument("--held-out", metavar="CAPTURE", help="step through these cameras (a capture folder: images/, "
+                                                         "sparse/, in the bundle's frame) with b / n")
     p.add_argument("--record", metavar="FILE", help="keyframes added with space are saved to this camera path file")
     p.add_argument("--path", metavar="FILE", help="a camera path to play with enter")
     p.set_defaults(func=cmd_view)

@@ -111,6 +111,16 @@ def _synth_fields(settings: dict) -> dict:
     return fields
 
 
+def write_cases(cases: list[Case], folder) -> Path:
+    """The cases as a capture folder (images/, masks/, sparse/) in the bundle's frame, for the viewer."""
+    from capture import Capture, View, write_capture
+
+    views = [View(c.name, c.camera, c.pose, image=(np.clip(c.image, 0, 1) * 255 + 0.5).astype(np.uint8),
+                  mask=c.mask) for c in cases]
+    return write_capture(Capture(views, Points3D(), {"what": "held-out cameras and their images, bundle frame"}),
+                         folder, kinds=("image", "mask"))
+
+
 def score(bundle, cases: list[Case], rows: list[tuple[str, object]], backend: str = "gl") -> tuple[list[dict], dict]:
     """Render each (method, RenderOptions) row at every case; per-row mean figures and per-case images."""
     import time

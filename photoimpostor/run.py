@@ -20,7 +20,7 @@ import numpy as np
 from capture import read_capture
 from capture.files import read_json, write_image, write_json, write_text
 
-from .heldout import Case, leave_one_out_cases, score, synthetic_cases
+from .heldout import Case, leave_one_out_cases, score, synthetic_cases, write_cases
 
 DEFAULT_HELD_OUT = 8
 DEFAULT_FOLDS = 2
@@ -88,6 +88,8 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True) -
     elif options.folds > 0:
         cases, results, images = leave_one_out_cases(out, options.folds, rows, progress)
         sections.append(("leave-one-out", results, images, cases))
+    if sections:
+        write_cases(sections[0][3], out / "held_out" / "in_bundle_frame")  # `photoimpostor view OUT` steps through these
     held_s = time.perf_counter() - t_held
     summary = {"source": str(source.resolve()), "synthetic": synthetic, "registered": recon.get("registered"),
                "images": recon.get("images"), "unregistered": recon.get("unregistered"),
