@@ -50,14 +50,16 @@ def source_mesh(bundle: Bundle):
 def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
            options: RenderOptions = RenderOptions(), backend: str = "gl") -> RenderResult:
     """Render `bundle` at (camera, pose); see the module docstring for methods and backends."""
-    if options.supersample > 1:
-        return _supersampled(bundle, camera, pose, method, options, backend)
-    if options.light is not None:
-        return _relit(bundle, camera, pose, method, options, backend)
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if not camera.is_pinhole:
         raise ValueError("render cameras must be pinhole (undistorted)")
+    if backend not in ("gl", "cpu"):
+        raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
+    if options.supersample > 1:
+        return _supersampled(bundle, camera, pose, method, options, backend)
+    if options.light is not None:
+        return _relit(bundle, camera, pose, method, options, backend)
     t0 = time.perf_counter()
     if backend == "cpu":
         if method == "mesh":
@@ -71,12 +73,10 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
                 result = cpu.render_perpixel(bundle, camera, pose, ids, options)
             else:
                 result = cpu.render_refine(bundle, camera, pose, ids, w, options)
-    elif backend == "gl":
+    else:
         from .glbackend import gl_renderer
 
         result = gl_renderer(bundle).render(camera, pose, method, options)
-    else:
-        raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
     if method == "refine" and options.refine_fallback:
         _fill_from(result, render(bundle, camera, pose, "perpixel", options, backend))
     result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
@@ -138,8 +138,6 @@ def _relit(bundle, camera, pose, method, options, backend) -> RenderResult:
 
 def _render_unlit_with_normals(bundle, camera, pose, method, options, backend) -> RenderResult:
     """The method's output with normals (the light in `options` asks the backends for them)."""
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if backend == "cpu":
         return render(bundle, camera, pose, method, replace(options, light=None), "cpu")  # CPU always blends normals
     from .glbackend import gl_renderer

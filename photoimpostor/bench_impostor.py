@@ -9,12 +9,13 @@ Writes bench_impostor.json and plots next to it.
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
-from capture import Camera, SparseModel, write_model
+from capture import Camera, SparseModel, read_capture, write_model
 from capture.colmap import Points3D
 from capture.files import write_json
 from capture.layouts import poses_from_directions
@@ -44,9 +45,16 @@ def _capture(out: Path, scene: str, layout: str, size: int, progress: bool):
 
 
 def _bundle(capture_dir: Path, out: Path, faces, views=None):
-    if not (out / "manifest.json").exists():
-        bake(capture_dir, out, faces, views, progress=False)
-    return read_bundle(out)
+    """The bundle in `out` when it was baked with these settings (a --quick run leaves other LODs and
+    sizes behind), else baked afresh."""
+    if (out / "manifest.json").exists():
+        bundle = read_bundle(out)
+        same_views = views is None or len(bundle.views) == views
+        same_size = bundle.image_size == read_capture(capture_dir)[0].camera.size
+        if sorted(p.faces for p in bundle.proxies) == sorted(faces) and same_views and same_size:
+            return bundle
+        shutil.rmtree(out)
+    return bake(capture_dir, out, faces, views, progress=False)
 
 
 def interleaved_ms(cases: dict, rounds: int = 2 * TIMING_REPEATS) -> dict:

@@ -154,9 +154,26 @@ def spread_views(centres: np.ndarray, count: int) -> list[int]:
     return chosen
 
 
+NEAR_DUPLICATE_DISTANCE = 0.02  # of the median camera distance to the cameras' centroid
+NEAR_DUPLICATE_DEG = 3.0         # between viewing axes
+
+
+def near_duplicates(poses: list[Pose], index: int) -> list[int]:
+    """The other cameras at (almost) the same place looking (almost) the same way as poses[index]:
+    a photo retaken there (templeSparseRing's 0001 and 0011 are one viewpoint) would make leaving
+    one out measure nothing."""
+    centres = np.array([p.center for p in poses])
+    scale = float(np.median(np.linalg.norm(centres - centres.mean(axis=0), axis=1)))
+    axes = np.array([p.axis for p in poses])
+    close = np.linalg.norm(centres - centres[index], axis=1) < NEAR_DUPLICATE_DISTANCE * scale
+    aligned = axes @ axes[index] > np.cos(np.radians(NEAR_DUPLICATE_DEG))
+    return [int(i) for i in np.flatnonzero(close & aligned) if i != index]
+
+
 def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple[list[Case], list[dict], dict]:
     """Virtual rephotography: for each of `folds` reference photos spread over the capture, a bundle
-    baked from `work` without it (no depth map, no colour of it) is rendered at its calibrated pose and
+    baked from `work` without it and without its near-duplicates (no depth map, no colour of them) is
+    rendered at its calibrated pose and
     compared with the undistorted photo inside its mask. The closed surface, the proxies and the other
     views' depth were made with every photo, so geometry still owes it a little; colour does not.
     Returns the cases and score()'s (results, images) pooled over the folds."""
@@ -173,14 +190,20 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple
         raise ValueError(f"--leave-one-out needs at least 3 reference views in {work}, found {len(references)}")
     if not 1 <= folds < len(references):
         raise ValueError(f"--leave-one-out must be between 1 and {len(references) - 1} here, got {folds}")
-    picked = [references[i] for i in spread_views(np.array([v.pose.center for v in references]), folds)]
-    cases, per_fold = [], []
-    for view in tqdm(picked, desc="leave-one-out", unit="fold", disable=not progress):
+    picked = spread_views(np.array([v.pose.center for v in references]), folds)
+    poses = [v.pose for v in references]
+    cases, per_fold, also_left_out = [], [], {}
+    for i in tqdm(picked, desc="leave-one-out", unit="fold", disable=not progress):
+        view = references[i]
+        exclude = (view.name,) + tuple(references[j].name for j in near_duplicates(poses, i))
+        if len(exclude) >= len(references) - 1:
+            raise ValueError(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
         folder = work / "leave_one_out" / str(PurePosixPath(view.name).with_suffix("")).replace("/", "__")
         shutil.rmtree(folder, ignore_errors=True)
-        bundle = bake(work, folder, exclude=(view.name,), progress=False)
+        bundle = bake(work, folder, exclude=exclude, progress=False)
         case = Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
         cases.append(case)
+        also_left_out[view.name] = list(exclude[1:])
         per_fold.append(score(bundle, [case], rows))
     images = {k: v for _, fold_images in per_fold for k, v in fold_images.items()}
     results = []
@@ -189,5 +212,6 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple
         keys = [k for k in fold_rows[0] if k not in ("method", "proxy_faces", "per_view")]
         results.append({"method": method, "proxy_faces": options.proxy_faces,
                         **{k: float(np.mean([r[k] for r in fold_rows])) for k in keys},
-                        "per_view": {c.name: r["per_view"][c.name] for c, r in zip(cases, fold_rows)}})
+                        "per_view": {c.name: {**r["per_view"][c.name], "near_duplicates_left_out": also_left_out[c.name]}
+                                     for c, r in zip(cases, fold_rows)}})
     return cases, results, images

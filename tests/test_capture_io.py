@@ -114,3 +114,17 @@ def test_names_differing_only_by_extension_are_refused():
     cam = Camera.from_fov(8, 8, 60)
     with pytest.raises(CaptureError, match="differ only by extension"):
         Capture([View("a.png", cam, Pose.identity()), View("a.jpg", cam, Pose.identity())])
+
+
+def test_atomic_writes_leave_files_readable_like_a_plain_open(tmp_path):
+    import os
+
+    from capture.files import write_text
+
+    old = os.umask(0o022)
+    try:
+        path = write_text(tmp_path / "a" / "report.json", "{}")
+        assert (path.stat().st_mode & 0o777) == 0o644  # not mkstemp's 0600
+        assert [p.name for p in path.parent.iterdir()] == ["report.json"]  # no temporary left behind
+    finally:
+        os.umask(old)

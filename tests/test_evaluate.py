@@ -101,3 +101,16 @@ def test_depth_errors_scale_and_count_invalid_pixels(tmp_path):
     assert e["valid"] == pytest.approx((objects - 5) / objects)
     assert e["within_tolerance"] == pytest.approx((objects - 6) / objects)
     assert e["median_abs_relative"] < 1e-6
+
+
+def test_leave_one_out_leaves_out_the_photos_retaken_at_the_same_viewpoint(shared_data):
+    from photoimpostor.heldout import near_duplicates
+
+    temple = read_middlebury(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt")
+    names = [name for _, name, _, _ in temple.images]
+    poses = [pose for _, _, _, pose in temple.images]
+    first = names.index("templeSR0001.png")
+    assert [names[i] for i in near_duplicates(poses, first)] == ["templeSR0011.png"]  # one viewpoint, shot twice
+    assert near_duplicates(poses, names.index("templeSR0005.png")) == []
+    ring = layout_poses("octa:1", 3.0)
+    assert all(near_duplicates(ring, i) == [] for i in range(len(ring)))

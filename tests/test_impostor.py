@@ -211,6 +211,13 @@ def test_bad_render_requests_are_refused(bundle):
         RenderOptions(candidates=12)
     with pytest.raises(KeyError, match="no proxy with 999 faces"):
         render(bundle, camera, poses[0], "perpixel", RenderOptions(proxy_faces=999))
+    distorted = Camera("SIMPLE_RADIAL", camera.width, camera.height,
+                       np.array([camera.focal[0], *camera.principal_point, 0.1]))
+    for options in (RenderOptions(), RenderOptions(light=(0, 0, 1)), RenderOptions(supersample=2)):
+        with pytest.raises(ValueError, match="must be pinhole"):  # lit and supersampled frames too
+            render(bundle, distorted, poses[0], "perpixel", options)
+    with pytest.raises(ValueError, match="backend must be"):
+        render(bundle, camera, poses[0], "perpixel", RenderOptions(light=(0, 0, 1)), backend="vulkan")
 
 
 def test_reconstruction_folders_bake_and_every_method_renders_them(work, tmp_path):
@@ -260,3 +267,13 @@ def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
     assert np.array_equal(filled.mask, holes.mask | perpixel.mask)
     fill = filled.mask & ~holes.mask
     assert np.array_equal(filled.color[fill], perpixel.color[fill]) and not filled.weights[fill].any()
+
+
+def test_bench_bundles_are_baked_again_when_their_settings_change(work, tmp_path):
+    from photoimpostor.bench_impostor import _bundle
+
+    first = _bundle(work / "capture", tmp_path / "b", (300,))
+    assert [p.faces for p in first.proxies] == [300]
+    again = _bundle(work / "capture", tmp_path / "b", (300, 1500))  # a full run after a --quick one
+    assert [p.faces for p in again.proxies] == [300, 1500]
+    assert [p.faces for p in _bundle(work / "capture", tmp_path / "b", (300, 1500)).proxies] == [300, 1500]

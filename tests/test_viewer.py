@@ -209,10 +209,11 @@ def _headless(bundle, meta):
 
 def test_the_window_shows_what_the_headless_renderer_renders(unlit, scene, tmp_path):
     script = _script(tmp_path, [{"key": "o"}, {"drag": [30, -12]}, {"save": "perpixel"}, {"key": "m"},
-                                {"save": "refine"}, {"key": "l"}, {"scroll": 1}, {"save": "lit"}])
+                                {"save": "refine"}, {"key": "l"}, {"scroll": 1}, {"save": "lit"},
+                                {"resize": [200, 150]}, {"save": "resized"}])
     p = view(unlit / "bundle", "--script", script, "--save", tmp_path / "shots")
     assert p.returncode == 0, p.stderr
-    for name in ("perpixel", "refine", "lit"):
+    for name in ("perpixel", "refine", "lit", "resized"):
         shot, meta = _shot(tmp_path / "shots", name)
         r = _headless(scene.bundle, meta)
         covered = r.mask
@@ -221,6 +222,7 @@ def test_the_window_shows_what_the_headless_renderer_renders(unlit, scene, tmp_p
         print(f"{name}: window vs headless, mean |difference| {mad:.3f}/255 over {covered.sum()} pixels")
         assert covered.mean() > 0.1 and mad <= 1.0
         assert not shot[~covered].any()  # and nothing where the object is not
+    assert _shot(tmp_path / "shots", "resized")[0].shape[:2] == (150, 200)  # it renders at the window's new size
 
 
 def test_keys_in_the_window_switch_method_and_move_the_light(unlit, tmp_path):

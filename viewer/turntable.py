@@ -2,14 +2,12 @@
 or a folder of PNGs, through the same frames as the window."""
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from capture.files import write_bytes, write_image
+from capture.files import atomic_path, write_bytes, write_image
 
 from . import frames as F
 from .camera import CameraPath, orbit_path
@@ -19,13 +17,9 @@ GIF_FPS = 15
 VIDEO_FPS = 30
 
 
-def turntable_poses(scene: Scene, size, frames: int, path: CameraPath | None = None, pitch_deg: float | None = None):
-    if path is None:
-        orbit = F.home_orbit(scene, size)
-        if pitch_deg is not None:
-            orbit = replace(orbit, pitch=np.radians(pitch_deg))
-        path = orbit_path(orbit)
-    return path.poses(frames)
+def turntable_poses(scene: Scene, size, frames: int, path: CameraPath | None = None):
+    """`frames` poses along `path`, or around the object's up axis from its home view."""
+    return (path or orbit_path(F.home_orbit(scene, size))).poses(frames)
 
 
 def render_turntable(scene: Scene, out, frames: int = 60, size=(480, 360), method: str = "perpixel",
@@ -63,22 +57,8 @@ def render_turntable(scene: Scene, out, frames: int = 60, size=(480, 360), metho
 def _write_video(out: Path, images: list[np.ndarray]) -> None:
     import imageio.v2 as imageio
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".mp4", dir=out.parent, prefix=f".{out.name}.")
-    os.close(fd)
-    try:
-        with imageio.get_writer(tmp, fps=VIDEO_FPS, codec="libx264", quality=8, macro_block_size=1,
-                                ffmpeg_log_level="error") as writer:
+    with atomic_path(out) as tmp:
+        with imageio.get_writer(tmp, format="FFMPEG", fps=VIDEO_FPS, codec="libx264", quality=8,
+                                macro_block_size=1, ffmpeg_log_level="error") as writer:
             for image in images:
                 writer.append_data(image)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
