@@ -17,7 +17,9 @@ from capture import Camera, Pose
 from capture.mesh import Mesh
 
 _BORDER = 0.02            # of the image's smaller side: the band whose colours model the backdrop
-_UNIFORM_SPREAD = 0.06    # 90th percentile of border colour distances (RGB in [0, 1]) below this: a backdrop
+_BORDER_SHARE = 0.6       # the backdrop's colour holds at least this share of the border (the rest: the
+                          # object cut by the frame, a cloth hung beside the sheet, ...)
+_UNIFORM_SPREAD = 0.06    # that share's colour distances to the border median (RGB in [0, 1]) below this
 _KEY_FACTOR = 2.5         # a pixel is backdrop within this many border spreads of its colour ...
 _KEY_MIN = 0.05           # ... and at least this distance
 _HOLE_MIN_AREA = 1e-3     # of the image: enclosed backdrop regions at least this large are holes ...
@@ -26,7 +28,7 @@ _BACKDROP_SAFETY_PX = 2   # backdrop eroded by this much: carving must not bite 
 
 
 def backdrop(image: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray | None:
-    """(H, W) bool: pixels of a uniform backdrop, or None when the image border is not uniform: the
+    """(H, W) bool: pixels of a uniform backdrop, or None when most of the image border is not: the
     regions of the border's colour that touch the border, and those that do not (the backdrop seen
     through a hole of the object) where they are large and MVS found no depth in them (a dark region
     of the object itself has texture, hence depth). image (H, W, 3) uint8, depth (H, W) or None."""
@@ -37,7 +39,7 @@ def backdrop(image: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray |
     ring[b:-b, b:-b] = False
     border = rgb[ring]
     median = np.median(border, axis=0)
-    spread = float(np.percentile(np.linalg.norm(border - median, axis=1), 90))
+    spread = float(np.percentile(np.linalg.norm(border - median, axis=1), 100 * _BORDER_SHARE))
     if spread > _UNIFORM_SPREAD:
         return None
     close = np.linalg.norm(rgb - median, axis=-1) < max(_KEY_FACTOR * spread, _KEY_MIN)
