@@ -28,6 +28,8 @@ class RenderOptions:
       shell that holds the surface), then bisection steps on the crossing.
     refine_fallback: refine's pixels where the march finds no surface (reconstructed references that
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
+      None: on for bundles baked from a reconstruction, off for exact depth, where the pixels refine
+      leaves empty are empty (filling them costs 1.7 dB union PSNR on the bench torus).
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
       like the references); depth, source and weights come from one sample per pixel.
     bicubic: resample reference colors (and normals) with Catmull-Rom over 4x4 texels where all of
@@ -50,7 +52,7 @@ class RenderOptions:
     march_steps: int = 8
     bisection_steps: int = 6
     refine_candidates: int = 4
-    refine_fallback: bool = True
+    refine_fallback: bool | None = None
     supersample: int = 1
     bicubic: bool = True
     light: tuple[float, float, float] | None = None

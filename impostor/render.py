@@ -77,10 +77,16 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
         from .glbackend import gl_renderer
 
         result = gl_renderer(bundle).render(camera, pose, method, options)
-    if method == "refine" and options.refine_fallback:
+    if method == "refine" and fills_refine_holes(bundle, options):
         _fill_from(result, render(bundle, camera, pose, "perpixel", options, backend))
     result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
     return result
+
+
+def fills_refine_holes(bundle: Bundle, options: RenderOptions) -> bool:
+    if options.refine_fallback is not None:
+        return options.refine_fallback
+    return (bundle.provenance.get("shading") or {}).get("source") == "photographs"  # baked from a reconstruction
 
 
 def _fill_from(result: RenderResult, fallback: RenderResult) -> None:
@@ -143,6 +149,6 @@ def _render_unlit_with_normals(bundle, camera, pose, method, options, backend) -
     from .glbackend import gl_renderer
 
     result = gl_renderer(bundle).render(camera, pose, method, options)
-    if method == "refine" and options.refine_fallback:
+    if method == "refine" and fills_refine_holes(bundle, options):
         _fill_from(result, _render_unlit_with_normals(bundle, camera, pose, "perpixel", options, backend))
     return result

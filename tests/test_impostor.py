@@ -261,12 +261,17 @@ def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
     ids, _ = candidate_views(bundle, poses[0], RenderOptions().refine_candidates)
     bundle.views[ids[0]].depth[:] = 0
     holes = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_fallback=False), backend)
-    filled = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300), backend)
+    filled = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_fallback=True), backend)
+    assert np.array_equal(render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300), backend).mask,
+                          holes.mask)  # exact depth: on by default only for bundles of reconstructions
     perpixel = render(bundle, camera, poses[0], "perpixel", RenderOptions(proxy_faces=300), backend)
     assert holes.mask.sum() < 0.2 * perpixel.mask.sum()
     assert np.array_equal(filled.mask, holes.mask | perpixel.mask)
     fill = filled.mask & ~holes.mask
     assert np.array_equal(filled.color[fill], perpixel.color[fill]) and not filled.weights[fill].any()
+    bundle.provenance["shading"] = {"lit": True, "source": "photographs"}  # as bake marks a reconstruction's
+    assert np.array_equal(render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300), backend).mask,
+                          filled.mask)
 
 
 def test_bench_bundles_are_baked_again_when_their_settings_change(work, tmp_path):
