@@ -16,7 +16,6 @@ from .camera import Orbit, world_up
 from .scene import Scene, Shot
 
 VERTICAL_FOV_DEG = 40.0
-ORBIT_STEP = np.radians(10.0)
 LIGHT_STEP = np.radians(15.0)
 AUTO_LOD_PIXELS = 1.0  # auto LOD: the coarsest proxy whose mean error projects under this many pixels
 COMPARE_MODES = ("off", "split", "blend", "reference")
