@@ -369,6 +369,13 @@ def _geometry(image, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return camera.calibration_matrix(), pose.rotation.matrix(), np.asarray(pose.translation)
 
 
+def photometric_paths(work, name: str) -> tuple[Path, Path]:
+    """Where dense_depth keeps a view's photometric depth and confidence (sub-folders of names kept:
+    a/x.png and b/x.png are two views)."""
+    stem = Path(work) / "mvs" / str(PurePosixPath(name).with_suffix(""))
+    return stem.with_name(stem.name + ".depth.npy"), stem.with_name(stem.name + ".confidence.npy")
+
+
 def filtered_depth_path(work, name: str) -> Path:
     """Where dense_depth writes a view's consistency-filtered depth (sub-folders of names kept)."""
     return Path(work) / "mvs" / "filtered" / (str(PurePosixPath(name).with_suffix("")) + ".npy")
@@ -405,7 +412,7 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
         image = by_name[name]
         camera = model.cameras[image.camera_id]
         geometry[name] = _geometry(image, camera)
-        raw, conf = work / "mvs" / f"{Path(name).stem}.depth.npy", work / "mvs" / f"{Path(name).stem}.confidence.npy"
+        raw, conf = photometric_paths(work, name)
         neighbours = select_neighbours(model, image.image_id, options.neighbours)
         span = depth_range(model, image.image_id)
         info = {"neighbours": [model.images[i].name for i in neighbours],
@@ -428,8 +435,8 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
         write_npy(conf, confidence)
         per_view[name] = info
 
-    raw_depth = {n: read_npy(work / "mvs" / f"{Path(n).stem}.depth.npy", (model.cameras[by_name[n].camera_id].height,
-                                                                            model.cameras[by_name[n].camera_id].width))
+    raw_depth = {n: read_npy(photometric_paths(work, n)[0], (model.cameras[by_name[n].camera_id].height,
+                                                             model.cameras[by_name[n].camera_id].width))
                  for n in names}
     for name in tqdm(names, desc="depth: consistency", unit="view", disable=not progress):
         K, R, t = geometry[name]

@@ -97,3 +97,13 @@ def test_consistency_votes_count_agreement_and_free_space_violations(rng):
     assert against[60, 40] == 0 and support[60, 40] == 0
     agree = support[20:100, 20:100]
     assert agree.mean() > 0.95 and against[20:100, 20:100].sum() == 1
+
+
+def test_views_of_the_same_file_name_in_two_folders_keep_two_depth_maps(tmp_path):
+    from reconstruct.mvs import filtered_depth_path, photometric_paths
+
+    a, b = photometric_paths(tmp_path, "left/x.png"), photometric_paths(tmp_path, "right/x.png")
+    assert len({*a, *b}) == 4  # a resume must never take another view's depth for its own
+    assert photometric_paths(tmp_path, "x.png") == (tmp_path / "mvs" / "x.depth.npy",
+                                                    tmp_path / "mvs" / "x.confidence.npy")  # old folders resume
+    assert filtered_depth_path(tmp_path, "left/x.png") != filtered_depth_path(tmp_path, "right/x.png")
