@@ -12,7 +12,7 @@ from capture import Camera, Pose
 from impostor.methods import MAX_CANDIDATES, RenderOptions
 from impostor.render import render
 
-from .camera import Orbit, world_up
+from .camera import CameraPath, Keyframe, Orbit, world_up
 from .scene import Scene, Shot
 
 VERTICAL_FOV_DEG = 40.0
@@ -84,7 +84,8 @@ class ViewState:
     overlay: bool = True
     help: bool = False
     keyframes: list[Pose] = field(default_factory=list)
-    playing: float | None = None        # the path fraction being played
+    playing: float | None = None        # the path fraction being played ...
+    path: CameraPath | None = None      # ... along the keyframes' path, built once when play starts
     draw_ms: deque = field(default_factory=lambda: deque(maxlen=30))   # the renderer's, per frame
     frame_ms: deque = field(default_factory=lambda: deque(maxlen=30))  # frame to frame, in the window
 
@@ -130,11 +131,8 @@ def camera_and_pose(scene: Scene, state: ViewState, size) -> tuple[Camera, Pose,
     if state.pinned is not None:
         camera, offset = fitted(state.pinned.camera, size)
         return camera, state.pinned.pose, offset
-    if state.playing is not None and len(state.keyframes) >= 2:
-        from .camera import CameraPath, Keyframe
-
-        path = CameraPath(tuple(Keyframe.of(p) for p in state.keyframes))
-        return view_camera(size), path.pose(state.playing), (0, 0)
+    if state.playing is not None and state.path is not None:
+        return view_camera(size), state.path.pose(state.playing), (0, 0)
     return view_camera(size), state.orbit.pose, (0, 0)
 
 
@@ -155,6 +153,7 @@ def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose |
     camera, pose, offset = camera_and_pose(scene, state, size) if pose is None else (view_camera(size), pose, (0, 0))
     options = render_options(scene, state, camera, pose)
     result = render(scene.bundle, camera, pose, state.method, options, backend)
+    proxy = scene.bundle.proxy(options.proxy_faces).mesh
     key = "total" if options.light is not None else "draw"
     draw_ms = result.timings_ms.get(key, result.timings_ms.get("total", 0.0))
     rgb = np.clip(result.color, 0, 1)
@@ -169,13 +168,13 @@ def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose |
     if state.wireframe:
         from .overlays import draw_wireframe
 
-        draw_wireframe(view, scene.bundle.proxy(options.proxy_faces).mesh, camera, pose)
+        draw_wireframe(view, proxy, camera, pose)
     if state.frusta:
         from .overlays import draw_frusta
 
         draw_frusta(view, scene.bundle, camera, pose)
     state.draw_ms.append(draw_ms)
-    frame = Frame(image, camera, pose, offset, options, draw_ms, len(scene.bundle.proxy(options.proxy_faces).mesh.faces))
+    frame = Frame(image, camera, pose, offset, options, draw_ms, len(proxy.faces))
     if state.overlay or state.help:
         from .overlays import draw_text
 
@@ -227,6 +226,28 @@ def overlay_lines(scene: Scene, state: ViewState, frame: Frame) -> list[str]:
                                             else " (snap to a camera: [ ] b n)") + "   h: keys"]
 
 
+def keyframe_path(keyframes: list[Pose]) -> CameraPath:
+    return CameraPath(tuple(Keyframe.of(p) for p in keyframes))
+
+
+def with_light_moved(state: ViewState, d_azimuth: float, d_elevation: float) -> ViewState:
+    az, el = state.light
+    return replace(state, light=(az + d_azimuth, float(np.clip(el + d_elevation, -np.pi / 2, np.pi / 2))))
+
+
+# keys that flip one setting of the state
+_TOGGLES = {"a": "auto_lod", "l": "lit", "s": "shadows", "v": "source_colors", "f": "frusta", "w": "wireframe",
+            "o": "overlay", "h": "help"}
+_LIGHT_KEYS = {"left": (-LIGHT_STEP, 0.0), "right": (LIGHT_STEP, 0.0), "up": (0.0, LIGHT_STEP), "down": (0.0, -LIGHT_STEP)}
+
+
+def _stepped(index: int, count: int, forward: bool) -> int:
+    """The next (or previous) index of `count` in a cycle; from none (-1), the first (or last)."""
+    if index < 0:
+        return 0 if forward else count - 1
+    return (index + (1 if forward else -1)) % count
+
+
 def handle_key(scene: Scene, state: ViewState, key: str, size) -> ViewState:
     """The state after `key` (a name: letters, digits, 'left', 'space', ...); unknown keys do nothing."""
     s = state
@@ -238,46 +259,28 @@ def handle_key(scene: Scene, state: ViewState, key: str, size) -> ViewState:
     elif key in (",", "."):
         i = faces.index(current) + (1 if key == "." else -1)
         s = replace(s, proxy_faces=faces[min(max(i, 0), len(faces) - 1)], auto_lod=False)
-    elif key == "a":
-        s = replace(s, auto_lod=not s.auto_lod)
+    elif key in _TOGGLES:
+        s = replace(s, **{_TOGGLES[key]: not getattr(s, _TOGGLES[key])})
     elif key in ("-", "="):
         s = replace(s, k=min(max(s.k + (1 if key == "=" else -1), 1), min(MAX_CANDIDATES, len(scene.bundle.views))))
     elif key == "r":
         s = replace(s, orbit=home_orbit(scene, size), pinned=None, reference_index=-1, held_out_index=-1,
                     playing=None)
     elif key in ("[", "]"):
-        n = len(scene.bundle.views)
-        i = (s.reference_index + (1 if key == "]" else -1)) % n if s.reference_index >= 0 else (0 if key == "]" else n - 1)
-        s = _pinned(s, scene.references[i], reference_index=i, held_out_index=-1)
+        i = _stepped(s.reference_index, len(scene.bundle.views), key == "]")
+        s = _pinned(s, scene.reference(i), reference_index=i, held_out_index=-1)
     elif key in ("b", "n") and scene.held_out:
-        n = len(scene.held_out)
-        i = (s.held_out_index + (1 if key == "n" else -1)) % n if s.held_out_index >= 0 else (0 if key == "n" else n - 1)
+        i = _stepped(s.held_out_index, len(scene.held_out), key == "n")
         s = _pinned(s, scene.held_out[i], reference_index=-1, held_out_index=i)
     elif key == "c":
         s = replace(s, compare=COMPARE_MODES[(COMPARE_MODES.index(s.compare) + 1) % len(COMPARE_MODES)])
-    elif key == "l":
-        s = replace(s, lit=not s.lit)
-    elif key in ("left", "right", "up", "down"):
-        az, el = s.light
-        az += {"left": -LIGHT_STEP, "right": LIGHT_STEP}.get(key, 0.0)
-        el = float(np.clip(el + {"up": LIGHT_STEP, "down": -LIGHT_STEP}.get(key, 0.0), -np.pi / 2, np.pi / 2))
-        s = replace(s, light=(az, el))
-    elif key == "s":
-        s = replace(s, shadows=not s.shadows)
-    elif key == "v":
-        s = replace(s, source_colors=not s.source_colors)
-    elif key == "f":
-        s = replace(s, frusta=not s.frusta)
-    elif key == "w":
-        s = replace(s, wireframe=not s.wireframe)
-    elif key == "o":
-        s = replace(s, overlay=not s.overlay)
-    elif key == "h":
-        s = replace(s, help=not s.help)
+    elif key in _LIGHT_KEYS:
+        s = with_light_moved(s, *_LIGHT_KEYS[key])
     elif key == "space":
         s = replace(s, keyframes=s.keyframes + [camera_and_pose(scene, s, size)[1]])
     elif key == "enter":
-        s = replace(s, playing=None if s.playing is not None or len(s.keyframes) < 2 else 0.0, pinned=None)
+        play = s.playing is None and len(s.keyframes) >= 2
+        s = replace(s, playing=0.0 if play else None, path=keyframe_path(s.keyframes) if play else None, pinned=None)
     return s
 
 

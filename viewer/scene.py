@@ -31,9 +31,9 @@ class Scene:
     held_out: list[Shot] = field(default_factory=list)
     keep_alive: object = None                          # a bundle baked in memory lives in this folder
 
-    @property
-    def references(self) -> list[Shot]:
-        return [Shot(v.name, v.camera, v.pose, v.color / 255.0) for v in self.bundle.views]
+    def reference(self, index: int) -> Shot:
+        v = self.bundle.views[index]
+        return Shot(v.name, v.camera, v.pose, v.color / 255.0)
 
 
 def folder_kind(path: Path) -> str:

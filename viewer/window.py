@@ -25,7 +25,6 @@ from capture.files import write_image, write_json
 from impostor import gl
 
 from . import frames as F
-from .camera import CameraPath, Keyframe
 from .scene import Scene
 
 PATH_SECONDS = 8.0           # a camera path plays in this long in the window
@@ -106,16 +105,14 @@ class Viewer:
         if name == "enter":
             self.path_started = time.perf_counter() if self.state.playing is not None else None
         if len(self.state.keyframes) > before and self.record_to is not None and len(self.state.keyframes) >= 2:
-            CameraPath(tuple(Keyframe.of(p) for p in self.state.keyframes)).write(self.record_to)
+            F.keyframe_path(self.state.keyframes).write(self.record_to)
             print(f"view: {len(self.state.keyframes)} keyframes saved to {self.record_to}", flush=True)
 
     def _on_drag(self, x, y, dx, dy):
         buttons, mods = self.window.mouse_states, self.window.modifiers
         s = self.state
         if mods.ctrl:
-            az, el = s.light
-            self.state = replace(s, light=(az + ORBIT_RADIANS_PER_PIXEL * dx,
-                                           float(np.clip(el - ORBIT_RADIANS_PER_PIXEL * dy, -np.pi / 2, np.pi / 2))))
+            self.state = F.with_light_moved(s, ORBIT_RADIANS_PER_PIXEL * dx, -ORBIT_RADIANS_PER_PIXEL * dy)
         elif buttons.right or buttons.middle or mods.shift:
             h = self.window.buffer_size[1]
             scale = 2 * np.tan(np.radians(F.VERTICAL_FOV_DEG) / 2) / h
