@@ -8,13 +8,17 @@ from it let rays through and `refine`'s inside tests fail. Here every voxel gets
   that view's depth by more than the truncation;
 - otherwise, near a depth map's surface, the mean truncated signed distance (sub-voxel surface);
 - otherwise inside (-1): space no view could carve is not free space (Kutulakos & Seitz 2000).
+An object standing on a support (a turntable's cloth, a table, the ground) would be closed together
+with it: the support plane, found by RANSAC among the depth points with every camera on one side and
+(almost) nothing seen beyond it, is background where its pixels have the support's colour (the
+object's bottom lies in the plane's band too), and the half-space beyond it is free (`support_plane`).
 The grid is padded with free voxels, so the zero level set is closed; Lewiner marching cubes gives a
 watertight 2-manifold mesh (checked). Space outside every view's frustum is free: no reference view
 could texture it. Tensor shapes: depth (H, W) float32 camera z (0 invalid), background (H, W) bool.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +31,20 @@ _REGION_PERCENTILE = 0.5  # per axis, of those points (outliers do not set the r
 _REGION_MARGIN = 0.08     # of the region's extent, added each side
 _CHUNK = 1 << 19          # points projected at once (memory ~ 200 bytes each)
 _COARSE = 4               # coarse-to-fine factor of the occupancy grid
+_PLANE_SAMPLE = 40_000    # depth points the support-plane RANSAC scores hypotheses on
+_PLANE_HYPOTHESES = 3000  # planes through 3 random points
+_PLANE_BAND = 0.02        # of the points' extent: a point this close to the plane is on it (cloth wrinkles,
+                          # MVS noise); so is the object's bottom, which colour tells apart
+_PLANE_CORE = 1 / 3       # of the band: the points whose colours model the support's, outside the object's
+_FOOTPRINT_PERCENTILE = 95  # footprint (this percentile of the in-plane distances of the points above it)
+_PLANE_COLOUR_SHARE = 0.8 # the support's colour spread: this percentile of the core's distances to its median
+_PLANE_KEY_FACTOR = 2.0   # a pixel in the band is the support's within this many spreads of its colour ...
+_PLANE_KEY_MIN = 0.08     # ... and at least this distance (RGB in [0, 1])
+_PLANE_MIN_SHARE = 0.08   # a support holds at least this share of the depth points ...
+_PLANE_MAX_BEYOND = 0.05  # ... and at most this share lies beyond it (a floor hides what is under it)
+_PLANE_MIN_ABOVE = 0.05   # ... and at least this share on the cameras' side (the object)
+_PLANE_CLEARANCE = 0.05   # of the extent: every camera this far on one side of the plane
+_BEYOND_PENALTY = 5.0     # a hypothesis scores its inliers less this many times the points beyond it
 
 
 @dataclass
@@ -38,6 +56,7 @@ class ClosureOptions:
                                # hundreds of tiny handles (genus 490 on the torus) that decimation folds
                                # into self-intersections; at 1 voxel the torus comes out of genus 1
     keep_component: float = 0.05  # drop closed components smaller than this fraction of the largest
+    support_plane: bool = True    # find the plane the object stands on and carve it away (see support_plane)
 
     def __post_init__(self):
         if self.voxels < 16:
@@ -59,6 +78,7 @@ class DepthView:
     pose: Pose
     depth: np.ndarray
     background: np.ndarray | None = None
+    image: np.ndarray | None = None  # (H, W, 3) uint8: tells the support's colour from the object's
 
 
 def _project(view: DepthView, X: np.ndarray):
@@ -75,11 +95,11 @@ def _project(view: DepthView, X: np.ndarray):
     return row, col, z, inside
 
 
-def object_region(views: list[DepthView], samples_per_view: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
-    """Box (lo, hi) around the object: depth points framed by most views (a background behind the
-    object, seen by the views facing it, lies outside the others' frusta), trimmed and padded."""
+def _depth_points(views: list[DepthView], samples_per_view: int = 20_000) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 3) world points, a random sample of every view's valid depth pixels, and their (N, 3) RGB
+    in [0, 1] (None unless every view has its image)."""
     rng = np.random.default_rng(0)
-    chunks = []
+    chunks, colours = [], []
     for view in views:
         v, u = np.nonzero(view.depth > 0)
         if len(v) == 0:
@@ -88,9 +108,110 @@ def object_region(views: list[DepthView], samples_per_view: int = 20_000) -> tup
         uv = np.stack([u[pick] + 0.5, v[pick] + 0.5], -1)
         cam = view.camera.unproject(uv, view.depth[v[pick], u[pick]].astype(np.float64))
         chunks.append(view.pose.inverse().apply(cam))
+        if view.image is not None:
+            colours.append(view.image[v[pick], u[pick], :3] / 255.0)
     if not chunks:
         raise CaptureError("every depth map is empty: no object to close")
-    points = np.concatenate(chunks)
+    return np.concatenate(chunks), np.concatenate(colours) if len(colours) == len(chunks) else None
+
+
+@dataclass(frozen=True)
+class SupportPlane:
+    """The plane n.X + offset = 0 the object stands on, n towards the cameras. Within `band` of it a
+    point is the support's if its colour (RGB in [0, 1]) lies within `key` of `colour` (or always when
+    no colour is known); beyond the band it is hidden by the support."""
+
+    normal: np.ndarray
+    offset: float
+    band: float
+    colour: np.ndarray | None = None
+    key: float = 0.0
+
+    def distance(self, X: np.ndarray) -> np.ndarray:
+        return X @ self.normal + self.offset
+
+    def beyond(self, X: np.ndarray) -> np.ndarray:
+        return self.distance(X) < -self.band
+
+    def support(self, X: np.ndarray, rgb: np.ndarray | None) -> np.ndarray:
+        """(N,) bool: points X (N, 3) with colours rgb (N, 3) or None that are the support or beyond it."""
+        d = self.distance(X)
+        on = np.abs(d) <= self.band
+        if self.colour is not None and rgb is not None:
+            on &= np.linalg.norm(rgb - self.colour, axis=1) < self.key
+        return on | (d < -self.band)
+
+    def to_dict(self) -> dict:
+        return {"normal": self.normal.tolist(), "offset": self.offset, "band": self.band,
+                "colour": None if self.colour is None else self.colour.tolist(), "colour_key": self.key}
+
+
+def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray | None = None
+                  ) -> tuple[SupportPlane | None, dict]:
+    """The support the object stands on, or None: among planes through 3 depth points with every camera
+    centre (M, 3) at least _PLANE_CLEARANCE of the extent on one side, the one holding the most points
+    (N, 3) within the band, less _BEYOND_PENALTY times those beyond it; kept if it holds at least
+    _PLANE_MIN_SHARE of them, hides at most _PLANE_MAX_BEYOND and leaves _PLANE_MIN_ABOVE for the
+    object. A sphere of cameras around the object (no support) leaves no one-sided plane through it.
+    The support's colour is modelled on the colours (N, 3) of the points nearest the plane outside
+    the object's footprint (the object's bottom lies in the band too, often as much of it)."""
+    rng = np.random.default_rng(0)
+    lo, hi = np.percentile(points, [_REGION_PERCENTILE, 100 - _REGION_PERCENTILE], axis=0)
+    extent = float(np.linalg.norm(hi - lo))
+    band = _PLANE_BAND * extent
+    sample = points[rng.choice(len(points), size=min(len(points), _PLANE_SAMPLE), replace=False)]
+    a, b, c = (sample[rng.integers(len(sample), size=_PLANE_HYPOTHESES)] for _ in range(3))
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    usable = length > 1e-12 * extent ** 2
+    normals = normals[usable] / length[usable, None]
+    offsets = -np.einsum("ij,ij->i", normals, a[usable])
+    side = centres @ normals.T + offsets                     # (M, hypotheses)
+    flip = np.where(side.mean(0) < 0, -1.0, 1.0)
+    normals, offsets, side = normals * flip[:, None], offsets * flip, side * flip
+    one_sided = side.min(0) > _PLANE_CLEARANCE * extent
+    best, best_score = None, -np.inf
+    for k in np.nonzero(one_sided)[0]:
+        d = sample @ normals[k] + offsets[k]
+        score = np.count_nonzero(np.abs(d) < band) - _BEYOND_PENALTY * np.count_nonzero(d < -band)
+        if score > best_score:
+            best, best_score = k, score
+    if best is None:
+        return None, {"found": False, "reason": "no plane has every camera on one side"}
+    normal, offset = normals[best], float(offsets[best])
+    d = points @ normal + offset
+    on = np.abs(d) < band
+    # least squares on the inliers (the centroid and the smallest principal axis), kept towards the cameras
+    centroid = points[on].mean(0)
+    refined = np.linalg.svd(points[on] - centroid, full_matrices=False)[2][-1]
+    refined = refined if refined @ normal > 0 else -refined
+    if (centres @ refined - refined @ centroid).min() > _PLANE_CLEARANCE * extent:
+        normal, offset = refined, float(-refined @ centroid)
+        d = points @ normal + offset
+    shares = {"on": float(np.mean(np.abs(d) < band)), "beyond": float(np.mean(d < -band)),
+              "above": float(np.mean(d >= band))}
+    figures = {"share_on": shares["on"], "share_beyond": shares["beyond"], "share_above": shares["above"]}
+    if shares["on"] < _PLANE_MIN_SHARE or shares["beyond"] > _PLANE_MAX_BEYOND or shares["above"] < _PLANE_MIN_ABOVE:
+        return None, {"found": False, "reason": "the best one-sided plane is no support", **figures}
+    colour = key = None
+    if colours is not None:
+        in_plane = points - np.outer(d, normal)
+        above = in_plane[d >= band]
+        centre = np.median(above, axis=0)
+        radius = np.percentile(np.linalg.norm(above - centre, axis=1), _FOOTPRINT_PERCENTILE)
+        core = (np.abs(d) < _PLANE_CORE * band) & (np.linalg.norm(in_plane - centre, axis=1) > radius)
+        if not core.any():
+            core = np.abs(d) < _PLANE_CORE * band
+        colour = np.median(colours[core], axis=0)
+        spread = np.percentile(np.linalg.norm(colours[core] - colour, axis=1), 100 * _PLANE_COLOUR_SHARE)
+        key = max(_PLANE_KEY_FACTOR * float(spread), _PLANE_KEY_MIN)
+    plane = SupportPlane(normal, offset, band, colour, key or 0.0)
+    return plane, {"found": True, **plane.to_dict(), **figures}
+
+
+def object_region(points: np.ndarray, views: list[DepthView]) -> tuple[np.ndarray, np.ndarray]:
+    """Box (lo, hi) around the object: depth points (N, 3) framed by most views (a background behind
+    the object, seen by the views facing it, lies outside the others' frusta), trimmed and padded."""
     framed = np.zeros(len(points))
     for view in views:
         framed += _project(view, points)[3]
@@ -103,7 +224,8 @@ def object_region(views: list[DepthView], samples_per_view: int = 20_000) -> tup
     return lo - pad, hi + pad
 
 
-def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: int) -> np.ndarray:
+def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: int,
+              plane: SupportPlane | None) -> np.ndarray:
     """The field's value (see the module docstring) at world points X (N, 3), in chunks."""
     out = np.empty(len(X), np.float32)
     for start in range(0, len(X), _CHUNK):
@@ -125,6 +247,8 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: i
         # carved: outside, but a voxel just in front of a surface keeps its distance, or the level set
         # would be pulled inwards there (carving sets +1 on one side of it, never -1 on the other)
         carved = (free >= free_votes) | (framed == 0)
+        if plane is not None:
+            carved |= plane.beyond(P)
         value = np.where(carved, np.where(sdf > 0, sdf, 1.0), sdf)
         out[start:start + len(P)] = value
     return out
@@ -136,7 +260,8 @@ def _centres(origin: np.ndarray, spacing: float, shape) -> np.ndarray:
     return np.stack([x.ravel(), y.ravel(), z.ravel()], -1)
 
 
-def occupancy_field(views: list[DepthView], lo: np.ndarray, hi: np.ndarray, options: ClosureOptions):
+def occupancy_field(views: list[DepthView], lo: np.ndarray, hi: np.ndarray, options: ClosureOptions,
+                    plane: SupportPlane | None = None):
     """Signed field (Z, Y, X) float32 on the voxel centres of the box: > 0 outside, < 0 inside; and
     the grid's origin (first centre) and spacing.
 
@@ -148,7 +273,7 @@ def occupancy_field(views: list[DepthView], lo: np.ndarray, hi: np.ndarray, opti
     trunc = options.truncation * spacing
     coarse_origin = lo + 0.5 * spacing * _COARSE
     coarse = _field_at(views, _centres(coarse_origin, spacing * _COARSE, coarse_shape), trunc,
-                       options.free_votes).reshape(coarse_shape)
+                       options.free_votes, plane).reshape(coarse_shape)
     from scipy.ndimage import maximum_filter, minimum_filter
 
     uniform = (minimum_filter(coarse, 3, mode="nearest") == maximum_filter(coarse, 3, mode="nearest")) \
@@ -156,7 +281,8 @@ def occupancy_field(views: list[DepthView], lo: np.ndarray, hi: np.ndarray, opti
     field = np.repeat(np.repeat(np.repeat(coarse, _COARSE, 0), _COARSE, 1), _COARSE, 2)
     mixed = ~np.repeat(np.repeat(np.repeat(uniform, _COARSE, 0), _COARSE, 1), _COARSE, 2)
     iz, iy, ix = np.nonzero(mixed)
-    field[mixed] = _field_at(views, origin + spacing * np.stack([ix, iy, iz], -1), trunc, options.free_votes)
+    field[mixed] = _field_at(views, origin + spacing * np.stack([ix, iy, iz], -1), trunc, options.free_votes,
+                             plane)
     return field, origin, spacing
 
 
@@ -165,8 +291,14 @@ def close_surface(views: list[DepthView], options: ClosureOptions | None = None)
     from skimage.measure import marching_cubes
 
     options = options or ClosureOptions()
-    lo, hi = object_region(views)
-    field, origin, spacing = occupancy_field(views, lo, hi, options)
+    points, colours = _depth_points(views)
+    plane, plane_stats = (support_plane(points, np.array([v.pose.center for v in views]), colours)
+                          if options.support_plane else (None, {"found": False, "reason": "disabled"}))
+    if plane is not None:
+        views = [_without_support(view, plane) for view in views]
+        points = points[~plane.support(points, colours)]
+    lo, hi = object_region(points, views)
+    field, origin, spacing = occupancy_field(views, lo, hi, options, plane)
     inside, surface = float((field < 0).mean()), float((np.abs(field) < 1).mean())
     if options.smoothing > 0:
         from scipy.ndimage import gaussian_filter
@@ -183,9 +315,20 @@ def close_surface(views: list[DepthView], options: ClosureOptions | None = None)
     check = manifold_check(mesh)
     if not check["watertight"]:
         raise CaptureError(f"the closed surface is not watertight: {check}")
-    return mesh, {"region": [lo.tolist(), hi.tolist()], "voxel": spacing, "grid": list(field.shape[::-1]),
+    return mesh, {"support_plane": plane_stats, "region": [lo.tolist(), hi.tolist()], "voxel": spacing, "grid": list(field.shape[::-1]),
                   "inside_fraction": inside, "surface_fraction": surface,
                   "triangles": int(len(mesh.faces)), **check, "options": asdict(options)}
+
+
+def _without_support(view: DepthView, plane: SupportPlane) -> DepthView:
+    """The view with its pixels whose depth is the support's (see SupportPlane.support) made background."""
+    v, u = np.nonzero(view.depth > 0)
+    X = view.pose.inverse().apply(view.camera.unproject(np.stack([u + 0.5, v + 0.5], -1),
+                                                        view.depth[v, u].astype(np.float64)))
+    background = np.zeros(view.depth.shape, bool) if view.background is None else view.background.copy()
+    support = plane.support(X, None if view.image is None else view.image[v, u, :3] / 255.0)
+    background[v[support], u[support]] = True
+    return replace(view, background=background)
 
 
 def _solid(field: np.ndarray) -> np.ndarray:
@@ -271,7 +414,7 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
         else:
             background = backdrop(view.image, depth)
         per_view[view.name] = {"background": None if background is None else float(background.mean())}
-        views.append(DepthView(view.name, view.camera, view.pose, depth, background))
+        views.append(DepthView(view.name, view.camera, view.pose, depth, background, view.image))
     mesh, stats = close_surface(views, options)
     mesh.write_ply(work / "mesh" / "closed.ply")
     for view in tqdm(list(capture), desc="closure: silhouettes", unit="view", disable=not progress):

@@ -37,6 +37,7 @@ def test_exact_depth_closes_into_a_watertight_surface_near_the_truth(torus):
     print(f"closed: {stats['triangles']} triangles, GT samples to it: median {np.median(distance) / gt.diagonal:.5f}, "
           f"p99 {np.percentile(distance, 99) / gt.diagonal:.4f} of the diagonal")
     assert stats["watertight"] and manifold_check(mesh)["watertight"]
+    assert not stats["support_plane"]["found"]  # views all around: no plane has every camera on one side
     # depth is sampled at the nearest pixel, whose footprint (0.9 voxel here at 160x120) bounds the accuracy
     assert np.median(distance) < 0.5 * stats["voxel"]
     assert np.percentile(distance, 99) < 1.5 * stats["voxel"]
@@ -65,6 +66,46 @@ def test_space_no_view_carves_stays_inside():
 def _render(mesh, camera, pose):
     depth, _ = surface_depth(mesh.with_normals(), camera, pose)
     return depth, depth <= 0
+
+
+def _box_on_a_floor(rng):
+    """A bright unit cube standing on a large dark floor (z = 0), seen from a ring of cameras above:
+    the views' depth and images, and the cube."""
+    corners = np.array([[x, y, z] for z in (0, 1) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], float)
+    cube_faces = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
+                           [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
+    floor = np.array([[-4, -4, 0], [4, -4, 0], [-4, 4, 0], [4, 4, 0]], float)
+    scene = Mesh(np.concatenate([corners, floor]), np.concatenate([cube_faces, [[8, 9, 10], [9, 11, 10]]])).with_normals()
+    camera = Camera.from_fov(120, 90, 50.0)
+    views = []
+    for k in range(12):
+        azimuth, elevation = 2 * np.pi * k / 12, np.radians(35 if k % 2 else 60)
+        eye = 4.0 * np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
+        pose = Pose.look_at(eye + (0, 0, 0.5), (0, 0, 0.5), up=(0, 0, 1))
+        depth, _ = surface_depth(scene, camera, pose)
+        v, u = np.nonzero(depth > 0)
+        X = pose.inverse().apply(camera.unproject(np.stack([u + 0.5, v + 0.5], -1), depth[v, u].astype(np.float64)))
+        image = np.zeros((90, 120, 3), np.uint8)
+        image[v, u] = np.where((X[:, 2] > 1e-4)[:, None], rng.integers(150, 255, (len(v), 3)), rng.integers(20, 50, (len(v), 3)))
+        views.append(DepthView(f"v{k}", camera, pose, depth, None, image))
+    return views, Mesh(corners, cube_faces)
+
+
+def test_the_support_an_object_stands_on_is_carved_away_and_its_bottom_kept(rng):
+    views, cube = _box_on_a_floor(rng)
+    mesh, stats = close_surface(views, ClosureOptions(voxels=64))
+    plane = stats["support_plane"]
+    print(f"support plane: {plane}")
+    assert plane["found"] and abs(plane["normal"][2]) > 0.999 and abs(plane["offset"]) < 0.01
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    assert np.all(np.abs(lo[:2] + 0.5) < 0.06) and np.all(np.abs(hi - (0.5, 0.5, 1)) < 0.06)  # the cube, no floor
+    assert lo[2] < 0.03 < plane["band"]  # its bottom lies in the plane's band, kept by its colour
+    points, _ = surface_samples(cube, 5000)
+    distance = mesh.raycasting_scene().compute_distance(points.astype(np.float32)).numpy()
+    assert np.median(distance) < stats["voxel"]
+    # without the plane the floor, seen by every view and hiding what is under it, closes with the cube
+    floored, _ = close_surface(views, ClosureOptions(voxels=64, support_plane=False))
+    assert np.ptp(floored.vertices[:, 0]) > 2
 
 
 def test_one_view_seeing_through_the_object_does_not_carve_it(torus):
