@@ -285,6 +285,8 @@ def _leave_one_out(args) -> int:
     rows = render_rows(read_bundle(bundle_dir), ("vdtm", "perpixel", "refine", "mesh"))
     cases, results, _ = leave_one_out_cases(work, args.leave_one_out, rows, progress=not args.quiet)
     _print_held_out(f"leave-one-out ({', '.join(c.name for c in cases)})", results)
+    print(f"selection ceiling (the best reference colour per pixel through each photo's own reference depth, an "
+          f"oracle): interior PSNR {results[0]['ceiling_psnr_interior']:.2f} dB")
     if args.json:
         write_json(args.json, {"views": [c.name for c in cases], "results": results})
     return 0

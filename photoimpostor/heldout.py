@@ -170,13 +170,40 @@ def near_duplicates(poses: list[Pose], index: int) -> list[int]:
     return [int(i) for i in np.flatnonzero(close & aligned) if i != index]
 
 
+CEILING_VISIBILITY = 0.03  # of the bundle's radius: a reference sees a point within this of its depth (3x the
+                           # renderers' slack: an upper bound should not lose pixels to depth noise)
+
+
+def selection_ceiling(bundle, case: Case, depth: np.ndarray) -> dict:
+    """What the best per-pixel choice among the bundle's reference colours could reach at `case`
+    through the case's own reference depth (H, W): each object pixel takes, of the references that see
+    its point, the colour closest to the truth. An oracle (it looks at the answer) and an upper bound on
+    any method that picks one reference per pixel with geometry this good; what it misses, geometry
+    and the lighting that differs between the photos cost, not the renderer."""
+    from capture.geometry import depth_to_points, project_points, sample_bilinear
+
+    object_pixels = case.mask & (depth > 0)
+    points = depth_to_points(case.camera, case.pose, np.where(object_pixels, depth, 0))[object_pixels]
+    truth = case.image[object_pixels]
+    best = np.full(len(points), np.inf)
+    for view in bundle.views:
+        uv, z = project_points(view.camera, view.pose, points)
+        seen = np.abs(sample_bilinear(view.depth, uv) - z) < CEILING_VISIBILITY * bundle.radius
+        error = np.mean((sample_bilinear(view.color, uv) / 255.0 - truth) ** 2, axis=-1)
+        best = np.where(seen & (error < best), error, best)
+    covered = np.isfinite(best)
+    mse = float(best[covered].mean()) if covered.any() else float("nan")
+    return {"psnr_interior": float(10 * np.log10(1 / max(mse, 1e-12))), "covered": float(covered.mean())}
+
+
 def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple[list[Case], list[dict], dict]:
     """Virtual rephotography: for each of `folds` reference photos spread over the capture, a bundle
     baked from `work` without it and without its near-duplicates (no depth map, no colour of them) is
     rendered at its calibrated pose and
     compared with the undistorted photo inside its mask. The closed surface, the proxies and the other
     views' depth were made with every photo, so geometry still owes it a little; colour does not.
-    Returns the cases and score()'s (results, images) pooled over the folds."""
+    Returns the cases and score()'s (results, images) pooled over the folds; each result's per-view
+    figures carry that view's selection_ceiling."""
     import shutil
 
     from tqdm import tqdm
@@ -192,7 +219,7 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple
         raise ValueError(f"--leave-one-out must be between 1 and {len(references) - 1} here, got {folds}")
     picked = spread_views(np.array([v.pose.center for v in references]), folds)
     poses = [v.pose for v in references]
-    cases, per_fold, also_left_out = [], [], {}
+    cases, per_fold, also_left_out, ceilings = [], [], {}, {}
     for i in tqdm(picked, desc="leave-one-out", unit="fold", disable=not progress):
         view = references[i]
         exclude = (view.name,) + tuple(references[j].name for j in near_duplicates(poses, i))
@@ -204,6 +231,7 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple
         case = Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
         cases.append(case)
         also_left_out[view.name] = list(exclude[1:])
+        ceilings[view.name] = selection_ceiling(bundle, case, view.depth)
         per_fold.append(score(bundle, [case], rows))
     images = {k: v for _, fold_images in per_fold for k, v in fold_images.items()}
     results = []
@@ -212,6 +240,8 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple
         keys = [k for k in fold_rows[0] if k not in ("method", "proxy_faces", "per_view")]
         results.append({"method": method, "proxy_faces": options.proxy_faces,
                         **{k: float(np.mean([r[k] for r in fold_rows])) for k in keys},
-                        "per_view": {c.name: {**r["per_view"][c.name], "near_duplicates_left_out": also_left_out[c.name]}
+                        "ceiling_psnr_interior": float(np.mean([ceilings[c.name]["psnr_interior"] for c in cases])),
+                        "per_view": {c.name: {**r["per_view"][c.name], "near_duplicates_left_out": also_left_out[c.name],
+                                              "selection_ceiling": ceilings[c.name]}
                                      for c, r in zip(cases, fold_rows)}})
     return cases, results, images

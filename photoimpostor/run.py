@@ -159,6 +159,11 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
         for r in results:
             lines.append(f"| {r['method']} | {r['proxy_faces']} | {r['psnr_interior']:.2f} dB | {r['psnr_union']:.2f} dB "
                          f"| {r['ssim_interior']:.3f} | {r['iou']:.3f} | {r['ms_per_frame']:.0f} |")
+        if results and "ceiling_psnr_interior" in results[0]:
+            lines += ["", f"Selection ceiling: {results[0]['ceiling_psnr_interior']:.2f} dB interior, what the best "
+                      "reference colour per pixel (chosen by looking at the photo) reaches through the photo's own "
+                      "reference depth (photoimpostor.heldout.selection_ceiling): the part of the gap that geometry "
+                      "and lighting between photos cost."]
         sheet = f"comparison_{index}.png"
         write_image(folder / sheet, _sheet(cases, images, [(r["method"], r["proxy_faces"]) for r in results]))
         lines += ["", f"![{name}: the truth (top row), then " + ", ".join(r["method"] for r in results)

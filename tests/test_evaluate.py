@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from capture import Pose, SparseModel
+from capture import Camera, Pose, SparseModel
 from capture.colmap import Points3D
 from capture.layouts import layout_poses
 from capture.pose import quaternion_to_rotation
@@ -114,3 +114,24 @@ def test_leave_one_out_leaves_out_the_photos_retaken_at_the_same_viewpoint(share
     assert near_duplicates(poses, names.index("templeSR0005.png")) == []
     ring = layout_poses("octa:1", 3.0)
     assert all(near_duplicates(ring, i) == [] for i in range(len(ring)))
+
+
+def test_the_selection_ceiling_takes_the_reference_colour_closest_to_the_truth():
+    from impostor.bundle import Bundle, ReferenceView
+    from photoimpostor.heldout import Case, selection_ceiling
+
+    camera = Camera.from_fov(32, 24, 40.0)
+    depth = np.full((24, 32), 3.0, np.float32)  # a wall facing every camera, 3 units away
+    views = [ReferenceView(f"r{x}", camera, Pose.look_at((x, 0, 3), (x, 0, 0)), np.full((24, 32, 3), grey, np.uint8),
+                           depth, np.zeros((24, 32, 3), np.float32)) for x, grey in ((0.0, 128), (0.05, 200))]
+    held = Pose.look_at((0.02, 0, 3), (0.02, 0, 0))
+    mask = np.zeros((24, 32), bool)
+    mask[6:18, 8:24] = True
+    case = Case("h", camera, held, np.full((24, 32, 3), 0.6), mask)
+    ceiling = selection_ceiling(Bundle(views, []), case, depth)
+    assert ceiling["covered"] == 1.0
+    assert ceiling["psnr_interior"] == pytest.approx(-20 * np.log10(0.6 - 128 / 255), abs=1e-6)  # 128 is closer
+    # a view whose depth puts the wall elsewhere does not see it: its colour (the truth's) is not taken
+    liar = ReferenceView("liar", camera, held, np.full((24, 32, 3), 153, np.uint8), depth * 1.5, depth[..., None] * 0)
+    assert selection_ceiling(Bundle(views + [liar], []), case, depth)["psnr_interior"] == pytest.approx(
+        ceiling["psnr_interior"])
