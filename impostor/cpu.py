@@ -203,7 +203,9 @@ def _store(out: RenderResult, hit, covered, color, z, weights, ids, source=None)
 
 
 def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> RenderResult:
-    """§4.3: per pixel, the reference point P_i closest to the proxy point P gives color and depth."""
+    """§4.3: per pixel, the reference point P_i closest to the proxy point P gives color and depth;
+    with options.perpixel_blend > 0, every candidate whose surface on the pixel's ray lies within that
+    fraction of the radius of the chosen one's adds its color by ULR weight (the shader's twin)."""
     out = _empty(camera, len(ids), ids)
     rays = _Rays(camera, pose)
     t, _, _ = rays.cast(bundle.proxy(options.proxy_faces).mesh)
@@ -213,21 +215,49 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
     refs = _refs(bundle, ids)
     W, Pbest, uv, covered = _closest_reference_points(P, pix, refs, camera, pose, options)
     best = np.argmax(W, axis=1)
-    for _ in range(options.perpixel_iterations):  # slide P to the chosen point's depth, look again in that view
-        P = rays.origin + ((Pbest @ pose.R.T + pose.t)[:, 2])[:, None] * rays.dirs[hit]
-        for j, ref in enumerate(refs):
-            sel = np.flatnonzero(covered & (best == j))
-            q, _ = ref.project(P[sel])
-            d = ref.depth_at(ref.taps(q))
-            ok = np.isfinite(d)  # off valid depth: keep the previous estimate (the shader stops there)
-            Pbest[sel[ok]], uv[sel[ok]] = ref.unproject(q[ok], d[ok]), q[ok]
+    dirs = rays.dirs[hit]
+    for j, ref in enumerate(refs):
+        sel = np.flatnonzero(covered & (best == j))
+        Pbest[sel], uv[sel] = _slide(ref, rays.origin, dirs[sel], pose, Pbest[sel], uv[sel], options.perpixel_iterations)
     color = np.zeros((len(P), 6))
     for j, ref in enumerate(refs):  # color and normal once, where the lookups ended
         sel = np.flatnonzero(covered & (best == j))
         color[sel] = ref.attributes(ref.taps(uv[sel]), options.bicubic)
     z = (Pbest @ pose.R.T + pose.t)[:, 2]
+    blend = options.perpixel_blend * bundle.radius
+    if blend > 0:
+        W = ulr_weights(np.stack([_angles(P, r.C, pose.center) for r in refs], 1))
+        color *= W[np.arange(len(P)), best][:, None]
+        for j, ref in enumerate(refs):
+            q, _ = ref.project(P)
+            d = ref.depth_at(ref.taps(q))
+            found = np.isfinite(d)
+            Pj = ref.unproject(q, np.nan_to_num(d, nan=1.0))
+            Pj[found], q[found] = _slide(ref, rays.origin, dirs[found], pose, Pj[found], q[found],
+                                         options.perpixel_iterations)
+            agrees = found & (np.abs((Pj @ pose.R.T + pose.t)[:, 2] - z) < blend) & (best != j)
+            W[~agrees & (best != j), j] = 0
+            color[agrees] += W[agrees, j, None] * ref.attributes(ref.taps(q[agrees]), options.bicubic)
+        total = W.sum(1)
+        W /= total[:, None]
+        color /= total[:, None]
     _store(out, hit, covered, color, z, W, ids)
     return out
+
+
+def _slide(ref, origin, dirs, pose, point, uv, iterations):
+    """Slide each point along its view ray (dirs, camera z = 1) to its depth, and look again in `ref`,
+    `iterations` times; off valid depth a point keeps its previous estimate (the shader stops there)."""
+    point, uv = point.copy(), uv.copy()
+    active = np.arange(len(point))
+    for _ in range(iterations):
+        P = origin + ((point[active] @ pose.R.T + pose.t)[:, 2])[:, None] * dirs[active]
+        q, _ = ref.project(P)
+        d = ref.depth_at(ref.taps(q))
+        ok = np.isfinite(d)
+        active = active[ok]
+        point[active], uv[active] = ref.unproject(q[ok], d[ok]), q[ok]
+    return point, uv
 
 
 def _closest_reference_points(P, pix, refs, camera, pose, options):

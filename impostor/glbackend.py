@@ -217,6 +217,7 @@ class GLRenderer:
                 else:
                     _set(prog, "u_screen_selection", options.selection == "screen")
                     _set(prog, "u_iterations", options.perpixel_iterations)
+                    _set(prog, "u_blend", options.perpixel_blend * radius)
                 ctx.disable(moderngl.CULL_FACE)
                 self._depth_prepass(fbo, camera, pose, near, far, proxy)
                 self._vao(("lod", proxy.faces), proxy.mesh, method).render()

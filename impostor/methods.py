@@ -7,6 +7,12 @@ import numpy as np
 
 METHODS = ("vdtm", "perpixel", "refine", "mesh")
 MAX_CANDIDATES = 8
+# What RenderOptions left None takes: reconstructed reference depth disagrees between views by a pixel
+# or two, exact depth does not (measured on the 66-view torus and templeSparseRing leave-one-out, README)
+RECONSTRUCTION_DEFAULTS = {"perpixel_blend": 0.02, "visibility_eps": 0.02, "refine_candidates": 3,
+                           "refine_fallback": True}
+EXACT_DEPTH_DEFAULTS = {"perpixel_blend": 0.0, "visibility_eps": 0.01, "refine_candidates": 4,
+                        "refine_fallback": False}
 
 
 @dataclass(frozen=True)
@@ -20,16 +26,25 @@ class RenderOptions:
       the rendered image plane; §4.2.4.3 compares in 2D for precision) or '3d' (|P - P_i|).
     perpixel_iterations: beyond the thesis, slide P along the view ray to the chosen P_i's depth and
       look it up again in the chosen view, this many times (0 = the thesis's rule as is).
+    perpixel_blend: beyond the thesis, blend by ULR weight every candidate whose surface on the pixel's
+      ray (after its own slides) lies within this fraction of the bounding radius of the chosen one's
+      (0 = the chosen view alone). Reconstructed depth maps disagree by a pixel or two, so the hard
+      choice flips between views in a speckle of seams (66-view torus: 60 % of the error); blending the
+      views that agree removes them (+1.0 dB there). Exact depth: 0, as blending only adds resampling
+      blur (-1.4 dB).
     visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
-      reference depth (vdtm, refine).
+      reference depth (vdtm, refine); reconstructions: 0.02 (refine +0.8 dB on the 66-view torus).
     surface_eps: refine's inside/outside slack (fraction of the bounding radius); the surface is found
       this far in front of the reference depth at most.
     march_steps / bisection_steps: refine's ray march: steps per band thickness (the band below the
       shell that holds the surface), then bisection steps on the crossing.
     refine_fallback: refine's pixels where the march finds no surface (reconstructed references that
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
-      None: on for bundles baked from a reconstruction, off for exact depth, where the pixels refine
-      leaves empty are empty (filling them costs 1.7 dB union PSNR on the bench torus).
+      Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR
+      on the bench torus).
+    Options left None (perpixel_blend, visibility_eps, refine_candidates, refine_fallback) take
+    RECONSTRUCTION_DEFAULTS for bundles baked from a reconstruction, EXACT_DEPTH_DEFAULTS otherwise
+    (impostor.render.resolved).
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
       like the references); depth, source and weights come from one sample per pixel.
     bicubic: resample reference colors (and normals) with Catmull-Rom over 4x4 texels where all of
@@ -47,11 +62,12 @@ class RenderOptions:
     vdtm_weights: str = "auto"
     selection: str = "screen"
     perpixel_iterations: int = 2
-    visibility_eps: float = 0.01
+    perpixel_blend: float | None = None
+    visibility_eps: float | None = None
     surface_eps: float = 0.001
     march_steps: int = 8
     bisection_steps: int = 6
-    refine_candidates: int = 4
+    refine_candidates: int | None = None
     refine_fallback: bool | None = None
     supersample: int = 1
     bicubic: bool = True
@@ -64,7 +80,7 @@ class RenderOptions:
     def __post_init__(self):
         if not 1 <= self.candidates <= MAX_CANDIDATES:
             raise ValueError(f"candidates must be in 1..{MAX_CANDIDATES}, got {self.candidates}")
-        if not 1 <= self.refine_candidates <= MAX_CANDIDATES:
+        if self.refine_candidates is not None and not 1 <= self.refine_candidates <= MAX_CANDIDATES:
             raise ValueError(f"refine_candidates must be in 1..{MAX_CANDIDATES}, got {self.refine_candidates}")
         if self.vdtm_weights not in ("auto", "barycentric", "ulr"):
             raise ValueError(f"vdtm_weights must be auto, barycentric or ulr, got {self.vdtm_weights!r}")
@@ -74,6 +90,8 @@ class RenderOptions:
             raise ValueError(f"light direction {self.light} has no length")
         if not 1 <= self.supersample <= 4:
             raise ValueError(f"supersample must be in 1..4, got {self.supersample}")
+        if self.perpixel_blend is not None and not 0 <= self.perpixel_blend < 1:
+            raise ValueError(f"perpixel_blend must be in [0, 1), got {self.perpixel_blend}")
         if not 0 <= self.perpixel_iterations <= 8:
             raise ValueError(f"perpixel_iterations must be in 0..8, got {self.perpixel_iterations}")
         if self.march_steps < 1 or self.bisection_steps < 0:

@@ -17,7 +17,7 @@ from capture.mesh import read_mesh
 
 from . import cpu, lighting
 from .bundle import Bundle
-from .methods import METHODS, RenderOptions, RenderResult
+from .methods import EXACT_DEPTH_DEFAULTS, METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions, RenderResult
 from .views import candidate_views
 
 
@@ -56,6 +56,7 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
         raise ValueError("render cameras must be pinhole (undistorted)")
     if backend not in ("gl", "cpu"):
         raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
+    options = resolved(bundle, options)
     if options.supersample > 1:
         return _supersampled(bundle, camera, pose, method, options, backend)
     if options.light is not None:
@@ -77,16 +78,21 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
         from .glbackend import gl_renderer
 
         result = gl_renderer(bundle).render(camera, pose, method, options)
-    if method == "refine" and fills_refine_holes(bundle, options):
+    if method == "refine" and options.refine_fallback:
         _fill_from(result, render(bundle, camera, pose, "perpixel", options, backend))
     result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
     return result
 
 
-def fills_refine_holes(bundle: Bundle, options: RenderOptions) -> bool:
-    if options.refine_fallback is not None:
-        return options.refine_fallback
-    return (bundle.provenance.get("shading") or {}).get("source") == "photographs"  # baked from a reconstruction
+def from_reconstruction(bundle: Bundle) -> bool:
+    return (bundle.provenance.get("shading") or {}).get("source") == "photographs"  # as bake marks a WORK folder's
+
+
+def resolved(bundle: Bundle, options: RenderOptions) -> RenderOptions:
+    """`options` with what it left None taken from the defaults for this kind of bundle."""
+    defaults = RECONSTRUCTION_DEFAULTS if from_reconstruction(bundle) else EXACT_DEPTH_DEFAULTS
+    missing = {k: v for k, v in defaults.items() if getattr(options, k) is None}
+    return replace(options, **missing) if missing else options
 
 
 def _fill_from(result: RenderResult, fallback: RenderResult) -> None:
@@ -149,6 +155,6 @@ def _render_unlit_with_normals(bundle, camera, pose, method, options, backend) -
     from .glbackend import gl_renderer
 
     result = gl_renderer(bundle).render(camera, pose, method, options)
-    if method == "refine" and fills_refine_holes(bundle, options):
+    if method == "refine" and options.refine_fallback:
         _fill_from(result, _render_unlit_with_normals(bundle, camera, pose, "perpixel", options, backend))
     return result

@@ -13,9 +13,9 @@ from capture.coverage import choose_views
 from capture.mesh import surface_samples
 from impostor.bake import bake, visibility_matrix
 from impostor.bundle import read_bundle
-from impostor.methods import METHODS, RenderOptions
+from impostor.methods import METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions
 from impostor.metrics import compare
-from impostor.render import render
+from impostor.render import render, resolved
 from impostor.render_cameras import render_cameras
 from impostor.views import candidate_views, nearest_by_angle
 from sample_synthetic.synth import SynthSettings, frame_distance, synthesize
@@ -95,10 +95,10 @@ def test_a_view_subset_is_unstructured(work):
     assert ids[0] == 0 and w[0] == pytest.approx(1.0)  # at a reference camera, that view takes all the weight
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_gl_and_cpu_backends_agree(bundle, method):
+@pytest.mark.parametrize("method, blend", [(m, None) for m in METHODS] + [("perpixel", 0.02)])
+def test_gl_and_cpu_backends_agree(bundle, method, blend):
     camera, poses = held_out(bundle, 3)
-    options = RenderOptions(proxy_faces=300)
+    options = RenderOptions(proxy_faces=300, perpixel_blend=blend)
     for pose in poses:
         g = render(bundle, camera, pose, method, options, backend="gl")
         c = render(bundle, camera, pose, method, options, backend="cpu")
@@ -152,6 +152,30 @@ def test_finer_proxies_help_the_thesis_perpixel_rule(bundle, truth):
     coarse = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=0)
     fine = _mean(bundle, truth, "perpixel", proxy_faces=1500, perpixel_iterations=0)
     assert fine["psnr_interior"] > coarse["psnr_interior"] + 1
+
+
+def test_blending_the_views_that_agree_removes_the_seams_of_noisy_depth(bundle, truth):
+    """Reference depth off by a smooth +-1 % (a reconstruction's): the hard choice flips between
+    views that disagree by a pixel; blending those within 2 % of the radius of the chosen surface
+    does better. On exact depth it is off unless asked (it would only add resampling blur)."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE] / SIZE
+    views = []
+    for view in bundle.views:
+        phase = rng.uniform(0, 2 * np.pi, 2)
+        wobble = 0.01 * np.sin(2 * np.pi * 3 * xx + phase[0]) * np.cos(2 * np.pi * 3 * yy + phase[1])
+        views.append(replace(view, depth=(view.depth * (1 + wobble)).astype(np.float32)))
+    noisy = replace(bundle, views=views)  # a new bundle: no textures cached from the exact one
+    hard = _mean(noisy, truth, "perpixel", proxy_faces=1500, perpixel_blend=0.0)
+    soft = _mean(noisy, truth, "perpixel", proxy_faces=1500, perpixel_blend=0.02)
+    print(f"noisy depth: perpixel {hard['psnr_interior']:.2f} dB -> blended {soft['psnr_interior']:.2f} dB")
+    assert soft["psnr_interior"] > hard["psnr_interior"] + 0.4
+    exact = [render(bundle, v.camera, v.pose, "perpixel", RenderOptions(proxy_faces=1500)).color for v in truth]
+    chosen = [render(bundle, v.camera, v.pose, "perpixel", RenderOptions(proxy_faces=1500, perpixel_blend=0)).color
+              for v in truth]
+    assert all(np.array_equal(a, b) for a, b in zip(exact, chosen))
 
 
 def test_one_perpixel_iteration_corrects_depth(bundle, truth):
@@ -258,7 +282,7 @@ def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
     # a reference whose depth map lost the object (a failed MVS view) carves every ray refine marches
     bundle = read_bundle(work / "bundle")
     camera, poses = held_out(bundle, 1)
-    ids, _ = candidate_views(bundle, poses[0], RenderOptions().refine_candidates)
+    ids, _ = candidate_views(bundle, poses[0], resolved(bundle, RenderOptions()).refine_candidates)
     bundle.views[ids[0]].depth[:] = 0
     holes = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_fallback=False), backend)
     filled = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_fallback=True), backend)
@@ -270,7 +294,9 @@ def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
     fill = filled.mask & ~holes.mask
     assert np.array_equal(filled.color[fill], perpixel.color[fill]) and not filled.weights[fill].any()
     bundle.provenance["shading"] = {"lit": True, "source": "photographs"}  # as bake marks a reconstruction's
-    assert np.array_equal(render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300), backend).mask,
+    assert resolved(bundle, RenderOptions()) == RenderOptions(**RECONSTRUCTION_DEFAULTS)
+    assert np.array_equal(render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_candidates=4,
+                                                                                     visibility_eps=0.01), backend).mask,
                           filled.mask)
 
 

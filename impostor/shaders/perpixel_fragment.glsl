@@ -1,6 +1,8 @@
 // Per-pixel viewpoint interpolation (§4.3): the reference point P_i closest to the proxy point P.
 uniform bool u_screen_selection;  // compare in the rendered image plane (§4.2.4.3) instead of 3D
 uniform int u_iterations;         // beyond the thesis: slide P to the chosen P_i's depth, look again
+uniform float u_blend;            // beyond the thesis: blend the candidates whose surface on this ray lies
+                                  // within this (world units) of the chosen one's; 0 = the chosen alone
 in vec3 v_world;
 in float v_z;
 
@@ -24,21 +26,50 @@ int closest(vec3 P, out vec3 point, out vec2 uv) {
     return best;
 }
 
+// Slide P along the view ray `dir` to the depth of view i's point, and look again in view i.
+void slide(int i, vec3 dir, inout vec3 point, inout vec2 uv) {
+    for (int k = 0; k < u_iterations; ++k) {
+        vec3 q = ref_project(i, u_camera_center + virtual_z(point) * dir);
+        float d = ref_depth(i, ref_taps(q.xy));
+        if (d <= 0.0) break;
+        point = ref_unproject(i, q.xy, d);
+        uv = q.xy;
+    }
+}
+
 void main() {
     vec3 point;
     vec2 uv;
     int best = closest(v_world, point, uv);
     if (best < 0) { write_empty(); return; }
     vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
-    for (int k = 0; k < u_iterations; ++k) {  // slide P to the chosen point's depth, look again in that view
-        vec3 q = ref_project(best, u_camera_center + virtual_z(point) * dir);
-        float d = ref_depth(best, ref_taps(q.xy));
-        if (d <= 0.0) break;
-        point = ref_unproject(best, q.xy, d);
-        uv = q.xy;
-    }
-    Taps t = ref_taps(uv);  // color and normal once, where the lookups ended
+    slide(best, dir, point, uv);
     float w[MAX_CANDIDATES];
     for (int i = 0; i < u_count; ++i) w[i] = i == best ? 1.0 : 0.0;
-    write_result(ref_color(best, t), ref_normal(best, t), virtual_z(point), w);
+    Taps t = ref_taps(uv);  // color and normal once, where the lookups ended
+    vec3 color = ref_color(best, t), normal = ref_normal(best, t);
+    if (u_blend > 0.0) {  // every candidate that agrees on the surface, by ULR weight
+        float z = virtual_z(point);
+        ulr_weights(v_world, w);
+        float total = w[best];
+        color *= w[best];
+        normal *= w[best];
+        for (int i = 0; i < u_count; ++i) {
+            if (i == best) continue;
+            vec3 q = ref_project(i, v_world);
+            float d = ref_depth(i, ref_taps(q.xy));
+            vec3 Pi = ref_unproject(i, q.xy, d);
+            vec2 uvi = q.xy;
+            if (d > 0.0) slide(i, dir, Pi, uvi);
+            if (d <= 0.0 || abs(virtual_z(Pi) - z) >= u_blend) { w[i] = 0.0; continue; }
+            Taps ti = ref_taps(uvi);
+            color += w[i] * ref_color(i, ti);
+            normal += w[i] * ref_normal(i, ti);
+            total += w[i];
+        }
+        for (int i = 0; i < u_count; ++i) w[i] /= total;
+        color /= total;
+        normal /= total;
+    }
+    write_result(color, normal, virtual_z(point), w);
 }
