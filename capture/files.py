@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import cv2
 import numpy as np
@@ -13,6 +13,21 @@ import numpy as np
 
 class CaptureError(ValueError):
     """Invalid input data; the message names the file (and field) at fault."""
+
+
+def contained(root: str | os.PathLike, name: str, what: str) -> Path:
+    """root / name, for a `name` read from a file (an image name in a model, a file in a manifest):
+    a relative POSIX path that stays inside `root`, through symbolic links too; anything else is a
+    CaptureError naming `what`, before any file is opened or written."""
+    pure = PurePosixPath(str(name))
+    if not str(name) or pure.is_absolute() or "\\" in str(name) or ".." in pure.parts or \
+            (pure.parts and ":" in pure.parts[0]):
+        raise CaptureError(f"{what}: {name!r} is not a relative path inside {root}")
+    path = Path(root) / pure
+    base = Path(root).resolve()
+    if not path.resolve().is_relative_to(base):
+        raise CaptureError(f"{what}: {name!r} leads outside {root} (through a symbolic link)")
+    return path
 
 
 def _umask() -> int:

@@ -15,7 +15,7 @@ import numpy as np
 
 from .camera import Camera
 from .colmap import Points3D, SparseModel, read_model, to_pycolmap, write_model
-from .files import (CaptureError, check_npy, image_size, read_image, read_json, read_npy, write_bytes,
+from .files import (CaptureError, check_npy, contained, image_size, read_image, read_json, read_npy, write_bytes,
                     write_image, write_json, write_npy)
 from .pose import Pose
 
@@ -25,11 +25,12 @@ METADATA_FILE = "capture.json"
 
 
 def artifact_path(root, kind: str, name: str) -> Path:
-    """Where a view's depth / normals / mask lives in a capture folder."""
+    """Where a view's image / depth / normals / mask lives in a capture folder; the image name (read
+    from a model) must stay inside it (capture.files.contained)."""
     if kind == "image":
-        return Path(root) / "images" / name
+        return contained(Path(root) / "images", name, f"image name in {root}")
     folder, ext = _FOLDERS[kind]
-    return Path(root) / folder / (str(PurePosixPath(name).with_suffix("")) + ext)
+    return contained(Path(root) / folder, str(PurePosixPath(name).with_suffix("")) + ext, f"image name in {root}")
 
 
 class View:

@@ -17,11 +17,12 @@ import numpy as np
 from tqdm import tqdm
 
 from capture import CaptureError, read_capture
+from capture.files import write_bytes
 from capture.geometry import sample_bilinear
 from capture.coverage import choose_views
 from capture.mesh import Mesh, outward, read_mesh, simplify_lods, surface_error, surface_samples
 
-from .bundle import Bundle, Proxy, ReferenceView, Shell, write_bundle
+from .bundle import SOURCE_MESH, Bundle, Proxy, ReferenceView, Shell, write_bundle
 
 DEFAULT_PROXY_FACES = (500, 2000, 8000)
 _SURFACE_SAMPLES = 40_000
@@ -283,8 +284,10 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
                for n, lod in tqdm(list(zip(keys, lods)), desc="bake: proxies", disable=not progress)]
     timings["proxies"] = time.perf_counter() - t
 
+    out = Path(out)
+    write_bytes(out / SOURCE_MESH, mesh_path.read_bytes())  # inside the bundle: it moves with it, and names nothing outside
     bundle = Bundle([all_views[i] for i in chosen], proxies, level, center, radius, {
-        "source": str(source.resolve()), "source_mesh": str(mesh_path.resolve()),
+        "source": str(source.resolve()), "source_mesh": SOURCE_MESH,
         "source_triangles": len(dense.faces), **info,
         "chosen_views": [all_views[i].name for i in chosen], "surface_coverage": covered,
         "timings_s": {**{k: round(v, 3) for k, v in timings.items()},

@@ -19,13 +19,14 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from capture import Camera, CaptureError, Pose
-from capture.files import image_size, read_image, read_json, read_npy, write_json
+from capture.files import contained, image_size, read_image, read_json, read_npy, write_json
 from capture.layouts import ViewSphere
 from capture.mesh import Mesh, read_mesh
 
 FORMAT = "photoimpostor-bundle"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+SOURCE_MESH = "source_mesh.ply"  # the surface the bundle was baked from (the `mesh` baseline), in the bundle
 
 
 @dataclass
@@ -105,7 +106,12 @@ class Bundle:
 
     def source_mesh_path(self) -> Path | None:
         p = self.provenance.get("source_mesh")
-        return Path(p) if p else None
+        if not p:
+            return None
+        if self.root is None:
+            raise CaptureError("a bundle not read from a folder has no source mesh file")
+        return contained(self.root, p, f"{self.root / MANIFEST}: provenance.source_mesh (re-bake a bundle older "
+                                       "than the copy of its source mesh inside it)")
 
 
 def _camera_json(c: Camera) -> dict:
@@ -153,6 +159,21 @@ def _get(d: dict, key: str, where: str):
     return d[key]
 
 
+def _file(root: Path, d: dict, key: str, where: str) -> Path:
+    """The bundle file a manifest field names: inside the bundle, or an error naming the field."""
+    return contained(root, _get(d, key, where), f"{where}: field {key!r}")
+
+
+def _positive(value, where: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not (np.isfinite(number) and number > 0):
+        raise CaptureError(f"{where}: must be a positive finite number, got {value!r}")
+    return number
+
+
 def read_bundle(root) -> Bundle:
     """Load and validate a bundle; any missing/corrupt file or old format is named in the error."""
     root = Path(root)
@@ -177,27 +198,28 @@ def read_bundle(root) -> Bundle:
             raise CaptureError(f"{where}: invalid camera or pose ({e})") from None
         files = _get(entry, "files", where)
         h, w = camera.height, camera.width
-        color_path = root / _get(files, "color", where)
+        color_path = _file(root, files, "color", where)
         if image_size(color_path) != (w, h):
             raise CaptureError(f"{color_path}: size differs from its camera's {w}x{h}")
         color = read_image(color_path)
-        depth = read_npy(root / _get(files, "depth", where), (h, w))
-        normals = read_npy(root / _get(files, "normals", where), (h, w, 3))
+        depth = read_npy(_file(root, files, "depth", where), (h, w))
+        normals = read_npy(_file(root, files, "normals", where), (h, w, 3))
         views.append(ReferenceView(entry["name"], camera, pose, color, depth, normals))
     if not views:
         raise CaptureError(f"{mpath}: no reference views")
     proxies = []
     for i, entry in enumerate(_get(m, "proxies", str(mpath))):
         where = f"{mpath}: proxies[{i}]"
-        mesh = read_mesh(root / _get(entry, "file", where))
+        mesh = read_mesh(_file(root, entry, "file", where))
         shell = None
         if entry.get("shell"):
             sj = entry["shell"]
             try:
-                field = read_npy(root / sj["field_file"], tuple(sj["field_shape"]))
-                shell = Shell(read_mesh(root / sj["file"]), float(sj["offset"]), float(sj["inner"]), field,
-                              np.array(sj["field_origin"], dtype=np.float64), float(sj["field_spacing"]),
-                              sj["file"], sj["field_file"])
+                field = read_npy(_file(root, sj, "field_file", f"{where}: shell"), tuple(sj["field_shape"]))
+                shell = Shell(read_mesh(_file(root, sj, "file", f"{where}: shell")), float(sj["offset"]),
+                              float(sj["inner"]), field, np.array(sj["field_origin"], dtype=np.float64),
+                              _positive(sj["field_spacing"], f"{where}: shell field_spacing"), sj["file"],
+                              sj["field_file"])
             except (KeyError, TypeError) as e:
                 raise CaptureError(f"{where}: invalid shell entry ({e})") from None
         proxies.append(Proxy(entry["faces"], mesh, entry["file"], entry.get("error", {}), shell))
@@ -208,5 +230,11 @@ def read_bundle(root) -> Bundle:
     if level is not None and len(ViewSphere.octahedron(level).vertices) != len(views):
         raise CaptureError(f"{mpath}: view_sphere level {level} does not match {len(views)} views")
     bs = _get(m, "bounding_sphere", str(mpath))
-    return Bundle(views, proxies, level, np.array(bs["center"], dtype=np.float64), float(bs["radius"]),
-                  m.get("provenance", {}), root)
+    try:
+        center = np.array(bs["center"], dtype=np.float64).reshape(3)
+    except (KeyError, TypeError, ValueError):
+        raise CaptureError(f"{mpath}: bounding_sphere center must be 3 numbers") from None
+    if not np.isfinite(center).all():
+        raise CaptureError(f"{mpath}: bounding_sphere center must be finite, got {bs['center']!r}")
+    radius = _positive(bs.get("radius"), f"{mpath}: bounding_sphere radius")
+    return Bundle(views, proxies, level, center, radius, m.get("provenance", {}), root)

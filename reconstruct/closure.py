@@ -382,9 +382,7 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
 
     from capture import artifact_path, read_capture
     from capture.colmap import camera_from_pycolmap
-    from capture.files import write_image
-
-    from capture.files import read_npy
+    from capture.files import contained, read_npy, write_image
 
     from .masks import backdrop, read_given_mask, silhouette
     from .mvs import filtered_depth_path
@@ -402,7 +400,7 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
 
     def given(view):
         # SfM's copy is upright and at its working size (ingest); the capture's own otherwise
-        working = work / "sfm" / "masks" / (view.name + ".png")
+        working = contained(work / "sfm" / "masks", view.name + ".png", "image name")
         path = working if working.is_file() else artifact_path(capture_root, "mask", view.name)
         return read_given_mask(path, view.camera, sfm_cameras.get(view.name))
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from capture import CaptureError
-from capture.files import write_bytes, write_image
+from capture.files import contained, write_bytes, write_image
 
 DEFAULT_MAX_SIZE = 1600          # longest side of a working image, in pixels
 FALLBACK_FOCAL_FACTOR = 1.2      # focal = 1.2 x longest side without EXIF: COLMAP's default_focal_length_factor
@@ -74,6 +74,9 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
     _clear(images_out, masks_out)  # files of an earlier run (other names, other masks) must not linger
     masks_dir = Path(masks_dir) if masks_dir is not None and Path(masks_dir).is_dir() else None
     kept, scale, skipped, groups = [], {}, [], {}
+    for name in names:  # names from a model file: none may read or write outside the folders
+        contained(source_dir, name, "image name")
+        contained(images_out, name, "image name")
     for name in names:
         try:
             data, image = _decode(source_dir / name)

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from capture import CaptureError
+from capture import CaptureError, artifact_path
+from capture.files import contained
 
 _DENOMINATOR_EPS = 1e-6   # ZNCC: variance products below this are untextured
 _RANGE_MARGIN = 0.1       # widen the sparse depth range by this fraction each side
@@ -372,13 +373,14 @@ def _geometry(image, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def photometric_paths(work, name: str) -> tuple[Path, Path]:
     """Where dense_depth keeps a view's photometric depth and confidence (sub-folders of names kept:
     a/x.png and b/x.png are two views)."""
-    stem = Path(work) / "mvs" / str(PurePosixPath(name).with_suffix(""))
-    return stem.with_name(stem.name + ".depth.npy"), stem.with_name(stem.name + ".confidence.npy")
+    stem = str(PurePosixPath(name).with_suffix(""))
+    return (contained(Path(work) / "mvs", stem + ".depth.npy", "image name"),
+            contained(Path(work) / "mvs", stem + ".confidence.npy", "image name"))
 
 
 def filtered_depth_path(work, name: str) -> Path:
     """Where dense_depth writes a view's consistency-filtered depth (sub-folders of names kept)."""
-    return Path(work) / "mvs" / "filtered" / (str(PurePosixPath(name).with_suffix("")) + ".npy")
+    return contained(Path(work) / "mvs" / "filtered", str(PurePosixPath(name).with_suffix("")) + ".npy", "image name")
 
 
 def dense_depth(work, names: list[str], options: MvsOptions | None = None, device: torch.device | None = None,
@@ -403,7 +405,7 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
 
     def load(name):
         if name not in pictures:
-            pixels = read_image(work / "images" / name)
+            pixels = read_image(artifact_path(work, "image", name))
             pictures[name] = (pixels[..., :3].astype(np.float32) / 255) if options.color else to_gray(pixels)
         return pictures[name]
 

@@ -114,7 +114,7 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
 
     def picture(name):
         if name not in pictures:
-            pictures[name] = read_image(work / "images" / name)[..., :3].astype(np.float32) / 255
+            pictures[name] = read_image(artifact_path(work, "image", name))[..., :3].astype(np.float32) / 255
         return pictures[name]
 
     capture = read_capture(work)

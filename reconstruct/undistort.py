@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from capture import Camera, CaptureError
+from capture import Camera, CaptureError, artifact_path
 from capture.colmap import camera_from_pycolmap
 from capture.files import read_image, write_bytes, write_image
 
@@ -49,7 +49,7 @@ def undistort(images_dir, sfm_model_dir, work, progress: bool = True, max_size: 
                       disable=not progress):
         if not image.has_pose:
             continue
-        src, dst = images_dir / image.name, work / "images" / image.name
+        src, dst = contained(images_dir, image.name, "image name"), artifact_path(work, "image", image.name)
         camera, target = cameras[image.camera_id], targets[image.camera_id]
         if camera.is_pinhole and target.size == camera.size:
             write_bytes(dst, src.read_bytes())

@@ -128,3 +128,37 @@ def test_atomic_writes_leave_files_readable_like_a_plain_open(tmp_path):
         assert [p.name for p in path.parent.iterdir()] == ["report.json"]  # no temporary left behind
     finally:
         os.umask(old)
+
+
+def test_paths_read_from_files_stay_in_their_folder(tmp_path):
+    from capture.files import contained
+
+    root = tmp_path / "out"
+    root.mkdir()
+    assert contained(root, "sub/a.png", "name") == root / "sub" / "a.png"
+    for hostile in ("../a.png", "sub/../../a.png", "/etc/passwd", "C:/a.png", "a\\..\\..\\b", ""):
+        with pytest.raises(CaptureError, match="name: .* is not a relative path inside"):
+            contained(root, hostile, "name")
+    (root / "link").symlink_to(tmp_path)
+    with pytest.raises(CaptureError, match="leads outside .* symbolic link"):
+        contained(root, "link/a.png", "name")
+
+
+@pytest.mark.parametrize("name", ["../escaped.png", "/tmp/escaped_absolute.png", "sub/../../escaped.png"])
+def test_hostile_image_names_in_a_model_write_nothing_outside_the_output(tmp_path, rng, name):
+    """A model whose images.txt names a file outside the folder: reading, writing and rendering
+    refuse it by name; what was written before survives, nothing appears outside."""
+    capture = make_capture(rng, n=2)
+    out = tmp_path / "out"
+    write_capture(capture, out)
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    hostile = Capture([View(name, v.camera, v.pose, image=v.image, depth=v.depth) for v in capture][:1],
+                      Points3D(), {})
+    with pytest.raises(CaptureError, match="image name in .* is not a relative path inside"):
+        write_capture(hostile, out)
+    text = (out / "sparse" / "images.txt").read_text()
+    (out / "sparse" / "images.txt").write_text(text.replace("sub/img_0.png", name))
+    with pytest.raises(CaptureError, match="not a relative path inside"):
+        read_capture(out)[0].depth
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    assert not (tmp_path / "escaped.png").exists() and not __import__("os").path.exists("/tmp/escaped_absolute.png")

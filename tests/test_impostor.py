@@ -212,6 +212,10 @@ def test_render_stage_writes_a_capture_named_after_the_cameras(work, truth):
     (lambda b: (b / "proxy" / "lod_300.ply").write_bytes(b"ply\nformat garbage"), r"lod_300\.ply"),
     (lambda b: _edit_manifest(b, version=0), "format version 0.*re-bake"),
     (lambda b: _edit_manifest(b, format="other"), "field 'format'"),
+    (lambda b: _edit_view_file(b, "depth", "../../../etc/passwd"), r"views\[0\]: field 'depth'.*not a relative path"),
+    (lambda b: _edit_view_file(b, "color", "/etc/hostname"), r"views\[0\]: field 'color'.*not a relative path"),
+    (lambda b: _edit_manifest(b, bounding_sphere={"center": [0, 0, 0], "radius": -1}), "radius: must be a positive"),
+    (lambda b: _edit_manifest(b, bounding_sphere={"center": [0, 0, "x"], "radius": 1}), "center must be"),
 ])
 def test_damaged_bundles_fail_naming_the_file(work, tmp_path, damage, message):
     broken = tmp_path / "b"
@@ -219,6 +223,24 @@ def test_damaged_bundles_fail_naming_the_file(work, tmp_path, damage, message):
     damage(broken)
     with pytest.raises(CaptureError, match=message):
         read_bundle(broken)
+
+
+def _edit_view_file(root, kind, name):
+    m = json.loads((root / "manifest.json").read_text())
+    m["views"][0]["files"][kind] = name
+    (root / "manifest.json").write_text(json.dumps(m))
+
+
+def test_a_moved_bundle_keeps_its_source_mesh_and_names_nothing_outside_itself(work, tmp_path):
+    moved = tmp_path / "elsewhere" / "bundle"
+    shutil.copytree(work / "bundle", moved)
+    bundle = read_bundle(moved)
+    assert bundle.source_mesh_path() == moved / "source_mesh.ply"
+    camera, poses = held_out(bundle, 1)
+    assert render(bundle, camera, poses[0], "mesh").mask.mean() > 0.05
+    bundle.provenance["source_mesh"] = str(work / "capture" / "gt" / "mesh.ply")  # as bundles once stored it
+    with pytest.raises(CaptureError, match="provenance.source_mesh.*re-bake"):
+        bundle.source_mesh_path()
 
 
 def _edit_manifest(root, **fields):
