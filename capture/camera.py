@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .files import MAX_IMAGE_PIXELS
+
 # COLMAP model name -> parameter names, in COLMAP's order.
 CAMERA_MODELS: dict[str, tuple[str, ...]] = {
     "SIMPLE_PINHOLE": ("f", "cx", "cy"),
@@ -45,6 +47,8 @@ class Camera:
             raise ValueError(f"camera params must be finite, got {params.tolist()}")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
+        if int(self.width) * int(self.height) > MAX_IMAGE_PIXELS:
+            raise ValueError(f"camera size {self.width}x{self.height} exceeds the {MAX_IMAGE_PIXELS} pixel limit")
         object.__setattr__(self, "width", int(self.width))
         object.__setattr__(self, "height", int(self.height))
         object.__setattr__(self, "params", params)

@@ -15,6 +15,9 @@ class CaptureError(ValueError):
     """Invalid input data; the message names the file (and field) at fault."""
 
 
+MAX_IMAGE_PIXELS = 1 << 28  # 268 Mpx, past any camera's photo: a larger header is a decompression bomb
+
+
 def contained(root: str | os.PathLike, name: str, what: str) -> Path:
     """root / name, for a `name` read from a file (an image name in a model, a file in a manifest):
     a relative POSIX path that stays inside `root`, through symbolic links too; anything else is a
@@ -114,32 +117,40 @@ def read_json(path) -> dict:
 
 
 def read_image(path) -> np.ndarray:
-    """PNG/JPEG/... -> RGB uint8 (H, W, 3), or (H, W) for single-channel files."""
+    """PNG/JPEG/... -> RGB uint8 (H, W, 3), or (H, W) for single-channel files; the header is checked
+    against MAX_IMAGE_PIXELS before anything is decoded."""
     path = Path(path)
-    if not path.is_file():
-        raise CaptureError(f"{path}: image file not found")
+    image_size(path)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CaptureError(f"{path}: unreadable or corrupt image")
-    if img.dtype != np.uint8:
-        img = (img / np.iinfo(img.dtype).max * 255 + 0.5).astype(np.uint8)
+    if img.dtype == np.uint16:  # in integers: a float64 copy of a large 16-bit image is 4x its size
+        img = ((img.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise CaptureError(f"{path}: {img.dtype} pixels; 8- or 16-bit images only")
     if img.ndim == 3:
         img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
     return img
 
 
 def image_size(path) -> tuple[int, int]:
-    """(width, height) from the file header only."""
+    """(width, height) from the file header only; more than MAX_IMAGE_PIXELS is an error."""
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
     if not path.is_file():
         raise CaptureError(f"{path}: image file not found")
+    Image.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS  # PIL's own bomb check (warns past it, raises past twice)
     try:
         with Image.open(path) as im:
-            return im.size
-    except (UnidentifiedImageError, OSError) as e:
+            width, height = im.size
+    except Image.DecompressionBombError as e:
+        raise CaptureError(f"{path}: too many pixels ({e})") from None
+    except (UnidentifiedImageError, OSError, SyntaxError) as e:
         raise CaptureError(f"{path}: unreadable or corrupt image ({e})") from None
+    if width * height > MAX_IMAGE_PIXELS:
+        raise CaptureError(f"{path}: {width}x{height} pixels, more than the {MAX_IMAGE_PIXELS} allowed")
+    return width, height
 
 
 def check_npy(path, shape: tuple[int, ...], dtype=np.float32) -> None:

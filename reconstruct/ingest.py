@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from capture import CaptureError
-from capture.files import contained, write_bytes, write_image
+from capture.files import MAX_IMAGE_PIXELS, contained, write_bytes, write_image
 
 DEFAULT_MAX_SIZE = 1600          # longest side of a working image, in pixels
 FALLBACK_FOCAL_FACTOR = 1.2      # focal = 1.2 x longest side without EXIF: COLMAP's default_focal_length_factor
@@ -118,12 +118,17 @@ def _decode(path: Path):
     data = path.read_bytes()
     if not data:
         raise _Unreadable("empty file")
+    Image.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS
     try:
         image = Image.open(io.BytesIO(data))
+        if image.size[0] * image.size[1] > MAX_IMAGE_PIXELS:  # before decoding a byte of it
+            raise _Unreadable(f"{image.size[0]}x{image.size[1]} pixels, more than the {MAX_IMAGE_PIXELS} allowed")
         image.load()
     except UnidentifiedImageError as e:
         raise _Unreadable(f"not an image ({e})") from None
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+    except Image.DecompressionBombError as e:
+        raise _Unreadable(f"too many pixels ({e})") from None
+    except (OSError, SyntaxError, ValueError) as e:
         raise _Unreadable(f"truncated or corrupt image ({e})") from None
     return data, image
 
@@ -181,7 +186,7 @@ def _write_working_mask(masks_dir: Path, name: str, stored_size: tuple[int, int]
         try:
             with Image.open(path) as opened:
                 mask = opened.convert("L")
-        except (UnidentifiedImageError, OSError, SyntaxError) as e:
+        except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as e:
             raise CaptureError(f"{path}: unreadable or corrupt mask ({e})") from None
         if mask.size != stored_size:
             raise CaptureError(f"{path}: mask is {mask.size[0]}x{mask.size[1]}, its image {name} is "

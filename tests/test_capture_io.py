@@ -6,7 +6,7 @@ from capture import (Camera, Capture, CaptureError, Pose, View, from_pycolmap, r
                      write_capture)
 from capture.colmap import Points3D
 from capture.files import write_npy
-from conftest import random_rotation
+from conftest import png_header_claiming, random_rotation
 
 
 def make_capture(rng, n=5, w=32, h=24) -> Capture:
@@ -162,3 +162,31 @@ def test_hostile_image_names_in_a_model_write_nothing_outside_the_output(tmp_pat
         read_capture(out)[0].depth
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
     assert not (tmp_path / "escaped.png").exists() and not __import__("os").path.exists("/tmp/escaped_absolute.png")
+
+
+@pytest.mark.parametrize("side", [20_000, 40_000])  # past the limit; past twice it (PIL's own bomb error)
+def test_decompression_bombs_are_refused_from_the_header(tmp_path, side):
+    import warnings
+
+    from capture.files import image_size, read_image
+
+    bomb = tmp_path / "bomb.png"
+    bomb.write_bytes(png_header_claiming(side, side))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # PIL warns before our check refuses
+        for reader in (image_size, read_image):
+            with pytest.raises(CaptureError, match=r"bomb\.png: .*(too many pixels|more than the)"):
+                reader(bomb)
+    with pytest.raises(ValueError, match="exceeds the .* pixel limit"):
+        Camera.pinhole(1000.0, 1000.0, side / 2, side / 2, side, side)
+
+
+def test_sixteen_bit_images_read_as_eight_bit_without_a_float_copy(tmp_path):
+    import cv2
+
+    from capture.files import read_image
+
+    deep = np.array([[0, 257, 32896, 65535]], np.uint16)
+    cv2.imwrite(str(tmp_path / "deep.png"), deep)
+    image = read_image(tmp_path / "deep.png")
+    assert image.dtype == np.uint8 and image.tolist() == [[0, 1, 128, 255]]

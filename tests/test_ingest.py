@@ -10,6 +10,7 @@ from PIL import Image
 from capture import CaptureError
 from capture.files import read_image
 from reconstruct.ingest import FALLBACK_FOCAL_FACTOR, ingest, working_size
+from conftest import png_header_claiming
 
 EXIF_IFD, ORIENTATION, MAKE, MODEL = 0x8769, 0x0112, 0x010F, 0x0110
 FOCAL_35MM, FOCAL_MM, FOCAL_PLANE_X, FOCAL_PLANE_UNIT = 0xA405, 0x920A, 0xA20E, 0xA210
@@ -84,11 +85,13 @@ def test_truncated_and_non_image_files_are_skipped_with_their_reason(tmp_path):
     good = _photo(src / "good.jpg", (256, 192))
     (src / "truncated.jpg").write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
     (src / "notes.jpg").write_text("not a photo\n")
-    working = ingest(src, ["good.jpg", "truncated.jpg", "notes.jpg"], tmp_path / "sfm")
+    (src / "bomb.png").write_bytes(png_header_claiming(40_000, 40_000))
+    working = ingest(src, ["good.jpg", "truncated.jpg", "notes.jpg", "bomb.png"], tmp_path / "sfm")
     assert working.names == ["good.jpg"]
     reasons = {s["name"]: s["reason"] for s in working.skipped}
     assert reasons["truncated.jpg"].startswith("truncated or corrupt image")
     assert reasons["notes.jpg"].startswith("not an image")
+    assert reasons["bomb.png"].startswith("too many pixels")
     with pytest.raises(CaptureError, match="truncated.jpg: truncated or corrupt"):
         ingest(src, ["good.jpg", "truncated.jpg"], tmp_path / "strict", strict=True)
 
