@@ -110,7 +110,8 @@ def _fill_from(result: RenderResult, fallback: RenderResult) -> None:
 
 def _supersampled(bundle, camera, pose, method, options, backend) -> RenderResult:
     """Box-filtered color over s x s samples (premultiplied by coverage, as the references are);
-    the mask is the majority of samples; depth, source and weights from each block's first sample."""
+    the mask is the majority of samples; depth, source and weights from each block's first sample;
+    normals averaged over the covered samples, shadow where most covered samples are shadowed."""
     s = options.supersample
     big = render(bundle, camera.scaled(s), pose, method, replace(options, supersample=1), backend)
     h, w = camera.height, camera.width
@@ -124,10 +125,17 @@ def _supersampled(bundle, camera, pose, method, options, backend) -> RenderResul
     depth_first = blocks(big.depth)[first]
     depth_any = np.where(blocks(big.mask), blocks(big.depth), np.inf).min(axis=(1, 3))
     depth = np.where(covered, np.where(depth_first > 0, depth_first, depth_any), 0).astype(np.float32)
+    samples = np.maximum(blocks(big.mask).sum(axis=(1, 3)), 1)
+    normals = shadow = None
+    if big.normals is not None:
+        normals = (blocks(big.normals * big.mask[..., None]).sum(axis=(1, 3)) / samples[..., None]
+                   * covered[..., None]).astype(np.float32)
+    if big.shadow is not None:
+        shadow = covered & (blocks(big.shadow & big.mask).sum(axis=(1, 3)) * 2 > samples)
     return RenderResult(np.where(covered[..., None], color, 0).astype(np.float32), depth,
                         np.where(covered, blocks(big.source)[first], -1).astype(np.int16),
                         blocks(big.weights)[first] * covered[..., None], big.view_ids,
-                        {**big.timings_ms, "supersample": s})
+                        {**big.timings_ms, "supersample": s}, normals, shadow)
 
 
 def _relit(bundle, camera, pose, method, options, backend) -> RenderResult:

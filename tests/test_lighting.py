@@ -69,6 +69,20 @@ def test_shadows_of_the_reconstructed_relief_match_ray_casting(scene):
         assert agreement > 0.85
 
 
+def test_supersampled_relit_frames_keep_their_normals_and_shadows(scene):
+    _, bundle, lit = scene
+    view = lit[0]
+    one = render(bundle, view.camera, view.pose, "perpixel", RenderOptions(light=LIGHT))
+    four = render(bundle, view.camera, view.pose, "perpixel", RenderOptions(light=LIGHT, supersample=2))
+    assert four.normals is not None and four.shadow is not None
+    both = one.mask & four.mask
+    cos = np.einsum("nc,nc->n", one.normals[both], four.normals[both]) / (
+        np.linalg.norm(one.normals[both], axis=1) * np.linalg.norm(four.normals[both], axis=1) + 1e-12)
+    assert np.median(cos) > 0.99
+    assert (one.shadow[both] == four.shadow[both]).mean() > 0.9 and four.shadow[both].any()
+    assert not four.shadow[~four.mask].any() and not four.normals[~four.mask].any()
+
+
 def test_unlit_frames_skip_normals_and_the_shadow_pass(scene):
     _, bundle, lit = scene
     view = lit[0]
