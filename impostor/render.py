@@ -4,6 +4,8 @@ Methods: vdtm (§2.2, barycentric on the view sphere or angle/ULR weights, visib
 perpixel (§4.3, closest back-projected reference point), refine (ray march from a conservative
 shell against the reference depth maps, fig. 4.14), mesh (the source mesh, the baseline).
 Backends: 'gl' (moderngl shaders, float32 targets) and 'cpu' (numpy reference, float64).
+Both render in the bundle's centred frame (`centred`): float32 keeps its precision for an object of
+any size at any distance from the origin (1e-3 units across, 1e5 units away).
 """
 from __future__ import annotations
 
@@ -43,8 +45,34 @@ def source_mesh(bundle: Bundle):
         path = bundle.source_mesh_path()
         if path is None:
             raise ValueError("this bundle records no source mesh; the 'mesh' baseline needs one")
-        cache["mesh"] = read_mesh(path)
+        cache["mesh"] = _translated(read_mesh(path), -bundle.__dict__.get("_frame_offset", np.zeros(3)))
     return cache["mesh"]
+
+
+def _translated(mesh, by: np.ndarray):
+    return replace(mesh, vertices=mesh.vertices + by)
+
+
+def _shifted(pose: Pose, offset: np.ndarray) -> Pose:
+    """The same camera in a frame whose origin is `offset` (world): x = R (X' + offset) + t."""
+    return Pose(pose.R, pose.t + pose.R @ offset)
+
+
+def centred(bundle: Bundle) -> Bundle:
+    """The bundle in a frame translated to its centre (made once, float64): what the backends render.
+    Depth is camera z and normals are directions, so nothing a render returns moves with the frame."""
+    offset = np.asarray(bundle.center, dtype=np.float64)
+    if not offset.any() or "_frame_offset" in bundle.__dict__:
+        return bundle
+    if "_centred" not in bundle.__dict__:
+        proxies = [replace(p, mesh=_translated(p.mesh, -offset), shell=None if p.shell is None else replace(
+            p.shell, mesh=_translated(p.shell.mesh, -offset), field_origin=p.shell.field_origin - offset))
+            for p in bundle.proxies]
+        frame = replace(bundle, views=[replace(v, pose=_shifted(v.pose, offset)) for v in bundle.views],
+                        proxies=proxies, center=np.zeros(3))
+        frame.__dict__["_frame_offset"] = offset
+        bundle.__dict__["_centred"] = frame
+    return bundle.__dict__["_centred"]
 
 
 def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
@@ -57,6 +85,8 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
     if backend not in ("gl", "cpu"):
         raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
     options = resolved(bundle, options)
+    if "_frame_offset" not in bundle.__dict__:
+        pose, bundle = _shifted(pose, np.asarray(bundle.center, dtype=np.float64)), centred(bundle)
     if options.supersample > 1:
         return _supersampled(bundle, camera, pose, method, options, backend)
     if options.light is not None:

@@ -10,7 +10,7 @@ from impostor.bundle import read_bundle
 from impostor.glbackend import gl_renderer
 from impostor.methods import RenderOptions
 from impostor.metrics import compare
-from impostor.render import render
+from impostor.render import centred, render
 from photoimpostor.bench_impostor import held_out_model
 from sample_synthetic.render import Shading
 from sample_synthetic.synth import SynthSettings, synthesize
@@ -89,7 +89,7 @@ def test_unlit_frames_skip_normals_and_the_shadow_pass(scene):
     fresh = read_bundle(bundle.root)
     r = render(fresh, view.camera, view.pose, "perpixel")
     assert r.shadow is None and r.normals is None
-    assert "normals" not in gl_renderer(fresh)._cache  # the normal maps were never uploaded
+    assert "normals" not in gl_renderer(centred(fresh))._cache  # the normal maps were never uploaded
     r = render(fresh, view.camera, view.pose, "perpixel", RenderOptions(light=LIGHT, shadows=False))
     assert r.normals is not None and not r.shadow.any()
 
