@@ -70,3 +70,60 @@ def test_scale_and_offset_do_not_change_the_image(unit, case, method):
             assert np.abs(r.color[both] - reference.color[both]).mean() < 0.2 / 255, backend
             rel = np.abs(r.depth[both] / scale - reference.depth[both]) / reference.depth[both]
             assert np.median(rel) < 1e-5, backend
+
+
+@pytest.mark.parametrize("where", ["on a reference (octahedron vertex)", "on an edge midpoint", "on a face centre"])
+def test_degenerate_barycentrics_on_the_view_sphere(unit, where):
+    bundle, camera, _ = unit
+    sphere = ViewSphere.octahedron(1)
+    a, b, c = sphere.vertices[sphere.faces[0]]
+    direction = {"on a reference (octahedron vertex)": a, "on an edge midpoint": a + b,
+                 "on a face centre": a + b + c}[where]
+    pose = poses_from_directions(direction[None] / np.linalg.norm(direction), frame_distance(bundle.radius, camera),
+                                 bundle.center)[0]
+    bary = render(bundle, camera, pose, "vdtm", RenderOptions(proxy_faces=1500, vdtm_weights="barycentric"))
+    chosen = render(bundle, camera, pose, "perpixel", RenderOptions(proxy_faces=1500))
+    assert np.isfinite(bary.color).all() and np.isfinite(bary.weights).all()
+    weights = bary.weights[bary.mask]
+    assert np.allclose(weights.sum(-1), 1, atol=1e-3) and (weights >= 0).all()  # half-float targets
+    both = bary.mask & chosen.mask
+    assert both.sum() > 0.95 * (bary.mask | chosen.mask).sum()
+    assert np.abs(bary.color[both] - chosen.color[both]).mean() < 8 / 255  # a blend against one view
+
+
+@pytest.mark.parametrize("fov_deg", [1.0, 150.0], ids=["telephoto 1 deg", "wide 150 deg"])
+def test_extreme_focal_lengths_render_the_same_in_gl_and_on_the_cpu(unit, fov_deg):
+    bundle, _, poses = unit
+    camera = Camera.from_fov(SIZE, SIZE, fov_deg)
+    direction = poses[0].center - bundle.center
+    pose = poses_from_directions(direction[None] / np.linalg.norm(direction), frame_distance(bundle.radius, camera),
+                                 bundle.center)[0]  # from near for the wide lens, from 136 radii for the long one
+    for method in ("perpixel", "refine"):
+        g = render(bundle, camera, pose, method, RenderOptions(proxy_faces=1500), "gl")
+        c = render(bundle, camera, pose, method, RenderOptions(proxy_faces=1500), "cpu")
+        both = g.mask & c.mask
+        assert g.mask.mean() > 0.02 and both.sum() > 0.99 * (g.mask | c.mask).sum(), method
+        assert np.abs(g.color[both] - c.color[both]).mean() < 1 / 255, method
+
+
+def test_duplicate_references_and_hostile_depth_values_stay_finite(unit):
+    """An exactly duplicated view, one depth map with holes, one with huge values: no NaN, and the
+    duplicate (which takes a candidate's place) changes the image within a bound."""
+    bundle, camera, poses = unit
+    duplicated = replace(bundle, views=bundle.views + [bundle.views[0]], view_sphere_level=None)
+    hostile_views = [replace(v, depth=v.depth.copy()) for v in bundle.views]
+    hostile_views[1].depth[::3, ::3] = 0                                 # holes
+    hostile_views[2].depth[hostile_views[2].depth > 0] *= np.float32(1e20)  # far beyond anything
+    hostile = replace(bundle, views=hostile_views)
+    for method in ("vdtm", "perpixel", "refine"):
+        options = RenderOptions(proxy_faces=1500, vdtm_weights="ulr")
+        base = render(replace(bundle, view_sphere_level=None), camera, poses[0], method, options)
+        dup = render(duplicated, camera, poses[0], method, options)
+        both = dup.mask & base.mask
+        print(f"{method}: duplicate view: IoU {both.sum() / (dup.mask | base.mask).sum():.4f}, "
+              f"mean |difference| {255 * np.abs(dup.color[both] - base.color[both]).mean():.2f}/255")
+        assert np.isfinite(dup.color).all() and both.sum() > 0.98 * (dup.mask | base.mask).sum()
+        assert np.abs(dup.color[both] - base.color[both]).mean() < 3 / 255, method
+        for backend in ("gl", "cpu"):
+            r = render(hostile, camera, poses[0], method, options, backend)
+            assert np.isfinite(r.color).all() and np.isfinite(r.depth).all() and r.mask.mean() > 0.05, (method, backend)
