@@ -13,6 +13,8 @@ from capture import Pose
 from .bundle import Bundle
 
 _ANGLE_EPS = 1e-6  # radians: a candidate this close to the virtual direction takes all the weight
+_SAME_PLACE = 0.01   # of the distance to the object: a view this close to a nearer-ranked one ...
+_SAME_AXIS_DEG = 1.0 # ... looking the same way is a retake of it and takes no candidate's place
 
 
 def nearest_by_angle(bundle: Bundle, pose: Pose, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -23,7 +25,7 @@ def nearest_by_angle(bundle: Bundle, pose: Pose, k: int) -> tuple[np.ndarray, np
     dirs = bundle.view_centers() - bundle.center
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     angles = np.arccos(np.clip(dirs @ d, -1, 1))
-    order = np.argsort(angles, kind="stable")
+    order = _without_retakes(bundle, np.argsort(angles, kind="stable"))
     k = min(k, len(order))
     ids = order[:k]
     a = angles[ids]
@@ -33,6 +35,20 @@ def nearest_by_angle(bundle: Bundle, pose: Pose, k: int) -> tuple[np.ndarray, np
     else:
         w = np.maximum(1 - a / max(thresh, 1e-12), 0) / a
     return ids, w / w.sum()
+
+
+def _without_retakes(bundle: Bundle, order: np.ndarray) -> np.ndarray:
+    """`order` without the views shot again from (almost) the place and direction of one before them
+    (an exact duplicate, templeSparseRing's 0001 and 0011): they would add a candidate and no view."""
+    centres = bundle.view_centers()
+    axes = np.array([v.pose.axis for v in bundle.views])
+    scale = np.linalg.norm(centres - bundle.center, axis=1)
+    kept = []
+    for i in order:
+        if not any(np.linalg.norm(centres[i] - centres[j]) < _SAME_PLACE * scale[j]
+                   and axes[i] @ axes[j] > np.cos(np.radians(_SAME_AXIS_DEG)) for j in kept):
+            kept.append(i)
+    return np.array(kept, dtype=np.int64)
 
 
 def candidate_views(bundle: Bundle, pose: Pose, k: int = 3) -> tuple[np.ndarray, np.ndarray]:

@@ -108,7 +108,7 @@ def test_extreme_focal_lengths_render_the_same_in_gl_and_on_the_cpu(unit, fov_de
 
 def test_duplicate_references_and_hostile_depth_values_stay_finite(unit):
     """An exactly duplicated view, one depth map with holes, one with huge values: no NaN, and the
-    duplicate (which takes a candidate's place) changes the image within a bound."""
+    duplicate (a retake: it takes no candidate's place) changes nothing."""
     bundle, camera, poses = unit
     duplicated = replace(bundle, views=bundle.views + [bundle.views[0]], view_sphere_level=None)
     hostile_views = [replace(v, depth=v.depth.copy()) for v in bundle.views]
@@ -119,11 +119,7 @@ def test_duplicate_references_and_hostile_depth_values_stay_finite(unit):
         options = RenderOptions(proxy_faces=1500, vdtm_weights="ulr")
         base = render(replace(bundle, view_sphere_level=None), camera, poses[0], method, options)
         dup = render(duplicated, camera, poses[0], method, options)
-        both = dup.mask & base.mask
-        print(f"{method}: duplicate view: IoU {both.sum() / (dup.mask | base.mask).sum():.4f}, "
-              f"mean |difference| {255 * np.abs(dup.color[both] - base.color[both]).mean():.2f}/255")
-        assert np.isfinite(dup.color).all() and both.sum() > 0.98 * (dup.mask | base.mask).sum()
-        assert np.abs(dup.color[both] - base.color[both]).mean() < 3 / 255, method
+        assert np.array_equal(dup.color, base.color) and np.array_equal(dup.depth, base.depth), method
         for backend in ("gl", "cpu"):
             r = render(hostile, camera, poses[0], method, options, backend)
             assert np.isfinite(r.color).all() and np.isfinite(r.depth).all() and r.mask.mean() > 0.05, (method, backend)
