@@ -39,7 +39,9 @@ _PLANE_CORE = 1 / 3       # of the band: the points whose colours model the supp
 _FOOTPRINT_PERCENTILE = 95  # footprint (this percentile of the in-plane distances of the points above it)
 _PLANE_COLOUR_SHARE = 0.8 # the support's colour spread: this percentile of the core's distances to its median
 _PLANE_KEY_FACTOR = 2.0   # a pixel in the band is the support's within this many spreads of its colour ...
-_PLANE_KEY_MIN = 0.08     # ... and at least this distance (RGB in [0, 1])
+_PLANE_KEY_MIN = 0.08     # ... and at least this distance (RGB in [0, 1]);
+_PLANE_KEY_MAX = 0.5      # a wider key tells nothing apart (a forest floor, as varied as the trunk on it):
+                          # such a plane is not used (on monstree it sliced through the trunk's foot)
 _PLANE_MIN_SHARE = 0.08   # a support holds at least this share of the depth points ...
 _PLANE_MAX_BEYOND = 0.05  # ... and at most this share lies beyond it (a floor hides what is under it)
 _PLANE_MIN_ABOVE = 0.05   # ... and at least this share on the cameras' side (the object)
@@ -152,7 +154,8 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
     centre (M, 3) at least _PLANE_CLEARANCE of the extent on one side, the one holding the most points
     (N, 3) within the band, less _BEYOND_PENALTY times those beyond it; kept if it holds at least
     _PLANE_MIN_SHARE of them, hides at most _PLANE_MAX_BEYOND and leaves _PLANE_MIN_ABOVE for the
-    object. A sphere of cameras around the object (no support) leaves no one-sided plane through it.
+    object, and, with colours, if they tell the support from the object (a key within _PLANE_KEY_MAX).
+    A sphere of cameras around the object (no support) leaves no one-sided plane through it.
     The support's colour is modelled on the colours (N, 3) of the points nearest the plane outside
     the object's footprint (the object's bottom lies in the band too, often as much of it)."""
     rng = np.random.default_rng(0)
@@ -205,7 +208,10 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
         colour = np.median(colours[core], axis=0)
         spread = np.percentile(np.linalg.norm(colours[core] - colour, axis=1), 100 * _PLANE_COLOUR_SHARE)
         key = max(_PLANE_KEY_FACTOR * float(spread), _PLANE_KEY_MIN)
-    plane = SupportPlane(normal, offset, band, colour, key or 0.0)
+        if key > _PLANE_KEY_MAX:
+            return None, {"found": False, "reason": f"its colours (key {key:.2f}) do not tell it from the object",
+                          **figures}
+    plane = SupportPlane(normal, offset, band, colour, 0.0 if key is None else key)
     return plane, {"found": True, **plane.to_dict(), **figures}
 
 
