@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from capture import Camera, CaptureError, artifact_path
 from capture.colmap import camera_from_pycolmap
-from capture.files import read_image, write_bytes, write_image
+from capture.files import contained, read_image, write_bytes, write_image
 
 from .sfm import write_reconstruction
 
