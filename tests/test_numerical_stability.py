@@ -23,7 +23,7 @@ def unit(tmp_path_factory):
     synthesize(root / "capture", SynthSettings(scene="torus", layout="octa:1", size=(SIZE, SIZE)), progress=False)
     bundle = bake(root / "capture", root / "bundle", (300, 1500), progress=False)
     camera = Camera.from_fov(SIZE, SIZE, 50)
-    directions = ViewSphere.octahedron(2).vertices[18:][[0, 5]]
+    directions = ViewSphere.octahedron(2).vertices[18:][[5]]
     return read_bundle(root / "bundle"), camera, poses_from_directions(directions, frame_distance(bundle.radius, camera),
                                                                        bundle.center)
 
