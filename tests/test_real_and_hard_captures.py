@@ -38,11 +38,6 @@ def test_room_background_masks_are_estimated_and_proxies_closed(tmp_path):
     assert masks["iou_min"] > 0.9
 
 
-@pytest.mark.xfail(strict=False, reason="known gap (issue 8), not strict as SfM on photos is not bitwise "
-                   "repeatable: from 6 depth views the temple's closed surface (1.5M "
-                   "triangles, noisy) decimates into self-intersections and its coarse re-extractions are not "
-                   "manifold, so the 500 and 2000 levels are rejected; from all 16 views (photoimpostor run) every "
-                   "level is closed")
 def test_temple_photographs_give_closed_proxies_and_masks(shared_data, tmp_path):
     temple = shared_data / "middlebury" / "templeSparseRing"
     work = tmp_path / "temple"
@@ -50,6 +45,9 @@ def test_temple_photographs_give_closed_proxies_and_masks(shared_data, tmp_path)
     assert report["registered"] == 16
     closure = report["stages"]["closure"]["statistics"]
     assert closure["masks"] == "estimate" and closure["backdrop_views"] == 6  # the black sheet is found
+    # and the dark cloth the temple stands on, carved away (it was closed with the temple, and its
+    # inflated, noisy surface decimated into self-intersections)
+    assert closure["support_plane"]["found"]
     _assert_every_level_closed(work)
     from capture import read_capture
 
