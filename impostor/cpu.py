@@ -213,8 +213,10 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
     P = rays.origin + t[hit, None] * rays.dirs[hit]
     pix = camera.pixel_centers().reshape(-1, 2)[hit]
     refs = _refs(bundle, ids)
-    W, Pbest, uv, covered = _closest_reference_points(P, pix, refs, camera, pose, options)
+    W, points, uvs, found = _closest_reference_points(P, pix, refs, camera, pose, options)
     best = np.argmax(W, axis=1)
+    rows = np.arange(len(P))
+    Pbest, uv, covered = points[best, rows], uvs[best, rows], found[best, rows]
     dirs = rays.dirs[hit]
     for j, ref in enumerate(refs):
         sel = np.flatnonzero(covered & (best == j))
@@ -229,13 +231,10 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
         W = ulr_weights(np.stack([_angles(P, r.C, pose.center) for r in refs], 1))
         color *= W[np.arange(len(P)), best][:, None]
         for j, ref in enumerate(refs):
-            q, _ = ref.project(P)
-            d = ref.depth_at(ref.taps(q))
-            found = np.isfinite(d)
-            Pj = ref.unproject(q, np.nan_to_num(d, nan=1.0))
-            Pj[found], q[found] = _slide(ref, rays.origin, dirs[found], pose, Pj[found], q[found],
-                                         options.perpixel_iterations)
-            agrees = found & (np.abs((Pj @ pose.R.T + pose.t)[:, 2] - z) < blend) & (best != j)
+            Pj, q = points[j].copy(), uvs[j].copy()
+            Pj[found[j]], q[found[j]] = _slide(ref, rays.origin, dirs[found[j]], pose, Pj[found[j]], q[found[j]],
+                                               options.perpixel_iterations)
+            agrees = found[j] & (np.abs((Pj @ pose.R.T + pose.t)[:, 2] - z) < blend) & (best != j)
             W[~agrees & (best != j), j] = 0
             color[agrees] += W[agrees, j, None] * ref.attributes(ref.taps(q[agrees]), options.bicubic)
         total = W.sum(1)
@@ -262,7 +261,8 @@ def _slide(ref, origin, dirs, pose, point, uv, iterations):
 
 def _closest_reference_points(P, pix, refs, camera, pose, options):
     """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P.
-    Returns one-hot weights (N, K), P_best, its pixel in the chosen view, and validity."""
+    Returns one-hot weights (N, K), and every candidate's P_i (K, N, 3), its pixel (K, N, 2) and
+    whether its depth was valid (K, N)."""
     dist, points, uvs = [], [], []
     for ref in refs:
         uv, _ = ref.project(P)
@@ -280,12 +280,9 @@ def _closest_reference_points(P, pix, refs, camera, pose, options):
         points.append(Pi)
         uvs.append(uv)
     D = np.stack(dist, 1)
-    best = np.argmin(D, axis=1)
-    rows = np.arange(len(P))
-    covered = np.isfinite(D[rows, best])
     W = np.zeros((len(P), len(refs)))
-    W[rows, best] = 1.0
-    return W, np.stack(points)[best, rows], np.stack(uvs)[best, rows], covered
+    W[np.arange(len(P)), np.argmin(D, axis=1)] = 1.0
+    return W, np.stack(points), np.stack(uvs), np.isfinite(D).T
 
 
 def _occupied(X, refs, eps):

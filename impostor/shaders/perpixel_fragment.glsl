@@ -6,14 +6,19 @@ uniform float u_blend;            // beyond the thesis: blend the candidates who
 in vec3 v_world;
 in float v_z;
 
-int closest(vec3 P, out vec3 point, out vec2 uv) {
+// The candidate whose back-projected point is closest to P; every candidate's point and pixel are
+// kept (found[i] false where its depth is invalid) for the blend.
+int closest(vec3 P, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CANDIDATES], out bool found[MAX_CANDIDATES]) {
     float best_e = 1e30;
     int best = -1;
     for (int i = 0; i < u_count; ++i) {
         vec3 q = ref_project(i, P);
         float d = ref_depth(i, ref_taps(q.xy));
-        if (d <= 0.0) continue;
+        found[i] = d > 0.0;
+        if (!found[i]) continue;
         vec3 Pi = ref_unproject(i, q.xy, d);
+        points[i] = Pi;
+        uvs[i] = q.xy;
         float e;
         if (u_screen_selection) {
             vec3 x = u_R * Pi + u_t;
@@ -21,7 +26,7 @@ int closest(vec3 P, out vec3 point, out vec2 uv) {
         } else {
             e = length(Pi - P);
         }
-        if (e < best_e) { best_e = e; best = i; point = Pi; uv = q.xy; }
+        if (e < best_e) { best_e = e; best = i; }
     }
     return best;
 }
@@ -38,10 +43,13 @@ void slide(int i, vec3 dir, inout vec3 point, inout vec2 uv) {
 }
 
 void main() {
-    vec3 point;
-    vec2 uv;
-    int best = closest(v_world, point, uv);
+    vec3 points[MAX_CANDIDATES];
+    vec2 uvs[MAX_CANDIDATES];
+    bool found[MAX_CANDIDATES];
+    int best = closest(v_world, points, uvs, found);
     if (best < 0) { write_empty(); return; }
+    vec3 point = points[best];
+    vec2 uv = uvs[best];
     vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
     slide(best, dir, point, uv);
     float w[MAX_CANDIDATES];
@@ -56,12 +64,11 @@ void main() {
         normal *= w[best];
         for (int i = 0; i < u_count; ++i) {
             if (i == best) continue;
-            vec3 q = ref_project(i, v_world);
-            float d = ref_depth(i, ref_taps(q.xy));
-            vec3 Pi = ref_unproject(i, q.xy, d);
-            vec2 uvi = q.xy;
-            if (d > 0.0) slide(i, dir, Pi, uvi);
-            if (d <= 0.0 || abs(virtual_z(Pi) - z) >= u_blend) { w[i] = 0.0; continue; }
+            if (!found[i]) { w[i] = 0.0; continue; }
+            vec3 Pi = points[i];
+            vec2 uvi = uvs[i];
+            slide(i, dir, Pi, uvi);
+            if (abs(virtual_z(Pi) - z) >= u_blend) { w[i] = 0.0; continue; }
             Taps ti = ref_taps(uvi);
             color += w[i] * ref_color(i, ti);
             normal += w[i] * ref_normal(i, ti);
