@@ -133,14 +133,23 @@ def read_image(path) -> np.ndarray:
     return img
 
 
+def pil_image():
+    """PIL's Image module with its own bomb check set to MAX_IMAGE_PIXELS (it warns past it and
+    raises past twice it): every PIL reader of the project opens images through this."""
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS
+    return Image
+
+
 def image_size(path) -> tuple[int, int]:
     """(width, height) from the file header only; more than MAX_IMAGE_PIXELS is an error."""
-    from PIL import Image, UnidentifiedImageError
+    from PIL import UnidentifiedImageError
 
+    Image = pil_image()
     path = Path(path)
     if not path.is_file():
         raise CaptureError(f"{path}: image file not found")
-    Image.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS  # PIL's own bomb check (warns past it, raises past twice)
     try:
         with Image.open(path) as im:
             width, height = im.size

@@ -19,7 +19,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from capture import Camera, CaptureError, Pose
-from capture.files import contained, image_size, read_image, read_json, read_npy, write_json
+from capture.files import contained, read_image, read_json, read_npy, write_json
 from capture.layouts import ViewSphere
 from capture.mesh import Mesh, read_mesh
 
@@ -199,9 +199,9 @@ def read_bundle(root) -> Bundle:
         files = _get(entry, "files", where)
         h, w = camera.height, camera.width
         color_path = _file(root, files, "color", where)
-        if image_size(color_path) != (w, h):
+        color = read_image(color_path)  # its header is checked before it is decoded
+        if color.shape[:2] != (h, w):
             raise CaptureError(f"{color_path}: size differs from its camera's {w}x{h}")
-        color = read_image(color_path)
         depth = read_npy(_file(root, files, "depth", where), (h, w))
         normals = read_npy(_file(root, files, "normals", where), (h, w, 3))
         views.append(ReferenceView(entry["name"], camera, pose, color, depth, normals))

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from capture import CaptureError
-from capture.files import MAX_IMAGE_PIXELS, contained, write_bytes, write_image
+from capture.files import MAX_IMAGE_PIXELS, contained, pil_image, write_bytes, write_image
 
 DEFAULT_MAX_SIZE = 1600          # longest side of a working image, in pixels
 FALLBACK_FOCAL_FACTOR = 1.2      # focal = 1.2 x longest side without EXIF: COLMAP's default_focal_length_factor
@@ -111,14 +111,14 @@ class _Unreadable(Exception):
 
 def _decode(path: Path):
     """The file's bytes and its fully decoded image (PIL): a truncated file fails here, not in SIFT."""
-    from PIL import Image, UnidentifiedImageError
+    from PIL import UnidentifiedImageError
 
     if not path.is_file():
         raise _Unreadable("file not found")
     data = path.read_bytes()
     if not data:
         raise _Unreadable("empty file")
-    Image.MAX_IMAGE_PIXELS = MAX_IMAGE_PIXELS
+    Image = pil_image()
     try:
         image = Image.open(io.BytesIO(data))
         if image.size[0] * image.size[1] > MAX_IMAGE_PIXELS:  # before decoding a byte of it
@@ -177,8 +177,9 @@ def _write_working_mask(masks_dir: Path, name: str, stored_size: tuple[int, int]
                         size: tuple[int, int], out_dir: Path) -> None:
     """COLMAP's mask for `name`: <name>.png, 0 = no features there. A view without a mask gets an
     all-white one: COLMAP drops an image whose mask file is missing."""
-    from PIL import Image, UnidentifiedImageError
+    from PIL import UnidentifiedImageError
 
+    Image = pil_image()
     path = masks_dir / (Path(name).stem + ".png")
     if not path.is_file():
         mask = Image.new("L", stored_size, 255)
