@@ -87,7 +87,7 @@ def write_npy(path, array: np.ndarray) -> Path:
 def write_image(path, image: np.ndarray) -> Path:
     """RGB(A) or single-channel uint8/uint16 image, encoded by the path's extension (atomic).
 
-    PNG is lossless; JPEG is written at quality 95.
+    PNG and WebP are lossless; JPEG is written at quality 95.
     """
     path = Path(path)
     img = np.asarray(image)
@@ -96,7 +96,8 @@ def write_image(path, image: np.ndarray) -> Path:
     if img.ndim == 3 and img.shape[2] in (3, 4):
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR if img.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
     ext = path.suffix.lower() or ".png"
-    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if ext in (".jpg", ".jpeg") else []
+    params = {".jpg": [cv2.IMWRITE_JPEG_QUALITY, 95], ".jpeg": [cv2.IMWRITE_JPEG_QUALITY, 95],
+              ".webp": [cv2.IMWRITE_WEBP_QUALITY, 101]}.get(ext, [])  # WebP past 100: lossless
     try:
         ok, data = cv2.imencode(ext, img, params)
     except cv2.error:
@@ -116,17 +117,18 @@ def read_json(path) -> dict:
         raise CaptureError(f"{path}: not valid JSON ({e})") from None
 
 
-def read_image(path) -> np.ndarray:
-    """PNG/JPEG/... -> RGB uint8 (H, W, 3), or (H, W) for single-channel files; the header is checked
-    against MAX_IMAGE_PIXELS before anything is decoded."""
+def read_image(path, keep_16bit: bool = False) -> np.ndarray:
+    """PNG/JPEG/... -> RGB uint8 (H, W, 3), or (H, W) for single-channel files; 16-bit files are
+    scaled to 8 bits unless `keep_16bit` (codes, e.g. depth). The header is checked against
+    MAX_IMAGE_PIXELS before anything is decoded."""
     path = Path(path)
     image_size(path)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CaptureError(f"{path}: unreadable or corrupt image")
-    if img.dtype == np.uint16:  # in integers: a float64 copy of a large 16-bit image is 4x its size
+    if img.dtype == np.uint16 and not keep_16bit:  # in integers: a float64 copy of a large 16-bit image is 4x its size
         img = ((img.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)
-    elif img.dtype != np.uint8:
+    elif img.dtype not in (np.uint8, np.uint16):
         raise CaptureError(f"{path}: {img.dtype} pixels; 8- or 16-bit images only")
     if img.ndim == 3:
         img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)

@@ -22,7 +22,7 @@ from capture.geometry import sample_bilinear
 from capture.coverage import choose_views
 from capture.mesh import Mesh, outward, read_mesh, simplify_lods, surface_error, surface_samples
 
-from .bundle import SOURCE_MESH, Bundle, Proxy, ReferenceView, Shell, write_bundle
+from .bundle import SOURCE_MESH, Bundle, Proxy, ReferenceView, Shell, read_bundle, write_bundle
 
 DEFAULT_PROXY_FACES = (500, 2000, 8000)
 _SURFACE_SAMPLES = 40_000
@@ -80,7 +80,7 @@ def conservative_shell(proxy: Mesh, source: Mesh, source_points: np.ndarray, rad
     origin, spacing, shape, grid = _grid(*shell.bounds)
     field = proxy_scene.compute_signed_distance(grid).numpy().reshape(shape[2], shape[1], shape[0])
     return Shell(shell, offset, inner + margin, field.astype(np.float32), origin, spacing,
-                 f"proxy/shell_{faces}.ply", f"proxy/field_{faces}.npy")
+                 f"proxy/shell_{faces}.ply", f"proxy/field_{faces}.png")
 
 
 def _outside(mesh: Mesh, points: np.ndarray) -> np.ndarray:
@@ -215,14 +215,15 @@ def _given_proxies(source: Path) -> list[Mesh]:
 
 def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,
          coverage: float | None = None, exclude: tuple[str, ...] = (), proxies: list[Mesh] | None = None,
-         progress: bool = True) -> Bundle:
+         keep_source_mesh: bool = True, progress: bool = True) -> Bundle:
     """Bake `source` into the bundle folder `out`.
 
     `source` is a synthetic capture (images/, sparse/, depth/, normals/, gt/mesh.ply) or a
     reconstruction WORK folder (images/ undistorted, sparse/ pinhole cameras, depth/<stem>.npy from
     MVS, mesh/closed.ply and mesh/dense.ply, and optionally proxy/*.ply LODs, used as given instead of
     decimating). Views named in `exclude` are left out (leave-one-out evaluation); `proxies`, when
-    given, replace the source's LODs (to compare proxy constructions).
+    given, replace the source's LODs (to compare proxy constructions). The source mesh is copied in
+    for the `mesh` baseline unless `keep_source_mesh` is off (the impostor itself never reads it).
     """
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
@@ -285,13 +286,14 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     timings["proxies"] = time.perf_counter() - t
 
     out = Path(out)
-    write_bytes(out / SOURCE_MESH, mesh_path.read_bytes())  # inside the bundle: it moves with it, and names nothing outside
+    if keep_source_mesh:  # inside the bundle: it moves with it, and names nothing outside
+        write_bytes(out / SOURCE_MESH, mesh_path.read_bytes())
     bundle = Bundle([all_views[i] for i in chosen], proxies, level, center, radius, {
-        "source": str(source.resolve()), "source_mesh": SOURCE_MESH,
+        "source": str(source.resolve()), **({"source_mesh": SOURCE_MESH} if keep_source_mesh else {}),
         "source_triangles": len(dense.faces), **info,
         "chosen_views": [all_views[i].name for i in chosen], "surface_coverage": covered,
         "timings_s": {**{k: round(v, 3) for k, v in timings.items()},
                       "total": round(time.perf_counter() - t0, 3)}})
     write_bundle(bundle, out)
-    bundle.root = out
+    bundle = read_bundle(out)  # what the renderers get is what was stored, encodings included
     return bundle

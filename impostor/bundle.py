@@ -1,15 +1,18 @@
 """The impostor bundle: reference views (color, depth, normals, camera) + proxy LODs.
 
-Layout:
+Layout (format version 2; the encodings are in impostor.encoding):
   manifest.json                 versioned; everything below is listed in it
-  views/<stem>.color.png        RGB uint8
-  views/<stem>.depth.npy        float32 camera z, 0 = invalid
-  views/<stem>.normals.npy      float32 world unit normals, 0 = invalid
+  views/<stem>.color.webp       RGB, lossless (JPEG at quality 95 costs 2-3 dB of the impostor's PSNR)
+  views/<stem>.depth.png        camera z as 16-bit codes (near + (code - 1) * step, 0 = invalid)
+  views/<stem>.normals.webp     world unit normals, octahedral 2 x 8 bits in R, G (lossless); only in
+                                a relightable bundle (of albedo): nothing else reads them
   proxy/lod_<faces>.ply         simplified proxy meshes
   proxy/shell_<faces>.ply       conservative proxies (enclose the surface) for `refine`
-  proxy/field_<faces>.npy       signed distance to the proxy on a grid (float32, [z, y, x]): where the
-                                surface band ends below the shell
-Loading validates every file and fails with a message naming it.
+  proxy/field_<faces>.png       signed distance to the proxy on a grid, 8-bit codes within a clip
+                                range, its z slices stacked as rows ([z * y, x]): where the surface
+                                band ends below the shell
+  source_mesh.ply               the surface baked from (the `mesh` baseline), when kept
+Loading validates every file and field and fails with a message naming it.
 """
 from __future__ import annotations
 
@@ -19,12 +22,15 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from capture import Camera, CaptureError, Pose
-from capture.files import contained, read_image, read_json, read_npy, write_json
+from capture.files import contained, read_image, read_json, write_image, write_json
 from capture.layouts import ViewSphere
 from capture.mesh import Mesh, read_mesh
 
+from .encoding import (decode_depth, decode_field, decode_normals, depth_quantization, encode_depth, encode_field,
+                       encode_normals)
+
 FORMAT = "photoimpostor-bundle"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 SOURCE_MESH = "source_mesh.ply"  # the surface the bundle was baked from (the `mesh` baseline), in the bundle
 
@@ -36,12 +42,12 @@ class ReferenceView:
     pose: Pose
     color: np.ndarray    # (H, W, 3) uint8
     depth: np.ndarray    # (H, W) float32, 0 = invalid
-    normals: np.ndarray  # (H, W, 3) float32 world
+    normals: np.ndarray | None  # (H, W, 3) float32 world; None in a bundle that cannot be relit
 
-    @property
-    def files(self) -> dict[str, str]:
+    def files(self, with_normals: bool) -> dict[str, str]:
         stem = str(PurePosixPath(self.name).with_suffix("")).replace("/", "__")
-        return {k: f"views/{stem}.{k}.{ext}" for k, ext in (("color", "png"), ("depth", "npy"), ("normals", "npy"))}
+        kinds = (("color", "webp"), ("depth", "png")) + ((("normals", "webp"),) if with_normals else ())
+        return {k: f"views/{stem}.{k}.{ext}" for k, ext in kinds}
 
 
 @dataclass
@@ -57,6 +63,12 @@ class Shell:
     field_spacing: float
     file: str = ""
     field_file: str = ""
+
+    @property
+    def field_clip(self) -> float:
+        """Where the stored field is clipped: past the band's limits by more than a cell's diagonal,
+        so clipping changes no band test (impostor.encoding.encode_field)."""
+        return max(self.inner, self.offset + self.field_spacing) + 2 * self.field_spacing
 
 
 @dataclass
@@ -96,6 +108,11 @@ class Bundle:
         return self.__dict__["_view_sphere"]
 
     @property
+    def relightable(self) -> bool:
+        """Its colours are albedo (an unlit capture): only then do renders use the normal maps."""
+        return not (self.provenance.get("shading") or {}).get("lit", False)
+
+    @property
     def image_size(self) -> tuple[int, int]:
         return self.views[0].camera.size
 
@@ -114,23 +131,35 @@ class Bundle:
                                        "than the copy of its source mesh inside it)")
 
 
+def bundle_bytes(root, with_source_mesh: bool = False) -> int:
+    """Bytes on disk of the bundle at `root`: the impostor (manifest, views, proxies), and the source
+    mesh copy (the `mesh` baseline's) only when asked."""
+    root = Path(root)
+    files = [root / MANIFEST] + [p for d in ("views", "proxy") for p in (root / d).rglob("*") if p.is_file()]
+    if with_source_mesh and (root / SOURCE_MESH).is_file():
+        files.append(root / SOURCE_MESH)
+    return sum(p.stat().st_size for p in files)
+
+
 def _camera_json(c: Camera) -> dict:
     return {"model": c.model, "width": c.width, "height": c.height, "params": c.params.tolist()}
 
 
 def write_bundle(bundle: Bundle, root) -> Path:
     """Write every file atomically, the manifest last (a bundle without one is unfinished)."""
-    from capture.files import write_image, write_npy
-
     root = Path(root)
     views = []
     for v in bundle.views:
-        f = v.files
-        write_image(root / f["color"], v.color)
-        write_npy(root / f["depth"], v.depth.astype(np.float32))
-        write_npy(root / f["normals"], v.normals.astype(np.float32))
+        f = v.files(bundle.relightable)
+        near, step = depth_quantization(v.depth, max(v.camera.focal))
+        write_image(root / f["color"], np.dstack([v.color] * 3) if v.color.ndim == 2 else v.color[..., :3])
+        write_image(root / f["depth"], encode_depth(v.depth, near, step))
+        if "normals" in f:
+            codes = encode_normals(v.normals)
+            write_image(root / f["normals"], np.concatenate([codes, np.zeros_like(codes[..., :1])], axis=-1))
         views.append({"name": v.name, "camera": _camera_json(v.camera),
-                      "pose": {"qvec_wxyz": v.pose.quaternion.tolist(), "t": v.pose.t.tolist()}, "files": f})
+                      "pose": {"qvec_wxyz": v.pose.quaternion.tolist(), "t": v.pose.t.tolist()}, "files": f,
+                      "depth_code": {"near": near, "step": step}})
     proxies = []
     for p in bundle.proxies:
         p.mesh.write_ply(root / p.file)
@@ -138,9 +167,10 @@ def write_bundle(bundle: Bundle, root) -> Path:
         if p.shell is not None:
             sh = p.shell
             sh.mesh.write_ply(root / sh.file)
-            write_npy(root / sh.field_file, sh.field.astype(np.float32))
+            nz, ny, nx = sh.field.shape
+            write_image(root / sh.field_file, encode_field(sh.field, sh.field_clip).reshape(nz * ny, nx))
             entry["shell"] = {"file": sh.file, "offset": sh.offset, "inner": sh.inner, "field_file": sh.field_file,
-                              "field_origin": np.asarray(sh.field_origin).tolist(),
+                              "field_origin": np.asarray(sh.field_origin).tolist(), "field_clip": sh.field_clip,
                               "field_spacing": sh.field_spacing, "field_shape": list(sh.field.shape)}
         proxies.append(entry)
     write_json(root / MANIFEST, {
@@ -153,88 +183,137 @@ def write_bundle(bundle: Bundle, root) -> Path:
     return root
 
 
-def _get(d: dict, key: str, where: str):
-    if not isinstance(d, dict) or key not in d:
-        raise CaptureError(f"{where}: missing field {key!r}")
-    return d[key]
+class _Entry:
+    """A manifest object read field by field, each typed and checked; errors name the file and field."""
+
+    def __init__(self, value, where: str):
+        if not isinstance(value, dict):
+            raise CaptureError(f"{where}: expected an object, got {type(value).__name__}")
+        self.value, self.where = value, where
+
+    def __contains__(self, key: str) -> bool:
+        return self.value.get(key) is not None
+
+    def _raw(self, key: str):
+        if key not in self.value:
+            raise CaptureError(f"{self.where}: missing field {key!r}")
+        return self.value[key]
+
+    def _error(self, key: str, expected: str) -> CaptureError:
+        return CaptureError(f"{self.where}: field {key!r} must be {expected}, got {self.value.get(key)!r}")
+
+    def entry(self, key: str) -> "_Entry":
+        return _Entry(self._raw(key), f"{self.where}: {key}")
+
+    def entries(self, key: str) -> list["_Entry"]:
+        items = self._raw(key)
+        if not isinstance(items, list):
+            raise self._error(key, "a list")
+        return [_Entry(item, f"{self.where}: {key}[{i}]") for i, item in enumerate(items)]
+
+    def text(self, key: str) -> str:
+        value = self._raw(key)
+        if not isinstance(value, str):
+            raise self._error(key, "a string")
+        return value
+
+    def integer(self, key: str, minimum: int = 0) -> int:
+        value = self._raw(key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+            raise self._error(key, f"an integer >= {minimum}")
+        return value
+
+    def vector(self, key: str, size: int | None = None) -> np.ndarray:
+        try:
+            value = np.asarray(self._raw(key), dtype=np.float64)
+        except (TypeError, ValueError):
+            raise self._error(key, "a list of numbers") from None
+        if value.ndim != 1 or (size is not None and len(value) != size) or not np.isfinite(value).all():
+            raise self._error(key, f"{size or 'a list of'} finite numbers")
+        return value
+
+    def number(self, key: str, minimum: float = -np.inf) -> float:
+        value = self._raw(key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) \
+                or value < minimum:
+            raise self._error(key, f"a finite number >= {minimum}")
+        return float(value)
+
+    def positive(self, key: str) -> float:
+        value = self.number(key)
+        if value <= 0:
+            raise CaptureError(f"{self.where}: {key}: must be a positive finite number, got {value!r}")
+        return value
+
+    def file(self, root: Path, key: str) -> Path:
+        """The bundle file this field names: inside the bundle, or an error naming the field."""
+        return contained(root, self.text(key), f"{self.where}: field {key!r}")
 
 
-def _file(root: Path, d: dict, key: str, where: str) -> Path:
-    """The bundle file a manifest field names: inside the bundle, or an error naming the field."""
-    return contained(root, _get(d, key, where), f"{where}: field {key!r}")
-
-
-def _positive(value, where: str) -> float:
+def _view(root: Path, e: _Entry, relightable: bool) -> ReferenceView:
+    cj, pj, files, code = e.entry("camera"), e.entry("pose"), e.entry("files"), e.entry("depth_code")
     try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = float("nan")
-    if not (np.isfinite(number) and number > 0):
-        raise CaptureError(f"{where}: must be a positive finite number, got {value!r}")
-    return number
+        camera = Camera(cj.text("model"), cj.integer("width", 1), cj.integer("height", 1), cj.vector("params"))
+        pose = Pose.from_quaternion(pj.vector("qvec_wxyz", 4), pj.vector("t", 3))
+    except ValueError as err:
+        raise CaptureError(f"{e.where}: invalid camera or pose ({err})") from None
+    h, w = camera.height, camera.width
+    maps = {}
+    for kind, channels in (("color", 3), ("depth", None)) + ((("normals", 3),) if relightable else ()):
+        path = files.file(root, kind)
+        image = read_image(path, keep_16bit=kind == "depth")  # its header is checked before it is decoded
+        if image.shape[:2] != (h, w) or (channels and image.shape[2:] != (channels,)):
+            raise CaptureError(f"{path}: {image.shape} pixels, its camera is {w}x{h}")
+        maps[kind] = image
+    if maps["depth"].dtype != np.uint16:
+        raise CaptureError(f"{files.file(root, 'depth')}: depth codes must be a 16-bit image")
+    depth = decode_depth(maps["depth"], code.number("near", 0.0), code.positive("step"))
+    normals = decode_normals(maps["normals"][..., :2]) if relightable else None
+    return ReferenceView(e.text("name"), camera, pose, maps["color"], depth, normals)
+
+
+def _shell(root: Path, e: _Entry) -> Shell:
+    shape = tuple(int(n) for n in e.vector("field_shape", 3))
+    if min(shape) < 2:
+        raise CaptureError(f"{e.where}: field_shape must be at least 2 nodes along each axis, got {shape}")
+    path = e.file(root, "field_file")
+    codes = read_image(path)
+    if codes.shape != (shape[0] * shape[1], shape[2]):
+        raise CaptureError(f"{path}: {codes.shape} pixels, expected {shape[0] * shape[1]}x{shape[2]} for the "
+                           f"field shape {list(shape)}")
+    field = decode_field(codes.reshape(shape), e.positive("field_clip"))
+    return Shell(read_mesh(e.file(root, "file")), e.number("offset", 0.0), e.number("inner", 0.0), field,
+                 e.vector("field_origin", 3), e.positive("field_spacing"), e.text("file"), e.text("field_file"))
 
 
 def read_bundle(root) -> Bundle:
-    """Load and validate a bundle; any missing/corrupt file or old format is named in the error."""
+    """Load and validate a bundle; any missing/corrupt file, bad field or old format is named in the error."""
     root = Path(root)
     mpath = root / MANIFEST
     if not mpath.is_file():
         raise CaptureError(f"{mpath}: bundle manifest not found (not a bundle, or an unfinished bake)")
-    m = read_json(mpath)
-    if m.get("format") != FORMAT:
-        raise CaptureError(f"{mpath}: field 'format' is {m.get('format')!r}, expected {FORMAT!r}")
-    if m.get("version") != FORMAT_VERSION:
-        raise CaptureError(f"{mpath}: bundle format version {m.get('version')!r}; this photoimpostor reads "
+    m = _Entry(read_json(mpath), str(mpath))
+    if m.value.get("format") != FORMAT:
+        raise CaptureError(f"{mpath}: field 'format' is {m.value.get('format')!r}, expected {FORMAT!r}")
+    if m.value.get("version") != FORMAT_VERSION:
+        raise CaptureError(f"{mpath}: bundle format version {m.value.get('version')!r}; this photoimpostor reads "
                            f"version {FORMAT_VERSION}: re-bake it")
-    views = []
-    for i, entry in enumerate(_get(m, "views", str(mpath))):
-        where = f"{mpath}: views[{i}]"
-        try:
-            cj = _get(entry, "camera", where)
-            camera = Camera(cj["model"], cj["width"], cj["height"], np.array(cj["params"]))
-            pj = _get(entry, "pose", where)
-            pose = Pose.from_quaternion(pj["qvec_wxyz"], pj["t"])
-        except (KeyError, ValueError, TypeError) as e:
-            raise CaptureError(f"{where}: invalid camera or pose ({e})") from None
-        files = _get(entry, "files", where)
-        h, w = camera.height, camera.width
-        color_path = _file(root, files, "color", where)
-        color = read_image(color_path)  # its header is checked before it is decoded
-        if color.shape[:2] != (h, w):
-            raise CaptureError(f"{color_path}: size differs from its camera's {w}x{h}")
-        depth = read_npy(_file(root, files, "depth", where), (h, w))
-        normals = read_npy(_file(root, files, "normals", where), (h, w, 3))
-        views.append(ReferenceView(entry["name"], camera, pose, color, depth, normals))
+    provenance = m.value.get("provenance", {})
+    if not isinstance(provenance, dict):
+        raise CaptureError(f"{mpath}: field 'provenance' must be an object")
+    relightable = Bundle([], [], provenance=provenance).relightable
+    views = [_view(root, e, relightable) for e in m.entries("views")]
     if not views:
         raise CaptureError(f"{mpath}: no reference views")
-    proxies = []
-    for i, entry in enumerate(_get(m, "proxies", str(mpath))):
-        where = f"{mpath}: proxies[{i}]"
-        mesh = read_mesh(_file(root, entry, "file", where))
-        shell = None
-        if entry.get("shell"):
-            sj = entry["shell"]
-            try:
-                field = read_npy(_file(root, sj, "field_file", f"{where}: shell"), tuple(sj["field_shape"]))
-                shell = Shell(read_mesh(_file(root, sj, "file", f"{where}: shell")), float(sj["offset"]),
-                              float(sj["inner"]), field, np.array(sj["field_origin"], dtype=np.float64),
-                              _positive(sj["field_spacing"], f"{where}: shell field_spacing"), sj["file"],
-                              sj["field_file"])
-            except (KeyError, TypeError) as e:
-                raise CaptureError(f"{where}: invalid shell entry ({e})") from None
-        proxies.append(Proxy(entry["faces"], mesh, entry["file"], entry.get("error", {}), shell))
+    if len({v.camera.size for v in views}) > 1:
+        raise CaptureError(f"{mpath}: reference views differ in image size; one size per bundle")
+    proxies = [Proxy(e.integer("faces", 4), read_mesh(e.file(root, "file")), e.text("file"),
+                     e.value.get("error", {}), _shell(root, e.entry("shell")) if "shell" in e else None)
+               for e in m.entries("proxies")]
     if not proxies:
         raise CaptureError(f"{mpath}: no proxy meshes")
-    vs = m.get("view_sphere")
-    level = vs["level"] if vs else None
+    level = m.entry("view_sphere").integer("level") if "view_sphere" in m else None
     if level is not None and len(ViewSphere.octahedron(level).vertices) != len(views):
         raise CaptureError(f"{mpath}: view_sphere level {level} does not match {len(views)} views")
-    bs = _get(m, "bounding_sphere", str(mpath))
-    try:
-        center = np.array(bs["center"], dtype=np.float64).reshape(3)
-    except (KeyError, TypeError, ValueError):
-        raise CaptureError(f"{mpath}: bounding_sphere center must be 3 numbers") from None
-    if not np.isfinite(center).all():
-        raise CaptureError(f"{mpath}: bounding_sphere center must be finite, got {bs['center']!r}")
-    radius = _positive(bs.get("radius"), f"{mpath}: bounding_sphere radius")
-    return Bundle(views, proxies, level, center, radius, m.get("provenance", {}), root)
+    sphere = m.entry("bounding_sphere")
+    return Bundle(views, proxies, level, sphere.vector("center", 3), sphere.positive("radius"), provenance, root)

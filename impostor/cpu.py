@@ -45,7 +45,8 @@ class _Reference:
         self.h, self.w = view.depth.shape
         self.depth = view.depth.astype(np.float64)
         # color and world normal, blended alike (normal maps are interpolated like colors, §2.2.4.2)
-        self.attrs = np.concatenate([view.color.astype(np.float64) / 255.0, view.normals.astype(np.float64)], -1)
+        normals = view.normals if view.normals is not None else np.zeros(view.depth.shape + (3,))  # cannot be relit
+        self.attrs = np.concatenate([view.color.astype(np.float64) / 255.0, normals.astype(np.float64)], -1)
         self.cubic_ok = cubic_support(view.depth)
 
     def project(self, X):

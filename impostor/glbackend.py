@@ -128,6 +128,19 @@ class GLRenderer:
                 _set(prog, "u_ambient", shading[1])
         return self._cache["mesh"]
 
+    def resident_bytes(self) -> int:
+        """GPU memory the bundle holds now: reference textures, proxy buffers, and the fields and
+        normal maps once a frame has needed them; render targets and the `mesh` baseline left out."""
+        def size(obj) -> int:
+            if isinstance(obj, moderngl.Buffer):
+                return obj.size
+            if isinstance(obj, (moderngl.Texture, moderngl.TextureArray, moderngl.Texture3D)):
+                extent = obj.layers if isinstance(obj, moderngl.TextureArray) else \
+                    obj.depth if isinstance(obj, moderngl.Texture3D) else 1
+                return obj.width * obj.height * extent * obj.components * int(obj.dtype[1:])
+            return sum(size(o) for o in obj) if isinstance(obj, tuple) else 0
+        return sum(size(o) for o in (self.ref_color, self.ref_depth, self.view_table, *self._cache.values()))
+
     def _target(self, size):
         if size not in self._targets:
             ctx = self.ctx

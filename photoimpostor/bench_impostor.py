@@ -119,6 +119,7 @@ def bench_impostor(out: Path, quick: bool = False, progress: bool = True) -> dic
                "views": 0, "note": "source mesh, vertex colors", **evaluate(bundle, truth, "mesh", RenderOptions())}
         results["rows"].append(row)
         _print_row(row)
+        results["axes"].setdefault("storage", {})[scene] = _storage(bundle, cap, truth, lods[-1])
     results["axes"]["relighting"] = _relighting(out, size, held, progress)
     if not quick:
         results["axes"]["reference_views"] = _views_axis(out, size, held, lods, progress)
@@ -135,6 +136,37 @@ def _print_row(row):
           f"interior {row['psnr_interior']:6.2f} dB / SSIM {row['ssim_interior']:.3f}, union "
           f"{row['psnr_union']:6.2f} dB, IoU {row['iou']:.3f}, {row['frame_ms']:7.1f} ms  ({row['note']})",
           flush=True)
+
+
+def _storage(bundle, capture, truth, faces: int) -> dict:
+    """The bundle's bytes on disk and on the GPU, and what its encodings cost: the same renders from
+    the stored (encoded) views and from the capture's raw ones (float32 depth and normals)."""
+    from dataclasses import replace
+
+    from impostor.bundle import bundle_bytes
+    from impostor.glbackend import gl_renderer
+    from impostor.render import centred
+
+    raw = replace(bundle, views=[replace(v, color=capture[v.name].image[..., :3], depth=capture[v.name].depth,
+                                         normals=None if v.normals is None else capture[v.name].normals)
+                                 for v in bundle.views])
+    h, w = bundle.image_size
+    raw_bytes = sum((capture[v.name].path("image").stat().st_size + 16 * h * w) for v in bundle.views) + sum(
+        4 * p.shell.field.size for p in bundle.proxies if p.shell is not None)  # format 1: float32 maps
+    res = {"views": len(bundle.views), "size": [w, h], "disk_bytes": bundle_bytes(bundle.root),
+           "source_mesh_bytes": bundle_bytes(bundle.root, with_source_mesh=True) - bundle_bytes(bundle.root),
+           "format1_view_and_field_bytes": raw_bytes, "methods": {}}
+    for method in ("perpixel", "refine"):
+        options = RenderOptions(proxy_faces=faces)
+        stored, unencoded = (evaluate(b, truth, method, options)["psnr_interior"] for b in (bundle, raw))
+        res["methods"][method] = {"psnr_interior": stored, "psnr_interior_unencoded": unencoded,
+                                  "encoding_loss_db": unencoded - stored}
+    res["gpu_bytes"] = gl_renderer(centred(bundle)).resident_bytes()  # unlit frames upload no normal maps
+    losses = ", ".join(f"{m} {r['encoding_loss_db']:+.3f} dB" for m, r in res["methods"].items())
+    print(f"  storage: {res['disk_bytes'] / 1e6:.2f} MB on disk ({res['views']} views {w}x{h}; format 1 stored "
+          f"{raw_bytes / 1e6:.1f} MB of views and fields; source mesh {res['source_mesh_bytes'] / 1e6:.2f} MB "
+          f"beside), {res['gpu_bytes'] / 1e6:.1f} MB on the GPU; encoding loss {losses}", flush=True)
+    return res
 
 
 def _relighting(out: Path, size: int, held: int, progress) -> list[dict]:

@@ -106,6 +106,7 @@ def cmd_synth(args) -> int:
 
 def cmd_bake(args) -> int:
     from impostor.bake import bake
+    from impostor.bundle import bundle_bytes
 
     t = time.perf_counter()
     if args.coverage is not None and not 0 < args.coverage <= 1:
@@ -113,12 +114,12 @@ def cmd_bake(args) -> int:
     if args.views is not None and args.views < 1:
         raise ValueError(f"--views must be >= 1, got {args.views}")
     bundle = bake(args.source, args.out, tuple(args.proxy_faces), args.views, args.coverage,
-                  progress=not args.quiet)
+                  keep_source_mesh=not args.no_source_mesh, progress=not args.quiet)
     lods = ", ".join(f"{p.faces} faces (Chamfer {100 * p.error['chamfer']:.3f}% of the diagonal)"
                      for p in bundle.proxies)
     print(f"bake: {len(bundle.views)} reference views (surface coverage "
           f"{100 * bundle.provenance['surface_coverage']:.1f}%), proxies {lods}; "
-          f"{args.out} in {time.perf_counter() - t:.1f} s")
+          f"{args.out} ({bundle_bytes(bundle.root) / 1e6:.1f} MB) in {time.perf_counter() - t:.1f} s")
     return 0
 
 
@@ -402,6 +403,8 @@ def build_parser() -> argparse.ArgumentParser:
     pick = p.add_mutually_exclusive_group()
     pick.add_argument("--views", type=int, help="number of reference views, chosen by greedy surface coverage")
     pick.add_argument("--coverage", type=float, help="take views until this fraction of the surface is covered")
+    p.add_argument("--no-source-mesh", action="store_true",
+                   help="leave the source mesh out (it is only the `mesh` baseline's; the impostor never reads it)")
     p.set_defaults(func=cmd_bake)
 
     from impostor.methods import METHODS

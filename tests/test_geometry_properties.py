@@ -96,5 +96,7 @@ def test_umeyama_recovers_any_similarity_and_never_a_reflection(q, s, t, n, seed
     s_est, R_est, t_est = umeyama(src, dst)
     assert np.isclose(np.linalg.det(R_est), 1, atol=1e-9)
     if not mirrored:
-        assert np.isclose(s_est, s, rtol=1e-8) and np.allclose(R_est, R, atol=1e-8)
+        # dst itself is rounded to |t| * eps: the structure's relative precision is that over s
+        tol = 1e-8 + 100 * np.finfo(float).eps * np.abs(t).max() / s
+        assert np.isclose(s_est, s, rtol=tol) and np.allclose(R_est, R, atol=tol)
         assert np.allclose(s_est * src @ R_est.T + t_est, dst, rtol=0, atol=1e-8 * (s + np.abs(t).max()))

@@ -12,7 +12,7 @@ from capture.mesh import read_mesh
 from capture.coverage import choose_views
 from capture.mesh import surface_samples
 from impostor.bake import bake, visibility_matrix
-from impostor.bundle import read_bundle
+from impostor.bundle import bundle_bytes, read_bundle
 from impostor.methods import METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions
 from impostor.metrics import compare
 from impostor.render import render, resolved
@@ -49,6 +49,30 @@ def test_bundle_holds_views_proxies_and_the_view_sphere(bundle):
     coarse, fine = bundle.proxies
     assert fine.error["chamfer"] < coarse.error["chamfer"] < 0.02
     assert len(fine.mesh.faces) <= 1500
+
+
+def test_stored_views_match_the_capture_within_their_encodings(bundle, work):
+    capture = read_capture(work / "capture")
+    m = json.loads((work / "bundle" / "manifest.json").read_text())
+    for view, entry in zip(bundle.views, m["views"]):
+        truth = capture[view.name]
+        valid = truth.depth > 0
+        assert ((view.depth > 0) == valid).all()
+        assert np.abs(view.depth - truth.depth)[valid].max() <= entry["depth_code"]["step"] / 2 + 1e-6
+        np.testing.assert_array_equal(view.color, truth.image[..., :3])  # lossless
+        assert view.normals is None  # a lit capture cannot be relit: its normal maps are not stored
+    raw = sum(16 * v.depth.size for v in bundle.views)  # what float32 depth and normals took before
+    assert bundle_bytes(work / "bundle") < raw / 3
+    assert bundle_bytes(work / "bundle", with_source_mesh=True) > bundle_bytes(work / "bundle")
+
+
+def test_a_bundle_baked_without_its_source_mesh_renders_and_refuses_only_the_mesh_baseline(work, tmp_path):
+    lean = bake(work / "capture", tmp_path / "lean", (300,), keep_source_mesh=False, progress=False)
+    assert not (tmp_path / "lean" / "source_mesh.ply").exists() and lean.source_mesh_path() is None
+    camera, poses = held_out(lean, 1)
+    assert render(lean, camera, poses[0], "perpixel").mask.mean() > 0.05
+    with pytest.raises(ValueError, match="no source mesh"):
+        render(lean, camera, poses[0], "mesh")
 
 
 def test_shells_enclose_the_source_surface(bundle, work):
@@ -207,15 +231,24 @@ def test_render_stage_writes_a_capture_named_after_the_cameras(work, truth):
 
 @pytest.mark.parametrize("damage,message", [
     (lambda b: (b / "manifest.json").unlink(), "manifest not found"),
-    (lambda b: next((b / "views").glob("*.depth.npy")).unlink(), r"\.depth\.npy: file not found"),
-    (lambda b: next((b / "views").glob("*.color.png")).write_bytes(b"junk"), r"\.color\.png: unreadable or corrupt"),
+    (lambda b: next((b / "views").glob("*.depth.png")).unlink(), r"\.depth\.png: image file not found"),
+    (lambda b: next((b / "views").glob("*.color.webp")).write_bytes(b"junk"), r"\.color\.webp: unreadable or corrupt"),
+    (lambda b: shutil.copy(next((b / "views").glob("*.color.webp")), next((b / "views").glob("*.depth.png"))),
+     "depth codes must be a 16-bit image"),
     (lambda b: (b / "proxy" / "lod_300.ply").write_bytes(b"ply\nformat garbage"), r"lod_300\.ply"),
     (lambda b: _edit_manifest(b, version=0), "format version 0.*re-bake"),
     (lambda b: _edit_manifest(b, format="other"), "field 'format'"),
-    (lambda b: _edit_view_file(b, "depth", "../../../etc/passwd"), r"views\[0\]: field 'depth'.*not a relative path"),
-    (lambda b: _edit_view_file(b, "color", "/etc/hostname"), r"views\[0\]: field 'color'.*not a relative path"),
+    (lambda b: _edit_view_file(b, "depth", "../../../etc/passwd"), r"views\[0\]: files: field 'depth'.*not a relative path"),
+    (lambda b: _edit_view_file(b, "color", "/etc/hostname"), r"views\[0\]: files: field 'color'.*not a relative path"),
     (lambda b: _edit_manifest(b, bounding_sphere={"center": [0, 0, 0], "radius": -1}), "radius: must be a positive"),
-    (lambda b: _edit_manifest(b, bounding_sphere={"center": [0, 0, "x"], "radius": 1}), "center must be"),
+    (lambda b: _edit_manifest(b, bounding_sphere={"center": [0, 0, "x"], "radius": 1}), "field 'center' must be"),
+    (lambda b: _edit_view(b, lambda v: v["camera"].update(width="640")), r"views\[0\]: camera: field 'width' must be"),
+    (lambda b: _edit_view(b, lambda v: v["pose"].update(t=[0, 0])), r"views\[0\]: pose: field 't' must be 3"),
+    (lambda b: _edit_view(b, lambda v: v["depth_code"].update(step=0)), r"depth_code: step: must be a positive"),
+    (lambda b: _edit_view(b, lambda v: v.pop("depth_code")), r"views\[0\]: missing field 'depth_code'"),
+    (lambda b: _edit_shell(b, field_spacing=float("nan")), r"proxies\[0\]: shell: field 'field_spacing' must be"),
+    (lambda b: _edit_shell(b, field_shape=[2, 2, 2]), r"field_\d+\.png: .* expected 4x2"),
+    (lambda b: _edit_manifest(b, views={}), "field 'views' must be a list"),
 ])
 def test_damaged_bundles_fail_naming_the_file(work, tmp_path, damage, message):
     broken = tmp_path / "b"
@@ -226,8 +259,18 @@ def test_damaged_bundles_fail_naming_the_file(work, tmp_path, damage, message):
 
 
 def _edit_view_file(root, kind, name):
+    _edit_view(root, lambda v: v["files"].update({kind: name}))
+
+
+def _edit_view(root, edit):
     m = json.loads((root / "manifest.json").read_text())
-    m["views"][0]["files"][kind] = name
+    edit(m["views"][0])
+    (root / "manifest.json").write_text(json.dumps(m))
+
+
+def _edit_shell(root, **fields):
+    m = json.loads((root / "manifest.json").read_text())
+    m["proxies"][0]["shell"].update(fields)
     (root / "manifest.json").write_text(json.dumps(m))
 
 
@@ -290,8 +333,10 @@ def test_reconstruction_folders_bake_and_every_method_renders_them(work, tmp_pat
     gains = np.array(list(bundle.provenance["exposure_gains"].values()))
     # one exposure: nothing to equalize, up to the aliasing of the texture at this size (0.2 % at 640x480)
     assert gains.shape == (6, 3) and np.abs(gains - 1).max() < 0.05
-    for ref in bundle.views:
-        np.testing.assert_array_equal(ref.depth, capture[ref.name].depth)
+    for ref in bundle.views:  # the work's reference depth, within its 16-bit code (1/16 pixel here)
+        truth = capture[ref.name].depth
+        assert ((ref.depth > 0) == (truth > 0)).all()
+        np.testing.assert_allclose(ref.depth, truth, atol=truth.max() / ref.camera.focal[0] / 32 + 1e-6)
     camera, poses = held_out(bundle, 1)
     for method in ("vdtm", "perpixel", "refine", "mesh"):  # mesh: photographs record no light, and need none
         assert render(read_bundle(tmp_path / "bundle"), camera, poses[0], method).mask.mean() > 0.05, method

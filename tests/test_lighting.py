@@ -3,7 +3,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from capture import depth_to_points, write_model
+from capture import depth_to_points, read_capture, write_model
 from capture.mesh import read_mesh
 from impostor.bake import bake
 from impostor.bundle import read_bundle
@@ -30,6 +30,17 @@ def scene(tmp_path_factory):
     lit = synthesize(root / "lit", SynthSettings(scene="rock", cameras=str(root / "cams"),
                                                  shading=Shading(lit=True, light_direction=LIGHT)), progress=False)
     return root, bundle, lit
+
+
+def test_a_relightable_bundle_stores_its_normal_maps_within_a_degree(scene):
+    root, bundle, _ = scene
+    assert bundle.relightable
+    capture = read_capture(root / "albedo")
+    for view in bundle.views:
+        truth = capture[view.name]
+        valid = truth.depth > 0
+        cos = np.einsum("nc,nc->n", view.normals[valid].astype(np.float64), truth.normals[valid])
+        assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 1.0 and not view.normals[~valid].any()
 
 
 def test_relit_impostor_matches_the_lit_ground_truth(scene):
