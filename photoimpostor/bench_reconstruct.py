@@ -141,10 +141,37 @@ def _true_pose_work(capture: Path, work: Path) -> Path:
     return work
 
 
+def yardstick_plane_sweep(size=(640, 480), planes: int = 96, views: int = 4, window: int = 7) -> float:
+    """Seconds of a naive torch plane sweep on 2 threads, the MVS speed yardstick (issue 10): grey
+    ZNCC over window x window by avg_pool2d, `planes` fronto-parallel planes x `views` source views,
+    winner-take-all; random images (the arithmetic is what is timed)."""
+    import torch
+    import torch.nn.functional as F
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    w, h = size
+    g = torch.Generator().manual_seed(0)
+    ref, src = torch.rand(1, 1, h, w, generator=g), torch.rand(views, 1, h, w, generator=g)
+    pool = lambda x: F.avg_pool2d(x, window, stride=1, padding=window // 2, count_include_pad=False)
+    mu_r = pool(ref)
+    var_r = pool(ref * ref) - mu_r ** 2
+    ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+    best = torch.full((1, 1, h, w), -2.0)
+    t = time.perf_counter()
+    for p in range(planes):
+        grid = torch.stack([xs + 0.02 * p / planes, ys], -1)[None].expand(views, -1, -1, -1)
+        warped = F.grid_sample(src, grid, align_corners=False)
+        mu = pool(warped)
+        ncc = (pool(warped * ref) - mu * mu_r) / torch.sqrt((pool(warped * warped) - mu ** 2) * var_r + 1e-6)
+        best = torch.maximum(best, ncc.mean(0, keepdim=True))
+    seconds = time.perf_counter() - t
+    torch.set_num_threads(threads)
+    return seconds
+
+
 def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
     import pycolmap
-
-    from capture import read_capture
 
     work = _true_pose_work(capture, out / "mvs_work")
     names = coverage_views(pycolmap.Reconstruction(work / "sparse"), views)
@@ -160,6 +187,7 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
             "no consistency filter": replace(base, consistency=1.0),
         })
     rows = []
+    yardstick = yardstick_plane_sweep()
     for setting, options in settings.items():
         shutil.rmtree(work / "mvs", ignore_errors=True)
         shutil.rmtree(work / "depth", ignore_errors=True)
@@ -167,12 +195,15 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
         dense_depth(work, names, options, progress=False)
         seconds = (time.perf_counter() - t) / len(names)
         e = depth_errors(work, truth, 1.0, stereo_only=True)
-        row = {"setting": setting, "seconds_per_view": seconds, "views": len(names),
+        size = read_capture(work)[names[0]].camera.size
+        row = {"setting": setting, "seconds_per_view": seconds, "views": len(names), "size": list(size),
+               "yardstick_s": yardstick, "vga_ratio_to_yardstick": seconds * 640 * 480 / (size[0] * size[1]) / yardstick,
                "median_abs_relative": e["median_abs_relative"], "valid": e["valid"],
                "within_1_percent": e["within_tolerance"], "worst_view_valid": e["worst_view_valid"]}
         rows.append(row)
         print(f"  mvs {setting:<22} median {100 * row['median_abs_relative']:.3f} %, valid {row['valid']:.3f}, "
-              f"within 1 % {row['within_1_percent']:.3f}, {seconds:.2f} s/view", flush=True)
+              f"within 1 % {row['within_1_percent']:.3f}, {seconds:.2f} s/view "
+              f"({row['vga_ratio_to_yardstick']:.2f}x the yardstick per VGA view)", flush=True)
     return rows
 
 

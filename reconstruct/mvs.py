@@ -70,17 +70,28 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 
 def _box(x: torch.Tensor, window: int) -> torch.Tensor:
-    """Mean over a window x window square, clipped at the borders, of (B, 1, H, W): separable
-    running sums, so the cost does not grow with the window."""
+    """Mean over a window x window square, clipped at the borders, of (B, C, H, W): separable running
+    sums differenced by slicing (no gather, no copy), so the cost does not grow with the window."""
     r = window // 2
     out = x
-    for dim in (-1, -2):
+    for dim in (3, 2):
         n = out.shape[dim]
-        c = torch.cumsum(F.pad(out, (1, 0) if dim == -1 else (0, 0, 1, 0)), dim)
-        idx = torch.arange(n, device=x.device)
-        hi, lo = (idx + r + 1).clamp_max(n), (idx - r).clamp_min(0)
-        out = (c.index_select(dim, hi) - c.index_select(dim, lo)) / (hi - lo).to(x.dtype).reshape(
-            (-1, 1) if dim == -2 else (-1,))
+        i = torch.arange(n, device=x.device)
+        hi, lo = (i + r).clamp_max(n - 1), i - r - 1
+        scale = (1 / (hi - lo.clamp_min(-1)).to(x.dtype)).reshape((-1, 1) if dim == 2 else (-1,))
+        c = torch.cumsum(out, dim)
+        # sum over [i - r, i + r] clipped to [0, n - 1] = c[min(i + r, n - 1)] - c[i - r - 1] (0 below 0)
+        if n <= 2 * r + 1:  # windows wider than the axis (tiny images): gathered
+            zero = torch.zeros_like(c.narrow(dim, 0, 1))
+            padded = torch.cat([zero, c], dim)
+            out = (padded.index_select(dim, hi + 1) - padded.index_select(dim, lo.clamp_min(-1) + 1)) * scale
+            continue
+        sums = torch.empty_like(c)
+        part = lambda t, start, length: t.narrow(dim, start, length)
+        part(sums, 0, r + 1).copy_(part(c, r, r + 1))
+        torch.sub(part(c, 2 * r + 1, n - 2 * r - 1), part(c, 0, n - 2 * r - 1), out=part(sums, r + 1, n - 2 * r - 1))
+        torch.sub(part(c, n - 1, 1), part(c, n - 2 * r - 1, r), out=part(sums, n - r, r))
+        out = sums.mul_(scale)
     return out
 
 
@@ -92,7 +103,8 @@ class _Stereo:
         self.window, self.device = window, device
         self.ref = _tensor(reference, device)
         self.mu = _box(self.ref, window)
-        self.var = (_box(self.ref * self.ref, window) - self.mu ** 2).clamp_min(0).sum(1, keepdim=True)
+        self.var = (_box((self.ref * self.ref).sum(1, keepdim=True), window)
+                    - (self.mu ** 2).sum(1, keepdim=True)).clamp_min(0)
         v, u = np.mgrid[0:self.h, 0:self.w].astype(np.float64) + 0.5  # pixel centres, COLMAP convention
         rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(self.h * self.w)])
         self.views = []
@@ -117,15 +129,21 @@ class _Stereo:
             grid = torch.stack([2 * x / wn - 1, 2 * y / hn - 1], -1).reshape(c, h, w, 2)
             warped = F.grid_sample(img.expand(c, -1, -1, -1), grid, mode="bilinear",
                                    padding_mode="zeros", align_corners=False)     # (c, channels, h, w)
-            sums = _box(torch.cat([warped, warped * warped, warped * self.ref]), self.window)
-            mu_w, var_w, cov = sums[:c], sums[c:2 * c], sums[2 * c:]
-            # channels pooled: the window is one vector of its per-channel-centred values
-            var_w = (var_w - mu_w ** 2).clamp_min(0).sum(1, keepdim=True)
-            cov = (cov - mu_w * self.mu).sum(1, keepdim=True)
-            ncc = cov / torch.sqrt(var_w * self.var + _DENOMINATOR_EPS)
-            inside = ((z > 0) & (x >= 0) & (x <= wn) & (y >= 0) & (y <= hn)).reshape(c, 1, h, w)
-            per_view.append(torch.where(inside, ncc, torch.full_like(ncc, -1.0))[:, 0])
-        return torch.stack(per_view).topk(best_of, dim=0).values.mean(0)
+            # channels pooled: the window is one vector of its per-channel-centred values, so the
+            # squares and products are summed over channels before the box (C + 2 maps, not 3 C)
+            channels = warped.shape[1]
+            sums = _box(torch.cat([warped, (warped * warped).sum(1, keepdim=True),
+                                   (warped * self.ref).sum(1, keepdim=True)], 1), self.window)
+            mu_w = sums[:, :channels]
+            var_w = (sums[:, channels] - (mu_w * mu_w).sum(1)).clamp_min(0)
+            cov = sums[:, channels + 1] - (mu_w * self.mu).sum(1)
+            ncc = cov / torch.sqrt(var_w * self.var[:, 0] + _DENOMINATOR_EPS)
+            inside = ((z > 0) & (x >= 0) & (x <= wn) & (y >= 0) & (y <= hn)).reshape(c, h, w)
+            per_view.append(ncc.masked_fill_(~inside, -1.0))
+        per_view = torch.stack(per_view)
+        if best_of == len(per_view) - 1:  # the usual case: all but the worst, without a sort
+            return (per_view.sum(0) - per_view.min(0).values) / best_of
+        return per_view.topk(best_of, dim=0).values.mean(0)
 
 
 def _winner(scores: torch.Tensor, inverse: torch.Tensor, step) -> tuple[torch.Tensor, ...]:

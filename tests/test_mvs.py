@@ -12,9 +12,11 @@ W, H = 160, 120
 K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
 
 
-@pytest.mark.parametrize("window", [3, 7, 11])
-def test_box_filter_is_the_border_clipped_mean(window, rng):
-    x = torch.from_numpy(rng.random((2, 1, 23, 31)).astype(np.float32))
+@pytest.mark.parametrize("window,shape", [(3, (2, 1, 23, 31)), (7, (2, 3, 23, 31)), (11, (1, 2, 23, 31)),
+                                          (11, (1, 3, 5, 40)), (9, (2, 1, 30, 9)), (5, (1, 1, 3, 3))])
+def test_box_filter_is_the_border_clipped_mean(window, shape, rng):
+    """Also where the window is wider than an axis (small pyramid levels)."""
+    x = torch.from_numpy(rng.random(shape).astype(np.float32))
     expected = F.avg_pool2d(x, window, stride=1, padding=window // 2, count_include_pad=False)
     assert torch.allclose(_box(x, window), expected, atol=1e-5)
 
