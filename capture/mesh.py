@@ -137,7 +137,9 @@ def to_open3d(mesh: Mesh):
     """The mesh as an Open3D TriangleMesh (geometry only)."""
     import open3d as o3d
 
-    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    # int32 indices: pybind converts an int64 array element by element, 30x slower
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.ascontiguousarray(mesh.vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.ascontiguousarray(mesh.faces, np.int32)))
 
 
 def surface_error(proxy: Mesh, source_points: np.ndarray, source: Mesh, diagonal: float) -> dict:

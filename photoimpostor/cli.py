@@ -307,11 +307,9 @@ def cmd_run(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    if args.bench == "impostor":
-        from .bench_impostor import bench_impostor as run_bench
-    else:
-        from .bench_reconstruct import bench_reconstruct as run_bench
-    run_bench(Path(args.out), quick=args.quick, progress=not args.quiet)
+    from .bench import bench
+
+    bench(Path(args.out), args.what, quick=args.quick, progress=not args.quiet)
     return 0
 
 
@@ -478,15 +476,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="also write the figures to this JSON file")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("bench", help="benchmarks that print and save their figures (JSON + plots)")
-    bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
-    for what, help_text in (("impostor", "impostor renderers: quality vs time over methods, LODs, K, views"),
-                            ("reconstruct", "reconstruction stages: run time against pose, depth and proxy error "
-                                            "(COLMAP defaults as baseline)")):
-        b = bench.add_parser(what, parents=[quiet], help=help_text)
-        b.add_argument("--out", default=f"runs/bench-{what}", help="output folder (default: %(default)s)")
-        b.add_argument("--quick", action="store_true", help="small sizes and fewer settings (a smoke run)")
-        b.set_defaults(func=cmd_bench)
+    from .bench import BENCHMARKS
+
+    p = sub.add_parser("bench", parents=[quiet], help="benchmarks of every stage: time against error, baselines "
+                                                      "side by side (bench.json, bench.md, Pareto plots)",
+                       description="Run the benchmarks named (default: all): reconstruct (SfM with COLMAP's "
+                                   "defaults beside ours, MVS with the naive sweep yardstick, fusion, proxies), "
+                                   "impostor (every renderer over LODs, K and views; bundle storage) and "
+                                   "end-to-end (photos -> impostor PSNR over the number of depth views). Writes "
+                                   "OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and OUT/<name>/.")
+    p.add_argument("what", nargs="*", metavar="WHAT",
+                   help=f"any of {', '.join(BENCHMARKS)} (default: all)")
+    p.add_argument("--out", default="runs/bench", help="output folder (default: %(default)s)")
+    p.add_argument("--quick", action="store_true", help="small sizes and fewer settings (about 5 minutes on 2 cores)")
+    p.set_defaults(func=cmd_bench)
 
     viewable = ("a bundle, a `run` output, a reconstruct WORK folder or a capture (the last two baked in memory "
                 "with the defaults)")

@@ -16,13 +16,13 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from capture import CaptureError, SparseModel, artifact_path, read_capture, read_model
 from capture.files import read_json, write_json
+from capture.measure import PeakMemory
 
 from .closure import MASK_MODES, ClosureOptions, close
 from .fusion import FusionOptions, fuse
@@ -91,29 +91,6 @@ def read_source(path) -> Source:
     return Source(images_dir, names, prior, ordered)
 
 
-class _PeakMemory:
-    """Peak resident memory of this process while the block runs (sampled every 20 ms)."""
-
-    def __enter__(self):
-        import psutil
-
-        self._process, self.peak, self._stop = psutil.Process(), 0, threading.Event()
-        self.peak = self._process.memory_info().rss
-
-        def sample():
-            while not self._stop.wait(0.02):
-                self.peak = max(self.peak, self._process.memory_info().rss)
-
-        self._thread = threading.Thread(target=sample, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, self._process.memory_info().rss)
-
-
 class _Report:
     def __init__(self, work: Path):
         self.path = work / REPORT
@@ -135,7 +112,7 @@ class _Report:
         self.save()
         t0 = time.perf_counter()
         try:
-            with _PeakMemory() as memory:
+            with PeakMemory() as memory:
                 stats = fn()
         except Exception as e:
             self.data["stages"][name].update({"status": "failed", "error": str(e),

@@ -14,6 +14,19 @@ def shared_data() -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def torus_work(tmp_path_factory):
+    """One reconstruction shared by the tests that read it: the torus octa:1 at 256x192, given poses,
+    proxies of 300 and 1200 faces. (capture folder, WORK folder, report); copy WORK before changing it."""
+    from reconstruct.pipeline import ReconstructOptions, reconstruct
+    from sample_synthetic.synth import SynthSettings, synthesize
+
+    root = tmp_path_factory.mktemp("torus_work")
+    synthesize(root / "capture", SynthSettings(scene="torus", layout="octa:1", size=(256, 192)), progress=False)
+    report = reconstruct(root / "capture", root / "work", ReconstructOptions(proxy_faces=(300, 1200)), progress=False)
+    return root / "capture", root / "work", report
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

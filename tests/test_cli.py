@@ -1,5 +1,6 @@
 """The console script, in the exact forms the README and issues give."""
 import json
+import shutil
 import subprocess
 import sys
 
@@ -81,15 +82,6 @@ def test_bake_render_and_bench_commands(tmp_path):
     assert p.returncode == 2 and "nothing: capture folder not found" in p.stderr
 
 
-def test_bench_impostor_quick_writes_json_and_plot(tmp_path):
-    run("bench", "impostor", "--quick", "--out", str(tmp_path))
-    results = json.loads((tmp_path / "bench_impostor.json").read_text())
-    methods = {row["method"] for row in results["rows"]}
-    assert methods == {"vdtm", "perpixel", "refine", "mesh"}
-    assert all(np.isfinite(row["psnr_interior"]) and row["frame_ms"] > 0 for row in results["rows"])
-    assert (tmp_path / "time_vs_psnr.png").stat().st_size > 10_000
-
-
 def test_evaluate_poses_against_middlebury(shared_data, tmp_path):
     from capture import write_model
     from reconstruct.evaluate import read_middlebury
@@ -103,29 +95,35 @@ def test_evaluate_poses_against_middlebury(shared_data, tmp_path):
     assert poses["registered"] == 16 and poses["relative_rotation_deg"]["max"] < 1e-6 and "registered" in out
 
 
-def test_reconstruct_then_evaluate(tmp_path):
-    run("synth", "--layout", "octa:1", "--size", "192x144", "--out", str(tmp_path / "cap"))
-    out = run("reconstruct", str(tmp_path / "cap"), "--out", str(tmp_path / "work"), "--depth-views", "6",
-              "--proxy-faces", "400", "1600").stdout
-    assert "18/18 images registered (given poses); depth for 6 views" in out and "closed proxies" in out
-    levels = json.loads((tmp_path / "work" / "report.json").read_text())["stages"]["proxy"]["statistics"]["levels"]
-    assert set(levels) == {"lod_400.ply", "lod_1600.ply"}
-    again = run("reconstruct", str(tmp_path / "cap"), "--out", str(tmp_path / "work"), "--depth-views", "6",
-                "--proxy-faces", "400", "1600").stdout
-    assert again.count("(up to date)") == 7
-    out = run("evaluate", str(tmp_path / "work"), "--truth", str(tmp_path / "cap"), "--json", str(tmp_path / "e.json")).stdout
+def test_reconstruct_resumes_and_evaluate_judges_it(torus_work, tmp_path):
+    capture, work, _ = torus_work
+    shutil.copytree(work, tmp_path / "work")
+    out = run("reconstruct", str(capture), "--out", str(tmp_path / "work"), "--proxy-faces", "300", "1200").stdout
+    assert "18/18 images registered (given poses); depth for 18 views" in out and "closed proxies" in out
+    assert out.count("(up to date)") == 7  # the CLI's defaults are the pipeline's: nothing to redo
+    out = run("evaluate", str(tmp_path / "work"), "--truth", str(capture), "--json", str(tmp_path / "e.json")).stdout
     report = json.loads((tmp_path / "e.json").read_text())
-    assert report["depth"]["views"] == 6 and report["depth"]["median_abs_relative"] < 0.01
-    assert set(report["proxy"]) == {"lod_400.ply", "lod_1600.ply"} and "chamfer" in out
-    p = run("reconstruct", str(tmp_path / "cap" / "images" / "view_000.png"), "--out", str(tmp_path / "w2"), check=False)
+    assert report["depth"]["views"] == 18 and report["depth"]["median_abs_relative"] < 0.01
+    assert set(report["proxy"]) == {"lod_300.ply", "lod_1200.ply"} and "chamfer" in out
+    p = run("reconstruct", str(capture / "images" / "view_000.png"), "--out", str(tmp_path / "w2"), check=False)
     assert p.returncode == 2 and "view_000.png: folder not found" in p.stderr
 
 
-def test_bench_reconstruct_quick_writes_json_and_plots(tmp_path):
-    run("bench", "reconstruct", "--quick", "--out", str(tmp_path))
-    results = json.loads((tmp_path / "bench_reconstruct.json").read_text())
+def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
+    out = run("bench", "impostor", "reconstruct", "--quick", "--out", str(tmp_path)).stdout
+    assert "bench: impostor" in out and "bench: reconstruct" in out and "end-to-end" not in out
+    impostor = json.loads((tmp_path / "impostor" / "bench_impostor.json").read_text())
+    assert {row["method"] for row in impostor["rows"]} == {"vdtm", "perpixel", "refine", "mesh"}
+    assert all(np.isfinite(row["psnr_interior"]) and row["frame_ms"] > 0 for row in impostor["rows"])
+    storage = impostor["axes"]["storage"]["torus"]
+    assert storage["disk_bytes"] < storage["format1_view_and_field_bytes"] / 5
+    assert all(abs(m["encoding_loss_db"]) < 0.2 for m in storage["methods"].values())
+    assert (tmp_path / "impostor" / "time_vs_psnr.png").stat().st_size > 10_000
+
+    results = json.loads((tmp_path / "reconstruct" / "bench_reconstruct.json").read_text())
     assert {r["setting"] for r in results["sfm"]} >= {"COLMAP defaults", "ours"}
     assert all(r["median_abs_relative"] < 0.02 for r in results["mvs"])
+    assert all(r["vga_ratio_to_yardstick"] > 0 for r in results["mvs"])
     assert any(r["variant"].startswith("GT mesh") for r in results["proxy"])
     closed = [r for r in results["proxy"] if r["variant"].startswith("closed") and r["triangles"] > 0]
     before = [r for r in results["proxy"] if r["variant"].startswith("fused TSDF mesh")]
@@ -138,4 +136,24 @@ def test_bench_reconstruct_quick_writes_json_and_plots(tmp_path):
         assert iou > 0.85 and iou > before[0]["held_out"][method]["iou"]
     for plot in ("time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png",
                  "proxy_method_vs_held_out_psnr.png"):
-        assert (tmp_path / plot).stat().st_size > 10_000
+        assert (tmp_path / "reconstruct" / plot).stat().st_size > 10_000
+
+    table = json.loads((tmp_path / "bench.json").read_text())
+    stages = {r["stage"] for r in table["records"]}
+    assert stages == {"sfm", "mvs", "fusion", "proxy", "render", "storage"}
+    assert all(r["peak_rss_mb"] > 50 for r in table["records"])
+    assert any(k.startswith("mvs: ours per VGA view") for k in table["ratios"])
+    assert any(k.startswith("render torus: perpixel / mesh") for k in table["ratios"])
+    md = (tmp_path / "bench.md").read_text()
+    for stage in ("sfm", "mvs", "render"):
+        assert (tmp_path / f"pareto_{stage}.png").stat().st_size > 10_000 and f"pareto_{stage}.png" in md
+
+
+def test_the_pareto_front_keeps_what_nothing_beats_in_both_time_and_error():
+    from photoimpostor.bench import pareto_front
+
+    times = np.array([1.0, 2.0, 3.0, 0.5, 2.5])
+    errors = np.array([0.3, 0.1, 0.2, 0.9, 0.05])
+    assert pareto_front(times, errors, larger_is_better=False).tolist() == [3, 0, 1, 4]
+    assert pareto_front(times, -errors, larger_is_better=True).tolist() == [3, 0, 1, 4]
+    assert pareto_front(np.ones(3), np.array([2.0, 1.0, 3.0]), False).tolist() == [1]  # ties in time: the best

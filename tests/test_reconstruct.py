@@ -1,6 +1,7 @@
 """The reconstruct pipeline end to end on a small synthetic capture, SfM on the real temple photos,
 resuming, and bad input."""
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -13,23 +14,18 @@ from reconstruct.closure import manifold_check
 from reconstruct.evaluate import evaluate_reconstruction, pose_errors, read_middlebury
 from reconstruct.pipeline import ReconstructOptions, reconstruct
 from reconstruct.sfm import SfmOptions, run_sfm
-from sample_synthetic.synth import SynthSettings, synthesize
 
 STAGES = ["sfm", "undistort", "depth", "closure", "reference", "fusion", "proxy"]
 
 
 @pytest.fixture(scope="module")
-def capture_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("reconstruct")
-    synthesize(root / "capture", SynthSettings(scene="torus", layout="octa:1", size=(256, 192)), progress=False)
-    return root / "capture"
+def capture_dir(torus_work):
+    return torus_work[0]
 
 
 @pytest.fixture(scope="module")
-def given(capture_dir):
-    work = capture_dir.parent / "work"
-    report = reconstruct(capture_dir, work, ReconstructOptions(proxy_faces=(300, 1200)), progress=False)
-    return work, report
+def given(torus_work):
+    return torus_work[1], torus_work[2]
 
 
 def test_given_poses_pipeline_writes_the_work_layout_and_a_full_report(given):
@@ -68,8 +64,9 @@ def test_a_reconstruction_bakes_into_an_impostor(given, tmp_path):
     assert len(bundle.views) == 18 and [abs(p.faces - n) <= 5 for p, n in zip(bundle.proxies, (300, 1200))] == [True] * 2
 
 
-def test_rerun_skips_what_is_up_to_date_and_redoes_what_changed(given, capture_dir):
-    work, _ = given
+def test_rerun_skips_what_is_up_to_date_and_redoes_what_changed(given, capture_dir, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(given[0], work)  # the shared reconstruction stays as it was
     stamp = (work / "depth" / "view_000.npy").stat().st_mtime_ns
     again = reconstruct(capture_dir, work, ReconstructOptions(proxy_faces=(300, 1200)), progress=False)
     assert all(again["stages"][name]["skipped"] for name in STAGES)

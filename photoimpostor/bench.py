@@ -1,0 +1,247 @@
+"""`photoimpostor bench [--quick] [WHAT ...] --out DIR`: every stage's benchmark in one run, one table.
+
+Each benchmark registers here (BENCHMARKS: name -> its entry function and the converter of its
+results into records). A record is one measured setting:
+  {stage, method, scene, parameters, wall_s, peak_rss_mb, errors: {name: value}}
+wall_s is the setting's own time (per view for MVS, per frame for renders); peak_rss_mb is the peak
+resident memory of the benchmark section that measured it. Baselines are run beside ours in the
+same run and compared as ratios (COLMAP's defaults, the naive MVS yardstick, the `mesh` renderer).
+
+Writes DIR/<name>/ (each benchmark's own outputs), DIR/bench.json (the records, the ratios and each
+benchmark's raw results), DIR/bench.md (the headline table) and DIR/pareto_<stage>.png (time against
+error, the Pareto front drawn).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from capture.files import write_json, write_text
+from capture.measure import PeakMemory
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    run: Callable[[Path, bool, bool], dict]   # (out, quick, progress) -> raw results
+    records: Callable[[dict, float], list[dict]]  # (raw results, peak MB) -> records
+    ratios: Callable[[dict], dict]            # raw results -> side-by-side ratios worth a headline
+
+
+def _record(stage, method, scene, wall_s, peak_mb, errors, **parameters) -> dict:
+    return {"stage": stage, "method": method, "scene": scene, "parameters": parameters, "wall_s": wall_s,
+            "peak_rss_mb": round(peak_mb, 1), "errors": {k: v for k, v in errors.items() if v is not None}}
+
+
+# --- reconstruct: SfM, MVS, fusion, proxy ---
+
+def _run_reconstruct(out: Path, quick: bool, progress: bool) -> dict:
+    from .bench_reconstruct import bench_reconstruct
+
+    return bench_reconstruct(out, quick=quick, progress=progress)
+
+
+def _reconstruct_records(raw: dict, peak: float) -> list[dict]:
+    rows = [_record("sfm", r["setting"], r["dataset"], r["seconds"], peak,
+                    {"registered": r.get("registered"), "of": r["images"],
+                     "rotation_median_deg": r.get("rotation_median_deg")}) for r in raw["sfm"]]
+    rows += [_record("mvs", r["setting"], "torus", r["seconds_per_view"], peak,
+                     {"median_abs_relative": r["median_abs_relative"], "valid": r["valid"]}, views=r["views"],
+                     size=r.get("size")) for r in raw["mvs"]]
+    rows += [_record("fusion", f"TSDF {r['voxels']} voxels", "torus", r["seconds"], peak,
+                     {"chamfer": r["chamfer"]}) for r in raw["fusion"]]
+    for r in raw["proxy"]:
+        held = r.get("held_out") or {}
+        rows.append(_record("proxy", r["variant"], "torus", r.get("seconds_all_levels"), peak,
+                            {"chamfer": r.get("chamfer"), "watertight": r.get("watertight"),
+                             **{f"{m}_psnr_interior": h["psnr_interior"] for m, h in held.items()}},
+                            target=r.get("target"), triangles=r.get("triangles")))
+    return rows
+
+
+def _reconstruct_ratios(raw: dict) -> dict:
+    ratios = {}
+    for r in raw["sfm"]:
+        if r.get("time_ratio_to_colmap_defaults") is not None and r["setting"] == "ours":
+            ratios[f"sfm {r['dataset']}: ours / COLMAP defaults, time"] = r["time_ratio_to_colmap_defaults"]
+    for r in raw["mvs"]:
+        if r["setting"] == "ours" and "vga_ratio_to_yardstick" in r:
+            ratios["mvs: ours per VGA view / naive torch sweep (yardstick)"] = r["vga_ratio_to_yardstick"]
+    return ratios
+
+
+# --- impostor: renderers ---
+
+def _run_impostor(out: Path, quick: bool, progress: bool) -> dict:
+    from .bench_impostor import bench_impostor
+
+    return bench_impostor(out, quick=quick, progress=progress)
+
+
+def _impostor_records(raw: dict, peak: float) -> list[dict]:
+    rows = [_record("render", r["method"], r["scene"], r["frame_ms"] / 1e3, peak,
+                    {"psnr_interior": r["psnr_interior"], "psnr_union": r["psnr_union"], "iou": r["iou"]},
+                    proxy_faces=r["proxy_faces"], K=r["K"], note=r["note"], size=raw["size"])
+            for r in raw["rows"]]
+    for scene, s in raw["axes"].get("storage", {}).items():
+        for method, m in s["methods"].items():
+            rows.append(_record("storage", f"bundle format 2, {method}", scene, None, peak,
+                                {"disk_mb": s["disk_bytes"] / 1e6, "gpu_mb": s["gpu_bytes"] / 1e6,
+                                 "encoding_loss_db": m["encoding_loss_db"]}, views=s["views"], size=s["size"]))
+    return rows
+
+
+def _impostor_ratios(raw: dict) -> dict:
+    ratios = {}
+    for scene in sorted({r["scene"] for r in raw["rows"]}):
+        rows = [r for r in raw["rows"] if r["scene"] == scene]
+        by = {m: max((r for r in rows if r["method"] == m), key=lambda r: r["psnr_interior"]) for m in
+              {r["method"] for r in rows}}
+        if "mesh" in by:
+            for m in ("vdtm", "perpixel", "refine"):
+                if m in by:
+                    ratios[f"render {scene}: {m} / mesh, frame time"] = by[m]["frame_ms"] / by["mesh"]["frame_ms"]
+    return ratios
+
+
+# --- end to end: photos (a synthetic capture, poses estimated) -> impostor ---
+
+def _run_end_to_end(out: Path, quick: bool, progress: bool) -> dict:
+    """`photoimpostor run` on the torus with its poses estimated, over how many views get depth (the
+    impostor's reference views): the time each choice costs against the held-out PSNR it gives."""
+    from reconstruct.pipeline import ReconstructOptions
+    from sample_synthetic.synth import SynthSettings, synthesize
+
+    from .run import RunOptions, run
+
+    layout, size, variants = ("octa:1", (256, 192), (6, None)) if quick else ("octa:2", (640, 480), (12, 18, 30))
+    capture = synthesize(out / "capture", SynthSettings(scene="torus", layout=layout, size=size), progress=progress)
+    rows = []
+    for depth_views in variants:
+        name = f"depth_views_{depth_views or 'all'}"
+        options = RunOptions(reconstruct=ReconstructOptions(poses="estimate", depth_views=depth_views),
+                             held_out=4 if quick else 8)
+        with PeakMemory() as memory:
+            summary = run(capture.root, out / name, options, progress=progress)
+        held = summary["held_out"]["reconstruction"]
+        rows.append({"variant": name, "layout": layout, "size": list(size), "wall_s": summary["wall_s"],
+                     "stages_s": summary["stages_s"], "peak_rss_mb": memory.peak / 2 ** 20,
+                     "registered": summary["registered"], "views": len(capture),
+                     "held_out": {r["method"]: {k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}
+                                  for r in held}})
+        print(f"  end to end {layout} {name}: {summary['wall_s']:.0f} s, "
+              + ", ".join(f"{m} {h['psnr_interior']:.2f} dB" for m, h in rows[-1]["held_out"].items()), flush=True)
+    return {"rows": rows}
+
+
+def _end_to_end_records(raw: dict, peak: float) -> list[dict]:
+    return [_record("end_to_end", r["variant"], f"torus {r['layout']}", r["wall_s"], r["peak_rss_mb"],
+                    {"registered": r["registered"], **{f"{m}_psnr_interior": h["psnr_interior"]
+                                                       for m, h in r["held_out"].items()}},
+                    size=r["size"], stages_s=r["stages_s"]) for r in raw["rows"]]
+
+
+def _end_to_end_ratios(raw: dict) -> dict:
+    rows = raw["rows"]
+    if len(rows) < 2:
+        return {}
+    few, every = rows[0], rows[-1]
+    return {f"end to end: {few['variant']} / {every['variant']}, time": few["wall_s"] / every["wall_s"],
+            f"end to end: {few['variant']} - {every['variant']}, perpixel dB":
+                few["held_out"]["perpixel"]["psnr_interior"] - every["held_out"]["perpixel"]["psnr_interior"]}
+
+
+BENCHMARKS = {
+    "reconstruct": Benchmark(_run_reconstruct, _reconstruct_records, _reconstruct_ratios),
+    "impostor": Benchmark(_run_impostor, _impostor_records, _impostor_ratios),
+    "end-to-end": Benchmark(_run_end_to_end, _end_to_end_records, _end_to_end_ratios),
+}
+
+# the error each stage's Pareto plot puts against time, and whether larger is better
+PARETO = {"sfm": ("rotation_median_deg", False), "mvs": ("median_abs_relative", False),
+          "fusion": ("chamfer", False), "proxy": ("perpixel_psnr_interior", True),
+          "render": ("psnr_interior", True), "end_to_end": ("perpixel_psnr_interior", True)}
+
+
+def bench(out: Path, what: list[str] | None = None, quick: bool = False, progress: bool = True) -> dict:
+    unknown = sorted(set(what or ()) - set(BENCHMARKS))
+    if unknown:
+        raise ValueError(f"bench: unknown benchmark {', '.join(unknown)}; choose from {', '.join(BENCHMARKS)}")
+    out.mkdir(parents=True, exist_ok=True)
+    results = {"quick": quick, "benchmarks": {}, "records": [], "ratios": {}}
+    t0 = time.perf_counter()
+    for name in what or list(BENCHMARKS):
+        b = BENCHMARKS[name]
+        print(f"bench: {name}", flush=True)
+        t = time.perf_counter()
+        with PeakMemory() as memory:
+            raw = b.run(out / name, quick, progress)
+        results["benchmarks"][name] = {"wall_s": time.perf_counter() - t, "raw": raw}
+        results["records"] += b.records(raw, memory.peak / 2 ** 20)
+        results["ratios"].update(b.ratios(raw))
+    results["wall_s"] = time.perf_counter() - t0
+    write_json(out / "bench.json", results)
+    plots = [_pareto(results["records"], stage, *PARETO[stage], out) for stage in PARETO]
+    write_text(out / "bench.md", _table(results, [p for p in plots if p]))
+    print(f"bench: {results['wall_s']:.0f} s; {out / 'bench.md'}, {out / 'bench.json'}", flush=True)
+    return results
+
+
+def pareto_front(times: np.ndarray, errors: np.ndarray, larger_is_better: bool) -> np.ndarray:
+    """Indices of the settings no other one beats in both time and error, fastest first."""
+    score = -errors if larger_is_better else errors
+    order = np.lexsort((score, times))
+    front, best = [], np.inf
+    for i in order:
+        if score[i] < best:
+            front.append(i)
+            best = score[i]
+    return np.array(front, dtype=int)
+
+
+def _pareto(records: list[dict], stage: str, error: str, larger_is_better: bool, out: Path) -> str | None:
+    rows = [r for r in records if r["stage"] == stage and r["wall_s"] and error in r["errors"]]
+    if len(rows) < 2:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    times = np.array([r["wall_s"] for r in rows], float)
+    errors = np.array([r["errors"][error] for r in rows], float)
+    front = pareto_front(times, errors, larger_is_better)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax.scatter(times, errors, s=25, c="tab:blue")
+    ax.plot(times[front], errors[front], "-", c="tab:red", label="Pareto front")
+    for r, x, y in zip(rows, times, errors):
+        ax.annotate(f"{r['method']} ({r['scene']})"[:40], (x, y), fontsize=6, xytext=(3, 2), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_xlabel({"mvs": "seconds per view", "render": "seconds per frame"}.get(stage, "seconds"))
+    ax.set_ylabel(error + (" (higher is better)" if larger_is_better else " (lower is better)"))
+    ax.set_title(f"{stage}: time against error")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    name = f"pareto_{stage}.png"
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    return name
+
+
+def _table(results: dict, plots: list[str]) -> str:
+    lines = [f"# photoimpostor bench{' --quick' if results['quick'] else ''}", "",
+             f"{results['wall_s']:.0f} s in all: " + ", ".join(f"{n} {b['wall_s']:.0f} s"
+                                                             for n, b in results["benchmarks"].items()), "",
+             "## Side by side (ratios measured in this run)", "", "| comparison | ratio |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" for k, v in results["ratios"].items()]
+    lines += ["", "## Records", "", "| stage | method | scene | time (s) | peak MB | errors |", "|---|---|---|---|---|---|"]
+    for r in results["records"]:
+        errors = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in r["errors"].items())
+        wall = "" if r["wall_s"] is None else f"{r['wall_s']:.4g}"
+        lines.append(f"| {r['stage']} | {r['method']} | {r['scene']} | {wall} | {r['peak_rss_mb']:.0f} | {errors} |")
+    lines += [""] + [f"![{p}]({p})" for p in plots]
+    return "\n".join(lines) + "\n"
