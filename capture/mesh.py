@@ -133,6 +133,36 @@ def surface_samples(mesh: Mesh, count: int, seed: int = 0) -> tuple[np.ndarray, 
     return points, cross[face] / np.maximum(area[face, None], 1e-300)
 
 
+def grid_nodes(origin: np.ndarray, spacing: float, shape) -> np.ndarray:
+    """(Z*Y*X, 3) float32 world positions of a grid's nodes, x varying fastest; shape is (X, Y, Z)."""
+    axes = [origin[k] + spacing * np.arange(shape[k]) for k in range(3)]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    return np.stack([x.ravel(), y.ravel(), z.ravel()], -1).astype(np.float32)
+
+
+def clipped_signed_distance(mesh: Mesh, origin: np.ndarray, spacing: float, shape, clip: float,
+                            coarse: int = 4) -> np.ndarray:
+    """Signed distance to the closed `mesh` (negative inside) at a grid's nodes, clipped to
+    [-clip, clip]: (Z, Y, X) float32 for shape (X, Y, Z). Exact where it is not clipped, at a fraction
+    of the cost: it is measured on a grid `coarse` times sparser first, and a node whose nearest coarse
+    node is farther than clip plus their distance from the surface takes that node's sign times clip
+    (a distance is 1-Lipschitz, so the surface cannot come between them)."""
+    scene = mesh.raycasting_scene()
+    nx, ny, nz = (int(n) for n in shape)
+    coarse_shape = [int(np.ceil((n - 1) / coarse)) + 1 for n in (nx, ny, nz)]
+    far_values = scene.compute_signed_distance(grid_nodes(origin, spacing * coarse, coarse_shape)).numpy()
+    far_values = far_values.reshape(coarse_shape[2], coarse_shape[1], coarse_shape[0])
+    nearest = [np.rint(np.arange(n) / coarse).astype(np.int64) for n in (nz, ny, nx)]
+    at_nearest = far_values[np.ix_(*nearest)]
+    reach = coarse / 2 * np.sqrt(3) * spacing  # farthest a node lies from its nearest coarse node
+    far = np.abs(at_nearest) - reach > clip
+    field = np.where(far, np.sign(at_nearest) * clip, 0.0).astype(np.float32)
+    iz, iy, ix = np.nonzero(~far)
+    near = (np.asarray(origin) + spacing * np.stack([ix, iy, iz], -1)).astype(np.float32)
+    field[~far] = np.clip(scene.compute_signed_distance(near).numpy(), -clip, clip)
+    return field
+
+
 def to_open3d(mesh: Mesh):
     """The mesh as an Open3D TriangleMesh (geometry only)."""
     import open3d as o3d

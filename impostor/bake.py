@@ -20,9 +20,10 @@ from capture import CaptureError, read_capture
 from capture.files import write_bytes
 from capture.geometry import sample_bilinear
 from capture.coverage import choose_views
-from capture.mesh import Mesh, outward, read_mesh, simplify_lods, surface_error, surface_samples
+from capture.mesh import (Mesh, clipped_signed_distance, outward, read_mesh, simplify_lods, surface_error,
+                          surface_samples)
 
-from .bundle import SOURCE_MESH, Bundle, Proxy, ReferenceView, Shell, read_bundle, write_bundle
+from .bundle import SOURCE_MESH, Bundle, Proxy, ReferenceView, Shell, band_clip, read_bundle, write_bundle
 
 DEFAULT_PROXY_FACES = (500, 2000, 8000)
 _SURFACE_SAMPLES = 40_000
@@ -77,10 +78,11 @@ def conservative_shell(proxy: Mesh, source: Mesh, source_points: np.ndarray, rad
         shell = _union_isosurface(proxy, source, points, margin, faces)
     offset = float(max(0.0, proxy_scene.compute_signed_distance(shell.vertices.astype(np.float32)).numpy().max()))
     inner = float(max(0.0, -proxy_scene.compute_signed_distance(points).numpy().min()))
-    origin, spacing, shape, grid = _grid(*shell.bounds)
-    field = proxy_scene.compute_signed_distance(grid).numpy().reshape(shape[2], shape[1], shape[0])
-    return Shell(shell, offset, inner + margin, field.astype(np.float32), origin, spacing,
-                 f"proxy/shell_{faces}.ply", f"proxy/field_{faces}.png")
+    origin, spacing, shape = _grid(*shell.bounds)
+    # only the band's neighbourhood is ever read (and stored): the field is clipped past it
+    field = clipped_signed_distance(proxy, origin, spacing, shape, band_clip(inner + margin, offset, spacing))
+    return Shell(shell, offset, inner + margin, field, origin, spacing, f"proxy/shell_{faces}.ply",
+                 f"proxy/field_{faces}.png")
 
 
 def _outside(mesh: Mesh, points: np.ndarray) -> np.ndarray:
@@ -116,11 +118,13 @@ def _union_isosurface(proxy: Mesh, source: Mesh, points: np.ndarray, margin: flo
 
     lo = np.minimum(points.min(axis=0), proxy.vertices.min(axis=0)) - 4 * margin
     hi = np.maximum(points.max(axis=0), proxy.vertices.max(axis=0)) + 4 * margin
-    origin, spacing, shape, grid = _grid(lo, hi, pad=12)  # room for the level's cells on every side
-    union = np.minimum(proxy.raycasting_scene().compute_signed_distance(grid).numpy(),
-                       source.raycasting_scene().compute_signed_distance(grid).numpy()).reshape(shape[2], shape[1],
-                                                                                                shape[0])
-    for cells in (1.0, 1.5, 2.0, 3.0):
+    origin, spacing, shape = _grid(lo, hi, pad=12)  # room for the level's cells on every side
+    levels = (1.0, 1.5, 2.0, 3.0)
+    # clipped a cell past the highest level: an edge that crosses a level has both ends within a cell of it
+    clip = (levels[-1] + 1) * spacing + margin
+    union = np.minimum(clipped_signed_distance(proxy, origin, spacing, shape, clip),
+                       clipped_signed_distance(source, origin, spacing, shape, clip))
+    for cells in levels:
         level = cells * spacing + margin
         verts, tris, _, _ = marching_cubes(union, level=level, spacing=(spacing,) * 3)
         shell = outward(Mesh(verts[:, ::-1] + origin, tris[:, ::-1].astype(np.int64))).with_normals()
@@ -132,14 +136,10 @@ def _union_isosurface(proxy: Mesh, source: Mesh, points: np.ndarray, margin: flo
 
 
 def _grid(lo, hi, pad: int = 5):
-    """A cubic-cell grid over [lo, hi] with `pad` cells around it: origin, spacing, shape (x, y, z) and
-    its nodes (z-major, float32)."""
+    """A cubic-cell grid over [lo, hi] with `pad` cells around it: origin, spacing, shape (x, y, z)."""
     spacing = float((hi - lo).max()) / (_FIELD_RESOLUTION - pad)
     origin = lo - (pad // 2) * spacing
-    shape = np.ceil((hi - lo) / spacing).astype(int) + pad
-    axes = [origin[k] + spacing * np.arange(shape[k]) for k in range(3)]
-    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-    return origin, spacing, shape, np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32)
+    return origin, spacing, np.ceil((hi - lo) / spacing).astype(int) + pad
 
 
 def _octa_level(metadata: dict) -> int | None:

@@ -66,9 +66,14 @@ class Shell:
 
     @property
     def field_clip(self) -> float:
-        """Where the stored field is clipped: past the band's limits by more than a cell's diagonal,
-        so clipping changes no band test (impostor.encoding.encode_field)."""
-        return max(self.inner, self.offset + self.field_spacing) + 2 * self.field_spacing
+        return band_clip(self.inner, self.offset, self.field_spacing)
+
+
+def band_clip(inner: float, offset: float, spacing: float) -> float:
+    """Where a shell's distance field is clipped (computed and stored): past the band's limits
+    [-inner, offset + spacing] by more than a cell's diagonal, so clipping changes no band test
+    (impostor.encoding.encode_field)."""
+    return max(inner, offset + spacing) + 2 * spacing
 
 
 @dataclass

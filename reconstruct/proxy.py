@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from capture.mesh import Mesh, outward, surface_error, surface_samples, to_open3d
+from capture.mesh import Mesh, clipped_signed_distance, outward, surface_error, surface_samples, to_open3d
 
 from .closure import manifold_check
 
@@ -35,10 +35,8 @@ def remeshed(closed: Mesh, triangles: int) -> Mesh:
     spacing = np.sqrt(2 * area / triangles)
     lo, hi = closed.bounds
     lo, hi = lo - 2 * spacing, hi + 2 * spacing
-    axes = [lo[k] + spacing * np.arange(int(np.ceil((hi[k] - lo[k]) / spacing)) + 1) for k in range(3)]
-    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
-    grid = np.stack([x.ravel(), y.ravel(), z.ravel()], -1).astype(np.float32)
-    sdf = closed.raycasting_scene().compute_signed_distance(grid).numpy().reshape(z.shape)
+    shape = [int(np.ceil((hi[k] - lo[k]) / spacing)) + 1 for k in range(3)]
+    sdf = clipped_signed_distance(closed, lo, spacing, shape, 2 * spacing)  # only the zero level is read
     verts, faces, _, _ = marching_cubes(sdf, 0.0, spacing=(spacing,) * 3, allow_degenerate=False, method="lorensen")
     return _largest_components(Mesh(verts[:, ::-1] + lo, faces), 0.05)
 

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pycolmap
+import pytest
 
 from capture import read_capture
 
@@ -26,6 +27,7 @@ def test_help_explains_each_subcommand():
         assert option in synth_help
 
 
+@pytest.mark.slow
 def test_synth_layout_then_synth_at_its_cameras(tmp_path):
     run("synth", "--scene", "torus", "--layout", "octa:1", "--size", "96x72", "--out", str(tmp_path / "a"))
     assert pycolmap.Reconstruction(str(tmp_path / "a" / "sparse")).num_reg_images() == 18
@@ -35,6 +37,7 @@ def test_synth_layout_then_synth_at_its_cameras(tmp_path):
         np.testing.assert_array_equal(va.image, vb.image)
 
 
+@pytest.mark.slow
 def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     out = run("demo", "--size", "160x120", "--layout", "octa:1", "--out", str(tmp_path)).stdout
     assert "18 views" in out and "median relative residual" in out
@@ -70,6 +73,7 @@ def test_bad_arguments_name_the_parameter(tmp_path):
     assert p.returncode == 2 and "nope.obj: mesh file not found" in p.stderr
 
 
+@pytest.mark.slow
 def test_bake_render_and_bench_commands(tmp_path):
     run("synth", "--layout", "octa:1", "--size", "64x64", "--out", str(tmp_path / "cap"))
     out = run("bake", str(tmp_path / "cap"), "--out", str(tmp_path / "bundle"), "--proxy-faces", "300").stdout
@@ -95,6 +99,7 @@ def test_evaluate_poses_against_middlebury(shared_data, tmp_path):
     assert poses["registered"] == 16 and poses["relative_rotation_deg"]["max"] < 1e-6 and "registered" in out
 
 
+@pytest.mark.slow
 def test_reconstruct_resumes_and_evaluate_judges_it(torus_work, tmp_path):
     capture, work, _ = torus_work
     shutil.copytree(work, tmp_path / "work")
@@ -109,6 +114,7 @@ def test_reconstruct_resumes_and_evaluate_judges_it(torus_work, tmp_path):
     assert p.returncode == 2 and "view_000.png: folder not found" in p.stderr
 
 
+@pytest.mark.slow
 def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     out = run("bench", "impostor", "reconstruct", "--quick", "--out", str(tmp_path)).stdout
     assert "bench: impostor" in out and "bench: reconstruct" in out and "end-to-end" not in out
@@ -145,7 +151,7 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     assert any(k.startswith("mvs: ours per VGA view") for k in table["ratios"])
     assert any(k.startswith("render torus: perpixel / mesh") for k in table["ratios"])
     md = (tmp_path / "bench.md").read_text()
-    for stage in ("sfm", "mvs", "render"):
+    for stage in ("mvs", "proxy", "render"):  # (--quick's SfM has one row with a rotation error: no front)
         assert (tmp_path / f"pareto_{stage}.png").stat().st_size > 10_000 and f"pareto_{stage}.png" in md
 
 

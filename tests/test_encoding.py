@@ -84,3 +84,18 @@ def test_the_stored_field_keeps_every_band_decision_of_the_float_field(rng):
     d = field_distance(shell, X)
     near_a_limit = (np.abs(d + shell.inner) <= step) | (np.abs(d - shell.offset - shell.field_spacing) <= step)
     assert exact.mean() > 0.05 and (exact == kept)[~near_a_limit].all()
+
+
+@pytest.mark.parametrize("clip_cells", [0.5, 2.0, 6.0])
+def test_the_coarse_to_fine_field_is_the_exact_field_clipped(clip_cells):
+    from capture.mesh import clipped_signed_distance, grid_nodes
+
+    m = o3d.geometry.TriangleMesh.create_torus(1.0, 0.3, 40, 20)
+    torus = Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
+    origin, spacing, shape = np.array([-1.5, -1.45, -0.5]), 0.031, (99, 97, 33)
+    exact = torus.raycasting_scene().compute_signed_distance(grid_nodes(origin, spacing, shape)).numpy()
+    exact = exact.reshape(shape[2], shape[1], shape[0])
+    clip = clip_cells * spacing
+    fast = clipped_signed_distance(torus, origin, spacing, shape, clip)
+    assert fast.shape == exact.shape and fast.dtype == np.float32
+    np.testing.assert_array_equal(fast, np.clip(exact, -clip, clip))

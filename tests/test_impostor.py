@@ -367,6 +367,7 @@ def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
                           filled.mask)
 
 
+@pytest.mark.slow
 def test_bench_bundles_are_baked_again_when_their_settings_change(work, tmp_path):
     from photoimpostor.bench_impostor import _bundle
 

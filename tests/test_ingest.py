@@ -118,6 +118,7 @@ def test_capture_masks_turn_and_shrink_with_their_photo(tmp_path):
     assert read_image(working.masks_dir / "b.jpg.png").all()  # no mask: every feature counts
 
 
+@pytest.mark.slow
 def test_sfm_registers_sideways_phone_photos_upright(shared_data, tmp_path):
     """6 of the monstree photos (4032x3024 stored landscape, EXIF orientation 6): about 20 s on 2 cores."""
     from reconstruct.sfm import run_sfm

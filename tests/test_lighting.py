@@ -15,6 +15,8 @@ from photoimpostor.bench_impostor import held_out_model
 from sample_synthetic.render import Shading
 from sample_synthetic.synth import SynthSettings, synthesize
 
+pytestmark = pytest.mark.slow  # end-to-end work: outside the fast tier (-m "not slow")
+
 SIZE = 128
 LIGHT = (0.3, 0.8, 0.5)
 

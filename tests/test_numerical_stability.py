@@ -123,3 +123,87 @@ def test_duplicate_references_and_hostile_depth_values_stay_finite(unit):
         for backend in ("gl", "cpu"):
             r = render(hostile, camera, poses[0], method, options, backend)
             assert np.isfinite(r.color).all() and np.isfinite(r.depth).all() and r.mask.mean() > 0.05, (method, backend)
+
+
+def _gl_and_cpu_agree(bundle, camera, pose, methods=("perpixel", "refine"), options=RenderOptions(proxy_faces=1500)):
+    out = {}
+    for method in methods:
+        g = render(bundle, camera, pose, method, options, "gl")
+        c = render(bundle, camera, pose, method, options, "cpu")
+        for r in (g, c):
+            assert np.isfinite(r.color).all() and np.isfinite(r.depth).all(), method
+        both = g.mask & c.mask
+        assert g.mask.mean() > 0.02 and both.sum() > 0.99 * (g.mask | c.mask).sum(), method
+        assert np.abs(g.color[both] - c.color[both]).mean() < 1 / 255, method
+        out[method] = g
+    return out
+
+
+def test_near_and_far_planes_far_apart(unit):
+    """A camera 1.1 radii from the centre: the near plane a thousandth of the radius, the far one two
+    radii away (a 2000:1 depth range in float32)."""
+    bundle, _, poses = unit
+    camera = Camera.from_fov(SIZE, SIZE, 120)
+    direction = poses[0].center - bundle.center
+    pose = poses_from_directions(direction[None] / np.linalg.norm(direction), 1.1 * bundle.radius, bundle.center)[0]
+    _gl_and_cpu_agree(bundle, camera, pose)
+
+
+@pytest.mark.parametrize("elevation_deg", [0.0, 0.5], ids=["edge-on", "half a degree above the plane"])
+def test_grazing_views_of_the_torus_plane(unit, elevation_deg):
+    bundle, camera, _ = unit
+    e = np.radians(elevation_deg)
+    direction = np.array([np.cos(e) * np.cos(0.3), np.cos(e) * np.sin(0.3), np.sin(e)])  # the torus lies in z = 0
+    pose = poses_from_directions(direction[None], frame_distance(bundle.radius, camera), bundle.center)[0]
+    _gl_and_cpu_agree(bundle, camera, pose)
+
+
+def test_a_near_duplicate_reference_changes_nothing(unit):
+    """A retake a millionth of the distance away and 1e-6 rad turned: it takes no candidate's place."""
+    bundle, camera, poses = unit
+    v = bundle.views[0]
+    turn = Pose.from_quaternion([1, 1e-6, 0, 0], [0, 0, 0]).R
+    retake = replace(v, pose=Pose(turn @ v.pose.R, turn @ v.pose.t + 1e-6 * np.linalg.norm(v.pose.t)))
+    base = replace(bundle, view_sphere_level=None)
+    near_dup = replace(bundle, views=bundle.views + [retake], view_sphere_level=None)
+    for method in ("vdtm", "perpixel", "refine"):
+        options = RenderOptions(proxy_faces=1500, vdtm_weights="ulr")
+        a, b = render(base, camera, poses[0], method, options), render(near_dup, camera, poses[0], method, options)
+        assert np.array_equal(a.color, b.color) and np.array_equal(a.depth, b.depth), method
+
+
+def test_sliver_and_degenerate_proxy_triangles_change_nothing(unit):
+    """The proxy with zero-area triangles (a repeated vertex) and needle slivers along its edges added:
+    they cover no pixel centre, so the image is the same and nothing is NaN."""
+    bundle, camera, poses = unit
+    proxy = bundle.proxy(1500)
+    f = proxy.mesh.faces
+    degenerate = np.stack([f[:, 0], f[:, 0], f[:, 1]], 1)                           # repeated vertex
+    v = proxy.mesh.vertices
+    needles = len(v) + np.arange(len(f))                                            # a vertex 1e-9 off each edge
+    tip = v[f[:, 0]] + (1 + 1e-9) * (v[f[:, 1]] - v[f[:, 0]])
+    slivers = np.stack([f[:, 0], f[:, 1], needles], 1)
+    mesh = Mesh(np.vstack([v, tip]), np.vstack([f, degenerate, slivers])).with_normals()
+    damaged = replace(bundle, proxies=[replace(proxy, mesh=mesh)])
+    for method in ("vdtm", "perpixel"):
+        options = RenderOptions(proxy_faces=1500)
+        a, b = render(bundle, camera, poses[0], method, options), render(damaged, camera, poses[0], method, options)
+        assert np.isfinite(b.color).all() and np.isfinite(b.depth).all()
+        assert (a.mask == b.mask).mean() > 0.999 and np.abs(a.color - b.color).mean() < 0.5 / 255, method
+
+
+def test_depth_quantized_to_16_bits_over_a_wide_range_stays_close(unit):
+    """Reference depth in 16-bit steps over [0, 100 radii] (a careless encoder's range, 1.5e-3 radii a
+    step): the image moves by less than a grey level on average, with no NaN."""
+    from impostor.encoding import decode_depth, encode_depth
+
+    bundle, camera, poses = unit
+    step = 100 * bundle.radius / 65534
+    quantized = replace(bundle, views=[replace(v, depth=decode_depth(encode_depth(v.depth, 0.0, step), 0.0, step))
+                                       for v in bundle.views])
+    for method in ("perpixel", "refine"):
+        a = render(bundle, camera, poses[0], method, RenderOptions(proxy_faces=1500))
+        b = render(quantized, camera, poses[0], method, RenderOptions(proxy_faces=1500))
+        assert np.isfinite(b.color).all()
+        both = a.mask & b.mask
+        assert both.sum() > 0.99 * (a.mask | b.mask).sum() and np.abs(a.color[both] - b.color[both]).mean() < 1 / 255

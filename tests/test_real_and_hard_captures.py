@@ -12,6 +12,8 @@ from reconstruct.evaluate import evaluate_reconstruction
 from reconstruct.pipeline import ReconstructOptions, reconstruct
 from sample_synthetic.synth import SynthSettings, synthesize
 
+pytestmark = pytest.mark.slow  # end-to-end work: outside the fast tier (-m "not slow")
+
 
 def _assert_every_level_closed(work):
     levels = json.loads((work / "report.json").read_text())["stages"]["proxy"]["statistics"]["levels"]

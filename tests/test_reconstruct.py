@@ -15,6 +15,8 @@ from reconstruct.evaluate import evaluate_reconstruction, pose_errors, read_midd
 from reconstruct.pipeline import ReconstructOptions, reconstruct
 from reconstruct.sfm import SfmOptions, run_sfm
 
+pytestmark = pytest.mark.slow  # end-to-end work: outside the fast tier (-m "not slow")
+
 STAGES = ["sfm", "undistort", "depth", "closure", "reference", "fusion", "proxy"]
 
 

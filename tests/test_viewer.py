@@ -20,6 +20,8 @@ from viewer.camera import CameraPath, Keyframe, Orbit, orbit_path, world_up
 from viewer.scene import folder_kind, load_scene
 from viewer.turntable import render_turntable
 
+pytestmark = pytest.mark.slow  # end-to-end work: outside the fast tier (-m "not slow")
+
 SIZE = (160, 120)
 
 
