@@ -8,7 +8,7 @@
 - MVS: depth for coverage-chosen views of the torus octa:2 at the true poses (so that only the
   stereo is judged), over planes, refinement steps, neighbours, window and colour.
 - Fusion and proxy: from the default depth of 18 views, TSDF voxel counts; then proxy method x LOD
-  (the closed surface with given or estimated masks, screened Poisson on the fused points, and the
+  (the closed surface with given or, in the full run, estimated masks, screened Poisson on the fused points, and the
   fused mesh decimated as before): watertight, Chamfer against the GT mesh, conservative fraction (GT
   surface inside the proxy), and held-out PSNR of the impostor baked with each; the GT mesh decimated
   to the same counts is the floor.
@@ -273,18 +273,17 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
     gt = read_mesh(capture / "gt" / "mesh.ply")
     gt_points, _ = surface_samples(gt, 50_000, seed=4)
     cases = synthetic_cases(capture, work, out / "proxy_held_out", 4 if quick else 8)
-    views = read_capture(work)
-    estimated = [DepthView(v.name, v.camera, v.pose, read_npy(filtered_depth_path(work, v.name), v.depth.shape),
-                           backdrop(v.image, v.depth)) for v in views if v.has("depth")]
-    t0 = time.perf_counter()
-    closed_estimated, _ = close_surface(estimated, ClosureOptions())
-    estimated_s = time.perf_counter() - t0
     closed = read_mesh(work / "mesh" / "closed.ply")
-    builders = {
-        "closed: carving + TSDF grid, given masks (ours)": (lambda: closed, closure_s),
-        "closed: carving + TSDF grid, estimated masks": (lambda: closed_estimated, estimated_s),
-        "screened Poisson on the fused points": (lambda: _poisson(dense), 0.0),
-    }
+    builders = {"closed: carving + TSDF grid, given masks (ours)": (lambda: closed, closure_s)}
+    if not quick:  # the same closure with masks estimated (a minute more)
+        views = read_capture(work)
+        estimated = [DepthView(v.name, v.camera, v.pose, read_npy(filtered_depth_path(work, v.name), v.depth.shape),
+                               backdrop(v.image, v.depth)) for v in views if v.has("depth")]
+        t0 = time.perf_counter()
+        closed_estimated, _ = close_surface(estimated, ClosureOptions())
+        builders["closed: carving + TSDF grid, estimated masks"] = (lambda: closed_estimated,
+                                                                    time.perf_counter() - t0)
+    builders["screened Poisson on the fused points"] = (lambda: _poisson(dense), 0.0)
     aligned = aligned_to_truth(work, capture)
     rows, meshes = [], {}
     for variant, (build, base_s) in builders.items():

@@ -25,14 +25,16 @@ def _assert_every_level_closed(work):
 
 
 @pytest.mark.xfail(strict=True, reason="known gap (issue 8): with a textured room behind the object the estimated "
-                   "masks reach IoU 0.17 at 192x144 - carving by depth alone does not cut the room out of the "
+                   "masks reach IoU 0.17 (192x144; 160x120 and 128 closure voxels here) - carving by depth alone does not cut the room out of the "
                    "object region; strict, so a fix shows up as XPASS")
 def test_room_background_masks_are_estimated_and_proxies_closed(tmp_path):
     capture = tmp_path / "room"
-    synthesize(capture, SynthSettings(scene="torus", layout="octa:1", size=(192, 144), background="room"),
+    synthesize(capture, SynthSettings(scene="torus", layout="octa:1", size=(160, 120), background="room"),
                progress=False)
     work = tmp_path / "work"
-    report = reconstruct(capture, work, ReconstructOptions(proxy_faces=(400, 1600), masks="estimate"), progress=False)
+    options = ReconstructOptions(proxy_faces=(400, 1600), masks="estimate")
+    options.closure.voxels = 128  # the object region is the whole room here: its surface is 1.2M triangles at 200
+    report = reconstruct(capture, work, options, progress=False)
     assert report["stages"]["closure"]["statistics"]["masks"] == "estimate"
     _assert_every_level_closed(work)
     masks = evaluate_reconstruction(work, capture)["masks"]
@@ -43,7 +45,8 @@ def test_room_background_masks_are_estimated_and_proxies_closed(tmp_path):
 def test_temple_photographs_give_closed_proxies_and_masks(shared_data, tmp_path):
     temple = shared_data / "middlebury" / "templeSparseRing"
     work = tmp_path / "temple"
-    report = reconstruct(temple, work, ReconstructOptions(depth_views=6, proxy_faces=(500, 2000)), progress=False)
+    report = reconstruct(temple, work, ReconstructOptions(depth_views=6, proxy_faces=(500, 2000), dense_max_size=480),
+                       progress=False)
     assert report["registered"] == 16
     closure = report["stages"]["closure"]["statistics"]
     assert closure["masks"] == "estimate" and closure["backdrop_views"] == 6  # the black sheet is found
