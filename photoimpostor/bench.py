@@ -117,7 +117,8 @@ def _run_end_to_end(out: Path, quick: bool, progress: bool) -> dict:
 
     from .run import RunOptions, run
 
-    layout, size, variants = ("octa:1", (256, 192), (6, None)) if quick else ("octa:2", (640, 480), (12, 18, 30))
+    # octa:2 (66 views): the sparse octa:1 registers only a few views from photos alone (issue 10)
+    layout, size, variants = ("octa:2", (320, 240), (6, 18)) if quick else ("octa:2", (640, 480), (12, 18, 30))
     capture = synthesize(out / "capture", SynthSettings(scene="torus", layout=layout, size=size), progress=progress)
     rows = []
     for depth_views in variants:
