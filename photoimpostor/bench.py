@@ -239,10 +239,13 @@ def _table(results: dict, plots: list[str]) -> str:
                                                              for n, b in results["benchmarks"].items()), "",
              "## Side by side (ratios measured in this run)", "", "| comparison | ratio |", "|---|---|"]
     lines += [f"| {k} | {v:.3f} |" for k, v in results["ratios"].items()]
-    lines += ["", "## Records", "", "| stage | method | scene | time (s) | peak MB | errors |", "|---|---|---|---|---|---|"]
+    lines += ["", "## Records", "", "| stage | method | scene | parameters | time (s) | peak MB | errors |",
+              "|---|---|---|---|---|---|---|"]
     for r in results["records"]:
         errors = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in r["errors"].items())
+        parameters = ", ".join(f"{k} {v}" for k, v in r["parameters"].items() if v is not None and k != "stages_s")
         wall = "" if r["wall_s"] is None else f"{r['wall_s']:.4g}"
-        lines.append(f"| {r['stage']} | {r['method']} | {r['scene']} | {wall} | {r['peak_rss_mb']:.0f} | {errors} |")
+        lines.append(f"| {r['stage']} | {r['method']} | {r['scene']} | {parameters} | {wall} | {r['peak_rss_mb']:.0f} "
+                     f"| {errors} |")
     lines += [""] + [f"![{p}]({p})" for p in plots]
     return "\n".join(lines) + "\n"
