@@ -30,7 +30,7 @@ from capture.files import read_npy, write_json
 from capture.mesh import Mesh, read_mesh, simplify_lods
 from reconstruct.evaluate import depth_errors, mesh_errors, pose_errors, read_middlebury, similarity_to_truth
 from reconstruct.fusion import FusionOptions, fuse
-from reconstruct.mvs import MvsOptions, coverage_views, dense_depth
+from reconstruct.mvs import MvsOptions, dense_depth, spread_views
 from reconstruct.pipeline import read_source
 from reconstruct.closure import close, manifold_check
 from reconstruct.mvs import filtered_depth_path
@@ -174,7 +174,7 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
     import pycolmap
 
     work = _true_pose_work(capture, out / "mvs_work")
-    names = coverage_views(pycolmap.Reconstruction(work / "sparse"), views)
+    names = spread_views(pycolmap.Reconstruction(work / "sparse"), views)  # not the run-to-run sparse points
     truth = read_capture(capture)
     base = MvsOptions()
     settings = {"ours": base, "gray": replace(base, color=False)}
@@ -213,7 +213,7 @@ def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[lis
     import pycolmap
 
     work = out / "mvs_work"
-    names = coverage_views(pycolmap.Reconstruction(work / "sparse"), views)
+    names = spread_views(pycolmap.Reconstruction(work / "sparse"), views)  # not the run-to-run sparse points
     shutil.rmtree(work / "mvs", ignore_errors=True)
     dense_depth(work, names, MvsOptions(), progress=False)
     t0 = time.perf_counter()

@@ -372,7 +372,22 @@ def coverage_views(reconstruction, count: int | None) -> list[str]:
                 visibility[row[element.image_id], j] = 1.0
     chosen = choose_views(visibility, count)
     # views no sparse point vouches for (few tracks): spread the rest by viewing direction
+    return [images[i].name for i in sorted(_spread(images, count, chosen))]
+
+
+def spread_views(reconstruction, count: int) -> list[str]:
+    """Names of `count` registered images whose viewing directions are spread farthest apart (greedy
+    from the first by name): deterministic, where the sparse points are not (benchmarks at true
+    poses, whose triangulation varies from run to run)."""
+    images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: im.name)
+    return [images[i].name for i in sorted(_spread(images, min(count, len(images)), []))]
+
+
+def _spread(images, count: int, chosen: list[int]) -> list[int]:
+    """`chosen` grown to `count` indices of `images`, each new one the farthest in viewing direction
+    from those already chosen."""
     directions = np.array([-im.cam_from_world().rotation.matrix()[2] for im in images])
+    chosen = list(chosen)
     while len(chosen) < count:
         if chosen:
             nearest = (directions @ directions[chosen].T).max(axis=1)
@@ -380,7 +395,7 @@ def coverage_views(reconstruction, count: int | None) -> list[str]:
             chosen.append(int(np.argmin(nearest)))
         else:
             chosen.append(0)
-    return [images[i].name for i in sorted(chosen)]
+    return chosen
 
 
 def _geometry(image, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -134,8 +134,9 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     closed = [r for r in results["proxy"] if r["variant"].startswith("closed") and r["triangles"] > 0]
     before = [r for r in results["proxy"] if r["variant"].startswith("fused TSDF mesh")]
     assert closed and all(r["watertight"] for r in closed) and not any(r["watertight"] for r in before)
-    # the point of closing: silhouettes that hold (6 depth views at 320x240 here: far from GT; measured
-    # IoU 0.88-0.90 closed with the given masks against 0.77-0.84 before, for perpixel and refine alike)
+    # the point of closing: silhouettes that hold (6 depth views at 320x240, spread by direction: far
+    # from GT; measured IoU 0.95 closed with the given masks against 0.37 / 0.94 before for perpixel /
+    # refine; with views chosen from the run-to-run sparse points it once fell to 0.83)
     ours = [r for r in closed if r["variant"].endswith("(ours)")]
     for method in ("perpixel", "refine"):
         iou = min(r["held_out"][method]["iou"] for r in ours)
