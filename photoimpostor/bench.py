@@ -219,7 +219,10 @@ def _pareto(records: list[dict], stage: str, error: str, larger_is_better: bool,
     ax.scatter(times, errors, s=25, c="tab:blue")
     ax.plot(times[front], errors[front], "-", c="tab:red", label="Pareto front")
     for r, x, y in zip(rows, times, errors):
-        ax.annotate(f"{r['method']} ({r['scene']})"[:40], (x, y), fontsize=6, xytext=(3, 2), textcoords="offset points")
+        p = r["parameters"]
+        detail = " ".join(fmt.format(p[k]) for k, fmt in (("proxy_faces", "{}f"), ("K", "K{}"), ("target", "{} tris"))
+                          if p.get(k) is not None)
+        ax.annotate(f"{r['method']} {detail}"[:44], (x, y), fontsize=6, xytext=(3, 2), textcoords="offset points")
     ax.set_xscale("log")
     ax.set_xlabel({"mvs": "seconds per view", "render": "seconds per frame"}.get(stage, "seconds"))
     ax.set_ylabel(error + (" (higher is better)" if larger_is_better else " (lower is better)"))

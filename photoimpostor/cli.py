@@ -488,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", nargs="*", metavar="WHAT",
                    help=f"any of {', '.join(BENCHMARKS)} (default: all)")
     p.add_argument("--out", default="runs/bench", help="output folder (default: %(default)s)")
-    p.add_argument("--quick", action="store_true", help="small sizes and fewer settings (about 5 minutes on 2 cores)")
+    p.add_argument("--quick", action="store_true", help="small sizes and fewer settings (4 to 7 minutes on 2 cores)")
     p.set_defaults(func=cmd_bench)
 
     viewable = ("a bundle, a `run` output, a reconstruct WORK folder or a capture (the last two baked in memory "
