@@ -15,8 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import Camera, SparseModel, read_capture, write_model
-from capture.colmap import Points3D
+from capture import Camera, read_capture, write_model
 from capture.files import write_json
 from capture.layouts import poses_from_directions
 from impostor import gl
@@ -27,16 +26,10 @@ from impostor.metrics import compare
 from impostor.render import render
 from sample_synthetic.synth import SynthSettings, frame_distance, synthesize
 
-from .heldout import held_out_directions
+from .heldout import held_out_directions, held_out_model
 
 FOV_DEG = 50.0
 TIMING_REPEATS = 5
-
-
-def held_out_model(size: int, radius_fit: float, count: int, center) -> SparseModel:
-    camera = Camera.from_fov(size, size, FOV_DEG)
-    poses = poses_from_directions(held_out_directions(count), frame_distance(radius_fit, camera), center)
-    return SparseModel({1: camera}, [(i + 1, f"held_{i:02d}.png", 1, p) for i, p in enumerate(poses)], Points3D())
 
 
 def _capture(out: Path, scene: str, layout: str, size: int, progress: bool):
@@ -105,7 +98,7 @@ def bench_impostor(out: Path, quick: bool = False, progress: bool = True) -> dic
     for scene in scenes:
         cap = _capture(out / scene / "capture", scene, "octa:1", size, progress)
         bundle = _bundle(cap.root, out / scene / "bundle", lods)
-        model = held_out_model(size, bundle.radius, held, bundle.center)
+        model = held_out_model(size, bundle.radius, held, bundle.center, FOV_DEG)
         write_model(out / scene / "held_out_cameras", model)
         truth = synthesize(out / scene / "held_out_gt", SynthSettings(scene=scene, cameras=str(out / scene /
                                                                                            "held_out_cameras")),
@@ -178,7 +171,7 @@ def _relighting(out: Path, size: int, held: int, progress) -> list[dict]:
                                                                fov_deg=FOV_DEG, shading=Shading(lit=False)),
                      progress=progress)
     bundle = _bundle(cap.root, out / "relight" / "bundle", (2000,))
-    write_model(out / "relight" / "held_out_cameras", held_out_model(size, bundle.radius, held, bundle.center))
+    write_model(out / "relight" / "held_out_cameras", held_out_model(size, bundle.radius, held, bundle.center, FOV_DEG))
     truth = synthesize(out / "relight" / "held_out_gt", SynthSettings(
         scene="rock", cameras=str(out / "relight" / "held_out_cameras"),
         shading=Shading(lit=True, light_direction=light)), progress=False)
@@ -198,7 +191,7 @@ def _views_axis(out: Path, size: int, held: int, lods, progress) -> list[dict]:
     rows = []
     for n in (12, 18, 24, 48):
         bundle = _bundle(cap.root, out / "views_axis" / f"bundle_{n}", (lods[-1], 2000), n)
-        model = held_out_model(size, bundle.radius, held, bundle.center)
+        model = held_out_model(size, bundle.radius, held, bundle.center, FOV_DEG)
         write_model(out / "views_axis" / "held_out_cameras", model)
         truth = synthesize(out / "views_axis" / "held_out_gt",
                            SynthSettings(scene="torus", cameras=str(out / "views_axis" / "held_out_cameras")),

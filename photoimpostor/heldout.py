@@ -37,6 +37,17 @@ def held_out_directions(count: int) -> np.ndarray:
     return mids[np.linspace(0, len(mids) - 1, count).round().astype(int)]
 
 
+def held_out_model(size: int, radius_fit: float, count: int, center, fov_deg: float = 50.0) -> SparseModel:
+    """A COLMAP model of `count` square `size` pinhole cameras at held_out_directions, each framing a
+    sphere of `radius_fit` about `center` (the benchmarks' and tests' held-out cameras of an octa:1
+    capture)."""
+    from sample_synthetic.synth import frame_distance
+
+    camera = Camera.from_fov(size, size, fov_deg)
+    poses = poses_from_directions(held_out_directions(count), frame_distance(radius_fit, camera), center)
+    return SparseModel({1: camera}, [(i + 1, f"held_{i:02d}.png", 1, p) for i, p in enumerate(poses)], Points3D())
+
+
 def between_views(directions: np.ndarray, count: int, neighbours: int = 4) -> np.ndarray:
     """`count` distinct unit directions midway between neighbouring capture directions (N, 3), among
     the midpoints at least half as far from every capture view as the farthest one, spread over the

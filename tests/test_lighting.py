@@ -11,7 +11,7 @@ from impostor.glbackend import gl_renderer
 from impostor.methods import RenderOptions
 from impostor.metrics import compare
 from impostor.render import centred, render
-from photoimpostor.bench_impostor import held_out_model
+from photoimpostor.heldout import held_out_model
 from sample_synthetic.render import Shading
 from sample_synthetic.synth import SynthSettings, synthesize
 
