@@ -114,8 +114,7 @@ class Bundle:
 
     @property
     def relightable(self) -> bool:
-        """Its colours are albedo (an unlit capture): only then do renders use the normal maps."""
-        return not (self.provenance.get("shading") or {}).get("lit", False)
+        return relightable(self.provenance)
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -134,6 +133,11 @@ class Bundle:
             raise CaptureError("a bundle not read from a folder has no source mesh file")
         return contained(self.root, p, f"{self.root / MANIFEST}: provenance.source_mesh (re-bake a bundle older "
                                        "than the copy of its source mesh inside it)")
+
+
+def relightable(provenance: dict) -> bool:
+    """The bundle's colours are albedo (an unlit capture): only then do renders use the normal maps."""
+    return not (provenance.get("shading") or {}).get("lit", False)
 
 
 def bundle_bytes(root, with_source_mesh: bool = False) -> int:
@@ -255,7 +259,7 @@ class _Entry:
         return contained(root, self.text(key), f"{self.where}: field {key!r}")
 
 
-def _view(root: Path, e: _Entry, relightable: bool) -> ReferenceView:
+def _view(root: Path, e: _Entry, with_normals: bool) -> ReferenceView:
     cj, pj, files, code = e.entry("camera"), e.entry("pose"), e.entry("files"), e.entry("depth_code")
     try:
         camera = Camera(cj.text("model"), cj.integer("width", 1), cj.integer("height", 1), cj.vector("params"))
@@ -264,7 +268,7 @@ def _view(root: Path, e: _Entry, relightable: bool) -> ReferenceView:
         raise CaptureError(f"{e.where}: invalid camera or pose ({err})") from None
     h, w = camera.height, camera.width
     maps = {}
-    for kind, channels in (("color", 3), ("depth", None)) + ((("normals", 3),) if relightable else ()):
+    for kind, channels in (("color", 3), ("depth", None)) + ((("normals", 3),) if with_normals else ()):
         path = files.file(root, kind)
         image = read_image(path, keep_16bit=kind == "depth")  # its header is checked before it is decoded
         if image.shape[:2] != (h, w) or (channels and image.shape[2:] != (channels,)):
@@ -273,7 +277,7 @@ def _view(root: Path, e: _Entry, relightable: bool) -> ReferenceView:
     if maps["depth"].dtype != np.uint16:
         raise CaptureError(f"{files.file(root, 'depth')}: depth codes must be a 16-bit image")
     depth = decode_depth(maps["depth"], code.number("near", 0.0), code.positive("step"))
-    normals = decode_normals(maps["normals"][..., :2]) if relightable else None
+    normals = decode_normals(maps["normals"][..., :2]) if with_normals else None
     return ReferenceView(e.text("name"), camera, pose, maps["color"], depth, normals)
 
 
@@ -306,8 +310,7 @@ def read_bundle(root) -> Bundle:
     provenance = m.value.get("provenance", {})
     if not isinstance(provenance, dict):
         raise CaptureError(f"{mpath}: field 'provenance' must be an object")
-    relightable = Bundle([], [], provenance=provenance).relightable
-    views = [_view(root, e, relightable) for e in m.entries("views")]
+    views = [_view(root, e, relightable(provenance)) for e in m.entries("views")]
     if not views:
         raise CaptureError(f"{mpath}: no reference views")
     if len({v.camera.size for v in views}) > 1:

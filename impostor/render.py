@@ -170,8 +170,7 @@ def _supersampled(bundle, camera, pose, method, options, backend) -> RenderResul
 
 def _relit(bundle, camera, pose, method, options, backend) -> RenderResult:
     """Albedo + normals from the method, a shadow map of the impostor seen from the light, then Lambert."""
-    shading = bundle.provenance.get("shading") or {}
-    if shading.get("lit", False):
+    if not bundle.relightable:
         raise ValueError("relighting needs a bundle of albedo, baked from an unlit capture (synth --unlit); "
                          "this bundle's colors have their capture's lighting baked in")
     t0 = time.perf_counter()
