@@ -158,13 +158,13 @@ def _synthetic_source(source: Path, capture) -> tuple[Mesh, Path, list[Reference
 
 
 def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[ReferenceView], dict]:
-    """Reconstruction WORK folder: the reference depth and normals of its depth views (already made
-    consistent with the closed surface by the reconstruct stage `reference`), the closed surface
-    (mesh/closed.ply) as the surface proxies and shells must hold, and the textured fused mesh
+    """Reconstruction WORK folder: the reference depth and normals of its depth views and the closed
+    surface they were made consistent with (mesh/surface.ply, written by the reconstruct stage
+    `reference`) as the surface proxies and shells must hold, and the textured fused mesh
     (mesh/dense.ply) as the `mesh` baseline."""
-    closed_path = source / "mesh" / "closed.ply"
-    if not closed_path.is_file():
-        raise CaptureError(f"{closed_path}: not found; re-run `photoimpostor reconstruct` (its closure stage "
+    surface_path = source / "mesh" / "surface.ply"
+    if not surface_path.is_file():
+        raise CaptureError(f"{surface_path}: not found; re-run `photoimpostor reconstruct` (its reference stage "
                            "writes it)")
     views = [ReferenceView(v.name, v.camera, v.pose, v.image, v.depth, v.normals) for v in capture
              if v.has("depth") and v.has("normals")]
@@ -172,7 +172,7 @@ def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[Refe
         raise CaptureError(f"{source / 'depth'}: no reference depth and normals; re-run `photoimpostor reconstruct`")
     textured = source / "mesh" / "dense.ply"
     # photographs carry their own lighting: the bundle is not relightable
-    return outward(read_mesh(closed_path)).with_normals(), textured if textured.is_file() else closed_path, views, \
+    return outward(read_mesh(surface_path)).with_normals(), textured if textured.is_file() else surface_path, views, \
         {"shading": {"lit": True, "source": "photographs"}}
 
 
@@ -220,7 +220,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
 
     `source` is a synthetic capture (images/, sparse/, depth/, normals/, gt/mesh.ply) or a
     reconstruction WORK folder (images/ undistorted, sparse/ pinhole cameras, depth/<stem>.npy from
-    MVS, mesh/closed.ply and mesh/dense.ply, and optionally proxy/*.ply LODs, used as given instead of
+    MVS, mesh/surface.ply and mesh/dense.ply, and optionally proxy/*.ply LODs, used as given instead of
     decimating). Views named in `exclude` are left out (leave-one-out evaluation); `proxies`, when
     given, replace the source's LODs (to compare proxy constructions). The source mesh is copied in
     for the `mesh` baseline unless `keep_source_mesh` is off (the impostor itself never reads it).

@@ -35,7 +35,7 @@ from reconstruct.pipeline import read_source
 from reconstruct.closure import close, manifold_check
 from reconstruct.mvs import filtered_depth_path
 from reconstruct.proxy import proxy_lods
-from reconstruct.reference import reference_depth
+from reconstruct.reference import SURFACE, reference_depth
 from reconstruct.sfm import SfmOptions, quiet_colmap, run_sfm
 from reconstruct.undistort import undistort
 from sample_synthetic.synth import SynthSettings, synthesize
@@ -219,7 +219,9 @@ def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[lis
     t0 = time.perf_counter()
     close(work, names, capture, "given", progress=False)
     closure_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
     reference_depth(work, names, progress=False)
+    reference_s = time.perf_counter() - t0
     gt = read_mesh(capture / "gt" / "mesh.ply")
     aligned = aligned_to_truth(work, capture)
     fusion_rows, dense = [], {}
@@ -234,7 +236,8 @@ def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[lis
               f"(accuracy {100 * e['accuracy_mean']:.3f}, completeness {100 * e['completeness_mean']:.3f}), "
               f"{seconds:.1f} s", flush=True)
     dense[FusionOptions().voxels].write_ply(work / "mesh" / "dense.ply")
-    return fusion_rows, _proxy_axis(out, work, capture, names, dense[FusionOptions().voxels], closure_s, quick)
+    return fusion_rows, _proxy_axis(out, work, capture, names, dense[FusionOptions().voxels], closure_s,
+                                    reference_s, quick)
 
 
 def _poisson(dense: Mesh, depth: int = 8) -> Mesh:
@@ -258,7 +261,7 @@ def _conservative_fraction(proxy: Mesh, points: np.ndarray, tolerance: float) ->
 
 
 def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: Mesh, closure_s: float,
-                quick: bool) -> list[dict]:
+                reference_s: float, quick: bool) -> list[dict]:
     """Proxy method x LOD against the GT mesh: watertight, Chamfer, conservative fraction, and the
     held-out PSNR of the impostor baked with it (perpixel on the largest level, refine on the next)."""
     from capture.mesh import surface_samples
@@ -273,8 +276,9 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
     gt = read_mesh(capture / "gt" / "mesh.ply")
     gt_points, _ = surface_samples(gt, 50_000, seed=4)
     cases = synthetic_cases(capture, work, out / "proxy_held_out", 4 if quick else 8)
-    closed = read_mesh(work / "mesh" / "closed.ply")
-    builders = {"closed: carving + TSDF grid, given masks (ours)": (lambda: closed, closure_s)}
+    closed, snapped = read_mesh(work / "mesh" / "closed.ply"), read_mesh(work / SURFACE)
+    builders = {"closed, snapped onto the reference depth (ours)": (lambda: snapped, closure_s + reference_s),
+                "closed: carving + TSDF grid, given masks": (lambda: closed, closure_s)}
     if not quick:  # the same closure with masks estimated (a minute more)
         views = read_capture(work)
         estimated = [DepthView(v.name, v.camera, v.pose, read_npy(filtered_depth_path(work, v.name), v.depth.shape),

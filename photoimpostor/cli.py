@@ -436,9 +436,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Stages: SfM (pycolmap: SIFT, matching, mapping or triangulation from given "
                                    "poses, refinement), undistortion, plane-sweep MVS depth per view (torch), a "
                                    "closed surface carved from the depth maps and masks (given or estimated), "
-                                   "reference depth refined around it, TSDF fusion (Open3D), watertight proxy LODs. "
+                                   "reference depth refined around it and the surface snapped onto that depth, TSDF "
+                                   "fusion (Open3D), watertight proxy LODs of the snapped surface. "
                                    "Writes WORK/sparse, images, masks, depth, normals, mesh/closed.ply, "
-                                   "mesh/dense.ply, proxy/*.ply and report.json; re-running skips stages that are "
+                                   "mesh/surface.ply, mesh/dense.ply, proxy/*.ply and report.json; re-running skips stages that are "
                                    "up to date.")
     p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of images")
     p.add_argument("--out", required=True, metavar="WORK", help="WORK folder to write (or resume)")

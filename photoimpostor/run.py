@@ -135,10 +135,13 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     closure = recon["stages"].get("closure", {}).get("statistics", {})
     lines.append(f"- masks: {closure.get('masks')}; closed surface {closure.get('triangles')} triangles, "
                  f"watertight {closure.get('watertight')}")
+    for i, snap in enumerate(recon["stages"].get("reference", {}).get("statistics", {}).get("snaps", [])):
+        lines.append(f"- surface snapped onto the reference depth (pass {i + 1}): median offset "
+                     f"{snap['median_offset']:.4g}, max {snap['max_offset']:.4g}, vertices seen {snap['vertices_seen']:.3f}")
     proxy = recon["stages"].get("proxy", {}).get("statistics", {})
     for name, level in proxy.get("levels", {}).items():
         lines.append(f"- proxy {name}: {level['triangles']} triangles, watertight {level['watertight']}, "
-                     f"Chamfer to the closed surface {100 * level['chamfer']:.3f} % of its diagonal")
+                     f"Chamfer to the snapped surface {100 * level['chamfer']:.3f} % of its diagonal")
     for name, reasons in proxy.get("rejected", {}).items():
         lines.append(f"- proxy {name} rejected: {'; '.join(reasons)}")
     if summary["bundle"]["left_out_for_image_size"]:

@@ -233,6 +233,8 @@ def evaluate_reconstruction(work, truth) -> dict:
         if (work / "mesh" / "closed.ply").is_file():
             out["closed_surface"] = mesh_errors(aligned(read_mesh(work / "mesh" / "closed.ply")), gt_mesh)
             out["masks"] = mask_errors(work, truth_capture)
+        if (work / "mesh" / "surface.ply").is_file():
+            out["snapped_surface"] = mesh_errors(aligned(read_mesh(work / "mesh" / "surface.ply")), gt_mesh)
         out["proxy"] = {p.name: mesh_errors(aligned(read_mesh(p)), gt_mesh)
                         for p in sorted((work / "proxy").glob("*.ply"))}
     return out

@@ -4,8 +4,9 @@ WORK layout (what `photoimpostor bake` reads): sfm/ (database, model before undi
 images/ (undistorted), sparse/ (pinhole COLMAP text model), mvs/ (photometric depth and confidence
 per view, filtered/ by multi-view consistency), masks/<stem>.png (given or estimated, every registered
 image), mesh/closed.ply (the closed surface), depth/<stem>.npy and normals/<stem>.npy (the reference
-depth: the closed surface refined photometrically), mesh/dense.ply (TSDF fusion, textured),
-proxy/lod_<n>.ply (closed LODs), report.json.
+depth: the closed surface refined photometrically), mesh/surface.ply (the closed surface snapped onto
+the reference depth), mesh/dense.ply (TSDF fusion, textured), proxy/lod_<n>.ply (closed LODs of
+mesh/surface.ply), report.json.
 
 A stage is skipped when report.json records it done with the same key (a hash of its settings and of
 the keys of the stages before it) and its outputs exist. Every file is written atomically, so an
@@ -27,7 +28,7 @@ from capture.measure import PeakMemory
 from .closure import MASK_MODES, ClosureOptions, close
 from .fusion import FusionOptions, fuse
 from .mvs import MvsOptions, coverage_views, dense_depth, filtered_depth_path
-from .reference import ReferenceOptions, reference_depth
+from .reference import SURFACE, ReferenceOptions, reference_depth
 from .proxy import proxy_lods
 from .sfm import SfmOptions, run_sfm
 from .undistort import undistort
@@ -165,7 +166,7 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
                         [work / "mesh" / "closed.ply", work / "masks"],
                         lambda: close(work, names, capture_root, options.masks, options.closure, progress))
     key, _ = report.run("reference", {**asdict(options.reference), "mvs": asdict(options.mvs)}, key,
-                        [artifact_path(work, k, n) for n in names for k in ("depth", "normals")],
+                        [work / SURFACE] + [artifact_path(work, k, n) for n in names for k in ("depth", "normals")],
                         lambda: _reference_stage(work, names, options, progress))
 
     def fusion_stage():
@@ -180,13 +181,13 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
 
         folder = work / "proxy"
         shutil.rmtree(folder, ignore_errors=True)  # LODs of an earlier run with other targets must not linger
-        lods, failures = proxy_lods(read_mesh(work / "mesh" / "closed.ply"), options.proxy_faces, options.proxy_error)
+        lods, failures = proxy_lods(read_mesh(work / SURFACE), options.proxy_faces, options.proxy_error)
         for name, (mesh, figures) in lods.items():
             mesh.write_ply(folder / name)
         levels = {name: {"triangles": len(mesh.faces), **figures} for name, (mesh, figures) in lods.items()}
         rejected = {name: reasons for name, reasons in failures.items() if name not in lods}
         if not lods:
-            raise CaptureError(f"{work / 'mesh' / 'closed.ply'}: no proxy level stayed watertight: {rejected}")
+            raise CaptureError(f"{work / SURFACE}: no proxy level stayed watertight: {rejected}")
         return {"levels": levels, "rejected": rejected,
                 "retried": {name: reasons for name, reasons in failures.items() if reasons and name in lods}}
 

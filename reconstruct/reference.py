@@ -1,6 +1,6 @@
 """Reference-depth stage: per depth view, the depth and normals an impostor bakes, consistent with
-the one closed surface (reconstruct.closure) so that `perpixel`'s choice and `refine`'s march see
-the same object in every view.
+one closed surface so that `perpixel`'s choice and `refine`'s march see the same object in every
+view; and that surface (work/mesh/surface.ply), which the proxies are decimated from.
 
 Per pixel inside the view's mask: the closed surface's depth (ray cast; extended to the mask's edge
 where the silhouette falls a few pixels short), then refined photometrically
@@ -10,6 +10,13 @@ window bleeds past the silhouette, while the sweep restores the relief the voxel
 Measured on the demo capture (torus octa:1, given poses), two views: median depth error 0.34 / 0.24 %
 (closed surface) -> 0.15 / 0.09 % refined -> 0.13 / 0.09 % with the offsets averaged over 7 x 7
 (p90 1.0 / 0.54 -> 0.75 / 0.45 %). Normals come from the closed surface.
+
+The voxel grid's smoothing rounds crests off, so rays that graze a crest miss it and the sweep,
+bounded to +-span, cannot climb back: after each sweep the surface's vertices move along their
+normals onto the swept depth (snap_to_depth, same topology, so still closed), and the next pass
+sweeps around that surface. Measured on the 66-view torus (poses estimated, 18 depth views, 8 held-out
+cameras): one pass perpixel 29.42 dB, refine 29.90 / 25.64 dB union; proxies from the snapped surface
+30.73 dB; two passes 31.12 dB and 31.76 / 27.18 dB.
 """
 from __future__ import annotations
 
@@ -19,9 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from capture import CaptureError, artifact_path, read_capture
-from capture.mesh import outward, read_mesh
+from capture.mesh import Mesh, outward, read_mesh
 
 
+SURFACE = "mesh/surface.ply"  # the closed surface snapped onto the reference depth (proxies, bake)
 _RIM_REACH_PX = 4  # a mask wider than the closed surface's silhouette by more than this is not trusted there
 
 
@@ -30,6 +38,9 @@ class ReferenceOptions:
     span: float = 0.01   # relative depth searched each side of the closed surface
     steps: int = 11      # hypotheses over the span (odd)
     min_ncc: float = 0.5 # below: the closed surface's depth is kept
+    passes: int = 2      # sweep, then snap the surface onto the swept depth, this many times
+    snap_tolerance: float = 0.02  # a vertex takes a view's depth only this close (relative) to its own ...
+    snap_min_cos: float = 0.5     # ... and only where it faces that view this much (grazing depth misleads)
     window: int = 7      # the refinement's offsets from the closed surface are averaged over this window
                          # (where refined): per-pixel ZNCC noise goes, the relief stays, holes in the
                          # refinement take their neighbours' offset (demo views: p90 error 1.0 -> 0.75 %)
@@ -39,6 +50,12 @@ class ReferenceOptions:
             raise ValueError(f"reference span must be in (0, 0.5), got {self.span}")
         if self.steps < 3 or self.steps % 2 == 0:
             raise ValueError(f"reference steps must be odd and at least 3, got {self.steps}")
+        if self.passes < 1:
+            raise ValueError(f"reference passes must be at least 1, got {self.passes}")
+        if not 0 < self.snap_tolerance < 0.5:
+            raise ValueError(f"reference snap_tolerance must be in (0, 0.5), got {self.snap_tolerance}")
+        if not 0 <= self.snap_min_cos < 1:
+            raise ValueError(f"reference snap_min_cos must be in [0, 1), got {self.snap_min_cos}")
         if self.window < 1 or self.window % 2 == 0:
             raise ValueError(f"reference window must be odd and positive, got {self.window}")
 
@@ -90,10 +107,47 @@ def smoothed_offsets(prior: np.ndarray, refined: np.ndarray, window: int) -> np.
     return np.where(prior > 0, prior + mean, 0).astype(np.float32)
 
 
+def snap_to_depth(mesh: Mesh, views: list[tuple], tolerance: float, min_cos: float) -> tuple[Mesh, dict]:
+    """`mesh` with each vertex moved along its normal onto the surface of the depth maps that see it:
+    views are (camera, pose, depth (H, W), 0 = none); a view counts where its depth lies within
+    `tolerance` (relative) of the vertex's and the vertex faces it by at least `min_cos`; the offset is
+    the median over those views, then averaged with the vertex's neighbours' (one ring). Vertices no
+    view sees stay. Faces are kept: a closed mesh stays closed."""
+    import scipy.sparse as sp
+
+    from capture.geometry import sample_bilinear
+
+    v, n = mesh.vertices, mesh.vertex_normals()
+    offsets = np.full((len(views), len(v)), np.nan)
+    for k, (camera, pose, depth) in enumerate(views):
+        z = pose.apply(v)[:, 2]
+        uv, _ = camera.project(pose.apply(v))
+        d = sample_bilinear(depth, uv)  # NaN off the map and beside holes
+        ray = v - pose.center
+        along = np.einsum("nd,nd->n", ray, n)
+        with np.errstate(invalid="ignore"):
+            seen = (z > 0) & (np.abs(d - z) < tolerance * z) & (-along > min_cos * np.linalg.norm(ray, axis=1))
+        # the depth's point on the vertex's ray is C + ray * d / z: its offset along the normal
+        offsets[k, seen] = (d[seen] / z[seen] - 1) * along[seen]
+    seen = np.isfinite(offsets).any(axis=0)
+    delta = np.zeros(len(v))
+    delta[seen] = np.nanmedian(offsets[:, seen], axis=0)
+    f = mesh.faces
+    ring = sp.csr_matrix((np.ones(6 * len(f)), (f[:, [0, 1, 2, 1, 2, 0]].T.ravel(), f[:, [1, 2, 0, 0, 1, 2]].T.ravel())),
+                         shape=(len(v), len(v)))
+    weight = seen.astype(np.float64)
+    total, count = ring @ (delta * weight) + delta * weight, ring @ weight + weight
+    delta = np.where(count > 0, total / np.maximum(count, 1e-12), 0.0)
+    moved = Mesh(v + delta[:, None] * n, mesh.faces)
+    return outward(moved).with_normals(), {"vertices_seen": float(seen.mean()),
+                                           "median_offset": float(np.median(np.abs(delta[seen]))) if seen.any() else 0.0,
+                                           "max_offset": float(np.abs(delta).max())}
+
+
 def reference_depth(work, names: list[str], options: ReferenceOptions | None = None, mvs=None,
                     progress: bool = True) -> dict:
-    """Stage entry: work/depth/<stem>.npy and work/normals/<stem>.npy for `names`, from
-    work/mesh/closed.ply, work/masks/, and the pictures and cameras of work/images and work/sparse."""
+    """Stage entry: work/depth/<stem>.npy and work/normals/<stem>.npy for `names` and work/mesh/surface.ply,
+    from work/mesh/closed.ply, work/masks/, and the pictures and cameras of work/images and work/sparse."""
     import pycolmap
     from tqdm import tqdm
 
@@ -107,39 +161,50 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
     closed_path = work / "mesh" / "closed.ply"
     if not closed_path.is_file():
         raise CaptureError(f"{closed_path}: not found (the closure stage writes it)")
-    closed = outward(read_mesh(closed_path)).with_normals()
+    surface = outward(read_mesh(closed_path)).with_normals()
     model = pycolmap.Reconstruction(work / "sparse")
     by_name = {im.name: im for im in model.images.values() if im.has_pose}
-    pictures = {}
+    capture = read_capture(work)
+    pictures, masks = {}, {}
 
     def picture(name):
         if name not in pictures:
             pictures[name] = read_image(artifact_path(work, "image", name))[..., :3].astype(np.float32) / 255
         return pictures[name]
 
-    capture = read_capture(work)
-    per_view = {}
-    settings = MvsOptions(**{**asdict(mvs), "min_ncc": options.min_ncc})
-    for name in tqdm(names, desc="reference depth", unit="view", disable=not progress):
-        image = by_name[name]
-        camera = model.cameras[image.camera_id]
-        depth, normals = surface_depth(closed, capture[name].camera, capture[name].pose)
-        mask_path = artifact_path(work, "mask", name)
-        if mask_path.is_file():
-            depth, normals = fit_to_mask(depth, normals, read_image(mask_path) > 127)
-        neighbours = select_neighbours(model, image.image_id, mvs.neighbours)
-        refined_fraction = 0.0
-        if len(neighbours) >= 2:
-            K, R, t = _geometry(image, camera)
-            others = [(picture(model.images[i].name),) + _geometry(model.images[i], model.cameras[model.images[i].camera_id])
-                      for i in neighbours]
-            usable = MvsOptions(**{**asdict(settings), "best_of": min(settings.best_of, len(others))})
-            refined, _ = refine_around(picture(name), K, R, t, others, depth, options.span, options.steps, usable)
-            depth = smoothed_offsets(depth, refined, options.window)
-            refined_fraction = float((refined > 0).sum() / max((depth > 0).sum(), 1))
-        write_npy(artifact_path(work, "depth", name), depth)
-        write_npy(artifact_path(work, "normals", name), normals)
-        per_view[name] = {"object_pixels": int((depth > 0).sum()), "photometric": refined_fraction}
-    return {"views": per_view, "photometric_mean": float(np.mean([v["photometric"] for v in per_view.values()])),
-            "options": asdict(options)}
+    def mask(name):
+        if name not in masks:
+            path = artifact_path(work, "mask", name)
+            masks[name] = read_image(path) > 127 if path.is_file() else None
+        return masks[name]
 
+    settings = MvsOptions(**{**asdict(mvs), "min_ncc": options.min_ncc})
+    per_view, snaps = {}, []
+    for sweep in range(options.passes):
+        depths = {}
+        label = "reference depth" + (f" (pass {sweep + 1}/{options.passes})" if options.passes > 1 else "")
+        for name in tqdm(names, desc=label, unit="view", disable=not progress):
+            image = by_name[name]
+            depth, normals = surface_depth(surface, capture[name].camera, capture[name].pose)
+            if mask(name) is not None:
+                depth, normals = fit_to_mask(depth, normals, mask(name))
+            neighbours = select_neighbours(model, image.image_id, mvs.neighbours)
+            refined_fraction = 0.0
+            if len(neighbours) >= 2:
+                K, R, t = _geometry(image, model.cameras[image.camera_id])
+                others = [(picture(model.images[i].name),) + _geometry(model.images[i], model.cameras[model.images[i].camera_id])
+                          for i in neighbours]
+                usable = MvsOptions(**{**asdict(settings), "best_of": min(settings.best_of, len(others))})
+                refined, _ = refine_around(picture(name), K, R, t, others, depth, options.span, options.steps, usable)
+                depth = smoothed_offsets(depth, refined, options.window)
+                refined_fraction = float((refined > 0).sum() / max((depth > 0).sum(), 1))
+            write_npy(artifact_path(work, "depth", name), depth)
+            write_npy(artifact_path(work, "normals", name), normals)
+            depths[name] = depth
+            per_view[name] = {"object_pixels": int((depth > 0).sum()), "photometric": refined_fraction}
+        surface, figures = snap_to_depth(surface, [(capture[n].camera, capture[n].pose, depths[n]) for n in names],
+                                         options.snap_tolerance, options.snap_min_cos)
+        snaps.append(figures)
+    surface.write_ply(work / SURFACE)
+    return {"views": per_view, "photometric_mean": float(np.mean([v["photometric"] for v in per_view.values()])),
+            "snaps": snaps, "options": asdict(options)}

@@ -323,9 +323,9 @@ def test_reconstruction_folders_bake_and_every_method_renders_them(work, tmp_pat
     write_capture(Capture(views), work_dir)
     surface = read_mesh(work / "capture" / "gt" / "mesh.ply")
     surface.write_ply(work_dir / "mesh" / "dense.ply")
-    with pytest.raises(CaptureError, match="closed.ply: not found"):
+    with pytest.raises(CaptureError, match="surface.ply: not found"):
         bake(work_dir, tmp_path / "nothing", progress=False)
-    surface.write_ply(work_dir / "mesh" / "closed.ply")
+    surface.write_ply(work_dir / "mesh" / "surface.ply")
     simplify_lods(surface, (700,))[0].write_ply(work_dir / "proxy" / "lod_700.ply")
     bundle = bake(work_dir, tmp_path / "bundle", progress=False)
     assert [v.name for v in bundle.views] == [v.name for v in views[:6]]
