@@ -1,7 +1,8 @@
 """CPU reference backend (numpy, float64): the same per-pixel math as the GL shaders.
 
 Rasterization is ray casting through pixel centers (Open3D), which samples exactly where
-GL's rasterizer does; bilinear lookups use the same taps and validity rule as the shaders.
+GL's rasterizer does; Open3D casts in float32 and its hits are taken on in float64. Bilinear lookups
+use the same taps and validity rule as the shaders.
 """
 from __future__ import annotations
 

@@ -23,15 +23,16 @@ _UNIFORM_SPREAD = 0.06    # that share's colour distances to the border median (
 _KEY_FACTOR = 2.5         # a pixel is backdrop within this many border spreads of its colour ...
 _KEY_MIN = 0.05           # ... and at least this distance
 _HOLE_MIN_AREA = 1e-3     # of the image: enclosed backdrop regions at least this large are holes ...
-_HOLE_MAX_DEPTH = 0.05    # ... if MVS found depth on at most this fraction of them
+_HOLE_MAX_DEPTH = 0.35    # ... if MVS found depth on at most this fraction of them (templeSparseRing's gaps
+                          # between columns: 2-26 %, the window's bleed from the columns and noise)
 _BACKDROP_SAFETY_PX = 2   # backdrop eroded by this much: carving must not bite into the object's edge
 
 
 def backdrop(image: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray | None:
     """(H, W) bool: pixels of a uniform backdrop, or None when most of the image border is not: the
     regions of the border's colour that touch the border, and those that do not (the backdrop seen
-    through a hole of the object) where they are large and MVS found no depth in them (a dark region
-    of the object itself has texture, hence depth). image (H, W, 3) uint8, depth (H, W) or None."""
+    through a hole of the object) where they are large and MVS found depth on little of them (a dark
+    region of the object itself has texture, hence depth on most of it). image (H, W, 3) uint8, depth (H, W) or None."""
     rgb = image[..., :3].astype(np.float32) / 255
     h, w = rgb.shape[:2]
     b = max(1, int(round(_BORDER * min(h, w))))

@@ -41,6 +41,8 @@ class ReferenceOptions:
     passes: int = 2      # sweep, then snap the surface onto the swept depth, this many times
     snap_tolerance: float = 0.02  # a vertex takes a view's depth only this close (relative) to its own ...
     snap_min_cos: float = 0.5     # ... and only where it faces that view this much (grazing depth misleads)
+    snap_reach: float = 2.0       # ... and moves no farther than this many of the surface's median edges
+    snap_views: int = 2           # views that must see a vertex for it to move
     window: int = 7      # the refinement's offsets from the closed surface are averaged over this window
                          # (where refined): per-pixel ZNCC noise goes, the relief stays, holes in the
                          # refinement take their neighbours' offset (demo views: p90 error 1.0 -> 0.75 %)
@@ -56,6 +58,10 @@ class ReferenceOptions:
             raise ValueError(f"reference snap_tolerance must be in (0, 0.5), got {self.snap_tolerance}")
         if not 0 <= self.snap_min_cos < 1:
             raise ValueError(f"reference snap_min_cos must be in [0, 1), got {self.snap_min_cos}")
+        if not self.snap_reach > 0:
+            raise ValueError(f"reference snap_reach must be positive, got {self.snap_reach}")
+        if self.snap_views < 1:
+            raise ValueError(f"reference snap_views must be at least 1, got {self.snap_views}")
         if self.window < 1 or self.window % 2 == 0:
             raise ValueError(f"reference window must be odd and positive, got {self.window}")
 
@@ -107,17 +113,22 @@ def smoothed_offsets(prior: np.ndarray, refined: np.ndarray, window: int) -> np.
     return np.where(prior > 0, prior + mean, 0).astype(np.float32)
 
 
-def snap_to_depth(mesh: Mesh, views: list[tuple], tolerance: float, min_cos: float) -> tuple[Mesh, dict]:
+def snap_to_depth(mesh: Mesh, views: list[tuple], tolerance: float, min_cos: float, reach: float = 2.0,
+                  min_views: int = 2) -> tuple[Mesh, dict]:
     """`mesh` with each vertex moved along its normal onto the surface of the depth maps that see it:
     views are (camera, pose, depth (H, W), 0 = none); a view counts where its depth lies within
-    `tolerance` (relative) of the vertex's and the vertex faces it by at least `min_cos`; the offset is
-    the median over those views, then averaged with the vertex's neighbours' (one ring). Vertices no
-    view sees stay. Faces are kept: a closed mesh stays closed."""
+    `tolerance` (relative) of the vertex's, the vertex faces it by at least `min_cos` and the move is
+    at most `reach` median edge lengths (the closure's voxel, about: a farther surface is another
+    one, as on templeSparseRing's columns); the offset is the median over those views, where at least
+    `min_views` count, then averaged with the vertex's neighbours' (one ring). Other vertices stay.
+    Faces are kept: a closed mesh stays closed."""
     import scipy.sparse as sp
 
     from capture.geometry import sample_bilinear
 
     v, n = mesh.vertices, mesh.vertex_normals()
+    f = mesh.faces
+    limit = reach * float(np.median(np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)))
     offsets = np.full((len(views), len(v)), np.nan)
     for k, (camera, pose, depth) in enumerate(views):
         z = pose.apply(v)[:, 2]
@@ -128,11 +139,11 @@ def snap_to_depth(mesh: Mesh, views: list[tuple], tolerance: float, min_cos: flo
         with np.errstate(invalid="ignore"):
             seen = (z > 0) & (np.abs(d - z) < tolerance * z) & (-along > min_cos * np.linalg.norm(ray, axis=1))
         # the depth's point on the vertex's ray is C + ray * d / z: its offset along the normal
-        offsets[k, seen] = (d[seen] / z[seen] - 1) * along[seen]
-    seen = np.isfinite(offsets).any(axis=0)
+        offset = (d[seen] / z[seen] - 1) * along[seen]
+        offsets[k, np.flatnonzero(seen)[np.abs(offset) <= limit]] = offset[np.abs(offset) <= limit]
+    seen = np.isfinite(offsets).sum(axis=0) >= min_views
     delta = np.zeros(len(v))
     delta[seen] = np.nanmedian(offsets[:, seen], axis=0)
-    f = mesh.faces
     ring = sp.csr_matrix((np.ones(6 * len(f)), (f[:, [0, 1, 2, 1, 2, 0]].T.ravel(), f[:, [1, 2, 0, 0, 1, 2]].T.ravel())),
                          shape=(len(v), len(v)))
     weight = seen.astype(np.float64)
@@ -203,7 +214,8 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
             depths[name] = depth
             per_view[name] = {"object_pixels": int((depth > 0).sum()), "photometric": refined_fraction}
         surface, figures = snap_to_depth(surface, [(capture[n].camera, capture[n].pose, depths[n]) for n in names],
-                                         options.snap_tolerance, options.snap_min_cos)
+                                         options.snap_tolerance, options.snap_min_cos, options.snap_reach,
+                                         options.snap_views)
         snaps.append(figures)
     surface.write_ply(work / SURFACE)
     return {"views": per_view, "photometric_mean": float(np.mean([v["photometric"] for v in per_view.values()])),
