@@ -207,6 +207,7 @@ def _reconstruct_options(args):
     from reconstruct.fusion import FusionOptions
     from reconstruct.mvs import MvsOptions
     from reconstruct.pipeline import ReconstructOptions
+    from reconstruct.reference import ReferenceOptions
     from reconstruct.sfm import SfmOptions
 
     return ReconstructOptions(
@@ -216,7 +217,7 @@ def _reconstruct_options(args):
                        fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
                        vocab_tree=args.vocab_tree, max_image_size=args.max_image_size, strict=args.strict),
         mvs=MvsOptions(neighbours=args.neighbours, planes=args.planes, best_of=min(3, args.neighbours)),
-        closure=ClosureOptions(voxels=args.closure_voxels),
+        closure=ClosureOptions(voxels=args.closure_voxels), reference=ReferenceOptions(passes=args.reference_passes),
         fusion=FusionOptions(voxels=args.voxels))
 
 
@@ -336,8 +337,9 @@ def cmd_demo(args) -> int:
 
 
 def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
-    from reconstruct.closure import MASK_MODES
+    from reconstruct.closure import MASK_MODES, ClosureOptions
     from reconstruct.pipeline import DEFAULT_PROXY_FACES, POSES
+    from reconstruct.reference import ReferenceOptions
     from reconstruct.sfm import MAPPERS, MATCHERS
 
     p.add_argument("--poses", choices=POSES, default="auto",
@@ -371,8 +373,11 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--masks", choices=MASK_MODES, default="auto",
                    help="object masks: given (the capture's masks/), estimate (carved from depth and a uniform "
                         "backdrop), auto: given when the capture has them (default: %(default)s)")
-    p.add_argument("--closure-voxels", type=int, default=200,
+    p.add_argument("--closure-voxels", type=int, default=ClosureOptions().voxels,
                    help="voxels along the longest side of the closed surface's grid (default: %(default)s)")
+    p.add_argument("--reference-passes", type=int, default=ReferenceOptions().passes,
+                   help="reference depth sweeps, each followed by snapping the closed surface onto the swept "
+                        "depth (default: %(default)s; 1 is fastest)")
 
 
 def build_parser() -> argparse.ArgumentParser:

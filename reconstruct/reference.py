@@ -15,8 +15,9 @@ The voxel grid's smoothing rounds crests off, so rays that graze a crest miss it
 bounded to +-span, cannot climb back: after each sweep the surface's vertices move along their
 normals onto the swept depth (snap_to_depth, same topology, so still closed), and the next pass
 sweeps around that surface. Measured on the 66-view torus (poses estimated, 18 depth views, 8 held-out
-cameras): one pass perpixel 29.42 dB, refine 29.90 / 25.64 dB union; proxies from the snapped surface
-30.73 dB; two passes 31.12 dB and 31.76 / 27.18 dB.
+cameras), interior PSNR: one pass perpixel 29.42 dB, refine 29.90 dB; two passes 31.31 and 31.82 dB;
+three 31.47 and 32.17 dB. templeSparseRing, 2 leave-one-out folds: perpixel 25.34 dB with two
+passes, 25.79 dB with three.
 """
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ class ReferenceOptions:
     span: float = 0.01   # relative depth searched each side of the closed surface
     steps: int = 11      # hypotheses over the span (odd)
     min_ncc: float = 0.5 # below: the closed surface's depth is kept
-    passes: int = 2      # sweep, then snap the surface onto the swept depth, this many times
+    passes: int = 3      # sweep, then snap the surface onto the swept depth, this many times (each pass
+                         # costs one sweep; a third gained 0.15-0.45 dB on the torus and the temple)
     snap_tolerance: float = 0.02  # a vertex takes a view's depth only this close (relative) to its own ...
     snap_min_cos: float = 0.5     # ... and only where it faces that view this much (grazing depth misleads)
     snap_reach: float = 2.0       # ... and moves no farther than this many of the surface's median edges

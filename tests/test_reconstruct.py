@@ -40,6 +40,7 @@ def test_given_poses_pipeline_writes_the_work_layout_and_a_full_report(given):
     assert len(views) == 18 and all(v.camera.is_pinhole for v in views)
     assert all(v.has("depth") and v.depth.shape == (192, 256) and v.has("normals") and v.has("mask") for v in views)
     assert (work / "mesh" / "dense.ply").is_file() and (work / "mesh" / "closed.ply").is_file()
+    assert manifold_check(read_mesh(work / "mesh" / "surface.ply"))["watertight"]  # snapped: still closed
     assert report["stages"]["closure"]["statistics"]["masks"] == "given"  # the capture has masks/
     assert sorted(p.name for p in (work / "proxy").glob("*.ply")) == ["lod_1200.ply", "lod_300.ply"]
     levels = report["stages"]["proxy"]["statistics"]["levels"]
@@ -58,6 +59,9 @@ def test_given_poses_reconstruction_against_ground_truth(given, capture_dir):
     assert e["depth"]["median_abs_relative"] < 0.01 and e["depth"]["valid"] > 0.6
     assert e["mesh"]["accuracy_mean"] < 0.01 and e["mesh"]["chamfer"] < 0.02
     assert e["proxy"]["lod_1200.ply"]["chamfer"] < 0.03
+    # snapped onto the reference depth, the closed surface comes nearer the truth
+    print(f"closed surface Chamfer {e['closed_surface']['chamfer']:.5f}, snapped {e['snapped_surface']['chamfer']:.5f}")
+    assert e["snapped_surface"]["chamfer"] < 0.9 * e["closed_surface"]["chamfer"]
 
 
 def test_a_reconstruction_bakes_into_an_impostor(given, tmp_path):
