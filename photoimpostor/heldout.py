@@ -223,7 +223,8 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple
 
     work = Path(work)
     capture = read_capture(work)
-    references = [v for v in capture if v.has("depth")]
+    # by name: the model's image ids follow the order SfM ingested the photos in, which varies from run to run
+    references = sorted((v for v in capture if v.has("depth")), key=lambda v: v.name)
     if len(references) < 3:
         raise ValueError(f"--leave-one-out needs at least 3 reference views in {work}, found {len(references)}")
     if not 1 <= folds < len(references):
