@@ -111,26 +111,32 @@ def _impostor_ratios(raw: dict) -> dict:
 
 def _run_end_to_end(out: Path, quick: bool, progress: bool) -> dict:
     """`photoimpostor run` on the torus with its poses estimated, over how many views get depth (the
-    impostor's reference views): the time each choice costs against the held-out PSNR it gives."""
+    impostor's reference views) and how many reference passes sweep and snap: the time each choice
+    costs against the held-out PSNR it gives."""
     from reconstruct.pipeline import ReconstructOptions
+    from reconstruct.reference import ReferenceOptions
     from sample_synthetic.synth import SynthSettings, synthesize
 
     from .run import RunOptions, run
 
+    passes = ReferenceOptions().passes
     # octa:2 (66 views): the sparse octa:1 registers only a few views from photos alone (issue 10)
-    layout, size, variants = ("octa:2", (320, 240), (6, 18)) if quick else ("octa:2", (640, 480), (12, 18, 30))
+    layout, size, variants = (("octa:2", (320, 240), ((6, passes), (18, 1), (18, passes))) if quick else
+                              ("octa:2", (640, 480), ((12, passes), (18, 1), (18, passes), (30, passes))))
     capture = synthesize(out / "capture", SynthSettings(scene="torus", layout=layout, size=size), progress=progress)
     rows = []
-    for depth_views in variants:
-        name = f"depth_views_{depth_views or 'all'}"
-        options = RunOptions(reconstruct=ReconstructOptions(poses="estimate", depth_views=depth_views),
+    for depth_views, reference_passes in variants:
+        name = f"depth_views_{depth_views}" + ("" if reference_passes == passes else f"_passes_{reference_passes}")
+        options = RunOptions(reconstruct=ReconstructOptions(poses="estimate", depth_views=depth_views,
+                                                            reference=ReferenceOptions(passes=reference_passes)),
                              held_out=4 if quick else 8)
         with PeakMemory() as memory:
             summary = run(capture.root, out / name, options, progress=progress)
         held = summary["held_out"]["reconstruction"]
         rows.append({"variant": name, "layout": layout, "size": list(size), "wall_s": summary["wall_s"],
                      "stages_s": summary["stages_s"], "peak_rss_mb": memory.peak / 2 ** 20,
-                     "registered": summary["registered"], "views": len(capture),
+                     "registered": summary["registered"], "views": len(capture), "depth_views": depth_views,
+                     "reference_passes": reference_passes,
                      "held_out": {r["method"]: {k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}
                                   for r in held}})
         print(f"  end to end {layout} {name}: {summary['wall_s']:.0f} s, "
@@ -142,17 +148,24 @@ def _end_to_end_records(raw: dict, peak: float) -> list[dict]:
     return [_record("end_to_end", r["variant"], f"torus {r['layout']}", r["wall_s"], r["peak_rss_mb"],
                     {"registered": r["registered"], **{f"{m}_psnr_interior": h["psnr_interior"]
                                                        for m, h in r["held_out"].items()}},
-                    size=r["size"], stages_s=r["stages_s"]) for r in raw["rows"]]
+                    size=r["size"], depth_views=r["depth_views"], reference_passes=r["reference_passes"],
+                    stages_s=r["stages_s"]) for r in raw["rows"]]
 
 
 def _end_to_end_ratios(raw: dict) -> dict:
-    rows = raw["rows"]
-    if len(rows) < 2:
-        return {}
-    few, every = rows[0], rows[-1]
-    return {f"end to end: {few['variant']} / {every['variant']}, time": few["wall_s"] / every["wall_s"],
-            f"end to end: {few['variant']} - {every['variant']}, perpixel dB":
-                few["held_out"]["perpixel"]["psnr_interior"] - every["held_out"]["perpixel"]["psnr_interior"]}
+    """Fewest depth views against the most, and one reference pass against the default, each at the
+    same other settings: time ratio and perpixel PSNR difference."""
+    rows, ratios = raw["rows"], {}
+    passes = max(r["reference_passes"] for r in rows)
+    full = [r for r in rows if r["reference_passes"] == passes]
+    pairs = [(full[0], full[-1])] if len(full) > 1 else []
+    pairs += [(r, next(f for f in full if f["depth_views"] == r["depth_views"])) for r in rows
+              if r["reference_passes"] != passes and any(f["depth_views"] == r["depth_views"] for f in full)]
+    for a, b in pairs:
+        ratios[f"end to end: {a['variant']} / {b['variant']}, time"] = a["wall_s"] / b["wall_s"]
+        ratios[f"end to end: {a['variant']} - {b['variant']}, perpixel dB"] = \
+            a["held_out"]["perpixel"]["psnr_interior"] - b["held_out"]["perpixel"]["psnr_interior"]
+    return ratios
 
 
 BENCHMARKS = {

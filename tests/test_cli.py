@@ -156,6 +156,22 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
         assert (tmp_path / f"pareto_{stage}.png").stat().st_size > 10_000 and f"pareto_{stage}.png" in md
 
 
+def test_end_to_end_ratios_pair_each_variant_with_its_baseline():
+    from photoimpostor.bench import _end_to_end_ratios
+
+    def row(views, passes, seconds, psnr):
+        name = f"depth_views_{views}" + ("" if passes == 3 else f"_passes_{passes}")
+        return {"variant": name, "depth_views": views, "reference_passes": passes, "wall_s": seconds,
+                "held_out": {"perpixel": {"psnr_interior": psnr}}}
+
+    ratios = _end_to_end_ratios({"rows": [row(6, 3, 70, 20.0), row(18, 1, 60, 26.0), row(18, 3, 90, 27.5)]})
+    assert ratios == pytest.approx({
+        "end to end: depth_views_6 / depth_views_18, time": 70 / 90,
+        "end to end: depth_views_6 - depth_views_18, perpixel dB": -7.5,
+        "end to end: depth_views_18_passes_1 / depth_views_18, time": 60 / 90,
+        "end to end: depth_views_18_passes_1 - depth_views_18, perpixel dB": -1.5})
+
+
 def test_the_pareto_front_keeps_what_nothing_beats_in_both_time_and_error():
     from photoimpostor.bench import pareto_front
 
