@@ -133,8 +133,9 @@ def snap_to_depth(mesh: Mesh, views: list[tuple], tolerance: float, min_cos: flo
     limit = reach * float(np.median(np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)))
     offsets = np.full((len(views), len(v)), np.nan)
     for k, (camera, pose, depth) in enumerate(views):
-        z = pose.apply(v)[:, 2]
-        uv, _ = camera.project(pose.apply(v))
+        in_camera = pose.apply(v)
+        z = in_camera[:, 2]
+        uv, _ = camera.project(in_camera)
         d = sample_bilinear(depth, uv)  # NaN off the map and beside holes
         ray = v - pose.center
         along = np.einsum("nd,nd->n", ray, n)
