@@ -192,8 +192,13 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
             masks[name] = read_image(path) > 127 if path.is_file() else None
         return masks[name]
 
+    def neighbours_of(name):  # the same in every pass, and not cheap (pairs ranked by their shared points)
+        if name not in neighbour_ids:
+            neighbour_ids[name] = select_neighbours(model, by_name[name].image_id, mvs.neighbours)
+        return neighbour_ids[name]
+
     settings = MvsOptions(**{**asdict(mvs), "min_ncc": options.min_ncc})
-    per_view, snaps = {}, []
+    per_view, snaps, neighbour_ids = {}, [], {}
     for sweep in range(options.passes):
         depths = {}
         label = "reference depth" + (f" (pass {sweep + 1}/{options.passes})" if options.passes > 1 else "")
@@ -202,7 +207,7 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
             depth, normals = surface_depth(surface, capture[name].camera, capture[name].pose)
             if mask(name) is not None:
                 depth, normals = fit_to_mask(depth, normals, mask(name))
-            neighbours = select_neighbours(model, image.image_id, mvs.neighbours)
+            neighbours = neighbours_of(name)
             refined_fraction = 0.0
             if len(neighbours) >= 2:
                 K, R, t = _geometry(image, model.cameras[image.camera_id])
