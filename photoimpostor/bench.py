@@ -155,12 +155,13 @@ def _end_to_end_records(raw: dict, peak: float) -> list[dict]:
 def _end_to_end_ratios(raw: dict) -> dict:
     """Fewest depth views against the most, and one reference pass against the default, each at the
     same other settings: time ratio and perpixel PSNR difference."""
+    from reconstruct.reference import ReferenceOptions
+
     rows, ratios = raw["rows"], {}
-    passes = max(r["reference_passes"] for r in rows)
-    full = [r for r in rows if r["reference_passes"] == passes]
-    pairs = [(full[0], full[-1])] if len(full) > 1 else []
-    pairs += [(r, next(f for f in full if f["depth_views"] == r["depth_views"])) for r in rows
-              if r["reference_passes"] != passes and any(f["depth_views"] == r["depth_views"] for f in full)]
+    at_default = [r for r in rows if r["reference_passes"] == ReferenceOptions().passes]
+    pairs = [(at_default[0], at_default[-1])] if len(at_default) > 1 else []
+    baseline = {r["depth_views"]: r for r in at_default}
+    pairs += [(r, baseline[r["depth_views"]]) for r in rows if r not in at_default and r["depth_views"] in baseline]
     for a, b in pairs:
         ratios[f"end to end: {a['variant']} / {b['variant']}, time"] = a["wall_s"] / b["wall_s"]
         ratios[f"end to end: {a['variant']} - {b['variant']}, perpixel dB"] = \

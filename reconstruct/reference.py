@@ -115,8 +115,8 @@ def smoothed_offsets(prior: np.ndarray, refined: np.ndarray, window: int) -> np.
     return np.where(prior > 0, prior + mean, 0).astype(np.float32)
 
 
-def snap_to_depth(mesh: Mesh, views: list[tuple], tolerance: float, min_cos: float, reach: float = 2.0,
-                  min_views: int = 2) -> tuple[Mesh, dict]:
+def snap_to_depth(mesh: Mesh, views: list[tuple], tolerance: float, min_cos: float, reach: float,
+                  min_views: int) -> tuple[Mesh, dict]:
     """`mesh` with each vertex moved along its normal onto the surface of the depth maps that see it:
     views are (camera, pose, depth (H, W), 0 = none); a view counts where its depth lies within
     `tolerance` (relative) of the vertex's, the vertex faces it by at least `min_cos` and the move is

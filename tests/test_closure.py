@@ -240,18 +240,20 @@ def test_snapping_moves_a_closed_surface_onto_the_depth_and_keeps_it_closed():
     """A sphere of radius 1 snapped onto the depth of one of radius 1.01 seen from the octa:1 views
     lands on it (to the tessellation's error), stays watertight with the same faces; a depth farther
     than the tolerance is not followed."""
-    from reconstruct.reference import snap_to_depth
+    from reconstruct.reference import ReferenceOptions, snap_to_depth
 
     sphere, bigger = icosphere(4), icosphere(4)
     bigger = Mesh(bigger.vertices * 1.01, bigger.faces).with_normals()
     camera = Camera.from_fov(128, 128, 40.0)
     views = [(camera, pose, surface_depth(bigger, camera, pose)[0]) for pose in layout_poses("octa:1", 4.0)]
-    snapped, figures = snap_to_depth(sphere, views, tolerance=0.02, min_cos=0.5)
+    defaults = ReferenceOptions()
+    limits = dict(tolerance=0.02, min_cos=0.5, reach=defaults.snap_reach, min_views=defaults.snap_views)
+    snapped, figures = snap_to_depth(sphere, views, **limits)
     radius = np.linalg.norm(snapped.vertices, axis=1)
     print(f"snapped radius: median {np.median(radius):.5f}, spread {radius.min():.5f} .. {radius.max():.5f}")
     assert figures["vertices_seen"] == 1.0
     assert np.abs(np.median(radius) - 1.01) < 1e-3 and np.abs(radius - 1.01).max() < 3e-3
     assert (snapped.faces == sphere.faces).all() and manifold_check(snapped)["watertight"]
     far = [(c, p, d * 1.05) for c, p, d in views]  # 5 % behind: beyond the 2 % tolerance
-    unmoved, figures = snap_to_depth(sphere, far, tolerance=0.02, min_cos=0.5)
+    unmoved, figures = snap_to_depth(sphere, far, **limits)
     assert figures["vertices_seen"] == 0.0 and np.allclose(unmoved.vertices, sphere.vertices)
