@@ -56,7 +56,9 @@ def decimate_closed(source: Mesh, target: int, finer: Mesh | None = None) -> tup
             else to_open3d(base)
         m.remove_degenerate_triangles()
         m.remove_unreferenced_vertices()
-        candidate = Mesh(np.asarray(m.vertices), np.asarray(m.triangles))
+        # checked as it will be stored: PLY positions are float32, and rounding can make a near-touching
+        # pair of faces intersect (a templeSparseRing level passed in float64 and failed once re-read)
+        candidate = Mesh(np.asarray(m.vertices).astype(np.float32), np.asarray(m.triangles))
         check = manifold_check(candidate, self_intersection=True)
         if check["watertight"] and len(candidate.faces) >= 4:
             return outward(candidate).with_normals(), failures
