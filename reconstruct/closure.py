@@ -5,7 +5,9 @@ Why not the fused TSDF mesh: it has holes wherever no depth map had valid depth,
 from it let rays through and `refine`'s inside tests fail. Here every voxel gets a value:
 - free (+1, or its signed distance where that is positive) where at least `free_votes` views see
   through it: it projects onto known background (a mask's 0 or a uniform backdrop) or lies in front of
-  that view's depth by more than the truncation;
+  that view's depth by more than the truncation; in views without a model of their background (a
+  textured room, a forest), a pixel far from any depth of the object counts too, where those views
+  outnumber the views that see a surface in front of the voxel (MVS leaves holes in the object);
 - otherwise, near a depth map's surface, the mean truncated signed distance (sub-voxel surface);
 - otherwise inside (-1): space no view could carve is not free space (Kutulakos & Seitz 2000).
 An object standing on a support (a turntable's cloth, a table, the ground) would be closed together
@@ -29,6 +31,8 @@ from capture.mesh import Mesh, outward
 _FRUSTUM_FRACTION = 0.8   # a depth point belongs to the object's region if this fraction of the views frame it
 _REGION_PERCENTILE = 0.5  # per axis, of those points (outliers do not set the region)
 _REGION_MARGIN = 0.08     # of the region's extent, added each side
+_EMPTY_HOLE = 0.03        # of the image's smaller side: holes in the object's depth narrower than this are filled
+_EMPTY_CLEARANCE = 0.02   # ... and pixels this close to its depth are not empty
 _CHUNK = 1 << 19          # points projected at once (memory ~ 200 bytes each)
 _COARSE = 4               # coarse-to-fine factor of the occupancy grid
 _PLANE_SAMPLE = 40_000    # depth points the support-plane RANSAC scores hypotheses on
@@ -81,6 +85,9 @@ class DepthView:
     depth: np.ndarray
     background: np.ndarray | None = None
     image: np.ndarray | None = None  # (H, W, 3) uint8: tells the support's colour from the object's
+    empty_sees_through: bool = False  # no model of this view's background (a textured room, a forest):
+                                      # its pixels far from any depth of the object see through (_field_at)
+    empty: np.ndarray | None = None   # (H, W) bool: those pixels (set by close_surface)
 
 
 def _project(view: DepthView, X: np.ndarray):
@@ -230,6 +237,27 @@ def object_region(points: np.ndarray, views: list[DepthView]) -> tuple[np.ndarra
     return lo - pad, hi + pad
 
 
+def _empty_pixels(view: DepthView, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels of `view` farther than _EMPTY_CLEARANCE from its depth inside the region
+    (lo, hi), once the holes of that depth smaller than _EMPTY_HOLE are filled: MVS leaves holes in
+    the object (grazing limbs, weak texture) that must not carve it."""
+    import cv2
+
+    h, w = view.depth.shape
+    v, u = np.nonzero(view.depth > 0)
+    X = view.pose.inverse().apply(view.camera.unproject(np.stack([u + 0.5, v + 0.5], -1),
+                                                        view.depth[v, u].astype(np.float64)))
+    within = np.all((X >= lo) & (X <= hi), axis=1)
+    near = np.zeros((h, w), np.uint8)
+    near[v[within], u[within]] = 1
+    r = max(1, int(round(_EMPTY_HOLE * min(h, w))))
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    near = cv2.morphologyEx(near, cv2.MORPH_CLOSE, disk)
+    c = max(1, int(round(_EMPTY_CLEARANCE * min(h, w))))
+    near = cv2.dilate(near, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * c + 1, 2 * c + 1)))
+    return near == 0
+
+
 def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: int,
               plane: SupportPlane | None) -> np.ndarray:
     """The field's value (see the module docstring) at world points X (N, 3), in chunks."""
@@ -237,6 +265,8 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: i
     for start in range(0, len(X), _CHUNK):
         P = X[start:start + _CHUNK]
         free = np.zeros(len(P), np.int32)
+        empty = np.zeros(len(P), np.int32)
+        hidden = np.zeros(len(P), np.int32)
         framed = np.zeros(len(P), np.int32)
         sdf_sum = np.zeros(len(P))
         sdf_weight = np.zeros(len(P), np.int32)
@@ -246,13 +276,19 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: i
             background = inside & (view.background[row, col] if view.background is not None else False)
             near = inside & ~background & (d > 0) & (np.abs(z - d) <= trunc)
             free += background | (inside & (d > 0) & (z < d - trunc))
+            if view.empty is not None:
+                empty += inside & ~background & view.empty[row, col]
+            hidden += inside & ~background & (d > 0) & (z > d + trunc)
             framed += inside
             sdf_sum += np.where(near, (d - z) / trunc, 0)
             sdf_weight += near
         sdf = np.where(sdf_weight > 0, sdf_sum / np.maximum(sdf_weight, 1), -1.0)
         # carved: outside, but a voxel just in front of a surface keeps its distance, or the level set
-        # would be pulled inwards there (carving sets +1 on one side of it, never -1 on the other)
-        carved = (free >= free_votes) | (framed == 0)
+        # would be pulled inwards there (carving sets +1 on one side of it, never -1 on the other).
+        # Where no view models its background, a pixel without depth is weaker evidence (the object has
+        # MVS holes too): it carves only with the majority of the views that see the voxel, against
+        # those that see a surface in front of it.
+        carved = (free >= free_votes) | (framed == 0) | ((free + empty >= free_votes) & (free + empty > hidden))
         if plane is not None:
             carved |= plane.beyond(P)
         value = np.where(carved, np.where(sdf > 0, sdf, 1.0), sdf)
@@ -304,6 +340,7 @@ def close_surface(views: list[DepthView], options: ClosureOptions | None = None)
         views = [_without_support(view, plane) for view in views]
         points = points[~plane.support(points, colours)]
     lo, hi = object_region(points, views)
+    views = [replace(view, empty=_empty_pixels(view, lo, hi)) if view.empty_sees_through else view for view in views]
     field, origin, spacing = occupancy_field(views, lo, hi, options, plane)
     inside, surface = float((field < 0).mean()), float((np.abs(field) < 1).mean())
     if options.smoothing > 0:
@@ -418,7 +455,8 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
         else:
             background = backdrop(view.image, depth)
         per_view[view.name] = {"background": None if background is None else float(background.mean())}
-        views.append(DepthView(view.name, view.camera, view.pose, depth, background, view.image))
+        views.append(DepthView(view.name, view.camera, view.pose, depth, background, view.image,
+                               empty_sees_through=background is None))
     mesh, stats = close_surface(views, options)
     mesh.write_ply(work / "mesh" / "closed.ply")
     for view in tqdm(list(capture), desc="closure: silhouettes", unit="view", disable=not progress):

@@ -3,7 +3,8 @@
 Estimated masks are the silhouettes of the closed surface (reconstruct.closure), which carving has
 cut out of the views' depth and, for studio captures, of a uniform backdrop: the pixels connected to
 the image border whose colour matches the border's (a turntable on a black or white sheet). A
-textured background (a room, a forest) has no such model; its MVS depth behind the object carves it.
+textured background (a room, a forest) has no such model: its MVS depth behind the object carves it,
+and so, by majority, do its pixels far from any depth of the object (closure._empty_pixels).
 Masks are (H, W) bool, True on the object; files are 8-bit PNG, 255 on the object.
 """
 from __future__ import annotations

@@ -1,5 +1,7 @@
 """Closed conservative surfaces and proxies from depth maps, object masks, reference depth and
 exposure gains: each against exact synthetic ground truth."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -117,6 +119,30 @@ def test_one_view_seeing_through_the_object_does_not_carve_it(torus):
     points, normals = surface_samples(gt, 5000)
     inner = points - 0.03 * normals  # just under the true surface: must stay inside
     assert _inside(mesh, inner).mean() > 0.97
+
+
+def test_without_a_background_model_pixels_far_from_depth_carve_but_holes_in_the_object_do_not(torus):
+    """A textured background (no backdrop, no masks) where MVS found no depth: pixels far from the
+    object's depth carve by majority; holes punched in the object's depth (MVS's misses) do not."""
+    rng = np.random.default_rng(3)
+    views = []
+    for v in torus:
+        depth = v.depth.copy()
+        for _ in range(6):  # holes 3 px across, over the object and its rim
+            r, c = rng.integers(0, depth.shape[0] - 3), rng.integers(0, depth.shape[1] - 3)
+            depth[r:r + 3, c:c + 3] = 0
+        views.append(DepthView(v.name, v.camera, v.pose, depth, None, empty_sees_through=True))
+    mesh, _ = close_surface(views, ClosureOptions(voxels=80))
+    gt = read_mesh(torus.root / "gt" / "mesh.ply")
+    points, normals = surface_samples(gt, 5000)
+    assert _inside(mesh, points - 0.03 * normals).mean() > 0.97  # holes did not carve the object
+    assert not _inside(mesh, points + 0.08 * normals).any()        # and the space around it is carved
+    lo, hi = gt.vertices.min(0), gt.vertices.max(0)
+    corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)
+    assert not _inside(mesh, corners).any()  # the corners of its box too, seen in front of nothing
+    # without that evidence, what no view sees in front of the object is not carved: the corners
+    boxed, _ = close_surface([replace(v, empty_sees_through=False) for v in views], ClosureOptions(voxels=80))
+    assert _inside(boxed, corners).all()
 
 
 def test_proxy_levels_are_watertight_and_a_broken_decimation_is_rejected(torus):
