@@ -5,6 +5,8 @@ corner convention; depth is camera-space z with 0 = invalid.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .camera import Camera
@@ -53,6 +55,37 @@ def reproject_depth(camera_a: Camera, pose_a: Pose, depth_a: np.ndarray,
     return project_points(camera_b, pose_b, depth_to_points(camera_a, pose_a, depth_a))
 
 
+class BilinearTaps(NamedTuple):
+    """The 2x2 texel lattice cell under pixel coordinates uv (N, 2): top-left texel (x0, y0), the
+    fractions (fx, fy) towards the next, and whether the whole cell lies in the image. Texel centres
+    sit at half-integers, as GL's texelFetch lattice does (the shaders' Taps)."""
+
+    x0: np.ndarray
+    y0: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    inside: np.ndarray
+
+
+def bilinear_taps(uv: np.ndarray, width: int, height: int) -> BilinearTaps:
+    x, y = uv[..., 0] - 0.5, uv[..., 1] - 0.5
+    finite = np.isfinite(x) & np.isfinite(y)
+    x0 = np.floor(np.where(finite, x, -10)).astype(np.int64)
+    y0 = np.floor(np.where(finite, y, -10)).astype(np.int64)
+    inside = finite & (x0 >= 0) & (y0 >= 0) & (x0 + 1 < width) & (y0 + 1 < height)
+    x0, y0 = np.clip(x0, 0, width - 2), np.clip(y0, 0, height - 2)
+    return BilinearTaps(x0, y0, x - x0, y - y0, inside)
+
+
+def gather_bilinear(image: np.ndarray, taps: BilinearTaps) -> np.ndarray:
+    """The bilinear blend of an (H, W[, C]) image's four texels at `taps` (no validity test)."""
+    x0, y0, fx, fy, _ = taps
+    if image.ndim == 3:
+        fx, fy = fx[..., None], fy[..., None]
+    return ((image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx) * (1 - fy)
+            + (image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx) * fy)
+
+
 def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear sample of an (H, W[, C]) image at pixel coordinates uv (..., 2).
 
@@ -60,28 +93,40 @@ def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     so depth discontinuities never blend (the §4.2.4.2 lookup with validity).
     """
     img = np.asarray(image, dtype=np.float64)
-    h, w = img.shape[:2]
-    x = uv[..., 0] - 0.5
-    y = uv[..., 1] - 0.5
-    finite = np.isfinite(x) & np.isfinite(y)
-    x0 = np.floor(np.where(finite, x, -10)).astype(np.int64)
-    y0 = np.floor(np.where(finite, y, -10)).astype(np.int64)
-    inside = finite & (x0 >= 0) & (y0 >= 0) & (x0 + 1 < w) & (y0 + 1 < h)
-    x0c, y0c = np.clip(x0, 0, w - 2), np.clip(y0, 0, h - 2)
-    fx = (x - x0c)[..., None] if img.ndim == 3 else x - x0c
-    fy = (y - y0c)[..., None] if img.ndim == 3 else y - y0c
-    c00, c10 = img[y0c, x0c], img[y0c, x0c + 1]
-    c01, c11 = img[y0c + 1, x0c], img[y0c + 1, x0c + 1]
-    out = (c00 * (1 - fx) + c10 * fx) * (1 - fy) + (c01 * (1 - fx) + c11 * fx) * fy
-    corners = np.stack([c00, c10, c01, c11])
-    bad = ~inside
+    taps = bilinear_taps(uv, img.shape[1], img.shape[0])
+    x0, y0 = taps.x0, taps.y0
+    corners = np.stack([img[y0, x0], img[y0, x0 + 1], img[y0 + 1, x0], img[y0 + 1, x0 + 1]])
+    out = gather_bilinear(img, taps)
+    bad = ~taps.inside
     if img.ndim == 3:
         bad |= np.any(~np.isfinite(corners) | np.all(corners == 0, axis=-1, keepdims=True), axis=(0, -1))
-        out[bad] = np.nan
     else:
         bad |= np.any(~np.isfinite(corners) | (corners == 0), axis=0)
-        out[bad] = np.nan
+    out[bad] = np.nan
     return out
+
+
+class PixelRays:
+    """World rays through a camera's pixel centres (row-major), with z = 1 in camera space so that a
+    ray's t is camera z; cast against a Mesh (Open3D, float32, hits taken on in float64). Sampling at
+    the pixel centres is where GL's rasterizer samples."""
+
+    def __init__(self, camera: Camera, pose: Pose):
+        self.camera, self.pose = camera, pose
+        self.origin = pose.center
+        self.dirs = (camera.pixel_rays(camera.pixel_centers()) @ pose.R).reshape(-1, 3)
+
+    def cast(self, mesh, layers: bool = False):
+        """First hits (t, primitive ids, barycentric uv) per ray, inf where none; or with `layers`,
+        every intersection: (ray_splits, t, primitive ids)."""
+        scene = mesh.raycasting_scene()
+        rays = np.hstack([np.broadcast_to(self.origin, self.dirs.shape), self.dirs]).astype(np.float32)
+        if not layers:
+            hit = scene.cast_rays(rays)
+            return hit["t_hit"].numpy().astype(np.float64), hit["primitive_ids"].numpy(), \
+                hit["primitive_uvs"].numpy().astype(np.float64)
+        lx = scene.list_intersections(rays)
+        return lx["ray_splits"].numpy(), lx["t_hit"].numpy().astype(np.float64), lx["primitive_ids"].numpy()
 
 
 def normals_from_depth(camera: Camera, pose: Pose, depth: np.ndarray,

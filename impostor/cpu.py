@@ -1,40 +1,26 @@
-"""CPU reference backend (numpy, float64): the same per-pixel math as the GL shaders.
+"""CPU reference backend (numpy, float64): the same per-pixel math as the GL shaders, the twin of
+impostor/gl.py function by function (render_<method>(bundle, camera, pose, ids, weights, options),
+render_mesh(bundle, camera, pose, options)); helpers are named after their shader twins
+(shaders/references.glsl: view_angle, closest, slide, occupied, fallback_view, ...).
 
-Rasterization is ray casting through pixel centers (Open3D), which samples exactly where
-GL's rasterizer does; Open3D casts in float32 and its hits are taken on in float64. Bilinear lookups
-use the same taps and validity rule as the shaders.
+Rasterization is ray casting through pixel centers (capture.geometry.PixelRays), which samples exactly
+where GL's rasterizer does. Bilinear lookups use the same taps (capture.geometry.bilinear_taps) and
+validity rule as the shaders.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from capture import Camera, Pose
-from capture.mesh import Mesh
+from capture.geometry import BilinearTaps, PixelRays, bilinear_taps, gather_bilinear
 
 from .bundle import Bundle
+from .frame import source_mesh
 from .lighting import mesh_shading
-from .methods import RenderOptions, RenderResult
+from .methods import MAX_BAND_CROSSINGS, RenderOptions, RenderResult, cubic_support, march_step, ulr_weights
+from .views import uses_ulr
 
 _MAX_LAYERS = 6  # shell layers a refine ray may enter
-
-
-class _Rays:
-    """World rays through the pixel centers with z = 1 in camera space, so t = camera z."""
-
-    def __init__(self, camera: Camera, pose: Pose):
-        self.camera, self.pose = camera, pose
-        self.origin = pose.center
-        self.dirs = (camera.pixel_rays(camera.pixel_centers()) @ pose.R).reshape(-1, 3)
-
-    def cast(self, mesh: Mesh, layers: bool = False):
-        scene = mesh.raycasting_scene()
-        rays = np.hstack([np.broadcast_to(self.origin, self.dirs.shape), self.dirs]).astype(np.float32)
-        if not layers:
-            hit = scene.cast_rays(rays)
-            return hit["t_hit"].numpy().astype(np.float64), hit["primitive_ids"].numpy(), \
-                hit["primitive_uvs"].numpy().astype(np.float64)
-        lx = scene.list_intersections(rays)
-        return lx["ray_splits"].numpy(), lx["t_hit"].numpy().astype(np.float64), lx["primitive_ids"].numpy()
 
 
 class _Reference:
@@ -63,22 +49,10 @@ class _Reference:
                       np.ones(len(uv))], -1) * d[:, None]
         return (x - self.t) @ self.R
 
-    def taps(self, uv):
-        x, y = uv[:, 0] - 0.5, uv[:, 1] - 0.5
-        finite = np.isfinite(x) & np.isfinite(y)
-        x0 = np.floor(np.where(finite, x, -10)).astype(np.int64)
-        y0 = np.floor(np.where(finite, y, -10)).astype(np.int64)
-        inside = finite & (x0 >= 0) & (y0 >= 0) & (x0 + 1 < self.w) & (y0 + 1 < self.h)
-        x0, y0 = np.clip(x0, 0, self.w - 2), np.clip(y0, 0, self.h - 2)
-        return x0, y0, x - x0, y - y0, inside
+    def taps(self, uv) -> BilinearTaps:
+        return bilinear_taps(uv, self.w, self.h)
 
-    @staticmethod
-    def gather(img, taps):
-        x0, y0, fx, fy, _ = taps
-        if img.ndim == 3:
-            fx, fy = fx[:, None], fy[:, None]
-        return ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
-                + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
+    gather = staticmethod(gather_bilinear)
 
     def occupancy_depth(self, taps):
         """Depth for the inside/outside test: bilinear where all taps are valid, else the nearest
@@ -111,18 +85,6 @@ class _Reference:
         return np.where(ok, self.gather(d, taps), np.nan)
 
 
-def cubic_support(depth: np.ndarray) -> np.ndarray:
-    """(H, W) bool: texel p can anchor a Catmull-Rom lookup, i.e. the 4x4 texels p + [-1, 2]^2 all lie
-    in the image and have depth."""
-    import cv2
-
-    valid = (depth > 0).astype(np.uint8)
-    # erode with a 4x4 box whose anchor sits at (1, 1): out[p] = min over p + [-1, 2]^2
-    ok = cv2.erode(valid, np.ones((4, 4), np.uint8), anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
-                   borderValue=0) > 0
-    return ok
-
-
 def catmull_rom(t: np.ndarray) -> np.ndarray:
     """(N,) fractions -> (N, 4) Catmull-Rom weights of the taps at -1, 0, 1, 2."""
     t2, t3 = t * t, t * t * t
@@ -145,29 +107,26 @@ def _empty(camera: Camera, k: int, ids) -> RenderResult:
                         normals=np.zeros((h, w, 3), np.float32))
 
 
-def _angles(P, C_ref, C_virtual):
+def view_angle(P, C_ref, C_virtual):
+    """(N,) angle at each point P (N, 3) between the reference centre and the virtual camera's."""
     a = C_ref - P
     b = C_virtual - P
     cos = np.einsum("nd,nd->n", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
     return np.arccos(np.clip(cos, -1, 1))
 
 
-def ulr_weights(angles: np.ndarray) -> np.ndarray:
-    """(N, K) per-pixel angles -> unnormalized weights (1 - a / a_th)_+ / a, a_th = 1.2 max a."""
-    th = 1.2 * angles.max(axis=1, keepdims=True) + 1e-9
-    return np.maximum(1 - angles / th, 0) / np.maximum(angles, 1e-6)
-
-
-def render_vdtm(bundle, camera, pose, ids, frame_weights, options: RenderOptions, ulr: bool) -> RenderResult:
+def render_vdtm(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weights, options: RenderOptions) -> RenderResult:
+    """§2.2: the candidates' colors at the proxy point, by the frame's weights (barycentric on the view
+    sphere) or per-pixel ULR weights, each kept where the reference sees the point."""
     out = _empty(camera, len(ids), ids)
-    rays = _Rays(camera, pose)
+    rays = PixelRays(camera, pose)
     t, _, _ = rays.cast(bundle.proxy(options.proxy_faces).mesh)
     hit = np.isfinite(t)
     P = rays.origin + t[hit, None] * rays.dirs[hit]
     eps = options.visibility_eps * bundle.radius
     refs = _refs(bundle, ids)
-    if ulr:
-        base = ulr_weights(np.stack([_angles(P, r.C, pose.center) for r in refs], 1))
+    if uses_ulr(bundle, options):
+        base = ulr_weights(np.stack([view_angle(P, r.C, pose.center) for r in refs], 1))
     else:
         base = np.broadcast_to(np.asarray(frame_weights, np.float64), (len(P), len(refs)))
     colors, weights, valid = [], [], []
@@ -204,25 +163,26 @@ def _store(out: RenderResult, hit, covered, color, z, weights, ids, source=None)
     out.source.reshape(-1)[idx] = source[covered]
 
 
-def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> RenderResult:
+def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weights, options: RenderOptions
+                    ) -> RenderResult:
     """§4.3: per pixel, the reference point P_i closest to the proxy point P gives color and depth;
     with options.perpixel_blend > 0, every candidate whose surface on the pixel's ray lies within that
     fraction of the radius of the chosen one's adds its color by ULR weight (the shader's twin)."""
     out = _empty(camera, len(ids), ids)
-    rays = _Rays(camera, pose)
+    rays = PixelRays(camera, pose)
     t, _, _ = rays.cast(bundle.proxy(options.proxy_faces).mesh)
     hit = np.isfinite(t)
     P = rays.origin + t[hit, None] * rays.dirs[hit]
     pix = camera.pixel_centers().reshape(-1, 2)[hit]
     refs = _refs(bundle, ids)
-    W, points, uvs, found = _closest_reference_points(P, pix, refs, camera, pose, options)
+    W, points, uvs, found = closest(P, pix, refs, camera, pose, options)
     best = np.argmax(W, axis=1)
     rows = np.arange(len(P))
     Pbest, uv, covered = points[best, rows], uvs[best, rows], found[best, rows]
     dirs = rays.dirs[hit]
     for j, ref in enumerate(refs):
         sel = np.flatnonzero(covered & (best == j))
-        Pbest[sel], uv[sel] = _slide(ref, rays.origin, dirs[sel], pose, Pbest[sel], uv[sel], options.perpixel_iterations)
+        Pbest[sel], uv[sel] = slide(ref, rays.origin, dirs[sel], pose, Pbest[sel], uv[sel], options.perpixel_iterations)
     color = np.zeros((len(P), 6))
     for j, ref in enumerate(refs):  # color and normal once, where the lookups ended
         sel = np.flatnonzero(covered & (best == j))
@@ -230,11 +190,11 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
     z = (Pbest @ pose.R.T + pose.t)[:, 2]
     blend = options.perpixel_blend * bundle.radius
     if blend > 0:
-        W = ulr_weights(np.stack([_angles(P, r.C, pose.center) for r in refs], 1))
+        W = ulr_weights(np.stack([view_angle(P, r.C, pose.center) for r in refs], 1))
         color *= W[np.arange(len(P)), best][:, None]
         for j, ref in enumerate(refs):
             Pj, q = points[j].copy(), uvs[j].copy()
-            Pj[found[j]], q[found[j]] = _slide(ref, rays.origin, dirs[found[j]], pose, Pj[found[j]], q[found[j]],
+            Pj[found[j]], q[found[j]] = slide(ref, rays.origin, dirs[found[j]], pose, Pj[found[j]], q[found[j]],
                                                options.perpixel_iterations)
             agrees = found[j] & (np.abs((Pj @ pose.R.T + pose.t)[:, 2] - z) < blend) & (best != j)
             W[~agrees & (best != j), j] = 0
@@ -246,7 +206,7 @@ def render_perpixel(bundle, camera, pose, ids, options: RenderOptions) -> Render
     return out
 
 
-def _slide(ref, origin, dirs, pose, point, uv, iterations):
+def slide(ref, origin, dirs, pose, point, uv, iterations):
     """Slide each point along its view ray (dirs, camera z = 1) to its depth, and look again in `ref`,
     `iterations` times; off valid depth a point keeps its previous estimate (the shader stops there)."""
     point, uv = point.copy(), uv.copy()
@@ -261,7 +221,7 @@ def _slide(ref, origin, dirs, pose, point, uv, iterations):
     return point, uv
 
 
-def _closest_reference_points(P, pix, refs, camera, pose, options):
+def closest(P, pix, refs, camera, pose, options):
     """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P.
     Returns one-hot weights (N, K), and every candidate's P_i (K, N, 3), its pixel (K, N, 2) and
     whether its depth was valid (K, N)."""
@@ -287,7 +247,7 @@ def _closest_reference_points(P, pix, refs, camera, pose, options):
     return W, np.stack(points), np.stack(uvs), np.isfinite(D).T
 
 
-def _occupied(X, refs, eps):
+def occupied(X, refs, eps):
     """Inside the object as far as every reference can tell: behind (or on) its depth, or unseen."""
     occ = np.ones(len(X), dtype=bool)
     for ref in refs:
@@ -297,11 +257,12 @@ def _occupied(X, refs, eps):
     return occ
 
 
-def render_refine(bundle, camera, pose, ids, frame_weights, options: RenderOptions) -> RenderResult:
+def render_refine(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weights, options: RenderOptions
+                  ) -> RenderResult:
     """March each view ray from every conservative-shell entry against the reference depth maps."""
     out = _empty(camera, len(ids), ids)
     proxy = bundle.proxy(options.proxy_faces)
-    rays = _Rays(camera, pose)
+    rays = PixelRays(camera, pose)
     shell = proxy.shell
     splits, t_all, prim = rays.cast(shell.mesh, layers=True)
     # front faces only: the geometric normal faces the ray
@@ -332,7 +293,7 @@ def render_refine(bundle, camera, pose, ids, frame_weights, options: RenderOptio
         # surface no candidate sees (disocclusions): the best-aligned view of the whole bundle that does
         lost = np.flatnonzero(~seen)
         if lost.size:
-            fb_color, fb_view = _fallback_view(X[lost], all_refs, pose, eps, options.bicubic)
+            fb_color, fb_view = fallback_view(X[lost], all_refs, pose, eps, options.bicubic)
             ok = fb_view >= 0
             c[lost[ok]], src[lost[ok]], seen[lost[ok]] = fb_color[ok], fb_view[ok], True
         # a hit no view sees is space no reference could carve, not surface: this layer gives nothing
@@ -344,7 +305,7 @@ def render_refine(bundle, camera, pose, ids, frame_weights, options: RenderOptio
     return out
 
 
-def _fallback_view(X, refs, pose, eps, bicubic):
+def fallback_view(X, refs, pose, eps, bicubic):
     """For each point, the view (among all) that sees it with the smallest angle: (color, view or -1)."""
     best_angle = np.full(len(X), np.inf)
     best_view = np.full(len(X), -1)
@@ -353,20 +314,11 @@ def _fallback_view(X, refs, pose, eps, bicubic):
         uv, z = ref.project(X)
         taps = ref.taps(uv)
         d = ref.depth_at(taps)
-        a = _angles(X, ref.C, pose.center)
+        a = view_angle(X, ref.C, pose.center)
         better = np.isfinite(d) & (np.abs(z - d) < eps) & (a < best_angle)
         best_angle[better], best_view[better] = a[better], j
         color[better] = ref.attributes(taps, bicubic)[better]
     return color, best_view
-
-
-MAX_BAND_CROSSINGS = 8  # an oblique ray may march this many band thicknesses before giving up
-
-
-def march_step(shell, steps_per_band: int) -> float:
-    """World step of the march: the band's thickness (offset above the proxy + inner depth below
-    it, along its normal) over `steps_per_band`."""
-    return (shell.offset + shell.inner) / steps_per_band
 
 
 def field_distance(shell, X: np.ndarray) -> np.ndarray:
@@ -420,7 +372,7 @@ def _march(origin, dirs, t0, dt, shell, refs, eps, options):
         t = t0[idx] + s * dt[idx]
         X = origin + t[:, None] * dirs[idx]
         band = in_band(shell, X)
-        occ = band & _occupied(X, refs, eps)
+        occ = band & occupied(X, refs, eps)
         found[idx[occ]] = t[occ]
         active[idx[occ | ~band]] = False
         lo[idx[~occ]] = t[~occ]
@@ -428,7 +380,7 @@ def _march(origin, dirs, t0, dt, shell, refs, eps, options):
     a, b = lo[hit], found[hit]
     for _ in range(options.bisection_steps):
         m = 0.5 * (a + b)
-        occ = _occupied(origin + m[:, None] * dirs[hit], refs, eps)
+        occ = occupied(origin + m[:, None] * dirs[hit], refs, eps)
         b = np.where(occ, m, b)
         a = np.where(occ, a, m)
     found[hit] = b
@@ -444,7 +396,7 @@ def _shade_visible(X, refs, pose, eps, bicubic):
         d = ref.depth_at(taps)
         vis.append(np.isfinite(d) & (np.abs(z - d) < eps))
         colors.append(ref.attributes(taps, bicubic))
-    angles = np.stack([_angles(X, r.C, pose.center) for r in refs], 1)
+    angles = np.stack([view_angle(X, r.C, pose.center) for r in refs], 1)
     W = ulr_weights(angles) * np.stack(vis, 1)
     total = W.sum(1)
     covered = total > 0
@@ -452,10 +404,12 @@ def _shade_visible(X, refs, pose, eps, bicubic):
     return np.einsum("nk,knc->nc", Wn, np.stack(colors)), Wn, covered
 
 
-def render_mesh(mesh: Mesh, camera, pose, shading: dict | None) -> RenderResult:
-    """The source mesh with its vertex colors (and the capture's Lambert shading), ray cast."""
+def render_mesh(bundle: Bundle, camera: Camera, pose: Pose, options: RenderOptions) -> RenderResult:
+    """The source mesh with its vertex colors (and the capture's Lambert shading unless relit), ray cast."""
+    mesh = source_mesh(bundle)
+    shading = None if options.light is not None else bundle.provenance.get("shading")
     out = _empty(camera, 1, [-1])
-    rays = _Rays(camera, pose)
+    rays = PixelRays(camera, pose)
     t, prim, buv = rays.cast(mesh)
     hit = np.isfinite(t)
     f = mesh.faces[prim[hit]]

@@ -1,60 +1,290 @@
-"""Headless OpenGL helpers shared by every renderer: one EGL context per process
-(two standalone contexts render silently wrong images here), float32 targets, read-back."""
+"""GL backend: the renderers as moderngl shaders on float32 render targets (headless EGL), the twin of
+impostor/cpu.py function by function: render_<method>(bundle, camera, pose, ids, weights, options),
+render_mesh(bundle, camera, pose, options), in the bundle's centred frame (impostor.frame).
+
+Everything per bundle (reference texture arrays, proxy buffers, programs) is uploaded once;
+a frame only sets the candidate views' uniforms and draws.
+"""
 from __future__ import annotations
 
-import os
+import time
 
 import moderngl
 import numpy as np
 
-_CONTEXT: moderngl.Context | None = None
-GL_VERSION = 330
+from capture import Camera, Pose, gl_projection
+from capture import gl as glcontext
+
+from .bundle import Bundle
+from .frame import source_mesh
+from .lighting import mesh_shading
+from .methods import MAX_CANDIDATES, RenderOptions, RenderResult, cubic_support, glsl_defines, march_step
+from .views import uses_ulr
+
+_CLIP_MARGIN = 1.05
 
 
-def context() -> moderngl.Context:
-    """The process's one standalone GL context (EGL: no display needed; llvmpipe or a GPU)."""
-    global _CONTEXT
-    if _CONTEXT is None:
-        backend = os.environ.get("PHOTOIMPOSTOR_GL_BACKEND", "egl")
-        try:
-            _CONTEXT = moderngl.create_standalone_context(require=GL_VERSION, backend=backend)
-        except Exception as e:  # moderngl raises plain Exception for missing drivers
-            raise RuntimeError(
-                f"could not create a headless OpenGL {GL_VERSION / 100:.1f} context with backend {backend!r}: {e}. "
-                "On Debian/Ubuntu install libegl1 libegl-mesa0 libgl1-mesa-dri (bash setup.sh does).") from e
-    return _CONTEXT
+def _src(name: str) -> str:
+    return glcontext.load_shader(__file__, f"shaders/{name}.glsl")
 
 
-def adopt_context(ctx: moderngl.Context) -> None:
-    """Make a window's context the process's one context (the viewer), before anything rendered."""
-    global _CONTEXT
-    if _CONTEXT is not None and _CONTEXT is not ctx:
-        raise RuntimeError("a GL context is in use already: adopt the window's context before the first render")
-    _CONTEXT = ctx
+def _set(prog: moderngl.Program, name: str, value):
+    """Set a uniform the compiler kept (unused ones are optimized away); arrays as raw float32/int."""
+    if name not in prog:
+        return
+    if isinstance(value, np.ndarray):
+        prog[name].write(value.astype("f4").tobytes())
+    else:
+        prog[name].value = value
 
 
-def renderer_name() -> str:
-    return context().info["GL_RENDERER"]
+class GLRenderer:
+    def __init__(self, bundle: Bundle):
+        self.bundle = bundle
+        ctx = self.ctx = glcontext.context()
+        w, h = bundle.image_size
+        n = len(bundle.views)
+        color = np.zeros((n, h, w, 4), np.uint8)
+        for i, v in enumerate(bundle.views):
+            color[i, ..., :3] = v.color
+            color[i, ..., 3] = cubic_support(v.depth) * 255
+        self.ref_color = ctx.texture_array((w, h, n), 4, color.tobytes())
+        self.ref_depth = ctx.texture_array((w, h, n), 1, np.stack([v.depth for v in bundle.views])
+                                           .astype("f4").tobytes(), dtype="f4")
+        table = np.zeros((n, 5, 4), np.float32)
+        for j, v in enumerate(bundle.views):
+            table[j, :3, :3], table[j, :3, 3] = v.pose.R, v.pose.t
+            table[j, 3] = (*v.camera.focal, *v.camera.principal_point)
+            table[j, 4, :3] = v.pose.center
+        self.view_table = ctx.texture((5, n), 4, table.tobytes(), dtype="f4")
+        for tex in (self.ref_color, self.ref_depth, self.view_table):
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)  # lookups are texelFetch, bilinear by hand
+        vertex = _src("proxy_vertex")
+        common = "#version 330\n" + glsl_defines() + _src("outputs") + _src("references")
+        self.programs = {
+            name: ctx.program(vertex_shader=vertex, fragment_shader=common + _src(f"{name}_fragment"))
+            for name in ("vdtm", "perpixel", "refine")}
+        self.programs["depth_only"] = ctx.program(vertex_shader=vertex,
+                                                  fragment_shader="#version 330\nvoid main() {}\n")
+        self._cache: dict = {}
+        self._targets: dict = {}
+
+    # --- resources ---
+
+    def _vao(self, key, mesh, program_name: str):
+        if (key, program_name) not in self._cache:
+            if key not in self._cache:
+                self._cache[key] = (self.ctx.buffer(mesh.vertices.astype("f4").tobytes()),
+                                   self.ctx.buffer(mesh.faces.astype("u4").tobytes()))
+            vbo, ibo = self._cache[key]
+            self._cache[(key, program_name)] = self.ctx.vertex_array(
+                self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4)
+        return self._cache[(key, program_name)]
+
+    def _depth_prepass(self, fbo, camera, pose, near, far, proxy):
+        """Lay down the proxy's depth first so the costly shader runs once per pixel, not per layer."""
+        prog = self.programs["depth_only"]
+        self._set_frame(prog, camera, pose, near, far)
+        n = len(fbo.color_attachments)
+        fbo.color_mask = [(False, False, False, False)] * n
+        self._vao(("lod", proxy.faces), proxy.mesh, "depth_only").render()
+        fbo.color_mask = [(True, True, True, True)] * n
+        self.ctx.depth_func = "<="
+
+    def _normals(self):
+        """The reference normal maps, uploaded on the first lit frame (unlit frames never need them)."""
+        if "normals" not in self._cache:
+            w, h = self.bundle.image_size
+            data = np.stack([v.normals for v in self.bundle.views]).astype("f4")
+            tex = self.ctx.texture_array((w, h, len(self.bundle.views)), 3, data.tobytes(), dtype="f4")
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self._cache["normals"] = tex
+        return self._cache["normals"]
+
+    def _field(self, proxy):
+        key = ("field", proxy.faces)
+        if key not in self._cache:
+            nz, ny, nx = proxy.shell.field.shape
+            tex = self.ctx.texture3d((nx, ny, nz), 1, proxy.shell.field.astype("f4").tobytes(), dtype="f4")
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self._cache[key] = tex
+        return self._cache[key]
+
+    def _mesh_vao(self):
+        if "mesh" not in self._cache:
+            mesh = source_mesh(self.bundle)
+            colors = (mesh.colors / 255.0 if mesh.colors is not None else np.full((len(mesh.vertices), 3), 0.7))
+            normals = mesh.normals if mesh.normals is not None else mesh.vertex_normals()
+            prog = self.programs["mesh"] = self.ctx.program(
+                vertex_shader=_src("mesh_vertex"), fragment_shader="#version 330\n" + _src("outputs") + _src("mesh_fragment"))
+            vbo = self.ctx.buffer(np.hstack([mesh.vertices, normals, colors]).astype("f4").tobytes())
+            ibo = self.ctx.buffer(mesh.faces.astype("u4").tobytes())
+            self._cache["mesh"] = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_position", "in_normal",
+                                                               "in_color")], ibo, index_element_size=4)
+            shading = mesh_shading(self.bundle.provenance.get("shading"))
+            self._mesh_lit = shading is not None
+            if shading is not None:
+                _set(prog, "u_light_dir", tuple(shading[0]))
+                _set(prog, "u_ambient", shading[1])
+        return self._cache["mesh"]
+
+    def resident_bytes(self) -> int:
+        """GPU memory the bundle holds now: reference textures, proxy buffers, and the fields and
+        normal maps once a frame has needed them; render targets and the `mesh` baseline left out."""
+        def size(obj) -> int:
+            if isinstance(obj, moderngl.Buffer):
+                return obj.size
+            if isinstance(obj, (moderngl.Texture, moderngl.TextureArray, moderngl.Texture3D)):
+                extent = obj.layers if isinstance(obj, moderngl.TextureArray) else \
+                    obj.depth if isinstance(obj, moderngl.Texture3D) else 1
+                return obj.width * obj.height * extent * obj.components * int(obj.dtype[1:])
+            return sum(size(o) for o in obj) if isinstance(obj, tuple) else 0
+        return sum(size(o) for o in (self.ref_color, self.ref_depth, self.view_table, *self._cache.values()))
+
+    def _target(self, size):
+        if size not in self._targets:
+            ctx = self.ctx
+            # half floats where 11 bits are plenty (color, source id, weights, normals); depth in float32
+            textures = [ctx.texture(size, c, dtype=t) for c, t in
+                        ((4, "f2"), (1, "f4"), (1, "f2"), (4, "f2"), (4, "f2"), (4, "f2"))]
+            depth = ctx.depth_renderbuffer(size)
+            # unlit frames write no normals: a framebuffer without that attachment saves the bandwidth
+            self._targets[size] = {True: (ctx.framebuffer(textures, depth), textures),
+                                   False: (ctx.framebuffer(textures[:5], depth), textures)}
+        return self._targets[size]
+
+    # --- frame ---
+
+    def _set_frame(self, prog, camera: Camera, pose: Pose, near, far, ids=None, weights=None, need_normals=False,
+                   bicubic=True):
+        _set(prog, "u_R", pose.R.T)
+        _set(prog, "u_t", tuple(pose.t))
+        _set(prog, "u_proj", gl_projection(camera.K, camera.width, camera.height, near, far).T)
+        if ids is None:
+            return
+        (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+        _set(prog, "u_K", (fx, fy, cx, cy))
+        _set(prog, "u_camera_center", tuple(pose.center))
+        _set(prog, "u_ref_size", self.bundle.image_size)
+        _set(prog, "u_count", len(ids))
+        views = [self.bundle.views[int(i)] for i in ids]
+        pad = MAX_CANDIDATES - len(ids)
+        _set(prog, "u_layer", [int(i) for i in ids] + [0] * pad)
+        _set(prog, "u_ref_R", np.concatenate([v.pose.R.T.reshape(-1) for v in views] + [np.zeros(9 * pad)]))
+        _set(prog, "u_ref_t", np.concatenate([v.pose.t for v in views] + [np.zeros(3 * pad)]))
+        Ks = [(v.camera.focal[0], v.camera.focal[1], *v.camera.principal_point) for v in views]
+        _set(prog, "u_ref_K", np.array(Ks + [(1, 1, 0, 0)] * pad))
+        _set(prog, "u_ref_C", np.concatenate([v.pose.center for v in views] + [np.zeros(3 * pad)]))
+        _set(prog, "u_frame_w", np.concatenate([weights, np.zeros(pad)]))
+        self.ref_color.use(0)
+        self.ref_depth.use(1)
+        self.view_table.use(3)
+        _set(prog, "u_ref_color", 0)
+        _set(prog, "u_ref_depth", 1)
+        _set(prog, "u_view_table", 3)
+        _set(prog, "u_view_count", len(self.bundle.views))
+        _set(prog, "u_need_normals", need_normals)
+        _set(prog, "u_bicubic", bicubic)
+        if need_normals:
+            self._normals().use(4)
+            _set(prog, "u_ref_normal", 4)
+
+    def clip_range(self, pose: Pose) -> tuple[float, float]:
+        d = float(np.linalg.norm(pose.center - self.bundle.center))
+        r = self.bundle.radius * _CLIP_MARGIN
+        return max(d - r, r * 1e-3), d + r
+
+    def render(self, camera: Camera, pose: Pose, method: str, ids, weights, options: RenderOptions) -> RenderResult:
+        """One frame of `method` from the candidate views `ids` with per-frame `weights` (ignored by
+        'mesh'); normals are written when `options.light` is set (the caller relights)."""
+        ctx = self.ctx
+        t0 = time.perf_counter()
+        fbo, textures = self._target(camera.size)[options.light is not None]
+        near, far = self.clip_range(pose)
+        if method == "mesh":
+            ids, weights = np.array([-1]), np.array([1.0])
+        radius = self.bundle.radius
+        proxy = self.bundle.proxy(options.proxy_faces)
+        need_normals = options.light is not None
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.front_face = "cw"  # gl_projection's y flip mirrors the winding
+
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        if method == "mesh":
+            ctx.disable(moderngl.CULL_FACE)
+            vao = self._mesh_vao()
+            self._set_frame(self.programs["mesh"], camera, pose, near, far)
+            _set(self.programs["mesh"], "u_lit", self._mesh_lit and not need_normals)  # relit later
+            _set(self.programs["mesh"], "u_camera_center", tuple(pose.center))
+            vao.render()
+        else:
+            prog = self.programs[method]
+            self._set_frame(prog, camera, pose, near, far, ids, weights, need_normals, options.bicubic)
+            if method in ("vdtm", "perpixel"):
+                if method == "vdtm":
+                    _set(prog, "u_ulr", uses_ulr(self.bundle, options))
+                    _set(prog, "u_visibility_eps", options.visibility_eps * radius)
+                else:
+                    _set(prog, "u_screen_selection", options.selection == "screen")
+                    _set(prog, "u_iterations", options.perpixel_iterations)
+                    _set(prog, "u_blend", options.perpixel_blend * radius)
+                ctx.disable(moderngl.CULL_FACE)
+                self._depth_prepass(fbo, camera, pose, near, far, proxy)
+                self._vao(("lod", proxy.faces), proxy.mesh, method).render()
+                ctx.depth_func = "<"
+            else:
+                shell = proxy.shell
+                self._field(proxy).use(2)
+                _set(prog, "u_field", 2)
+                _set(prog, "u_field_origin", tuple(shell.field_origin))
+                _set(prog, "u_field_spacing", shell.field_spacing)
+                _set(prog, "u_offset", shell.offset)
+                _set(prog, "u_inner", shell.inner)
+                _set(prog, "u_step", march_step(shell, options.march_steps))
+                _set(prog, "u_steps_per_band", options.march_steps)
+                _set(prog, "u_bisections", options.bisection_steps)
+                _set(prog, "u_surface_eps", options.surface_eps * radius)
+                _set(prog, "u_visibility_eps", options.visibility_eps * radius)
+                _set(prog, "u_near_far", (near, far))
+                ctx.enable(moderngl.CULL_FACE)
+                ctx.cull_face = "back"
+                self._vao(("shell", proxy.faces), shell.mesh, method).render()
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.finish()
+        t_draw = time.perf_counter()
+        color, z, source, w0, w1 = (glcontext.read_texture(t) for t in textures[:5])
+        k = len(ids)
+        covered = color[..., 3] > 0.5
+        depth = np.where(covered, z[..., 0], 0.0).astype(np.float32)
+        result = RenderResult(np.where(covered[..., None], color[..., :3], 0).astype(np.float32), depth,
+                              np.where(covered, source[..., 0], -1).astype(np.int16),
+                              np.concatenate([w0, w1], -1)[..., :k] * covered[..., None], np.asarray(ids))
+        if need_normals:
+            result.normals = glcontext.read_texture(textures[5])[..., :3] * covered[..., None]
+        result.timings_ms = {"draw": (t_draw - t0) * 1e3, "readback": (time.perf_counter() - t_draw) * 1e3}
+        return result
 
 
-def float_target(size: tuple[int, int], channels: tuple[int, ...]) -> tuple[moderngl.Framebuffer, list]:
-    """Framebuffer with one float32 texture per entry of `channels` (components each) and a depth buffer."""
-    ctx = context()
-    textures = [ctx.texture(size, c, dtype="f4") for c in channels]
-    depth = ctx.depth_renderbuffer(size)
-    return ctx.framebuffer(color_attachments=textures, depth_attachment=depth), textures
+def gl_renderer(bundle: Bundle) -> GLRenderer:
+    """The bundle's GL renderer, created on first use (uploads happen once)."""
+    cache = bundle.__dict__.setdefault("_gl_renderer", {})
+    if "renderer" not in cache:
+        cache["renderer"] = GLRenderer(bundle)
+    return cache["renderer"]
 
 
-def read_texture(texture: moderngl.Texture) -> np.ndarray:
-    """(H, W, C) float32 (from f4 or f2 textures), first row = first GL row (our projections put the
-    image top there)."""
-    w, h = texture.size
-    dtype = {"f4": np.float32, "f2": np.float16}[texture.dtype]
-    return np.frombuffer(texture.read(), dtype=dtype).reshape(h, w, texture.components).astype(np.float32)
+def render_vdtm(bundle: Bundle, camera: Camera, pose: Pose, ids, weights, options: RenderOptions) -> RenderResult:
+    return gl_renderer(bundle).render(camera, pose, "vdtm", ids, weights, options)
 
 
-def load_shader(package_file: str, name: str) -> str:
-    """Source of a .glsl file next to `package_file` (a module's __file__)."""
-    path = os.path.join(os.path.dirname(package_file), name)
-    with open(path) as f:
-        return f.read()
+def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, weights, options: RenderOptions) -> RenderResult:
+    return gl_renderer(bundle).render(camera, pose, "perpixel", ids, weights, options)
+
+
+def render_refine(bundle: Bundle, camera: Camera, pose: Pose, ids, weights, options: RenderOptions) -> RenderResult:
+    return gl_renderer(bundle).render(camera, pose, "refine", ids, weights, options)
+
+
+def render_mesh(bundle: Bundle, camera: Camera, pose: Pose, options: RenderOptions) -> RenderResult:
+    return gl_renderer(bundle).render(camera, pose, "mesh", None, None, options)

@@ -1,4 +1,6 @@
-"""Options and results shared by both backends, and the math constants they must agree on."""
+"""Options and results shared by both backends, and the math both must agree on: constants (injected
+into the shaders as #defines, see `glsl_defines`), the march step, the ULR weight rule and the texels
+that can anchor a Catmull-Rom lookup."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -6,7 +8,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 METHODS = ("vdtm", "perpixel", "refine", "mesh")
-MAX_CANDIDATES = 8
+MAX_CANDIDATES = 8      # reference views a frame may interpolate (the shaders' uniform arrays)
+MAX_BAND_CROSSINGS = 8  # refine: an oblique ray may march this many band thicknesses before giving up
+ULR_THRESHOLD = 1.2     # per pixel, the ULR threshold angle is this times the largest candidate's
+_ANGLE_FLOOR = 1e-6     # radians: below it a candidate's ULR weight stops growing (it sits on the ray)
 # What RenderOptions left None takes: reconstructed reference depth disagrees between views by a pixel
 # or two, exact depth does not (measured on the 66-view torus and templeSparseRing leave-one-out, README)
 RECONSTRUCTION_DEFAULTS = {"perpixel_blend": 0.02, "visibility_eps": 0.02, "refine_candidates": 3,
@@ -116,3 +121,35 @@ class RenderResult:
     @property
     def mask(self) -> np.ndarray:
         return self.depth > 0
+
+
+def glsl_defines() -> str:
+    """The constants above as GLSL #defines, prepended to every impostor shader."""
+    return (f"#define MAX_CANDIDATES {MAX_CANDIDATES}\n#define MAX_BAND_CROSSINGS {MAX_BAND_CROSSINGS}\n"
+            f"#define ULR_THRESHOLD {ULR_THRESHOLD:.6f}\n#define ANGLE_FLOOR {_ANGLE_FLOOR:.1e}\n")
+
+
+def ulr_weights(angles: np.ndarray, threshold: np.ndarray | float | None = None) -> np.ndarray:
+    """Unstructured-Lumigraph weights (1 - a / a_th)_+ / a of angles (..., K), unnormalized: a_th is
+    `threshold`, or ULR_THRESHOLD times the largest of the K (per pixel, where no (K+1)-th view is
+    known). The shaders' ulr_weights is this rule."""
+    if threshold is None:
+        threshold = ULR_THRESHOLD * angles.max(axis=-1, keepdims=True) + 1e-9
+    return np.maximum(1 - angles / threshold, 0) / np.maximum(angles, _ANGLE_FLOOR)
+
+
+def march_step(shell, steps_per_band: int) -> float:
+    """World step of refine's march: the band's thickness (offset above the proxy + inner depth below
+    it, along its normal) over `steps_per_band`."""
+    return (shell.offset + shell.inner) / steps_per_band
+
+
+def cubic_support(depth: np.ndarray) -> np.ndarray:
+    """(H, W) bool: texel p can anchor a Catmull-Rom lookup, i.e. the 4x4 texels p + [-1, 2]^2 all lie
+    in the image and have depth (the GL backend stores it in the reference textures' alpha)."""
+    import cv2
+
+    valid = (depth > 0).astype(np.uint8)
+    # erode with a 4x4 box whose anchor sits at (1, 1): out[p] = min over p + [-1, 2]^2
+    return cv2.erode(valid, np.ones((4, 4), np.uint8), anchor=(1, 1), borderType=cv2.BORDER_CONSTANT,
+                     borderValue=0) > 0

@@ -11,6 +11,7 @@ import numpy as np
 from capture import Pose
 
 from .bundle import Bundle
+from .methods import RenderOptions, ulr_weights
 
 _ANGLE_EPS = 1e-6  # radians: a candidate this close to the virtual direction takes all the weight
 _SAME_PLACE = 0.01   # of the distance to the object: a view this close to a nearer-ranked one ...
@@ -19,7 +20,7 @@ _SAME_AXIS_DEG = 1.0 # ... looking the same way is a retake of it and takes no c
 
 def nearest_by_angle(bundle: Bundle, pose: Pose, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The k views whose directions from the object center are closest to the camera's,
-    with ULR weights (1 - a_i / a_thresh) / a_i, a_thresh the (k+1)-th angle."""
+    with ULR weights (methods.ulr_weights), the threshold angle the (k+1)-th view's."""
     d = pose.center - bundle.center
     d /= np.linalg.norm(d)
     dirs = bundle.view_centers() - bundle.center
@@ -33,7 +34,7 @@ def nearest_by_angle(bundle: Bundle, pose: Pose, k: int) -> tuple[np.ndarray, np
     if a[0] < _ANGLE_EPS:
         w = (np.arange(k) == 0).astype(np.float64)
     else:
-        w = np.maximum(1 - a / max(thresh, 1e-12), 0) / a
+        w = ulr_weights(a, max(thresh, 1e-12))
     return ids, w / w.sum()
 
 
@@ -59,3 +60,20 @@ def candidate_views(bundle: Bundle, pose: Pose, k: int = 3) -> tuple[np.ndarray,
         w = np.clip(w, 0, None)
         return np.asarray(ids), w / w.sum()
     return nearest_by_angle(bundle, pose, k)
+
+
+def frame_views(bundle: Bundle, pose: Pose, method: str, options: RenderOptions) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate reference views of a frame of `method` and their per-frame weights."""
+    k = options.refine_candidates if method == "refine" else options.candidates
+    if method == "vdtm" and options.vdtm_weights == "barycentric":
+        if bundle.view_sphere_level is None:
+            raise ValueError("vdtm_weights='barycentric' needs an octahedral bundle (baked from an octa:K layout)")
+        k = 3
+    return candidate_views(bundle, pose, k)
+
+
+def uses_ulr(bundle: Bundle, options: RenderOptions) -> bool:
+    """vdtm weighs per pixel by ULR (else by the frame's barycentric weights on the view sphere)."""
+    if options.vdtm_weights == "auto":
+        return bundle.view_sphere_level is None or options.candidates != 3
+    return options.vdtm_weights == "ulr"

@@ -18,7 +18,7 @@ import numpy as np
 from capture import Camera, read_capture, write_model
 from capture.files import write_json
 from capture.layouts import poses_from_directions
-from impostor import gl
+from capture import gl
 from impostor.bake import bake
 from impostor.bundle import read_bundle
 from impostor.methods import RenderOptions
@@ -137,8 +137,8 @@ def _storage(bundle, capture, truth, faces: int) -> dict:
     from dataclasses import replace
 
     from impostor.bundle import bundle_bytes
-    from impostor.glbackend import gl_renderer
-    from impostor.render import centred
+    from impostor.gl import gl_renderer
+    from impostor.frame import centred
 
     raw = replace(bundle, views=[replace(v, color=capture[v.name].image[..., :3], depth=capture[v.name].depth,
                                          normals=None if v.normals is None else capture[v.name].normals)

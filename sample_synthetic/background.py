@@ -12,7 +12,7 @@ import moderngl
 import numpy as np
 
 from capture import Camera, Pose
-from impostor import gl
+from capture import gl
 
 from .render import Shading
 

@@ -4,7 +4,7 @@ import pytest
 
 from capture import Camera, Pose, gl_projection
 from capture.mesh import Mesh
-from impostor import gl
+from capture import gl
 from sample_synthetic.render import SceneRenderer
 
 

@@ -13,7 +13,7 @@ from capture.coverage import choose_views
 from capture.mesh import surface_samples
 from impostor.bake import bake, visibility_matrix
 from impostor.bundle import bundle_bytes, read_bundle
-from impostor.methods import METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions
+from impostor.methods import RECONSTRUCTION_DEFAULTS, RenderOptions
 from impostor.metrics import compare
 from impostor.render import render, resolved
 from impostor.render_cameras import render_cameras
@@ -119,10 +119,22 @@ def test_a_view_subset_is_unstructured(work):
     assert ids[0] == 0 and w[0] == pytest.approx(1.0)  # at a reference camera, that view takes all the weight
 
 
-@pytest.mark.parametrize("method, blend", [(m, None) for m in METHODS] + [("perpixel", 0.02)])
-def test_gl_and_cpu_backends_agree(bundle, method, blend):
+# the option grid both backends must agree over: K 3-8, bilinear / Catmull-Rom, selection screen / 3d,
+# frame or per-pixel weights, blending, supersampling (lit / unlit: tests/test_lighting.py)
+PARITY_GRID = [("mesh", {}),
+               ("vdtm", {}), ("vdtm", {"vdtm_weights": "ulr"}), ("vdtm", {"candidates": 5}),
+               ("vdtm", {"candidates": 8, "bicubic": False}),
+               ("perpixel", {}), ("perpixel", {"perpixel_blend": 0.02}), ("perpixel", {"selection": "3d"}),
+               ("perpixel", {"candidates": 6, "bicubic": False}), ("perpixel", {"candidates": 8, "perpixel_blend": 0.02}),
+               ("perpixel", {"supersample": 2}),
+               ("refine", {}), ("refine", {"refine_candidates": 3, "bicubic": False}), ("refine", {"refine_candidates": 8}),
+               ("refine", {"supersample": 2, "refine_fallback": True})]
+
+
+@pytest.mark.parametrize("method, settings", PARITY_GRID, ids=[f"{m}-{s}" for m, s in PARITY_GRID])
+def test_gl_and_cpu_backends_agree(bundle, method, settings):
     camera, poses = held_out(bundle, 3)
-    options = RenderOptions(proxy_faces=300, perpixel_blend=blend)
+    options = RenderOptions(proxy_faces=300, **settings)
     for pose in poses:
         g = render(bundle, camera, pose, method, options, backend="gl")
         c = render(bundle, camera, pose, method, options, backend="cpu")

@@ -7,10 +7,11 @@ from capture import depth_to_points, read_capture, write_model
 from capture.mesh import read_mesh
 from impostor.bake import bake
 from impostor.bundle import read_bundle
-from impostor.glbackend import gl_renderer
+from impostor.frame import centred
+from impostor.gl import gl_renderer
 from impostor.methods import RenderOptions
 from impostor.metrics import compare
-from impostor.render import centred, render
+from impostor.render import render
 from photoimpostor.heldout import held_out_model
 from sample_synthetic.render import Shading
 from sample_synthetic.synth import SynthSettings, synthesize
@@ -80,6 +81,21 @@ def test_shadows_of_the_reconstructed_relief_match_ray_casting(scene):
         agreement = (gl.shadow[view.mask][sel] == truth[sel]).mean()
         print(f"shadow agreement with ray casting: {agreement:.3f} ({truth[sel].mean():.2f} of pixels shadowed)")
         assert agreement > 0.85
+
+
+@pytest.mark.parametrize("method", ["vdtm", "perpixel", "refine"])
+def test_relit_frames_agree_in_gl_and_on_the_cpu(scene, method):
+    """The lit half of the backends' parity grid (tests/test_impostor.py has the unlit half)."""
+    _, bundle, lit = scene
+    view = lit[0]
+    options = RenderOptions(light=LIGHT, shadows=False)
+    g, c = (render(bundle, view.camera, view.pose, method, options, b) for b in ("gl", "cpu"))
+    both = g.mask & c.mask
+    assert both.sum() > 0.99 * max(g.mask.sum(), c.mask.sum())
+    assert np.abs(g.color[both] - c.color[both]).mean() < 1 / 255
+    cos = np.einsum("nc,nc->n", g.normals[both], c.normals[both]) / (
+        np.linalg.norm(g.normals[both], axis=1) * np.linalg.norm(c.normals[both], axis=1) + 1e-12)
+    assert np.percentile(cos, 1) > 0.999
 
 
 def test_supersampled_relit_frames_keep_their_normals_and_shadows(scene):

@@ -1,5 +1,4 @@
 // Reference views as texture arrays, and the lookups both backends share (impostor/cpu.py).
-#define MAX_CANDIDATES 8
 uniform sampler2DArray u_ref_color;   // RGBA8; alpha = 1 where the 4x4 texels from (-1, -1) all have depth
 uniform sampler2DArray u_ref_depth;   // R32F camera z, 0 = invalid
 uniform sampler2DArray u_ref_normal;  // RGB32F world normals (bound only when lighting needs them)
@@ -106,13 +105,13 @@ float view_angle(int i, vec3 P) {
     return acos(clamp(dot(a, b) / (length(a) * length(b)), -1.0, 1.0));
 }
 
-// Unstructured-Lumigraph-style weights (1 - a / a_th)_+ / a with a_th = 1.2 max a.
+// Unstructured-Lumigraph weights (1 - a / a_th)_+ / a, a_th = ULR_THRESHOLD max a (methods.ulr_weights).
 void ulr_weights(vec3 P, out float w[MAX_CANDIDATES]) {
     float a[MAX_CANDIDATES];
     float amax = 0.0;
     for (int i = 0; i < u_count; ++i) { a[i] = view_angle(i, P); amax = max(amax, a[i]); }
-    float th = 1.2 * amax + 1e-9;
-    for (int i = 0; i < u_count; ++i) w[i] = max(1.0 - a[i] / th, 0.0) / max(a[i], 1e-6);
+    float th = ULR_THRESHOLD * amax + 1e-9;
+    for (int i = 0; i < u_count; ++i) w[i] = max(1.0 - a[i] / th, 0.0) / max(a[i], ANGLE_FLOOR);
 }
 
 void write_result(vec3 color, vec3 normal, float z, float w[MAX_CANDIDATES]) {

@@ -7,7 +7,7 @@ uniform float u_field_spacing;
 uniform float u_offset;          // the shell's offset above the proxy
 uniform float u_inner;           // the band's depth below the proxy
 uniform float u_step;            // world step of the march
-uniform int u_max_steps;
+uniform int u_steps_per_band;    // march steps per band thickness
 uniform int u_bisections;
 uniform float u_surface_eps;
 uniform float u_visibility_eps;
@@ -50,7 +50,7 @@ void main() {
     float t0 = v_z;
     float dt = u_step / length(dir);
     float lo = t0, found = -1.0;
-    for (int s = 0; s <= u_max_steps; ++s) {  // march while in the band that holds the surface
+    for (int s = 0; s <= u_steps_per_band * MAX_BAND_CROSSINGS; ++s) {  // while in the band that holds the surface
         float t = t0 + float(s) * dt;
         vec3 X = C + t * dir;
         if (!in_band(X)) break;
