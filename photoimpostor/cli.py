@@ -1,4 +1,5 @@
-"""`photoimpostor SUBCOMMAND ...`: each subcommand parses its options and calls one stage function."""
+"""`photoimpostor SUBCOMMAND ...`: each subcommand's parser (`add_<name>`, defaults taken from the
+modules' option classes) sits beside its handler (`cmd_<name>`), which calls one stage function."""
 from __future__ import annotations
 
 import argparse
@@ -95,6 +96,16 @@ def _synth_settings(args):
         background=args.background)
 
 
+def add_synth(sub, common) -> None:
+    p = sub.add_parser("synth", parents=[common], help="render a procedural or given scene with exact ground truth into a capture folder",
+                       description="Render a scene at a camera layout (or at the cameras of a COLMAP model) into a "
+                                   "capture folder: images/, sparse/ (COLMAP text), depth/, normals/, masks/, gt/. "
+                                   "Deterministic for a seed; re-running with the same settings resumes.")
+    _add_synth_options(p)
+    p.add_argument("--out", required=True, help="output capture folder")
+    p.set_defaults(func=cmd_synth)
+
+
 def cmd_synth(args) -> int:
     from sample_synthetic.synth import synthesize
 
@@ -102,6 +113,25 @@ def cmd_synth(args) -> int:
     capture = synthesize(args.out, _synth_settings(args), progress=not args.quiet)
     print(f"synth: wrote {len(capture)} views to {args.out} in {time.perf_counter() - t:.1f} s")
     return 0
+
+
+def add_bake(sub, common) -> None:
+    from impostor.bake import DEFAULT_PROXY_FACES
+
+    p = sub.add_parser("bake", parents=[common], help="bake a capture into an impostor bundle (reference views + proxy LODs)",
+                       description="Bake SOURCE (a synthetic capture folder with gt/) into BUNDLE: reference views "
+                                   "(all, a count, or a coverage fraction chosen greedily), Open3D-simplified proxy "
+                                   "LODs with their measured error, and conservative shells for `refine`.")
+    p.add_argument("source", help="capture folder (from `photoimpostor synth`)")
+    p.add_argument("--out", required=True, help="bundle folder to write")
+    p.add_argument("--proxy-faces", type=int, nargs="+", default=list(DEFAULT_PROXY_FACES),
+                   help="triangle counts of the proxy LODs (default: %(default)s)")
+    pick = p.add_mutually_exclusive_group()
+    pick.add_argument("--views", type=int, help="number of reference views, chosen by greedy surface coverage")
+    pick.add_argument("--coverage", type=float, help="take views until this fraction of the surface is covered")
+    p.add_argument("--no-source-mesh", action="store_true",
+                   help="leave the source mesh out (it is only the `mesh` baseline's; the impostor never reads it)")
+    p.set_defaults(func=cmd_bake)
 
 
 def cmd_bake(args) -> int:
@@ -128,6 +158,36 @@ def _render_options(args):
 
     return RenderOptions(proxy_faces=args.proxy_faces, candidates=args.candidates, selection=args.selection,
                          vdtm_weights=args.vdtm_weights)
+
+
+def add_render(sub, common) -> None:
+    from impostor.methods import METHODS, RenderOptions
+
+    defaults = RenderOptions()
+    p = sub.add_parser("render", parents=[common], help="render a bundle at the cameras of a COLMAP model (PNG + depth .npy)",
+                       description="Render BUNDLE at every camera of a COLMAP text model; writes a capture folder "
+                                   "(images/, depth/, masks/, sparse/) named after the model's images.")
+    p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--cameras", metavar="SPARSE_DIR", help="COLMAP text model with the cameras")
+    where.add_argument("--path", metavar="FILE", help="a camera path (JSON, recorded in `view`) instead: --frames "
+                                                      "cameras along it at --size")
+    p.add_argument("--frames", type=int, default=60, help="with --path: cameras along it (default: %(default)s)")
+    p.add_argument("--size", type=_size, default=(640, 480), help="with --path: image size (default: 640x480)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
+    p.add_argument("--backend", choices=("gl", "cpu"), default="gl", help="GL shaders or the CPU reference")
+    p.add_argument("--proxy-faces", type=int, help="proxy LOD to use (default: the largest)")
+    p.add_argument("--candidates", type=int, default=defaults.candidates,
+                   help="K reference views per frame (default: %(default)s)")
+    p.add_argument("--selection", choices=("screen", "3d"), default=defaults.selection,
+                   help="perpixel closest-point rule (default: %(default)s)")
+    p.add_argument("--vdtm-weights", choices=("auto", "barycentric", "ulr"), default=defaults.vdtm_weights,
+                   help="vdtm blending weights (default: %(default)s: barycentric on a view sphere, else ulr)")
+    p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")
+    p.add_argument("--debug", action="store_true", help="also write source-view colorings (and error heatmaps "
+                                                        "with --gt) to OUT/debug/")
+    p.set_defaults(func=cmd_render)
 
 
 def cmd_render(args) -> int:
@@ -169,6 +229,34 @@ def _load_scene(source, quiet: bool):
     return load_scene(source, progress=not quiet)
 
 
+_VIEWABLE = ("a bundle, a `run` output, a reconstruct WORK folder or a capture (the last two baked in memory "
+             "with the defaults)")
+
+
+def add_view(sub, common) -> None:
+    from impostor.methods import METHODS
+
+    p = sub.add_parser("view", parents=[common], help="the interactive window on a bundle, run output, WORK folder "
+                                                    "or capture",
+                       description=f"Open a window on SOURCE, {_VIEWABLE}. Orbit, pan and zoom with the mouse; "
+                                   "switch method, LOD and K, snap to reference and held-out cameras, compare "
+                                   "with their images, relight, record and play camera paths: press h in the "
+                                   "window for the keys. --script drives the window without a person.")
+    p.add_argument("source", help="folder to look at")
+    p.add_argument("--size", type=_size, default=(960, 720), help="window size (default: 960x720)")
+    p.add_argument("--method", choices=METHODS, help="renderer to start with (default: perpixel)")
+    p.add_argument("--script", metavar="FILE", help="JSON steps (keys, drags, orbits, screenshots; see viewer/window.py), "
+                                                   "then exit")
+    p.add_argument("--frames", type=int, help="draw this many frames (after the script), then exit")
+    p.add_argument("--save", metavar="DIR", help="screenshots of the script's save steps (or of every --frames frame) "
+                                                "go here, each with its camera as JSON")
+    p.add_argument("--held-out", metavar="CAPTURE", help="step through these cameras (a capture folder: images/, "
+                                                         "sparse/, in the bundle's frame) with b / n")
+    p.add_argument("--record", metavar="FILE", help="keyframes added with space are saved to this camera path file")
+    p.add_argument("--path", metavar="FILE", help="a camera path to play with enter")
+    p.set_defaults(func=cmd_view)
+
+
 def cmd_view(args) -> int:
     from viewer.window import Viewer, read_script
 
@@ -189,6 +277,22 @@ def cmd_view(args) -> int:
         viewer.state = replace(viewer.state, keyframes=[k.pose for k in CameraPath.read(args.path).keyframes])
     viewer.run(script, args.frames, Path(args.save) if args.save else None)
     return 0
+
+
+def add_turntable(sub, common) -> None:
+    from impostor.methods import METHODS
+
+    p = sub.add_parser("turntable", parents=[common], help="an orbit (or a camera path) rendered headless to "
+                                                         "MP4, GIF or PNG frames",
+                       description=f"Render SOURCE, {_VIEWABLE}, along a closed orbit around its up axis (or "
+                                   "a camera path recorded in `view`) with a progress bar.")
+    p.add_argument("source", help="folder to render")
+    p.add_argument("--out", required=True, help="FILE.mp4, FILE.gif or a folder for frame_NNNN.png")
+    p.add_argument("--frames", type=int, default=60, help="frames (default: %(default)s)")
+    p.add_argument("--size", type=_size, default=(480, 360), help="frame size (default: 480x360)")
+    p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
+    p.add_argument("--path", metavar="FILE", help="camera path file instead of the orbit")
+    p.set_defaults(func=cmd_turntable)
 
 
 def cmd_turntable(args) -> int:
@@ -221,6 +325,68 @@ def _reconstruct_options(args):
         fusion=FusionOptions(voxels=args.voxels))
 
 
+def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
+    """The options of reconstruct and run, their defaults those of reconstruct.pipeline.ReconstructOptions."""
+    from reconstruct.closure import MASK_MODES
+    from reconstruct.pipeline import POSES, ReconstructOptions
+    from reconstruct.sfm import MAPPERS, MATCHERS
+
+    defaults = ReconstructOptions()
+    p.add_argument("--poses", choices=POSES, default=defaults.poses,
+                   help="given: the capture's calibration, triangulate only; estimate: SfM; auto: given when the "
+                        "capture has poses (default: %(default)s)")
+    p.add_argument("--depth-views", type=int, help="depth maps only for this many views, chosen by coverage of "
+                                                   "the sparse points (default: all registered)")
+    p.add_argument("--matcher", choices=MATCHERS, default=defaults.sfm.matcher,
+                   help="image pairing (default: sequential for hand-held frames, exhaustive up to 300 images)")
+    p.add_argument("--mapper", choices=MAPPERS, default=defaults.sfm.mapper,
+                   help="SfM mapper (default: %(default)s, see bench reconstruct)")
+    p.add_argument("--camera-model", default=defaults.sfm.camera_model,
+                   help="camera model to estimate (default: %(default)s, one camera per image size)")
+    p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
+    p.add_argument("--max-features", type=int, help="SIFT features per image (default: 16384 up to 1000 px, "
+                                                    "8192 beyond)")
+    p.add_argument("--max-image-size", type=int, default=defaults.sfm.max_image_size,
+                   help="longest side of the photos SfM works on (EXIF-rotated, downscaled; default: %(default)s)")
+    p.add_argument("--dense-max-size", type=int, default=defaults.dense_max_size,
+                   help="longest side of the undistorted images for depth and reference views (default: %(default)s)")
+    p.add_argument("--strict", action="store_true",
+                   help="an unreadable or corrupt photo is an error (default: skipped and named in the report)")
+    p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
+    p.add_argument("--neighbours", type=int, default=defaults.mvs.neighbours, help="views compared per depth map (default: %(default)s)")
+    p.add_argument("--planes", type=int, default=defaults.mvs.planes, help="depth planes of the half-resolution sweep (default: %(default)s)")
+    p.add_argument("--voxels", type=int, default=defaults.fusion.voxels, help="TSDF voxels along the scene diagonal (default: %(default)s)")
+    p.add_argument("--proxy-faces", type=int, nargs="+", default=list(defaults.proxy_faces),
+                   help="proxy LOD triangle counts (default: %(default)s)")
+    p.add_argument("--proxy-error", type=float, help="also the smallest proxy within this Chamfer distance "
+                                                     "(fraction of the bounding-box diagonal)")
+    p.add_argument("--masks", choices=MASK_MODES, default=defaults.masks,
+                   help="object masks: given (the capture's masks/), estimate (carved from depth and a uniform "
+                        "backdrop), auto: given when the capture has them (default: %(default)s)")
+    p.add_argument("--closure-voxels", type=int, default=defaults.closure.voxels,
+                   help="voxels along the longest side of the closed surface's grid (default: %(default)s)")
+    p.add_argument("--reference-passes", type=int, default=defaults.reference.passes,
+                   help="reference depth sweeps, each followed by snapping the closed surface onto the swept "
+                        "depth (default: %(default)s; 1 is fastest)")
+
+
+def add_reconstruct(sub, common) -> None:
+    p = sub.add_parser("reconstruct", parents=[common], help="photos or a capture -> calibrated, undistorted views, "
+                                                           "depth maps, dense mesh and proxy LODs (a WORK folder)",
+                       description="Stages: SfM (pycolmap: SIFT, matching, mapping or triangulation from given "
+                                   "poses, refinement), undistortion, plane-sweep MVS depth per view (torch), a "
+                                   "closed surface carved from the depth maps and masks (given or estimated), "
+                                   "reference depth refined around it and the surface snapped onto that depth, TSDF "
+                                   "fusion (Open3D), watertight proxy LODs of the snapped surface. "
+                                   "Writes WORK/sparse, images, masks, depth, normals, mesh/closed.ply, "
+                                   "mesh/surface.ply, mesh/dense.ply, proxy/*.ply and report.json; re-running skips stages that are "
+                                   "up to date.")
+    p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of images")
+    p.add_argument("--out", required=True, metavar="WORK", help="WORK folder to write (or resume)")
+    _add_reconstruct_options(p)
+    p.set_defaults(func=cmd_reconstruct)
+
+
 def cmd_reconstruct(args) -> int:
     from reconstruct.pipeline import reconstruct
 
@@ -240,6 +406,24 @@ def cmd_reconstruct(args) -> int:
         print(f"reconstruct: proxy {name} rejected (no decimation stayed watertight): {'; '.join(reasons)}")
     print(f"reconstruct: wrote {Path(args.out) / 'report.json'}; bake it with `photoimpostor bake {args.out} --out BUNDLE`")
     return 0
+
+
+def add_evaluate(sub, common) -> None:
+    p = sub.add_parser("evaluate", parents=[common], help="a reconstruction (or a COLMAP model) against ground truth",
+                       description="Poses: registered count, relative rotation and translation-direction errors over "
+                                   "all image pairs (degrees, median and max), ATE after a similarity alignment. "
+                                   "For a WORK folder against a synthetic capture also depth (median absolute "
+                                   "relative error, valid and within-1%% fractions of object pixels) and dense mesh "
+                                   "and proxy accuracy, completeness and Chamfer distance (fractions of the GT "
+                                   "bounding-box diagonal). Images are matched by name.")
+    p.add_argument("estimate", help="WORK folder from `photoimpostor reconstruct`, or a COLMAP text model folder")
+    truth = p.add_mutually_exclusive_group(required=True)
+    truth.add_argument("--truth", help="capture folder, COLMAP text model folder, or a Middlebury *_par.txt")
+    truth.add_argument("--leave-one-out", type=int, metavar="K",
+                       help="virtual rephotography: bake without each of K photos spread over the capture, render "
+                            "at its pose, compare with it inside its mask (PSNR, SSIM, IoU per method)")
+    p.add_argument("--json", help="also write the figures to this JSON file")
+    p.set_defaults(func=cmd_evaluate)
 
 
 def cmd_evaluate(args) -> int:
@@ -294,6 +478,25 @@ def _leave_one_out(args) -> int:
     return 0
 
 
+def add_run(sub, common) -> None:
+    from .run import DEFAULT_FOLDS, DEFAULT_HELD_OUT
+
+    p = sub.add_parser("run", parents=[common], help="photos or a capture -> impostor, in one resumable command: "
+                                                   "reconstruct, bake, held-out renders, report",
+                       description="reconstruct SOURCE into OUT (its WORK layout: OUT/sparse is the final COLMAP "
+                                   "model), bake OUT/bundle, render held-out views with every method (new cameras "
+                                   "of a synthetic capture, against its re-rendered ground truth; or leave-one-out "
+                                   "photos), and write OUT/report/ (report.md, report.json, images, plots).")
+    p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of photos")
+    p.add_argument("--out", required=True, help="output folder (created, or resumed)")
+    p.add_argument("--held-out", type=int, default=DEFAULT_HELD_OUT,
+                   help="new cameras rendered for a synthetic capture (default: %(default)s)")
+    p.add_argument("--folds", type=int, default=DEFAULT_FOLDS,
+                   help="leave-one-out photos rendered for a real capture (default: %(default)s; 0: none)")
+    _add_reconstruct_options(p)
+    p.set_defaults(func=cmd_run)
+
+
 def cmd_run(args) -> int:
     from .run import RunOptions, run
 
@@ -307,11 +510,40 @@ def cmd_run(args) -> int:
     return 0
 
 
+def add_bench(sub, common) -> None:
+    from .bench import BENCHMARKS
+
+    p = sub.add_parser("bench", parents=[common], help="benchmarks of every stage: time against error, baselines "
+                                                      "side by side (bench.json, bench.md, Pareto plots)",
+                       description="Run the benchmarks named (default: all): reconstruct (SfM with COLMAP's "
+                                   "defaults beside ours, MVS with the naive sweep yardstick, fusion, proxies), "
+                                   "impostor (every renderer over LODs, K and views; bundle storage) and "
+                                   "end-to-end (photos -> impostor PSNR over the number of depth views). Writes "
+                                   "OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and OUT/<name>/.")
+    p.add_argument("what", nargs="*", metavar="WHAT",
+                   help=f"any of {', '.join(BENCHMARKS)} (default: all)")
+    p.add_argument("--out", default="runs/bench", help="output folder (default: %(default)s)")
+    p.add_argument("--quick", action="store_true", help="small sizes and fewer settings (4 to 7 minutes on 2 cores)")
+    p.set_defaults(func=cmd_bench)
+
+
 def cmd_bench(args) -> int:
     from .bench import bench
 
     bench(Path(args.out), args.what, quick=args.quick, progress=not args.quiet)
     return 0
+
+
+def add_demo(sub, common) -> None:
+    p = sub.add_parser("demo", parents=[common], help="the built-in default run on a synthetic scene: synth, bake, "
+                                                    "reconstruct, render, compare",
+                       description="Generate the default synthetic capture (with a ground-truth summary), then "
+                                   "`photoimpostor run` on it: reconstruct (calibrated poses), bake, render 8 held-out "
+                                   "cameras with every method and compare them with the ground truth there, beside "
+                                   "a bundle baked from the capture's exact depth; report in OUT/run/report/.")
+    _add_synth_options(p)
+    p.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
+    p.set_defaults(func=cmd_demo)
 
 
 def cmd_demo(args) -> int:
@@ -336,210 +568,15 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
-    from reconstruct.closure import MASK_MODES, ClosureOptions
-    from reconstruct.pipeline import DEFAULT_PROXY_FACES, POSES
-    from reconstruct.reference import ReferenceOptions
-    from reconstruct.sfm import MAPPERS, MATCHERS
-
-    p.add_argument("--poses", choices=POSES, default="auto",
-                   help="given: the capture's calibration, triangulate only; estimate: SfM; auto: given when the "
-                        "capture has poses (default: %(default)s)")
-    p.add_argument("--depth-views", type=int, help="depth maps only for this many views, chosen by coverage of "
-                                                   "the sparse points (default: all registered)")
-    p.add_argument("--matcher", choices=MATCHERS, default="auto",
-                   help="image pairing (default: sequential for hand-held frames, exhaustive up to 300 images)")
-    p.add_argument("--mapper", choices=MAPPERS, default="incremental",
-                   help="SfM mapper (default: %(default)s, see bench reconstruct)")
-    p.add_argument("--camera-model", default="SIMPLE_RADIAL",
-                   help="camera model to estimate (default: %(default)s, one camera per image size)")
-    p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
-    p.add_argument("--max-features", type=int, help="SIFT features per image (default: 16384 up to 1000 px, "
-                                                    "8192 beyond)")
-    p.add_argument("--max-image-size", type=int, default=1600,
-                   help="longest side of the photos SfM works on (EXIF-rotated, downscaled; default: %(default)s)")
-    p.add_argument("--dense-max-size", type=int, default=1024,
-                   help="longest side of the undistorted images for depth and reference views (default: %(default)s)")
-    p.add_argument("--strict", action="store_true",
-                   help="an unreadable or corrupt photo is an error (default: skipped and named in the report)")
-    p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
-    p.add_argument("--neighbours", type=int, default=4, help="views compared per depth map (default: %(default)s)")
-    p.add_argument("--planes", type=int, default=48, help="depth planes of the half-resolution sweep (default: %(default)s)")
-    p.add_argument("--voxels", type=int, default=384, help="TSDF voxels along the scene diagonal (default: %(default)s)")
-    p.add_argument("--proxy-faces", type=int, nargs="+", default=list(DEFAULT_PROXY_FACES),
-                   help="proxy LOD triangle counts (default: %(default)s)")
-    p.add_argument("--proxy-error", type=float, help="also the smallest proxy within this Chamfer distance "
-                                                     "(fraction of the bounding-box diagonal)")
-    p.add_argument("--masks", choices=MASK_MODES, default="auto",
-                   help="object masks: given (the capture's masks/), estimate (carved from depth and a uniform "
-                        "backdrop), auto: given when the capture has them (default: %(default)s)")
-    p.add_argument("--closure-voxels", type=int, default=ClosureOptions().voxels,
-                   help="voxels along the longest side of the closed surface's grid (default: %(default)s)")
-    p.add_argument("--reference-passes", type=int, default=ReferenceOptions().passes,
-                   help="reference depth sweeps, each followed by snapping the closed surface onto the swept "
-                        "depth (default: %(default)s; 1 is fastest)")
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="photoimpostor", description=DESCRIPTION,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    quiet = argparse.ArgumentParser(add_help=False)
-    quiet.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     sub = parser.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
-
-    p = sub.add_parser("synth", parents=[quiet], help="render a procedural or given scene with exact ground truth into a capture folder",
-                       description="Render a scene at a camera layout (or at the cameras of a COLMAP model) into a "
-                                   "capture folder: images/, sparse/ (COLMAP text), depth/, normals/, masks/, gt/. "
-                                   "Deterministic for a seed; re-running with the same settings resumes.")
-    _add_synth_options(p)
-    p.add_argument("--out", required=True, help="output capture folder")
-    p.set_defaults(func=cmd_synth)
-
-    p = sub.add_parser("bake", parents=[quiet], help="bake a capture into an impostor bundle (reference views + proxy LODs)",
-                       description="Bake SOURCE (a synthetic capture folder with gt/) into BUNDLE: reference views "
-                                   "(all, a count, or a coverage fraction chosen greedily), Open3D-simplified proxy "
-                                   "LODs with their measured error, and conservative shells for `refine`.")
-    p.add_argument("source", help="capture folder (from `photoimpostor synth`)")
-    p.add_argument("--out", required=True, help="bundle folder to write")
-    p.add_argument("--proxy-faces", type=int, nargs="+", default=[500, 2000, 8000],
-                   help="triangle counts of the proxy LODs (default: 500 2000 8000)")
-    pick = p.add_mutually_exclusive_group()
-    pick.add_argument("--views", type=int, help="number of reference views, chosen by greedy surface coverage")
-    pick.add_argument("--coverage", type=float, help="take views until this fraction of the surface is covered")
-    p.add_argument("--no-source-mesh", action="store_true",
-                   help="leave the source mesh out (it is only the `mesh` baseline's; the impostor never reads it)")
-    p.set_defaults(func=cmd_bake)
-
-    from impostor.methods import METHODS
-
-    p = sub.add_parser("render", parents=[quiet], help="render a bundle at the cameras of a COLMAP model (PNG + depth .npy)",
-                       description="Render BUNDLE at every camera of a COLMAP text model; writes a capture folder "
-                                   "(images/, depth/, masks/, sparse/) named after the model's images.")
-    p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--cameras", metavar="SPARSE_DIR", help="COLMAP text model with the cameras")
-    where.add_argument("--path", metavar="FILE", help="a camera path (JSON, recorded in `view`) instead: --frames "
-                                                      "cameras along it at --size")
-    p.add_argument("--frames", type=int, default=60, help="with --path: cameras along it (default: %(default)s)")
-    p.add_argument("--size", type=_size, default=(640, 480), help="with --path: image size (default: 640x480)")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
-    p.add_argument("--backend", choices=("gl", "cpu"), default="gl", help="GL shaders or the CPU reference")
-    p.add_argument("--proxy-faces", type=int, help="proxy LOD to use (default: the largest)")
-    p.add_argument("--candidates", type=int, default=3, help="K reference views per frame (default: 3)")
-    p.add_argument("--selection", choices=("screen", "3d"), default="screen",
-                   help="perpixel closest-point rule (default: screen)")
-    p.add_argument("--vdtm-weights", choices=("auto", "barycentric", "ulr"), default="auto",
-                   help="vdtm blending weights (default: barycentric on a view sphere, else ulr)")
-    p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")
-    p.add_argument("--debug", action="store_true", help="also write source-view colorings (and error heatmaps "
-                                                        "with --gt) to OUT/debug/")
-    p.set_defaults(func=cmd_render)
-
-    p = sub.add_parser("reconstruct", parents=[quiet], help="photos or a capture -> calibrated, undistorted views, "
-                                                           "depth maps, dense mesh and proxy LODs (a WORK folder)",
-                       description="Stages: SfM (pycolmap: SIFT, matching, mapping or triangulation from given "
-                                   "poses, refinement), undistortion, plane-sweep MVS depth per view (torch), a "
-                                   "closed surface carved from the depth maps and masks (given or estimated), "
-                                   "reference depth refined around it and the surface snapped onto that depth, TSDF "
-                                   "fusion (Open3D), watertight proxy LODs of the snapped surface. "
-                                   "Writes WORK/sparse, images, masks, depth, normals, mesh/closed.ply, "
-                                   "mesh/surface.ply, mesh/dense.ply, proxy/*.ply and report.json; re-running skips stages that are "
-                                   "up to date.")
-    p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of images")
-    p.add_argument("--out", required=True, metavar="WORK", help="WORK folder to write (or resume)")
-    _add_reconstruct_options(p)
-    p.set_defaults(func=cmd_reconstruct)
-
-    p = sub.add_parser("run", parents=[quiet], help="photos or a capture -> impostor, in one resumable command: "
-                                                   "reconstruct, bake, held-out renders, report",
-                       description="reconstruct SOURCE into OUT (its WORK layout: OUT/sparse is the final COLMAP "
-                                   "model), bake OUT/bundle, render held-out views with every method (new cameras "
-                                   "of a synthetic capture, against its re-rendered ground truth; or leave-one-out "
-                                   "photos), and write OUT/report/ (report.md, report.json, images, plots).")
-    p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of photos")
-    p.add_argument("--out", required=True, help="output folder (created, or resumed)")
-    p.add_argument("--held-out", type=int, default=8, help="new cameras rendered for a synthetic capture "
-                                                          "(default: %(default)s)")
-    p.add_argument("--folds", type=int, default=2, help="leave-one-out photos rendered for a real capture "
-                                                       "(default: %(default)s; 0: none)")
-    _add_reconstruct_options(p)
-    p.set_defaults(func=cmd_run)
-
-    p = sub.add_parser("evaluate", parents=[quiet], help="a reconstruction (or a COLMAP model) against ground truth",
-                       description="Poses: registered count, relative rotation and translation-direction errors over "
-                                   "all image pairs (degrees, median and max), ATE after a similarity alignment. "
-                                   "For a WORK folder against a synthetic capture also depth (median absolute "
-                                   "relative error, valid and within-1%% fractions of object pixels) and dense mesh "
-                                   "and proxy accuracy, completeness and Chamfer distance (fractions of the GT "
-                                   "bounding-box diagonal). Images are matched by name.")
-    p.add_argument("estimate", help="WORK folder from `photoimpostor reconstruct`, or a COLMAP text model folder")
-    truth = p.add_mutually_exclusive_group(required=True)
-    truth.add_argument("--truth", help="capture folder, COLMAP text model folder, or a Middlebury *_par.txt")
-    truth.add_argument("--leave-one-out", type=int, metavar="K",
-                       help="virtual rephotography: bake without each of K photos spread over the capture, render "
-                            "at its pose, compare with it inside its mask (PSNR, SSIM, IoU per method)")
-    p.add_argument("--json", help="also write the figures to this JSON file")
-    p.set_defaults(func=cmd_evaluate)
-
-    from .bench import BENCHMARKS
-
-    p = sub.add_parser("bench", parents=[quiet], help="benchmarks of every stage: time against error, baselines "
-                                                      "side by side (bench.json, bench.md, Pareto plots)",
-                       description="Run the benchmarks named (default: all): reconstruct (SfM with COLMAP's "
-                                   "defaults beside ours, MVS with the naive sweep yardstick, fusion, proxies), "
-                                   "impostor (every renderer over LODs, K and views; bundle storage) and "
-                                   "end-to-end (photos -> impostor PSNR over the number of depth views). Writes "
-                                   "OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and OUT/<name>/.")
-    p.add_argument("what", nargs="*", metavar="WHAT",
-                   help=f"any of {', '.join(BENCHMARKS)} (default: all)")
-    p.add_argument("--out", default="runs/bench", help="output folder (default: %(default)s)")
-    p.add_argument("--quick", action="store_true", help="small sizes and fewer settings (4 to 7 minutes on 2 cores)")
-    p.set_defaults(func=cmd_bench)
-
-    viewable = ("a bundle, a `run` output, a reconstruct WORK folder or a capture (the last two baked in memory "
-                "with the defaults)")
-    p = sub.add_parser("view", parents=[quiet], help="the interactive window on a bundle, run output, WORK folder "
-                                                    "or capture",
-                       description=f"Open a window on SOURCE, {viewable}. Orbit, pan and zoom with the mouse; "
-                                   "switch method, LOD and K, snap to reference and held-out cameras, compare "
-                                   "with their images, relight, record and play camera paths: press h in the "
-                                   "window for the keys. --script drives the window without a person.")
-    p.add_argument("source", help="folder to look at")
-    p.add_argument("--size", type=_size, default=(960, 720), help="window size (default: 960x720)")
-    p.add_argument("--method", choices=METHODS, help="renderer to start with (default: perpixel)")
-    p.add_argument("--script", metavar="FILE", help="JSON steps (keys, drags, orbits, screenshots; see viewer/window.py), "
-                                                   "then exit")
-    p.add_argument("--frames", type=int, help="draw this many frames (after the script), then exit")
-    p.add_argument("--save", metavar="DIR", help="screenshots of the script's save steps (or of every --frames frame) "
-                                                "go here, each with its camera as JSON")
-    p.add_argument("--held-out", metavar="CAPTURE", help="step through these cameras (a capture folder: images/, "
-                                                         "sparse/, in the bundle's frame) with b / n")
-    p.add_argument("--record", metavar="FILE", help="keyframes added with space are saved to this camera path file")
-    p.add_argument("--path", metavar="FILE", help="a camera path to play with enter")
-    p.set_defaults(func=cmd_view)
-
-    p = sub.add_parser("turntable", parents=[quiet], help="an orbit (or a camera path) rendered headless to "
-                                                         "MP4, GIF or PNG frames",
-                       description=f"Render SOURCE, {viewable}, along a closed orbit around its up axis (or "
-                                   "a camera path recorded in `view`) with a progress bar.")
-    p.add_argument("source", help="folder to render")
-    p.add_argument("--out", required=True, help="FILE.mp4, FILE.gif or a folder for frame_NNNN.png")
-    p.add_argument("--frames", type=int, default=60, help="frames (default: %(default)s)")
-    p.add_argument("--size", type=_size, default=(480, 360), help="frame size (default: 480x360)")
-    p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
-    p.add_argument("--path", metavar="FILE", help="camera path file instead of the orbit")
-    p.set_defaults(func=cmd_turntable)
-
-    p = sub.add_parser("demo", parents=[quiet], help="the built-in default run on a synthetic scene: synth, bake, "
-                                                    "reconstruct, render, compare",
-                       description="Generate the default synthetic capture (with a ground-truth summary), then "
-                                   "`photoimpostor run` on it: reconstruct (calibrated poses), bake, render 8 held-out "
-                                   "cameras with every method and compare them with the ground truth there, beside "
-                                   "a bundle baked from the capture's exact depth; report in OUT/run/report/.")
-    _add_synth_options(p)
-    p.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
-    p.set_defaults(func=cmd_demo)
+    for add in (add_synth, add_bake, add_render, add_reconstruct, add_run, add_evaluate, add_bench, add_view,
+                add_turntable, add_demo):
+        add(sub, common)
     return parser
 
 

@@ -27,6 +27,19 @@ def test_help_explains_each_subcommand():
         assert option in synth_help
 
 
+def test_option_defaults_are_the_modules_own():
+    """Each subcommand's parser takes its defaults from the option classes, so the CLI and the
+    library cannot drift apart."""
+    from impostor.methods import RenderOptions
+    from photoimpostor.cli import _reconstruct_options, _render_options, build_parser
+    from reconstruct.pipeline import ReconstructOptions
+
+    parser = build_parser()
+    for command in ("run", "reconstruct"):
+        assert _reconstruct_options(parser.parse_args([command, "photos", "--out", "o"])) == ReconstructOptions()
+    assert _render_options(parser.parse_args(["render", "b", "--cameras", "c", "--out", "o"])) == RenderOptions()
+
+
 @pytest.mark.slow
 def test_synth_layout_then_synth_at_its_cameras(tmp_path):
     run("synth", "--scene", "torus", "--layout", "octa:1", "--size", "96x72", "--out", str(tmp_path / "a"))
