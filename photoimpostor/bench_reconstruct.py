@@ -263,7 +263,8 @@ def _conservative_fraction(proxy: Mesh, points: np.ndarray, tolerance: float) ->
 def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: Mesh, closure_s: float,
                 reference_s: float, quick: bool) -> list[dict]:
     """Proxy method x LOD against the GT mesh: watertight, Chamfer, conservative fraction, and the
-    held-out PSNR of the impostor baked with it (perpixel on the largest level, refine on the next)."""
+    held-out PSNR of the impostor baked with it (perpixel on the largest level, refine on the next;
+    --quick judges ours and the fused-mesh baseline only)."""
     from capture.mesh import surface_samples
     from impostor.bake import bake
     from reconstruct.closure import ClosureOptions, DepthView, close_surface
@@ -298,6 +299,7 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
                             aligned)
     t0 = time.perf_counter()
     variant = "fused TSDF mesh, quadric (before)"  # the previous proxies: the fused surface decimated, holes and all
+    judged_quick = (next(iter(builders)), variant)  # --quick judges ours against before only
     meshes[variant] = simplify_lods(dense, targets)
     rows += _proxy_rows(variant, meshes[variant], time.perf_counter() - t0, {}, gt, gt_points, aligned)
     for n, lod in zip(targets, simplify_lods(gt, targets)):
@@ -305,9 +307,11 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
                      **mesh_errors(lod, gt, samples=50_000), **manifold_check(lod, self_intersection=True),
                      "conservative": _conservative_fraction(lod, gt_points, 0.002 * gt.diagonal)})
     for variant, lods in meshes.items():
-        if not lods:
+        if not lods or (quick and variant not in judged_quick):
             continue
-        bundle = bake(work, out / "proxy_bundles" / _slug(variant), proxies=lods, progress=False)
+        # the two largest levels are all the held-out renders read (perpixel, refine: run.render_rows)
+        judged = sorted(lods, key=lambda m: len(m.faces))[-2:]
+        bundle = bake(work, out / "proxy_bundles" / _slug(variant), proxies=judged, progress=False)
         results, _ = score(bundle, cases, render_rows(bundle, ("perpixel", "refine")))
         held = {x["method"]: {k: x[k] for k in ("proxy_faces", "psnr_interior", "psnr_union", "iou")} for x in results}
         for r in rows:

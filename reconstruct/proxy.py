@@ -84,6 +84,10 @@ def proxy_lods(closed: Mesh, faces: tuple[int, ...], error_budget: float | None 
     no mesh)."""
     if any(int(n) < 4 for n in faces):
         raise ValueError(f"proxy triangle counts must be at least 4, got {list(faces)}")
+    check = manifold_check(closed)
+    if not check["watertight"]:  # decimation keeps boundaries, and remeshing needs an inside: no level can close
+        reason = f"the surface to decimate is not closed ({_broken(check)})"
+        return {}, {f"lod_{int(n)}.ply": [reason] for n in faces}
     points, _ = surface_samples(closed, _SAMPLES)
     lods, failures, finer = {}, {}, None
     for n in sorted((int(n) for n in faces), reverse=True):

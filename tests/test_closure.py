@@ -160,6 +160,8 @@ def test_proxy_levels_are_watertight_and_a_broken_decimation_is_rejected(torus):
     faces = np.concatenate([np.stack([quads, quads + 1, quads + 10], -1), np.stack([quads + 1, quads + 11, quads + 10], -1)])
     mesh, reasons = decimate_closed(Mesh(verts, faces), 40)
     assert mesh is None and reasons and all("boundary or non-manifold edges" in r for r in reasons)
+    lods, failures = proxy_lods(Mesh(verts, faces), (40, 100))  # told at once, before any decimation
+    assert lods == {} and all("not closed (boundary or non-manifold edges)" in r[0] for r in failures.values())
 
 
 def test_closing_nothing_is_a_clear_error():
