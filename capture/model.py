@@ -1,7 +1,7 @@
 """The shared data model: View (image + camera + pose + optional depth/normals/mask)
 and Capture (ordered views + sparse points + metadata), with capture-folder I/O.
 
-Folder layout (ARCHITECTURE.md): images/<name>, sparse/{cameras,images,points3D}.txt,
+Folder layout (docs/ARCHITECTURE.md): images/<name>, sparse/{cameras,images,points3D}.txt,
 depth/<stem>.npy (float32 z, 0 invalid), normals/<stem>.npy (float32 world, unit),
 masks/<stem>.png (0/255), gt/ (ground truth), capture.json (metadata).
 <stem> is the image name without its extension (sub-folders kept).

@@ -187,7 +187,11 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
             "no consistency filter": replace(base, consistency=1.0),
         })
     rows = []
-    yardstick = yardstick_plane_sweep()
+    size = read_capture(work)[names[0]].camera.size
+    # the yardstick per VGA view; --quick times it at the bench's own size and scales by pixels (its
+    # arithmetic is linear in them), which compares like with like and saves a quarter minute
+    yardstick_size = size if quick else (640, 480)
+    yardstick = yardstick_plane_sweep(yardstick_size) * 640 * 480 / (yardstick_size[0] * yardstick_size[1])
     for setting, options in settings.items():
         shutil.rmtree(work / "mvs", ignore_errors=True)
         shutil.rmtree(work / "depth", ignore_errors=True)
@@ -195,7 +199,6 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
         dense_depth(work, names, options, progress=False)
         seconds = (time.perf_counter() - t) / len(names)
         e = depth_errors(work, truth, 1.0, stereo_only=True)
-        size = read_capture(work)[names[0]].camera.size
         row = {"setting": setting, "seconds_per_view": seconds, "views": len(names), "size": list(size),
                "yardstick_s": yardstick, "vga_ratio_to_yardstick": seconds * 640 * 480 / (size[0] * size[1]) / yardstick,
                "median_abs_relative": e["median_abs_relative"], "valid": e["valid"],
@@ -263,8 +266,8 @@ def _conservative_fraction(proxy: Mesh, points: np.ndarray, tolerance: float) ->
 def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: Mesh, closure_s: float,
                 reference_s: float, quick: bool) -> list[dict]:
     """Proxy method x LOD against the GT mesh: watertight, Chamfer, conservative fraction, and the
-    held-out PSNR of the impostor baked with it (perpixel on the largest level, refine on the next;
-    --quick judges ours and the fused-mesh baseline only)."""
+    held-out PSNR of the impostor baked with it (perpixel on the largest level, refine on the next).
+    --quick leaves out the closure before snapping and judges ours against the fused-mesh baseline only."""
     from capture.mesh import surface_samples
     from impostor.bake import bake
     from reconstruct.closure import ClosureOptions, DepthView, close_surface
@@ -278,9 +281,9 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
     gt_points, _ = surface_samples(gt, 50_000, seed=4)
     cases = synthetic_cases(capture, work, out / "proxy_held_out", 4 if quick else 8)
     closed, snapped = read_mesh(work / "mesh" / "closed.ply"), read_mesh(work / SURFACE)
-    builders = {"closed, snapped onto the reference depth (ours)": (lambda: snapped, closure_s + reference_s),
-                "closed: carving + TSDF grid, given masks": (lambda: closed, closure_s)}
-    if not quick:  # the same closure with masks estimated (a minute more)
+    builders = {"closed, snapped onto the reference depth (ours)": (lambda: snapped, closure_s + reference_s)}
+    if not quick:  # the closure before snapping, and with masks estimated (a minute more)
+        builders["closed: carving + TSDF grid, given masks"] = (lambda: closed, closure_s)
         views = read_capture(work)
         estimated = [DepthView(v.name, v.camera, v.pose, read_npy(filtered_depth_path(work, v.name), v.depth.shape),
                                backdrop(v.image, v.depth)) for v in views if v.has("depth")]

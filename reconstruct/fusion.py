@@ -1,6 +1,7 @@
-"""Fusion and meshing stage: the filtered depth maps integrated into a TSDF (Open3D's scalable
-volume; Curless & Levoy 1996), marching cubes, then only the object kept: connected components
-smaller than a fraction of the largest (floaters) are dropped.
+"""Fusion and meshing stage: the reference depth maps (work/depth, inside their masks) integrated into
+a TSDF (Open3D's tensor VoxelBlockGrid; Curless & Levoy 1996) with the undistorted images' colours,
+marching cubes, then only the object kept: connected components smaller than a fraction of the
+largest (floaters) are dropped. The result is the textured `mesh` baseline, not the proxy.
 
 TSDF needs no normals, adds no surface where no view saw one, and its voxel size bounds the
 error; `bench reconstruct` measures its voxel count against the GT mesh. COLMAP's stereo fusion +
@@ -14,8 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from capture import CaptureError, artifact_path
-from capture.files import read_image, read_npy
+from capture import CaptureError, read_capture
 from capture.mesh import Mesh
 
 
@@ -34,34 +34,25 @@ class FusionOptions:
 
 
 def _views(work: Path, names: list[str]):
-    import pycolmap
-
-    model = pycolmap.Reconstruction(work / "sparse")
-    by_name = {im.name: im for im in model.images.values()}
+    """(view, its depth inside its mask) per name, from the WORK folder's capture model: depth off
+    the object (background, window bleed) is not fused."""
+    capture = read_capture(work)
     for name in names:
-        image = by_name[name]
-        camera = model.cameras[image.camera_id]
-        depth = read_npy(artifact_path(work, "depth", name), (camera.height, camera.width))
-        mask_path = artifact_path(work, "mask", name)
-        if mask_path.is_file():  # depth off the object (background, window bleed) is not fused
-            depth = np.where(read_image(mask_path) > 127, depth, 0).astype(np.float32)
-        yield name, camera, image.cam_from_world().matrix(), depth
+        view = capture[name]
+        yield view, np.where(view.mask, view.depth, 0).astype(np.float32) if view.has("mask") else view.depth
 
 
 def robust_extent(work: Path, names: list[str], percentile: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Bounding box of the depth maps' points, percentile-trimmed per axis (outliers do not set the voxel size)."""
     chunks = []
-    for _, camera, cam_from_world, depth in _views(work, names):
+    for view, depth in _views(work, names):
         v, u = np.nonzero(depth > 0)
         if len(v) == 0:
             continue
         pick = np.random.default_rng(0).choice(len(v), size=min(len(v), 20_000), replace=False)
         v, u = v[pick], u[pick]
-        z = depth[v, u].astype(np.float64)
-        K = camera.calibration_matrix()
-        cam = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], 1)
-        R, t = cam_from_world[:, :3], cam_from_world[:, 3]
-        chunks.append((cam - t) @ R)
+        cam = view.camera.unproject(np.stack([u + 0.5, v + 0.5], -1), depth[v, u].astype(np.float64))
+        chunks.append(view.pose.inverse().apply(cam))
     if not chunks:
         raise CaptureError(f"{work / 'depth'}: every depth map is empty; nothing to fuse")
     points = np.concatenate(chunks)
@@ -84,15 +75,14 @@ def fuse(work, names: list[str], options: FusionOptions | None = None, progress:
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
         attr_channels=((1), (1), (3)), voxel_size=voxel, block_resolution=8, block_count=100_000,
         device=o3c.Device("CPU:0"))
-    for name, camera, cam_from_world, depth in tqdm(list(_views(work, names)), desc="fusion", unit="view",
-                                                    disable=not progress):
+    for view, depth in tqdm(list(_views(work, names)), desc="fusion", unit="view", disable=not progress):
         if not (depth > 0).any():
             continue
-        K = camera.calibration_matrix().copy()
+        K = view.camera.K.copy()
         K[:2, 2] -= 0.5  # Open3D's pixel centres are integers; COLMAP's (ours) are at +0.5
         intrinsic = o3c.Tensor(K)
-        extrinsic = o3c.Tensor(np.vstack([cam_from_world, [0, 0, 0, 1]]))
-        color = read_image(artifact_path(work, "image", name))[..., :3].astype(np.float32) / 255
+        extrinsic = o3c.Tensor(np.vstack([np.hstack([view.pose.R, view.pose.t[:, None]]), [0, 0, 0, 1]]))
+        color = view.image[..., :3].astype(np.float32) / 255
         depth_image = o3d.t.geometry.Image(np.ascontiguousarray(depth, np.float32))
         depth_max = float(depth.max()) * 1.01
         blocks = grid.compute_unique_block_coordinates(depth_image, intrinsic, extrinsic, 1.0, depth_max,
@@ -112,3 +102,11 @@ def fuse(work, names: list[str], options: FusionOptions | None = None, progress:
     return result, {"voxel": voxel, "extent_diagonal": diagonal, "components": int(len(counts)),
                     "components_kept": int(keep.sum()), "triangles": int(len(result.faces)),
                     "options": asdict(options)}
+
+
+def fusion_stage(work, names: list[str], options: FusionOptions | None = None, progress: bool = True) -> dict:
+    """Stage entry: the fused, vertex-coloured mesh of `names`' reference depth into work/mesh/dense.ply
+    (the textured `mesh` baseline); returns its statistics."""
+    mesh, stats = fuse(work, names, options, progress)
+    mesh.write_ply(Path(work) / "mesh" / "dense.ply")
+    return stats

@@ -486,3 +486,22 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
                                "valid": float((depth > 0).sum() / total),
                                "rejected_by_consistency": int(((raw_depth[name] > 0) & (depth == 0)).sum())})
     return {"device": str(device), "views": per_view, "options": asdict(options)}
+
+
+def depth_stage(work, names: list[str], options: MvsOptions, upstream: str, progress: bool = True) -> dict:
+    """Stage entry: `dense_depth` of `names`, resumable per view. The photometric depth in work/mvs/ is
+    reused only if it was made with these settings from this model (`upstream`: the stage key before);
+    the filtered depth is rebuilt (maps of views no longer chosen must go)."""
+    import json
+    import shutil
+
+    from capture.files import write_json
+
+    work = Path(work)
+    stamp = work / "mvs" / "settings.json"
+    mine = {"settings": {"views": names, **asdict(options)}, "upstream": upstream}
+    if not stamp.is_file() or json.loads(stamp.read_text()) != json.loads(json.dumps(mine, default=str)):
+        shutil.rmtree(work / "mvs", ignore_errors=True)
+        write_json(stamp, mine)
+    shutil.rmtree(work / "mvs" / "filtered", ignore_errors=True)
+    return dense_depth(work, names, options, progress=progress)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -26,10 +25,10 @@ from capture.files import read_json, write_json
 from capture.measure import PeakMemory
 
 from .closure import MASK_MODES, ClosureOptions, close
-from .fusion import FusionOptions, fuse
-from .mvs import MvsOptions, coverage_views, dense_depth, filtered_depth_path
-from .reference import SURFACE, ReferenceOptions, reference_depth
-from .proxy import proxy_lods
+from .fusion import FusionOptions, fusion_stage
+from .mvs import MvsOptions, coverage_views, depth_stage, filtered_depth_path
+from .proxy import proxy_stage
+from .reference import SURFACE, ReferenceOptions, reference_stage
 from .sfm import SfmOptions, run_sfm
 from .undistort import undistort
 
@@ -159,7 +158,7 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     depth_outputs = [filtered_depth_path(work, n) for n in names]
     depth_settings = {"views": names, **asdict(options.mvs)}
     key, _ = report.run("depth", depth_settings, key, depth_outputs,
-                        lambda: _depth_stage(work, names, options.mvs, depth_settings, key, progress))
+                        lambda: depth_stage(work, names, options.mvs, key, progress))
 
     capture_root = Path(source) if src.prior is not None else None
     key, _ = report.run("closure", {"masks": options.masks, **asdict(options.closure)}, key,
@@ -167,32 +166,11 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
                         lambda: close(work, names, capture_root, options.masks, options.closure, progress))
     key, _ = report.run("reference", {**asdict(options.reference), "mvs": asdict(options.mvs)}, key,
                         [work / SURFACE] + [artifact_path(work, k, n) for n in names for k in ("depth", "normals")],
-                        lambda: _reference_stage(work, names, options, progress))
-
-    def fusion_stage():
-        mesh, stats = fuse(work, names, options.fusion, progress)
-        mesh.write_ply(work / "mesh" / "dense.ply")
-        return stats
-
-    key, _ = report.run("fusion", asdict(options.fusion), key, [work / "mesh" / "dense.ply"], fusion_stage)
-
-    def proxy_stage():
-        from capture.mesh import read_mesh
-
-        folder = work / "proxy"
-        shutil.rmtree(folder, ignore_errors=True)  # LODs of an earlier run with other targets must not linger
-        lods, failures = proxy_lods(read_mesh(work / SURFACE), options.proxy_faces, options.proxy_error)
-        for name, (mesh, figures) in lods.items():
-            mesh.write_ply(folder / name)
-        levels = {name: {"triangles": len(mesh.faces), **figures} for name, (mesh, figures) in lods.items()}
-        rejected = {name: reasons for name, reasons in failures.items() if name not in lods}
-        if not lods:
-            raise CaptureError(f"{work / SURFACE}: no proxy level stayed watertight: {rejected}")
-        return {"levels": levels, "rejected": rejected,
-                "retried": {name: reasons for name, reasons in failures.items() if reasons and name in lods}}
-
+                        lambda: reference_stage(work, names, options.reference, options.mvs, progress))
+    key, _ = report.run("fusion", asdict(options.fusion), key, [work / "mesh" / "dense.ply"],
+                        lambda: fusion_stage(work, names, options.fusion, progress))
     report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error}, key,
-               [work / "proxy"], proxy_stage)
+               [work / "proxy"], lambda: proxy_stage(work, SURFACE, options.proxy_faces, options.proxy_error))
     stages = report.data["stages"]
     report.data["registered"] = sfm_stats.get("registered")
     report.data["unregistered"] = sfm_stats.get("unregistered")
@@ -201,25 +179,6 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
                              "stages_sum": round(sum(s.get("wall_s", 0) for s in stages.values()), 3)}
     report.save()
     return report.data
-
-
-def _depth_stage(work: Path, names: list[str], options: MvsOptions, settings: dict, upstream: str,
-                 progress: bool) -> dict:
-    """Photometric depth in mvs/ is reused per view only if it was made with these settings from
-    this model (an interrupted run resumes); the filtered depth/ is rebuilt."""
-    stamp = work / "mvs" / "settings.json"
-    mine = {"settings": settings, "upstream": upstream}
-    if not stamp.is_file() or json.loads(stamp.read_text()) != json.loads(json.dumps(mine, default=str)):
-        shutil.rmtree(work / "mvs", ignore_errors=True)
-        write_json(stamp, mine)
-    shutil.rmtree(work / "mvs" / "filtered", ignore_errors=True)  # depth maps of views no longer chosen must go
-    return dense_depth(work, names, options, progress=progress)
-
-
-def _reference_stage(work: Path, names: list[str], options: ReconstructOptions, progress: bool) -> dict:
-    for folder in ("depth", "normals"):  # maps of views no longer chosen must go
-        shutil.rmtree(work / folder, ignore_errors=True)
-    return reference_depth(work, names, options.reference, options.mvs, progress)
 
 
 def _intrinsics_prior(prior: SparseModel | None, camera_model: str) -> SparseModel | None:

@@ -11,9 +11,14 @@ never written.
 """
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 
-from capture.mesh import Mesh, clipped_signed_distance, outward, surface_error, surface_samples, to_open3d
+from capture import CaptureError
+from capture.mesh import (Mesh, clipped_signed_distance, outward, read_mesh, surface_error, surface_samples,
+                          to_open3d)
 
 from .closure import manifold_check
 
@@ -125,3 +130,21 @@ def smallest_within(closed: Mesh, points: np.ndarray, error_budget: float) -> tu
         else:
             lo = float(mid)
     return best
+
+
+def proxy_stage(work, surface: str, faces: tuple[int, ...], error_budget: float | None = None) -> dict:
+    """Stage entry: closed LODs of work/`surface` into work/proxy/lod_<n>.ply (the folder emptied first:
+    levels of an earlier run with other targets must not linger); returns each level's figures, the
+    rejected levels and the decimations retried. No closed level at all is an error."""
+    work = Path(work)
+    folder = work / "proxy"
+    shutil.rmtree(folder, ignore_errors=True)
+    lods, failures = proxy_lods(read_mesh(work / surface), faces, error_budget)
+    for name, (mesh, _) in lods.items():
+        mesh.write_ply(folder / name)
+    levels = {name: {"triangles": len(mesh.faces), **figures} for name, (mesh, figures) in lods.items()}
+    rejected = {name: reasons for name, reasons in failures.items() if name not in lods}
+    if not lods:
+        raise CaptureError(f"{work / surface}: no proxy level stayed watertight: {rejected}")
+    return {"levels": levels, "rejected": rejected,
+            "retried": {name: reasons for name, reasons in failures.items() if reasons and name in lods}}

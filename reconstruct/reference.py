@@ -228,3 +228,14 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
     surface.write_ply(work / SURFACE)
     return {"views": per_view, "photometric_mean": float(np.mean([v["photometric"] for v in per_view.values()])),
             "snaps": snaps, "options": asdict(options)}
+
+
+def reference_stage(work, names: list[str], options: ReferenceOptions | None = None, mvs=None,
+                    progress: bool = True) -> dict:
+    """Stage entry: `reference_depth` into fresh work/depth/ and work/normals/ (maps of views no
+    longer chosen must go) and work/mesh/surface.ply."""
+    import shutil
+
+    for folder in ("depth", "normals"):
+        shutil.rmtree(Path(work) / folder, ignore_errors=True)
+    return reference_depth(work, names, options, mvs, progress)

@@ -27,6 +27,18 @@ def torus_work(tmp_path_factory):
     return root / "capture", root / "work", report
 
 
+@pytest.fixture(scope="session")
+def temple_work(shared_data, tmp_path_factory):
+    """One reconstruction of the templeSparseRing photographs (poses estimated by SfM, 6 depth views at
+    480 px, proxies of 500 and 2000 faces), shared by the tests that read it: (WORK folder, report)."""
+    from reconstruct.pipeline import ReconstructOptions, reconstruct
+
+    work = tmp_path_factory.mktemp("temple_work") / "work"
+    report = reconstruct(shared_data / "middlebury" / "templeSparseRing", work,
+                         ReconstructOptions(depth_views=6, proxy_faces=(500, 2000), dense_max_size=480), progress=False)
+    return work, report
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

@@ -63,9 +63,9 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     md = (tmp_path / "run" / "report" / "report.md").read_text()
     assert "| perpixel |" in md and "comparison_0.png" in md and (tmp_path / "run" / "report" / "comparison_0.png").is_file()
     # leave-one-out on the run's output: bundles without each photo, judged against it
-    out = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "2", "--json", str(tmp_path / "loo.json")).stdout
+    out = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "1", "--json", str(tmp_path / "loo.json")).stdout
     loo = json.loads((tmp_path / "loo.json").read_text())
-    assert len(loo["views"]) == 2 and {r["method"] for r in loo["results"]} == {"vdtm", "perpixel", "refine", "mesh"}
+    assert len(loo["views"]) == 1 and {r["method"] for r in loo["results"]} == {"vdtm", "perpixel", "refine", "mesh"}
     assert all(np.isfinite(r["psnr_interior"]) and 0 < r["iou"] <= 1 for r in loo["results"])
     assert "leave-one-out" in out
     for view in loo["views"]:

@@ -41,11 +41,8 @@ def test_room_background_masks_are_estimated_and_proxies_closed(tmp_path):
     assert masks["iou_min"] > 0.68 and masks["iou_mean"] > 0.78
 
 
-def test_temple_photographs_give_closed_proxies_and_masks(shared_data, tmp_path):
-    temple = shared_data / "middlebury" / "templeSparseRing"
-    work = tmp_path / "temple"
-    report = reconstruct(temple, work, ReconstructOptions(depth_views=6, proxy_faces=(500, 2000), dense_max_size=480),
-                       progress=False)
+def test_temple_photographs_give_closed_proxies_and_masks(temple_work):
+    work, report = temple_work
     assert report["registered"] == 16
     closure = report["stages"]["closure"]["statistics"]
     assert closure["masks"] == "estimate" and closure["backdrop_views"] == 6  # the black sheet is found

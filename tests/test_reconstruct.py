@@ -86,25 +86,29 @@ def test_rerun_skips_what_is_up_to_date_and_redoes_what_changed(given, capture_d
 
 def test_a_failing_stage_keeps_what_came_before_and_the_rerun_resumes(capture_dir, tmp_path):
     work = tmp_path / "work"
-    impossible = ReconstructOptions(depth_views=4)
+    impossible = ReconstructOptions(depth_views=4, proxy_faces=(300,))
     impossible.mvs.min_ncc = 1.5  # no match can pass: every depth map is empty
     with pytest.raises(CaptureError, match="depth map is empty"):
         reconstruct(capture_dir, work, impossible, progress=False)
     report = json.loads((work / "report.json").read_text())
     assert report["stages"]["depth"]["status"] == "done" and report["stages"]["closure"]["status"] == "failed"
     assert (work / "sparse" / "images.txt").is_file() and len(list((work / "images").iterdir())) == 18
-    resumed = reconstruct(capture_dir, work, ReconstructOptions(depth_views=4), progress=False)
+    finish = ReconstructOptions(depth_views=4, proxy_faces=(300,))
+    finish.reference.passes = 1  # what is tested is the resume; one sweep finishes the run soonest
+    resumed = reconstruct(capture_dir, work, finish, progress=False)
     assert resumed["stages"]["sfm"]["skipped"] and resumed["stages"]["undistort"]["skipped"]
     assert not resumed["stages"]["depth"]["skipped"] and len(resumed["depth_views"]) == 4
 
 
-def test_sfm_on_the_temple_photographs_against_their_calibration(shared_data, tmp_path):
-    folder = shared_data / "middlebury" / "templeSparseRing"
-    names = sorted(p.name for p in folder.glob("*.png"))
-    stats = run_sfm(folder, names, tmp_path, options=SfmOptions(), progress=False)
+def test_sfm_on_the_temple_photographs_against_their_calibration(shared_data, temple_work):
+    """The pipeline's own SfM (the shared temple reconstruction, poses estimated from the photos alone)
+    against Middlebury's measured calibration."""
     from capture import read_model
 
-    e = pose_errors(read_model(tmp_path / "model"), read_middlebury(folder / "templeSR_par.txt"))
+    work, report = temple_work
+    stats = report["stages"]["sfm"]["statistics"]
+    truth = read_middlebury(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt")
+    e = pose_errors(read_model(work / "sfm" / "model"), truth)
     print(e["relative_rotation_deg"], stats["cameras"], stats["principal_point_refined"])
     assert stats["registered"] == 16 and e["registered"] == 16
     assert e["relative_rotation_deg"]["median"] < 0.3
