@@ -166,7 +166,7 @@ def _scaled_camera(camera: Camera, size: tuple[int, int], name: str) -> Camera:
     return Camera(camera.model, size[0], size[1], np.array(params))
 
 
-def _extract(database: Path, working: WorkingImages, plans: list[CameraPlan], options: SfmOptions) -> None:
+def extract_features(database: Path, working: WorkingImages, plans: list[CameraPlan], options: SfmOptions) -> None:
     """SIFT per camera (its settings follow its image size), then each database camera set to its plan."""
     import pycolmap
 
@@ -213,7 +213,7 @@ def guided_matching(plans: list[CameraPlan], options: SfmOptions) -> bool:
     return all(max(plan.camera.size) <= UPSAMPLED_MAX_SIZE for plan in plans)
 
 
-def _match(database: Path, matcher: str, guided: bool, options: SfmOptions) -> None:
+def match_features(database: Path, matcher: str, guided: bool, options: SfmOptions) -> None:
     import pycolmap
 
     matching = pycolmap.FeatureMatchingOptions()
@@ -265,7 +265,7 @@ def _check_matches(features: dict[str, int], links: dict[str, dict[str, int]]) -
 
 
 def _model_from_database(database: Path, prior: SparseModel):
-    """A pycolmap Reconstruction with the database's images and cameras (`_extract` gave them the
+    """A pycolmap Reconstruction with the database's images and cameras (`extract_features` gave them the
     capture's intrinsics) and the capture's poses."""
     import pycolmap
 
@@ -373,14 +373,43 @@ def capture_masks_dir(images_dir: Path) -> Path | None:
     return masks if images_dir.name == "images" and masks.is_dir() else None
 
 
+def map_images(database: Path, working: WorkingImages, prior: SparseModel | None, poses: str,
+               options: SfmOptions, scratch: Path):
+    """The model of the matched database: triangulated at `prior`'s poses (poses='given'), else mapped
+    (incremental or global; the model with most registered images). `scratch` is emptied and removed.
+    Returns (pycolmap Reconstruction, the mapper in words)."""
+    import pycolmap
+
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir()
+    try:
+        if poses == "given":
+            triangulation = pycolmap.IncrementalPipelineOptions()
+            triangulation.triangulation.ignore_two_view_tracks = False  # poses are known: two views suffice
+            return pycolmap.triangulate_points(_model_from_database(database, prior), database, working.images_dir,
+                                               scratch, options=triangulation), "triangulation (given poses)"
+        if options.mapper == "incremental":
+            mapping = pycolmap.IncrementalPipelineOptions()
+            if prior is not None and options.fix_intrinsics:
+                mapping.ba_refine_focal_length = mapping.ba_refine_extra_params = False
+            models = pycolmap.incremental_mapping(database, working.images_dir, scratch, mapping)
+        else:
+            models = pycolmap.global_mapping(database, working.images_dir, scratch)
+        if not models:
+            raise CaptureError(f"SfM registered no images (mapper {options.mapper}); images: "
+                               f"{', '.join(working.names)}")
+        return max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D())), options.mapper
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
 def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = None, poses: str = "estimate",
             ordered: bool = False, options: SfmOptions | None = None, progress: bool = True) -> dict:
     """Calibrate `names` in `images_dir` into `out_dir`/model (COLMAP text), whose images are the
     working images in `out_dir`/images (see ingest); `out_dir`/database.db keeps features and matches.
+    The steps, each its own function: ingest, extract_features, match_features, map_images, refine.
     poses='given' triangulates with `prior`'s intrinsics and poses; 'estimate' runs SfM (seeding
     intrinsics from `prior` when there is one). Returns statistics."""
-    import pycolmap
-
     options = options or SfmOptions()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     if poses == "given" and prior is None:
@@ -397,7 +426,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     steps = tqdm(total=4, desc="sfm", unit="step", disable=not progress)
 
     steps.set_postfix_str("SIFT")
-    _extract(database, working, plans, options)
+    extract_features(database, working, plans, options)
     if matcher == "spatial":
         if poses != "given":
             raise ValueError("matcher 'spatial' needs pose priors: a capture with poses, and --poses given")
@@ -405,37 +434,14 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     steps.update()
     steps.set_postfix_str(f"{matcher} matching")
     guided = guided_matching(plans, options)
-    _match(database, matcher, guided, options)
+    match_features(database, matcher, guided, options)
     features, links = database_statistics(database)
     if poses != "given":  # with given poses, matches only add sparse points (MVS has a fallback)
         _check_matches(features, links)
     steps.update()
 
-    mapping_dir = out_dir / "mapping"
-    shutil.rmtree(mapping_dir, ignore_errors=True)
-    mapping_dir.mkdir()
-    mapper_used = "triangulation (given poses)"
-    if poses == "given":
-        steps.set_postfix_str("triangulation")
-        triangulation = pycolmap.IncrementalPipelineOptions()
-        triangulation.triangulation.ignore_two_view_tracks = False  # poses are known: two views suffice
-        model = pycolmap.triangulate_points(_model_from_database(database, prior), database, working.images_dir,
-                                            mapping_dir, options=triangulation)
-    else:
-        steps.set_postfix_str(f"{options.mapper} mapping")
-        if options.mapper == "incremental":
-            mapping = pycolmap.IncrementalPipelineOptions()
-            if prior is not None and options.fix_intrinsics:
-                mapping.ba_refine_focal_length = mapping.ba_refine_extra_params = False
-            models = pycolmap.incremental_mapping(database, working.images_dir, mapping_dir, mapping)
-        else:
-            models = pycolmap.global_mapping(database, working.images_dir, mapping_dir)
-        if not models:
-            raise CaptureError(f"SfM registered no images (mapper {options.mapper}); images: "
-                               f"{', '.join(working.names)}")
-        model = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))
-        mapper_used = options.mapper
-    shutil.rmtree(mapping_dir, ignore_errors=True)
+    steps.set_postfix_str("triangulation" if poses == "given" else f"{options.mapper} mapping")
+    model, mapper_used = map_images(database, working, prior, poses, options, out_dir / "mapping")
     steps.update()
 
     steps.set_postfix_str("refinement")

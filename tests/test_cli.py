@@ -12,7 +12,28 @@ from capture import read_capture
 
 
 def run(*args, check=True):
+    """The console script in a process of its own, as a user runs it."""
     proc = subprocess.run([sys.executable, "-m", "photoimpostor", *args, "-q"], capture_output=True, text=True)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def run_here(*args, check=True):
+    """The same entry point (photoimpostor.cli.main) in this process: for the quick checks, which would
+    otherwise spend most of their time importing torch and Open3D in a new interpreter."""
+    import contextlib
+    import io
+
+    from photoimpostor.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main([*args, "-q"] if args[-1] != "--help" else list(args))
+        except SystemExit as e:  # argparse: --help and bad arguments
+            code = e.code
+    proc = subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
     if check:
         assert proc.returncode == 0, proc.stderr
     return proc
@@ -22,7 +43,7 @@ def test_help_explains_each_subcommand():
     out = run("--help").stdout
     for command in ("synth", "demo"):
         assert command in out
-    synth_help = run("synth", "--help").stdout
+    synth_help = run_here("synth", "--help").stdout
     for option in ("--scene", "--layout", "--cameras", "--size", "--out", "octa:K"):
         assert option in synth_help
 
@@ -76,13 +97,13 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
 
 
 def test_bad_arguments_name_the_parameter(tmp_path):
-    p = run("synth", "--layout", "cube:2", "--out", str(tmp_path / "x"), check=False)
+    p = run_here("synth", "--layout", "cube:2", "--out", str(tmp_path / "x"), check=False)
     assert p.returncode == 2 and "layout 'cube:2'" in p.stderr
-    p = run("synth", "--cameras", str(tmp_path / "missing"), "--out", str(tmp_path / "y"), check=False)
+    p = run_here("synth", "--cameras", str(tmp_path / "missing"), "--out", str(tmp_path / "y"), check=False)
     assert p.returncode == 2 and "missing" in p.stderr and "cameras.txt" in p.stderr
-    p = run("synth", "--size", "640by480", "--out", str(tmp_path / "z"), check=False)
+    p = run_here("synth", "--size", "640by480", "--out", str(tmp_path / "z"), check=False)
     assert p.returncode == 2 and "WIDTHxHEIGHT" in p.stderr
-    p = run("synth", "--scene", str(tmp_path / "nope.obj"), "--out", str(tmp_path / "w"), check=False)
+    p = run_here("synth", "--scene", str(tmp_path / "nope.obj"), "--out", str(tmp_path / "w"), check=False)
     assert p.returncode == 2 and "nope.obj: mesh file not found" in p.stderr
 
 
@@ -105,7 +126,7 @@ def test_evaluate_poses_against_middlebury(shared_data, tmp_path):
 
     par = shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt"
     write_model(tmp_path / "est", read_middlebury(par))  # the calibration judged against itself
-    out = run("evaluate", str(tmp_path / "est"), "--truth", str(par), "--json",
+    out = run_here("evaluate", str(tmp_path / "est"), "--truth", str(par), "--json",
               str(tmp_path / "e.json")).stdout
     report = json.loads((tmp_path / "e.json").read_text())
     poses = report["poses"]
