@@ -57,7 +57,10 @@ def _draw(bundle, camera, pose, method, options, backend) -> RenderResult:
     ids, weights = frame_views(bundle, pose, method, options)
     result = getattr(module, f"render_{method}")(bundle, camera, pose, ids, weights, options)
     if method == "refine" and options.refine_fallback:
-        _fill_from(result, _draw(bundle, camera, pose, "perpixel", options, backend))
+        t0 = time.perf_counter()
+        fallback = _draw(bundle, camera, pose, "perpixel", options, backend)
+        fallback.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+        _fill_from(result, fallback)
     return result
 
 

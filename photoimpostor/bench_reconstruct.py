@@ -285,8 +285,13 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
     if not quick:  # the closure before snapping, and with masks estimated (a minute more)
         builders["closed: carving + TSDF grid, given masks"] = (lambda: closed, closure_s)
         views = read_capture(work)
-        estimated = [DepthView(v.name, v.camera, v.pose, read_npy(filtered_depth_path(work, v.name), v.depth.shape),
-                               backdrop(v.image, v.depth)) for v in views if v.has("depth")]
+        estimated = []
+        for v in views:
+            if v.has("depth"):
+                background = backdrop(v.image, v.depth)
+                estimated.append(DepthView(v.name, v.camera, v.pose, read_npy(filtered_depth_path(work, v.name),
+                                                                              v.depth.shape),
+                                           background, empty_sees_through=background is None))
         t0 = time.perf_counter()
         closed_estimated, _ = close_surface(estimated, ClosureOptions())
         builders["closed: carving + TSDF grid, estimated masks"] = (lambda: closed_estimated,

@@ -31,7 +31,8 @@ from capture.mesh import Mesh, outward
 _FRUSTUM_FRACTION = 0.8   # a depth point belongs to the object's region if this fraction of the views frame it
 _REGION_PERCENTILE = 0.5  # per axis, of those points (outliers do not set the region)
 _REGION_MARGIN = 0.08     # of the region's extent, added each side
-_EMPTY_HOLE = 0.03        # of the image's smaller side: holes in the object's depth narrower than this are filled
+_EMPTY_HOLE = 0.03        # of the image's smaller side: the radius of the closing that fills holes in the
+                          # object's depth (up to about twice this across)
 _EMPTY_CLEARANCE = 0.02   # ... and pixels this close to its depth are not empty
 _CHUNK = 1 << 19          # points projected at once (memory ~ 200 bytes each)
 _COARSE = 4               # coarse-to-fine factor of the occupancy grid
@@ -238,9 +239,10 @@ def object_region(points: np.ndarray, views: list[DepthView]) -> tuple[np.ndarra
 
 
 def _empty_pixels(view: DepthView, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(H, W) bool: pixels of `view` farther than _EMPTY_CLEARANCE from its depth inside the region
-    (lo, hi), once the holes of that depth smaller than _EMPTY_HOLE are filled: MVS leaves holes in
-    the object (grazing limbs, weak texture) that must not carve it."""
+    """(H, W) bool: pixels of `view` farther than _EMPTY_CLEARANCE (of the image's smaller side) from
+    its depth inside the region (lo, hi), once that depth is closed with a disk of radius _EMPTY_HOLE
+    (holes up to about twice that across filled): MVS leaves holes in the object (grazing limbs, weak
+    texture) that must not carve it."""
     import cv2
 
     h, w = view.depth.shape
@@ -275,9 +277,10 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: i
             d = np.where(inside, view.depth[row, col], 0).astype(np.float64)
             background = inside & (view.background[row, col] if view.background is not None else False)
             near = inside & ~background & (d > 0) & (np.abs(z - d) <= trunc)
-            free += background | (inside & (d > 0) & (z < d - trunc))
-            if view.empty is not None:
-                empty += inside & ~background & view.empty[row, col]
+            sees = background | (inside & (d > 0) & (z < d - trunc))
+            free += sees
+            if view.empty is not None:  # one vote per view: a pixel with depth far behind is both
+                empty += inside & ~sees & view.empty[row, col]
             hidden += inside & ~background & (d > 0) & (z > d + trunc)
             framed += inside
             sdf_sum += np.where(near, (d - z) / trunc, 0)

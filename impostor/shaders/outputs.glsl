@@ -1,4 +1,4 @@
-// The render targets every impostor program writes (impostor/glbackend.py attaches them in this order).
+// The render targets every impostor program writes (impostor/gl.py attaches them in this order).
 layout(location = 0) out vec4 out_color;
 layout(location = 1) out float out_z;
 layout(location = 2) out float out_source;

@@ -65,7 +65,7 @@ vec4 catmull_rom(float t) {  // weights of the taps at -1, 0, 1, 2
 }
 
 // Catmull-Rom needs all 4x4 texels around the taps to have depth (no background bleeding):
-// precomputed per texel at upload (impostor.cpu.cubic_support), one fetch here.
+// precomputed per texel at upload (impostor.methods.cubic_support), one fetch here.
 bool cubic_ok(int layer, Taps t) {
     return u_bicubic && texelFetch(u_ref_color, ivec3(t.p0, layer), 0).a > 0.5;
 }
