@@ -270,8 +270,7 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
     --quick leaves out the closure before snapping and judges ours against the fused-mesh baseline only."""
     from capture.mesh import surface_samples
     from impostor.bake import bake
-    from reconstruct.closure import ClosureOptions, DepthView, close_surface
-    from reconstruct.masks import backdrop
+    from reconstruct.closure import ClosureOptions, close_surface, estimated_view
 
     from .heldout import score, synthetic_cases
     from .run import render_rows
@@ -285,13 +284,8 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
     if not quick:  # the closure before snapping, and with masks estimated (a minute more)
         builders["closed: carving + TSDF grid, given masks"] = (lambda: closed, closure_s)
         views = read_capture(work)
-        estimated = []
-        for v in views:
-            if v.has("depth"):
-                background = backdrop(v.image, v.depth)
-                estimated.append(DepthView(v.name, v.camera, v.pose, read_npy(filtered_depth_path(work, v.name),
-                                                                              v.depth.shape),
-                                           background, empty_sees_through=background is None))
+        estimated = [estimated_view(v, read_npy(filtered_depth_path(work, v.name), v.depth.shape))
+                     for v in views if v.has("depth")]
         t0 = time.perf_counter()
         closed_estimated, _ = close_surface(estimated, ClosureOptions())
         builders["closed: carving + TSDF grid, estimated masks"] = (lambda: closed_estimated,

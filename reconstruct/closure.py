@@ -91,6 +91,16 @@ class DepthView:
     empty: np.ndarray | None = None   # (H, W) bool: those pixels (set by close_surface)
 
 
+def estimated_view(view, depth: np.ndarray) -> DepthView:
+    """What carving needs of a capture view (reconstruct's WORK folder) with masks estimated: its
+    uniform backdrop if it has one (masks.backdrop), else its pixels far from the object's depth."""
+    from .masks import backdrop
+
+    background = backdrop(view.image, depth)
+    return DepthView(view.name, view.camera, view.pose, depth, background, view.image,
+                     empty_sees_through=background is None)
+
+
 def _project(view: DepthView, X: np.ndarray):
     """Pixel (row, col) of world points X (N, 3), camera z, and whether they land in the image."""
     x = X @ view.pose.R.T + view.pose.t
@@ -430,7 +440,7 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
     from capture.colmap import camera_from_pycolmap
     from capture.files import contained, read_npy, write_image
 
-    from .masks import backdrop, read_given_mask, silhouette
+    from .masks import read_given_mask, silhouette
     from .mvs import filtered_depth_path
 
     if masks not in MASK_MODES:
@@ -454,12 +464,11 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
     for view in tqdm([capture[n] for n in names], desc="closure: masks", unit="view", disable=not progress):
         depth = read_npy(filtered_depth_path(work, view.name), (view.camera.height, view.camera.width))
         if mode == "given":
-            background = ~given(view)
+            views.append(DepthView(view.name, view.camera, view.pose, depth, ~given(view), view.image))
         else:
-            background = backdrop(view.image, depth)
+            views.append(estimated_view(view, depth))
+        background = views[-1].background
         per_view[view.name] = {"background": None if background is None else float(background.mean())}
-        views.append(DepthView(view.name, view.camera, view.pose, depth, background, view.image,
-                               empty_sees_through=background is None))
     mesh, stats = close_surface(views, options)
     mesh.write_ply(work / "mesh" / "closed.ply")
     for view in tqdm(list(capture), desc="closure: silhouettes", unit="view", disable=not progress):

@@ -488,6 +488,11 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
     return {"device": str(device), "views": per_view, "options": asdict(options)}
 
 
+def depth_settings(names: list[str], options: MvsOptions) -> dict:
+    """What the depth stage's outputs depend on, besides the model: its resume key and stamp."""
+    return {"views": names, **asdict(options)}
+
+
 def depth_stage(work, names: list[str], options: MvsOptions, upstream: str, progress: bool = True) -> dict:
     """Stage entry: `dense_depth` of `names`, resumable per view. The photometric depth in work/mvs/ is
     reused only if it was made with these settings from this model (`upstream`: the stage key before);
@@ -499,7 +504,7 @@ def depth_stage(work, names: list[str], options: MvsOptions, upstream: str, prog
 
     work = Path(work)
     stamp = work / "mvs" / "settings.json"
-    mine = {"settings": {"views": names, **asdict(options)}, "upstream": upstream}
+    mine = {"settings": depth_settings(names, options), "upstream": upstream}
     if not stamp.is_file() or json.loads(stamp.read_text()) != json.loads(json.dumps(mine, default=str)):
         shutil.rmtree(work / "mvs", ignore_errors=True)
         write_json(stamp, mine)

@@ -26,7 +26,7 @@ from capture.measure import PeakMemory
 
 from .closure import MASK_MODES, ClosureOptions, close
 from .fusion import FusionOptions, fusion_stage
-from .mvs import MvsOptions, coverage_views, depth_stage, filtered_depth_path
+from .mvs import MvsOptions, coverage_views, depth_settings, depth_stage, filtered_depth_path
 from .proxy import proxy_stage
 from .reference import SURFACE, ReferenceOptions, reference_stage
 from .sfm import SfmOptions, run_sfm
@@ -156,8 +156,7 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     model = pycolmap.Reconstruction(work / "sparse")
     names = coverage_views(model, options.depth_views)
     depth_outputs = [filtered_depth_path(work, n) for n in names]
-    depth_settings = {"views": names, **asdict(options.mvs)}
-    key, _ = report.run("depth", depth_settings, key, depth_outputs,
+    key, _ = report.run("depth", depth_settings(names, options.mvs), key, depth_outputs,
                         lambda: depth_stage(work, names, options.mvs, key, progress))
 
     capture_root = Path(source) if src.prior is not None else None
