@@ -100,6 +100,9 @@ def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
         src = read_source(cap)
         truth = read_model(cap / "sparse")
         settings = [("COLMAP defaults", None), ("ours", ours)]
+        if dataset == "torus octa:1":  # the wide-baseline retry, needed here: without it, and from the start
+            settings += [("ours, no wide-baseline retry", replace(ours, wide_baseline="never")),
+                         ("ours, wide baseline from the start", replace(ours, wide_baseline="always"))]
         if not quick:
             settings += [("ours, global mapper", replace(ours, mapper="global"))]
         if dataset == "torus octa:2" and not quick:
@@ -116,7 +119,8 @@ def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
         names = sorted(p.name for p in TEMPLE.glob("*.png"))
         truth = read_middlebury(TEMPLE / "templeSR_par.txt")
         for setting, options in (("COLMAP defaults", None), ("ours", ours),
-                                 ("ours, principal point fixed", replace(ours, refine_principal_point="no"))):
+                                 ("ours, principal point fixed", replace(ours, refine_principal_point="no")),
+                                 ("ours, wide baseline from the start", replace(ours, wide_baseline="always"))):
             rows.append(_sfm_row("temple", setting, TEMPLE, names, truth, out / "sfm" / "temple" /
                                  setting.replace(" ", "_").replace(",", ""), options))
     if not MONSTREE.is_dir():
@@ -361,11 +365,17 @@ def _nearest_target(triangles: int, targets=(500, 2000, 8000)) -> int:
 def bench_reconstruct(out: Path, quick: bool = False, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     size = (320, 240) if quick else (640, 480)
+    # SfM on 640x480 captures in both runs: at 320x240 octa:1 registers 5/18 with any of our settings
     captures = {}
     for layout in (("octa:1",) if quick else ("octa:2", "octa:1")):
-        folder = out / f"torus_{layout.replace(':', '')}_{size[0]}x{size[1]}"
-        synthesize(folder, SynthSettings(scene="torus", layout=layout, size=size), progress=progress)
+        folder = out / f"torus_{layout.replace(':', '')}_640x480"
+        synthesize(folder, SynthSettings(scene="torus", layout=layout, size=(640, 480)), progress=progress)
         captures[f"torus {layout}"] = folder
+    if quick:  # depth, fusion and proxies at 320x240
+        dense_capture = out / "torus_octa1_320x240"
+        synthesize(dense_capture, SynthSettings(scene="torus", layout="octa:1", size=size), progress=progress)
+    else:
+        dense_capture = captures["torus octa:2"]
     if not quick:
         folder = out / "torus_octa2_320x240"
         synthesize(folder, SynthSettings(scene="torus", layout="octa:2", size=(320, 240)), progress=progress)
@@ -376,7 +386,6 @@ def bench_reconstruct(out: Path, quick: bool = False, progress: bool = True) -> 
         src = read_source(folder)
         sfm_rows.append(_sfm_row("torus octa:2", "ours, 320x240", src.images_dir, src.names,
                                  read_model(folder / "sparse"), out / "sfm" / "torus_octa2_320", SfmOptions()))
-    dense_capture = captures["torus octa:1" if quick else "torus octa:2"]
     print("MVS at the true poses:", flush=True)
     mvs_rows = _mvs_axis(out, dense_capture, 4 if quick else 6, quick)
     print("Fusion and proxies:", flush=True)

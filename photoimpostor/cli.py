@@ -317,7 +317,8 @@ def _reconstruct_options(args):
     return ReconstructOptions(
         poses=args.poses, depth_views=args.depth_views, proxy_faces=tuple(args.proxy_faces),
         proxy_error=args.proxy_error, masks=args.masks, dense_max_size=args.dense_max_size,
-        sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, camera_model=args.camera_model,
+        sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, wide_baseline=args.wide_baseline,
+                       camera_model=args.camera_model,
                        fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
                        vocab_tree=args.vocab_tree, max_image_size=args.max_image_size, strict=args.strict),
         mvs=MvsOptions(neighbours=args.neighbours, planes=args.planes, best_of=min(3, args.neighbours)),
@@ -329,7 +330,7 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
     """The options of reconstruct and run, their defaults those of reconstruct.pipeline.ReconstructOptions."""
     from reconstruct.closure import MASK_MODES
     from reconstruct.pipeline import POSES, ReconstructOptions
-    from reconstruct.sfm import MAPPERS, MATCHERS
+    from reconstruct.sfm import MAPPERS, MATCHERS, WIDE_BASELINE
 
     defaults = ReconstructOptions()
     p.add_argument("--poses", choices=POSES, default=defaults.poses,
@@ -341,6 +342,9 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                    help="image pairing (default: sequential for hand-held frames, exhaustive up to 300 images)")
     p.add_argument("--mapper", choices=MAPPERS, default=defaults.sfm.mapper,
                    help="SfM mapper (default: %(default)s, see bench reconstruct)")
+    p.add_argument("--wide-baseline", choices=WIDE_BASELINE, default=defaults.sfm.wide_baseline,
+                   help="SfM again with affine-adapted SIFT for views far apart: auto = when the first try "
+                        "leaves photos unregistered, kept if it registers more (default: %(default)s)")
     p.add_argument("--camera-model", default=defaults.sfm.camera_model,
                    help="camera model to estimate (default: %(default)s, one camera per image size)")
     p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")

@@ -32,6 +32,7 @@ from .ingest import DEFAULT_MAX_SIZE, WorkingImages, ingest
 
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "vocabtree")
 MAPPERS = ("incremental", "global")
+WIDE_BASELINE = ("auto", "always", "never")
 EXHAUSTIVE_MAX_IMAGES = 300   # beyond this, exhaustive matching's n^2 pairs cost more than SfM itself
 _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
@@ -60,6 +61,14 @@ class SfmOptions:
     strict: bool = False              # an unreadable image is an error instead of being skipped
     feature_masks: bool = True        # a capture's masks/ (white = object): no SIFT features elsewhere
     peak_threshold: float = 0.004
+    # views too far apart for plain SIFT (torus octa:1, 45 degrees apart: 5/18 registered): when
+    # mapping leaves images out ('auto'), SfM again with affine-adapted SIFT (CPU only in COLMAP) and
+    # fewer 2D-3D inliers to register an image, kept if it registers more. Not from the start: on
+    # templeSparseRing it gave 0.31 deg median rotation error against 0.18, on octa:2 1.5x the time
+    wide_baseline: str = "auto"
+    # 2D-3D inliers that register an image in that second try (COLMAP's bar is 30): views 45 degrees
+    # apart share few 3-view tracks (octa:1: 17 for the 6th view)
+    wide_baseline_pose_inliers: int = 15
     # None: only when every working image is at most UPSAMPLED_MAX_SIZE px; on 6 monstree photos at 1600 px
     # (8k features) COLMAP's CPU guided matching took 100 s against 5.5 s without
     guided_matching: bool | None = None
@@ -76,6 +85,8 @@ class SfmOptions:
             raise ValueError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
         if self.mapper not in MAPPERS:
             raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
+        if self.wide_baseline not in WIDE_BASELINE:
+            raise ValueError(f"wide_baseline must be one of {', '.join(WIDE_BASELINE)}, got {self.wide_baseline!r}")
         if self.refine_principal_point not in ("auto", "yes", "no"):
             raise ValueError(f"refine_principal_point must be auto, yes or no, got {self.refine_principal_point!r}")
         if self.matcher == "vocabtree" and not self.vocab_tree:
@@ -166,8 +177,10 @@ def _scaled_camera(camera: Camera, size: tuple[int, int], name: str) -> Camera:
     return Camera(camera.model, size[0], size[1], np.array(params))
 
 
-def extract_features(database: Path, working: WorkingImages, plans: list[CameraPlan], options: SfmOptions) -> None:
-    """SIFT per camera (its settings follow its image size), then each database camera set to its plan."""
+def extract_features(database: Path, working: WorkingImages, plans: list[CameraPlan], options: SfmOptions,
+                     affine: bool = False) -> None:
+    """SIFT per camera (its settings follow its image size; affine-adapted if `affine`), then each
+    database camera set to its plan."""
     import pycolmap
 
     for plan in plans:
@@ -178,6 +191,7 @@ def extract_features(database: Path, working: WorkingImages, plans: list[CameraP
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.first_octave, extraction.sift.max_num_features = sift_settings(plan.camera.size, options)
         extraction.sift.peak_threshold = options.peak_threshold
+        extraction.sift.estimate_affine_shape = affine
         pycolmap.extract_features(database, working.images_dir, image_names=plan.names,
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction)
@@ -254,14 +268,14 @@ def database_statistics(database: Path) -> tuple[dict[str, int], dict[str, dict[
     return features, links
 
 
-def _check_matches(features: dict[str, int], links: dict[str, dict[str, int]]) -> None:
+def _match_problem(features: dict[str, int], links: dict[str, dict[str, int]]) -> str | None:
+    """Why these matches cannot make a model, if they cannot."""
     featureless = sorted(n for n, c in features.items() if c < _MIN_FEATURES)
     if len(features) - len(featureless) < 2:
-        raise CaptureError(f"fewer than two images have SIFT features (under {_MIN_FEATURES}): "
-                           f"{', '.join(featureless)}")
+        return f"fewer than two images have SIFT features (under {_MIN_FEATURES}): {', '.join(featureless)}"
     if not any(links.values()):
-        raise CaptureError("no two images overlap: geometric verification kept no image pair among "
-                           f"{', '.join(sorted(features))}")
+        return f"no two images overlap: geometric verification kept no image pair among {', '.join(sorted(features))}"
+    return None
 
 
 def _model_from_database(database: Path, prior: SparseModel):
@@ -374,10 +388,11 @@ def capture_masks_dir(images_dir: Path) -> Path | None:
 
 
 def map_images(database: Path, working: WorkingImages, prior: SparseModel | None, poses: str,
-               options: SfmOptions, scratch: Path):
+               options: SfmOptions, scratch: Path, wide: bool = False):
     """The model of the matched database: triangulated at `prior`'s poses (poses='given'), else mapped
-    (incremental or global; the model with most registered images). `scratch` is emptied and removed.
-    Returns (pycolmap Reconstruction, the mapper in words)."""
+    (incremental or global; the model with most registered images; `wide`: incremental mapping for
+    views far apart). `scratch` is emptied and removed.
+    Returns (pycolmap Reconstruction or None if mapping made no model, the mapper in words)."""
     import pycolmap
 
     shutil.rmtree(scratch, ignore_errors=True)
@@ -390,15 +405,19 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
                                                scratch, options=triangulation), "triangulation (given poses)"
         if options.mapper == "incremental":
             mapping = pycolmap.IncrementalPipelineOptions()
+            if wide:
+                mapping.mapper.abs_pose_min_num_inliers = options.wide_baseline_pose_inliers
+                # most correspondences between views 45 degrees apart are in two views only, and they
+                # constrain the relative poses (octa:1: median / max rotation error 0.08 / 0.25 deg
+                # against 0.10 / 0.55 without them)
+                mapping.triangulation.ignore_two_view_tracks = False
             if prior is not None and options.fix_intrinsics:
                 mapping.ba_refine_focal_length = mapping.ba_refine_extra_params = False
             models = pycolmap.incremental_mapping(database, working.images_dir, scratch, mapping)
         else:
             models = pycolmap.global_mapping(database, working.images_dir, scratch)
-        if not models:
-            raise CaptureError(f"SfM registered no images (mapper {options.mapper}); images: "
-                               f"{', '.join(working.names)}")
-        return max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D())), options.mapper
+        best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D())) if models else None
+        return best, options.mapper
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
@@ -419,30 +438,34 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     _check_readable(images_dir, working)
     plans = camera_plans(working, prior, options.camera_model)
     quiet_colmap()
-    database = out_dir / "database.db"
-    database.unlink(missing_ok=True)
     # the poses of a prior are only real with poses="given" (estimation passes placeholders)
     matcher = choose_matcher(len(working.names), ordered, poses == "given", options)
-    steps = tqdm(total=4, desc="sfm", unit="step", disable=not progress)
-
-    steps.set_postfix_str("SIFT")
-    extract_features(database, working, plans, options)
-    if matcher == "spatial":
-        if poses != "given":
-            raise ValueError("matcher 'spatial' needs pose priors: a capture with poses, and --poses given")
-        _write_pose_priors(database, prior)
-    steps.update()
-    steps.set_postfix_str(f"{matcher} matching")
+    if matcher == "spatial" and poses != "given":
+        raise ValueError("matcher 'spatial' needs pose priors: a capture with poses, and --poses given")
     guided = guided_matching(plans, options)
-    match_features(database, matcher, guided, options)
-    features, links = database_statistics(database)
-    if poses != "given":  # with given poses, matches only add sparse points (MVS has a fallback)
-        _check_matches(features, links)
-    steps.update()
-
-    steps.set_postfix_str("triangulation" if poses == "given" else f"{options.mapper} mapping")
-    model, mapper_used = map_images(database, working, prior, poses, options, out_dir / "mapping")
-    steps.update()
+    steps = tqdm(total=4, desc="sfm", unit="step", disable=not progress)
+    database = out_dir / "database.db"
+    wide = options.wide_baseline == "always"
+    attempt = _calibrate(database, working, plans, prior, poses, matcher, guided, options, wide, out_dir, steps)
+    wide_baseline = {"tried": wide, "kept": wide}
+    if (options.wide_baseline == "auto" and poses != "given"
+            and attempt.registered < len(working.names)):
+        steps.reset(total=7)
+        steps.update(3)
+        steps.set_description("sfm, wide baseline")
+        retry = _calibrate(out_dir / "database.wide.db", working, plans, prior, poses, matcher, guided, options,
+                           True, out_dir, steps)
+        wide_baseline = {"tried": True, "kept": retry.registered > attempt.registered,
+                         "registered_plain": attempt.registered, "registered_wide": retry.registered}
+        if wide_baseline["kept"]:
+            os.replace(out_dir / "database.wide.db", database)
+            attempt = retry
+        else:
+            (out_dir / "database.wide.db").unlink()
+    if attempt.model is None:
+        raise CaptureError(attempt.problem or f"SfM registered no images (mapper {options.mapper}); images: "
+                                              f"{', '.join(working.names)}")
+    model, mapper_used, features, links = attempt.model, attempt.mapper, attempt.features, attempt.links
 
     steps.set_postfix_str("refinement")
     error_before = model.compute_mean_reprojection_error()
@@ -459,7 +482,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     unregistered = {s["name"]: f"skipped: {s['reason']}" for s in working.skipped}
     unregistered.update(unregistered_reasons(working.names, registered, features, links))
     return {
-        "matcher": matcher, "guided_matching": guided, "mapper": mapper_used,
+        "matcher": matcher, "guided_matching": guided, "mapper": mapper_used, "wide_baseline": wide_baseline,
         "options": asdict(options), "images": len(names), "registered": len(registered),
         "unregistered": unregistered, "skipped": working.skipped,
         "working_images": str(working.images_dir), "masks": working.masks_dir is not None,
@@ -474,6 +497,43 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         "cameras": {int(cid): {"model": c.model.name, "params": [float(p) for p in c.params]}
                     for cid, c in model.cameras.items()},
     }
+
+
+@dataclass
+class _Attempt:
+    model: object | None   # pycolmap.Reconstruction; None: no model (`problem` says why, if known)
+    mapper: str
+    features: dict[str, int]
+    links: dict[str, dict[str, int]]
+    problem: str | None = None
+
+    @property
+    def registered(self) -> int:
+        return self.model.num_reg_images() if self.model is not None else 0
+
+
+def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], prior: SparseModel | None,
+               poses: str, matcher: str, guided: bool, options: SfmOptions, wide: bool, out_dir: Path,
+               steps) -> _Attempt:
+    """Features, matches and the mapped (or triangulated) model in a fresh `database`; `wide`:
+    affine-adapted SIFT and options.wide_baseline_pose_inliers."""
+    database.unlink(missing_ok=True)
+    steps.set_postfix_str("affine SIFT" if wide else "SIFT")
+    extract_features(database, working, plans, options, affine=wide)
+    if matcher == "spatial":
+        _write_pose_priors(database, prior)
+    steps.update()
+    steps.set_postfix_str(f"{matcher} matching")
+    match_features(database, matcher, guided, options)
+    features, links = database_statistics(database)
+    # with given poses, matches only add sparse points (MVS has a fallback)
+    problem = _match_problem(features, links) if poses != "given" else None
+    steps.update()
+    steps.set_postfix_str("triangulation" if poses == "given" else f"{options.mapper} mapping")
+    model, mapper = (None, options.mapper) if problem else map_images(
+        database, working, prior, poses, options, out_dir / "mapping", wide)
+    steps.update()
+    return _Attempt(model, mapper + (", wide baseline" if wide else ""), features, links, problem)
 
 
 def _check_readable(images_dir: Path, working: WorkingImages) -> None:
