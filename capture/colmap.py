@@ -18,11 +18,13 @@ from .pose import Pose
 
 @dataclass
 class Points3D:
-    """Sparse points: xyz (N, 3) float64, rgb (N, 3) uint8, reprojection error (N,)."""
+    """Sparse points: xyz (N, 3) float64, rgb (N, 3) uint8, reprojection error (N,), and
+    observations (M, 2) int64: one row (point index, image id) per image that sees a point."""
 
     xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
     error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    observations: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -127,18 +129,26 @@ def read_images_txt(path: Path, cameras: dict[int, Camera]) -> list[tuple[int, s
 
 
 def read_points3d_txt(path: Path) -> Points3D:
-    xyz, rgb, err = [], [], []
+    xyz, rgb, err, observed_point, observed_image = [], [], [], [], []
     for number, line in _data_lines(path):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#"):
             continue
-        if len(tokens) < 8:
-            raise CaptureError(f"{path}:{number}: expected POINT3D_ID X Y Z R G B ERROR TRACK[]")
+        if len(tokens) < 8 or len(tokens) % 2:
+            raise CaptureError(f"{path}:{number}: expected POINT3D_ID X Y Z R G B ERROR TRACK[] "
+                               "(TRACK as IMAGE_ID POINT2D_IDX pairs)")
         xyz.append(_numbers(path, number, tokens[1:4], ["X", "Y", "Z"]))
         rgb.append(_numbers(path, number, tokens[4:7], ["R", "G", "B"], int))
         err.append(_numbers(path, number, tokens[7:8], ["ERROR"])[0])
+        try:
+            images = [int(token) for token in tokens[8::2]]
+        except ValueError:
+            raise CaptureError(f"{path}:{number}: field TRACK holds an IMAGE_ID that is not an integer") from None
+        observed_point += [len(xyz) - 1] * len(images)
+        observed_image += images
     return Points3D(np.array(xyz, dtype=np.float64).reshape(-1, 3),
-                    np.array(rgb, dtype=np.uint8).reshape(-1, 3), np.array(err, dtype=np.float64))
+                    np.array(rgb, dtype=np.uint8).reshape(-1, 3), np.array(err, dtype=np.float64),
+                    np.stack([np.array(observed_point, np.int64), np.array(observed_image, np.int64)], -1))
 
 
 def read_model(sparse_dir) -> SparseModel:
@@ -158,7 +168,8 @@ def _fmt(values) -> str:
 
 
 def write_model(sparse_dir, model: SparseModel) -> None:
-    """Write cameras.txt, images.txt, points3D.txt (atomically, each). Tracks are not kept."""
+    """Write cameras.txt, images.txt, points3D.txt (atomically, each). Tracks are not kept (they
+    index keypoints, which images.txt does not hold here)."""
     sparse_dir = Path(sparse_dir)
     cams = ["# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]"]
     for cid, cam in sorted(model.cameras.items()):
@@ -205,9 +216,11 @@ def from_pycolmap(reconstruction) -> SparseModel:
                        Pose(T.rotation.matrix(), np.array(T.translation))))
     pts = reconstruction.points3D
     ids = sorted(pts.keys())
+    observations = [(row, e.image_id) for row, i in enumerate(ids) for e in pts[i].track.elements]
     points = Points3D(
         np.array([pts[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3),
         np.array([pts[i].color for i in ids], dtype=np.uint8).reshape(-1, 3),
         np.array([pts[i].error for i in ids], dtype=np.float64),
+        np.array(observations, np.int64).reshape(-1, 2),
     )
     return SparseModel(cameras, images, points)

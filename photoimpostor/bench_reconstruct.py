@@ -175,10 +175,8 @@ def yardstick_plane_sweep(size=(640, 480), planes: int = 96, views: int = 4, win
 
 
 def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
-    import pycolmap
-
     work = _true_pose_work(capture, out / "mvs_work")
-    names = spread_views(pycolmap.Reconstruction(work / "sparse"), views)  # not the run-to-run sparse points
+    names = spread_views(read_model(work / "sparse"), views)  # not the run-to-run sparse points
     truth = read_capture(capture)
     base = MvsOptions()
     settings = {"ours": base, "gray": replace(base, color=False)}
@@ -217,10 +215,8 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
 def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[list[dict], list[dict]]:
     """TSDF voxel counts, then proxy constructions, from the default MVS depth of `views`
     coverage-chosen views at the true poses."""
-    import pycolmap
-
     work = out / "mvs_work"
-    names = spread_views(pycolmap.Reconstruction(work / "sparse"), views)  # not the run-to-run sparse points
+    names = spread_views(read_model(work / "sparse"), views)  # not the run-to-run sparse points
     shutil.rmtree(work / "mvs", ignore_errors=True)
     dense_depth(work, names, MvsOptions(), progress=False)
     t0 = time.perf_counter()

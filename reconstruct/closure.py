@@ -433,11 +433,9 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
     capture folder `capture_root` (its masks/, in the original image geometry); 'estimate' carves a
     uniform backdrop and writes the closed surface's silhouettes; 'auto' is 'given' when the capture
     has every depth view's mask."""
-    import pycolmap
     from tqdm import tqdm
 
-    from capture import artifact_path, read_capture
-    from capture.colmap import camera_from_pycolmap
+    from capture import artifact_path, read_capture, read_model
     from capture.files import contained, read_npy, write_image
 
     from .masks import read_given_mask, silhouette
@@ -451,8 +449,8 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
         raise CaptureError(f"{capture_root or 'the source'}: --masks given needs masks/<stem>.png for every depth view")
     mode = "given" if masks == "given" or (masks == "auto" and have_given) else "estimate"
     capture = read_capture(work)
-    sfm_model = pycolmap.Reconstruction(work / "sfm" / "model")
-    sfm_cameras = {im.name: camera_from_pycolmap(sfm_model.cameras[im.camera_id]) for im in sfm_model.images.values()}
+    sfm_model = read_model(work / "sfm" / "model")
+    sfm_cameras = {name: sfm_model.cameras[cid] for _, name, cid, _ in sfm_model.images}
 
     def given(view):
         # SfM's copy is upright and at its working size (ingest); the capture's own otherwise

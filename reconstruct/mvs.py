@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from capture import CaptureError, artifact_path
+from capture import Camera, CaptureError, Pose, SparseModel, artifact_path
 from capture.files import contained
 
 _DENOMINATOR_EPS = 1e-6   # ZNCC: variance products below this are untextured
@@ -275,118 +275,108 @@ def consistency_votes(depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.nda
     return out_s, out_a
 
 
-def select_neighbours(reconstruction, image_id: int, count: int, min_angle_deg: float = 3.0,
-                      max_angle_deg: float = 60.0) -> list[int]:
-    """The `count` registered images best suited to stereo with `image_id`: most shared sparse points
+def select_neighbours(model: SparseModel, name: str, count: int, min_angle_deg: float = 3.0,
+                      max_angle_deg: float = 60.0) -> list[str]:
+    """The `count` registered images best suited to stereo with image `name`: most shared sparse points
     seen at a triangulation angle in [min_angle_deg, max_angle_deg], weighted up to 10 degrees
     (COLMAP's view selection in spirit); too few of those (sparse tracks from given poses), then the
     images whose optical axes are closest in angle, up to 90 degrees."""
-    image = reconstruction.images[image_id]
-    center = image.projection_center()
+    ids = {n: iid for iid, n, _, _ in model.images}
+    names = {iid: n for n, iid in ids.items()}
+    centers = {iid: pose.center for iid, _, _, pose in model.images}
+    me = ids[name]
+    observations = model.points.observations
+    seen = np.zeros(len(model.points), bool)
+    seen[observations[observations[:, 1] == me, 0]] = True
+    shared = observations[seen[observations[:, 0]] & (observations[:, 1] != me) & np.isin(observations[:, 1], list(names))]
+    xyz = model.points.xyz[shared[:, 0]]
+    to_ref = centers[me] - xyz
+    to_other = np.array([centers[i] for i in shared[:, 1]]).reshape(-1, 3) - xyz
+    cos = (to_ref * to_other).sum(1) / (np.linalg.norm(to_ref, axis=1) * np.linalg.norm(to_other, axis=1))
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    usable = (angle >= min_angle_deg) & (angle <= max_angle_deg)
     scores: dict[int, float] = {}
-    for p2d in image.points2D:
-        if not p2d.has_point3D():
-            continue
-        point = reconstruction.points3D[p2d.point3D_id]
-        to_ref = center - point.xyz
-        for element in point.track.elements:
-            other = element.image_id
-            if other == image_id:
-                continue
-            to_other = reconstruction.images[other].projection_center() - point.xyz
-            cos = to_ref @ to_other / (np.linalg.norm(to_ref) * np.linalg.norm(to_other))
-            angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
-            if min_angle_deg <= angle <= max_angle_deg:
-                scores[other] = scores.get(other, 0.0) + min(1.0, angle / 10.0)
-    chosen = [i for i, _ in sorted(scores.items(), key=lambda kv: -kv[1])[:count]]
+    for other, weight in zip(shared[usable, 1].tolist(), np.minimum(1.0, angle[usable] / 10.0).tolist()):
+        scores[other] = scores.get(other, 0.0) + weight
+    chosen = [i for i, _ in sorted(scores.items(), key=lambda kv: (-kv[1], names[kv[0]]))[:count]]
     if len(chosen) < count:
-        axis = image.cam_from_world().rotation.matrix()[2]
+        axes = {iid: pose.axis for iid, _, _, pose in model.images}
         by_angle = []
-        for other in reconstruction.images.values():
-            if other.image_id == image_id or other.image_id in chosen or not other.has_pose:
+        for other, axis in axes.items():
+            if other == me or other in chosen:
                 continue
-            cos = float(np.clip(axis @ other.cam_from_world().rotation.matrix()[2], -1, 1))
-            angle = np.degrees(np.arccos(cos))
+            angle = float(np.degrees(np.arccos(np.clip(axes[me] @ axis, -1, 1))))
             if min_angle_deg <= angle <= 90.0:
-                by_angle.append((angle, other.image_id))
-        chosen += [i for _, i in sorted(by_angle)[:count - len(chosen)]]
-    return chosen
+                by_angle.append((angle, names[other], other))
+        chosen += [i for _, _, i in sorted(by_angle)[:count - len(chosen)]]
+    return [names[i] for i in chosen]
 
 
-def depth_range(reconstruction, image_id: int) -> tuple[float, float] | None:
+def depth_range(model: SparseModel, name: str) -> tuple[float, float] | None:
     """Near and far depth of the sparse points in the image's view frustum (1st/99th percentile,
     widened). All of them, not only those it observes: with few tracks (given poses, small images)
     its own points can cover a sliver of the object's depth."""
-    image = reconstruction.images[image_id]
-    camera = reconstruction.cameras[image.camera_id]
-    R = image.cam_from_world().rotation.matrix()
-    t = np.asarray(image.cam_from_world().translation)
-    points = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
-    cam = points @ R.T + t
-    K = camera.calibration_matrix()
+    camera, pose = _camera_and_pose(model, name)
+    cam = pose.apply(model.points.xyz)
+    (fx, fy), (cx, cy) = camera.focal, camera.principal_point
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2]
-        v = K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]
+        u = fx * cam[:, 0] / cam[:, 2] + cx
+        v = fy * cam[:, 1] / cam[:, 2] + cy
     inside = (cam[:, 2] > 0) & (u >= 0) & (v >= 0) & (u < camera.width) & (v < camera.height)
     z = cam[inside, 2]
     if len(z) < 3:
-        return _range_from_view_axes(reconstruction, image)
+        return _range_from_view_axes(model, pose)
     near, far = np.percentile(z, [1, 99])
     span = far - near
     return float(max(near - _RANGE_MARGIN * span - 0.05 * near, 0.2 * near)), float(far + _RANGE_MARGIN * span + 0.05 * far)
 
 
-def _range_from_view_axes(reconstruction, image) -> tuple[float, float] | None:
+def _range_from_view_axes(model: SparseModel, pose: Pose) -> tuple[float, float] | None:
     """Without sparse points (given poses, no matches): the point nearest to every optical axis is
     taken as the object's centre, and depths within half its distance either side are swept."""
-    images = [im for im in reconstruction.images.values() if im.has_pose]
-    if len(images) < 2:
+    if len(model.images) < 2:
         return None
     A, b = np.zeros((3, 3)), np.zeros(3)
-    for im in images:
-        axis = im.cam_from_world().rotation.matrix()[2]
-        P = np.eye(3) - np.outer(axis, axis)  # projector orthogonal to the axis
+    for _, _, _, other in model.images:
+        P = np.eye(3) - np.outer(other.axis, other.axis)  # projector orthogonal to the axis
         A += P
-        b += P @ im.projection_center()
+        b += P @ other.center
     if np.linalg.cond(A) > 1e8:  # parallel axes: no common centre
         return None
-    center = np.linalg.solve(A, b)
-    pose = image.cam_from_world()
-    z = float(pose.rotation.matrix()[2] @ center + pose.translation[2])
+    z = float(pose.apply(np.linalg.solve(A, b)[None])[0, 2])
     return (0.5 * z, 1.5 * z) if z > 0 else None
 
 
-def coverage_views(reconstruction, count: int | None) -> list[str]:
+def coverage_views(model: SparseModel, count: int | None) -> list[str]:
     """Names of `count` registered images chosen greedily to cover the sparse points (all if None)."""
     from capture.coverage import choose_views
 
-    images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: im.name)
+    images = sorted(model.images, key=lambda im: im[1])
     if count is None or count >= len(images):
-        return [im.name for im in images]
-    row = {im.image_id: i for i, im in enumerate(images)}
-    point_ids = list(reconstruction.points3D.keys())
-    visibility = np.zeros((len(images), len(point_ids)))
-    for j, pid in enumerate(point_ids):
-        for element in reconstruction.points3D[pid].track.elements:
-            if element.image_id in row:
-                visibility[row[element.image_id], j] = 1.0
+        return [name for _, name, _, _ in images]
+    row = {iid: i for i, (iid, _, _, _) in enumerate(images)}
+    visibility = np.zeros((len(images), len(model.points)))
+    for point, image in model.points.observations:
+        if image in row:
+            visibility[row[image], point] = 1.0
     chosen = choose_views(visibility, count)
     # views no sparse point vouches for (few tracks): spread the rest by viewing direction
-    return [images[i].name for i in sorted(_spread(images, count, chosen))]
+    return [images[i][1] for i in sorted(_spread([pose for *_, pose in images], count, chosen))]
 
 
-def spread_views(reconstruction, count: int) -> list[str]:
+def spread_views(model: SparseModel, count: int) -> list[str]:
     """Names of `count` registered images whose viewing directions are spread farthest apart (greedy
     from the first by name): deterministic, where the sparse points are not (benchmarks at true
     poses, whose triangulation varies from run to run)."""
-    images = sorted((im for im in reconstruction.images.values() if im.has_pose), key=lambda im: im.name)
-    return [images[i].name for i in sorted(_spread(images, min(count, len(images)), []))]
+    images = sorted(model.images, key=lambda im: im[1])
+    chosen = _spread([pose for *_, pose in images], min(count, len(images)), [])
+    return [images[i][1] for i in sorted(chosen)]
 
 
-def _spread(images, count: int, chosen: list[int]) -> list[int]:
-    """`chosen` grown to `count` indices of `images`, each new one the farthest in viewing direction
+def _spread(poses: list[Pose], count: int, chosen: list[int]) -> list[int]:
+    """`chosen` grown to `count` indices of `poses`, each new one the farthest in viewing direction
     from those already chosen."""
-    directions = np.array([-im.cam_from_world().rotation.matrix()[2] for im in images])
+    directions = np.array([-pose.axis for pose in poses])
     chosen = list(chosen)
     while len(chosen) < count:
         if chosen:
@@ -398,9 +388,14 @@ def _spread(images, count: int, chosen: list[int]) -> list[int]:
     return chosen
 
 
-def _geometry(image, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    pose = image.cam_from_world()
-    return camera.calibration_matrix(), pose.rotation.matrix(), np.asarray(pose.translation)
+def _camera_and_pose(model: SparseModel, name: str) -> tuple[Camera, Pose]:
+    return next((model.cameras[cid], pose) for _, n, cid, pose in model.images if n == name)
+
+
+def view_geometry(model: SparseModel, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, R, t) of image `name`, float64: what the sweeps take."""
+    camera, pose = _camera_and_pose(model, name)
+    return camera.K, pose.R, pose.t
 
 
 def photometric_paths(work, name: str) -> tuple[Path, Path]:
@@ -421,17 +416,17 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
     """Depth for each of `names` (registered images of work/sparse, pictures in work/images):
     photometric depth and confidence in work/mvs/ (kept, so an interrupted run resumes per view),
     then the geometric-consistency-filtered depth in work/mvs/filtered/<stem>.npy."""
-    import pycolmap
     from tqdm import tqdm
 
+    from capture import read_model
     from capture.files import read_image, read_npy, write_npy
 
     options = options or MvsOptions()
     device = device or default_device()
     work = Path(work)
-    model = pycolmap.Reconstruction(work / "sparse")
-    by_name = {im.name: im for im in model.images.values() if im.has_pose}
-    missing = [n for n in names if n not in by_name]
+    model = read_model(work / "sparse")
+    cameras = {name: model.cameras[cid] for _, name, cid, _ in model.images}
+    missing = [n for n in names if n not in cameras]
     if missing:
         raise CaptureError(f"{work / 'sparse'}: not registered, no depth possible: {', '.join(missing)}")
     pictures: dict[str, np.ndarray] = {}
@@ -442,16 +437,14 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
             pictures[name] = (pixels[..., :3].astype(np.float32) / 255) if options.color else to_gray(pixels)
         return pictures[name]
 
-    per_view, geometry = {}, {}
+    per_view = {}
+    geometry = {name: view_geometry(model, name) for name in names}
     for name in tqdm(names, desc="depth", unit="view", disable=not progress):
-        image = by_name[name]
-        camera = model.cameras[image.camera_id]
-        geometry[name] = _geometry(image, camera)
+        camera = cameras[name]
         raw, conf = photometric_paths(work, name)
-        neighbours = select_neighbours(model, image.image_id, options.neighbours)
-        span = depth_range(model, image.image_id)
-        info = {"neighbours": [model.images[i].name for i in neighbours],
-                "depth_range": list(span) if span else None}
+        neighbours = select_neighbours(model, name, options.neighbours)
+        span = depth_range(model, name)
+        info = {"neighbours": neighbours, "depth_range": list(span) if span else None}
         if raw.is_file() and conf.is_file():
             per_view[name] = info
             continue
@@ -460,8 +453,7 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
             info["skipped"] = "too few neighbour views or sparse points"
         else:
             K, R, t = geometry[name]
-            others = [(load(model.images[i].name),) + _geometry(model.images[i], model.cameras[model.images[i].camera_id])
-                      for i in neighbours]
+            others = [(load(other),) + view_geometry(model, other) for other in neighbours]
             t0 = time.perf_counter()
             usable = replace(options, best_of=min(options.best_of, len(others)))
             depth, confidence = plane_sweep(load(name), K, R, t, others, span[0], span[1], usable, device)
@@ -470,9 +462,7 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
         write_npy(conf, confidence)
         per_view[name] = info
 
-    raw_depth = {n: read_npy(photometric_paths(work, n)[0], (model.cameras[by_name[n].camera_id].height,
-                                                             model.cameras[by_name[n].camera_id].width))
-                 for n in names}
+    raw_depth = {n: read_npy(photometric_paths(work, n)[0], (cameras[n].height, cameras[n].width)) for n in names}
     for name in tqdm(names, desc="depth: consistency", unit="view", disable=not progress):
         K, R, t = geometry[name]
         axis = R[2]

@@ -151,10 +151,7 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
                         lambda: undistort(work / "sfm" / "images", work / "sfm" / "model", work, progress,
                                           options.dense_max_size))
 
-    import pycolmap
-
-    model = pycolmap.Reconstruction(work / "sparse")
-    names = coverage_views(model, options.depth_views)
+    names = coverage_views(read_model(work / "sparse"), options.depth_views)
     depth_outputs = [filtered_depth_path(work, n) for n in names]
     key, _ = report.run("depth", depth_settings(names, options.mvs), key, depth_outputs,
                         lambda: depth_stage(work, names, options.mvs, key, progress))

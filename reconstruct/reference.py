@@ -162,12 +162,12 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
                     progress: bool = True) -> dict:
     """Stage entry: work/depth/<stem>.npy and work/normals/<stem>.npy for `names` and work/mesh/surface.ply,
     from work/mesh/closed.ply, work/masks/, and the pictures and cameras of work/images and work/sparse."""
-    import pycolmap
     from tqdm import tqdm
 
+    from capture import read_model
     from capture.files import read_image, write_npy
 
-    from .mvs import MvsOptions, _geometry, refine_around, select_neighbours
+    from .mvs import MvsOptions, refine_around, select_neighbours, view_geometry
 
     options = options or ReferenceOptions()
     mvs = mvs or MvsOptions()
@@ -176,8 +176,7 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
     if not closed_path.is_file():
         raise CaptureError(f"{closed_path}: not found (the closure stage writes it)")
     surface = outward(read_mesh(closed_path)).with_normals()
-    model = pycolmap.Reconstruction(work / "sparse")
-    by_name = {im.name: im for im in model.images.values() if im.has_pose}
+    model = read_model(work / "sparse")   # with the sparse points' tracks, for the neighbours
     capture = read_capture(work)
     pictures, masks = {}, {}
 
@@ -193,26 +192,24 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
         return masks[name]
 
     def neighbours_of(name):  # the same in every pass, and not cheap (pairs ranked by their shared points)
-        if name not in neighbour_ids:
-            neighbour_ids[name] = select_neighbours(model, by_name[name].image_id, mvs.neighbours)
-        return neighbour_ids[name]
+        if name not in neighbour_names:
+            neighbour_names[name] = select_neighbours(model, name, mvs.neighbours)
+        return neighbour_names[name]
 
     settings = MvsOptions(**{**asdict(mvs), "min_ncc": options.min_ncc})
-    per_view, snaps, neighbour_ids = {}, [], {}
+    per_view, snaps, neighbour_names = {}, [], {}
     for sweep in range(options.passes):
         depths = {}
         label = "reference depth" + (f" (pass {sweep + 1}/{options.passes})" if options.passes > 1 else "")
         for name in tqdm(names, desc=label, unit="view", disable=not progress):
-            image = by_name[name]
             depth, normals = surface_depth(surface, capture[name].camera, capture[name].pose)
             if mask(name) is not None:
                 depth, normals = fit_to_mask(depth, normals, mask(name))
             neighbours = neighbours_of(name)
             refined_fraction = 0.0
             if len(neighbours) >= 2:
-                K, R, t = _geometry(image, model.cameras[image.camera_id])
-                others = [(picture(model.images[i].name),) + _geometry(model.images[i], model.cameras[model.images[i].camera_id])
-                          for i in neighbours]
+                K, R, t = view_geometry(model, name)
+                others = [(picture(other),) + view_geometry(model, other) for other in neighbours]
                 usable = MvsOptions(**{**asdict(settings), "best_of": min(settings.best_of, len(others))})
                 refined, _ = refine_around(picture(name), K, R, t, others, depth, options.span, options.steps, usable)
                 depth = smoothed_offsets(depth, refined, options.window)

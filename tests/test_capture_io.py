@@ -64,6 +64,13 @@ def test_pycolmap_written_model_reads_back(tmp_path, rng):
     assert [name for _, name, _, _ in model.images] == capture.names
 
 
+def test_sparse_point_tracks_are_read_as_observations(written):
+    _replace_line(written / "sparse/points3D.txt", 0, "1 0.1 0.2 0.3 10 20 30 0.5 1 0 2 5")
+    _replace_line(written / "sparse/points3D.txt", 2, "3 0.1 0.2 0.3 10 20 30 0.5 2 7")
+    points = read_model(written / "sparse").points
+    np.testing.assert_array_equal(points.observations, [[0, 1], [0, 2], [2, 2]])
+
+
 @pytest.fixture
 def written(tmp_path, rng):
     write_capture(make_capture(rng, n=2), tmp_path)
@@ -86,6 +93,8 @@ def _replace_line(path, index, text):
     (lambda p: _replace_line(p / "sparse/cameras.txt", 0, "1 PINHOLE 32 24 40 41"), r"cameras.txt:\d+: model PINHOLE takes 4"),
     (lambda p: _replace_line(p / "sparse/cameras.txt", 0, "1 FISHEYE 32 24 40 41"), r"cameras.txt:\d+: field MODEL"),
     (lambda p: (p / "sparse/cameras.txt").unlink(), r"cameras.txt: file not found"),
+    (lambda p: _replace_line(p / "sparse/points3D.txt", 0, "1 0 0 0 1 2 3 0.5 one 0"), r"points3D.txt:\d+: field TRACK"),
+    (lambda p: _replace_line(p / "sparse/points3D.txt", 0, "1 0 0 0 1 2 3 0.5 1"), r"points3D.txt:\d+: expected POINT3D_ID"),
     (lambda p: (p / "images/sub/img_1.png").unlink(), r"img_1.png: image file not found"),
     (lambda p: (p / "images/sub/img_1.png").write_bytes(b"\x89PNG garbage"), r"img_1.png: unreadable or corrupt"),
     (lambda p: write_npy(p / "depth/sub/img_0.npy", np.zeros((5, 5), np.float32)),
