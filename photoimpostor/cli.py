@@ -96,14 +96,15 @@ def _synth_settings(args):
         background=args.background)
 
 
-def add_synth(sub, common) -> None:
-    p = sub.add_parser("synth", parents=[common], help="render a procedural or given scene with exact ground truth into a capture folder",
-                       description="Render a scene at a camera layout (or at the cameras of a COLMAP model) into a "
-                                   "capture folder: images/, sparse/ (COLMAP text), depth/, normals/, masks/, gt/. "
-                                   "Deterministic for a seed; re-running with the same settings resumes.")
+def add_synth(p: argparse.ArgumentParser) -> None:
+    """render a procedural or given scene with exact ground truth into a capture folder
+
+    Render a scene at a camera layout (or at the cameras of a COLMAP model) into a capture
+    folder: images/, sparse/ (COLMAP text), depth/, normals/, masks/, gt/. Deterministic for a
+    seed; re-running with the same settings resumes.
+    """
     _add_synth_options(p)
     p.add_argument("--out", required=True, help="output capture folder")
-    p.set_defaults(func=cmd_synth)
 
 
 def cmd_synth(args) -> int:
@@ -115,13 +116,15 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def add_bake(sub, common) -> None:
+def add_bake(p: argparse.ArgumentParser) -> None:
+    """bake a capture into an impostor bundle (reference views + proxy LODs)
+
+    Bake SOURCE (a synthetic capture folder with gt/) into BUNDLE: reference views (all, a
+    count, or a coverage fraction chosen greedily), Open3D-simplified proxy LODs with their
+    measured error, and conservative shells for `refine`.
+    """
     from impostor.bake import DEFAULT_PROXY_FACES
 
-    p = sub.add_parser("bake", parents=[common], help="bake a capture into an impostor bundle (reference views + proxy LODs)",
-                       description="Bake SOURCE (a synthetic capture folder with gt/) into BUNDLE: reference views "
-                                   "(all, a count, or a coverage fraction chosen greedily), Open3D-simplified proxy "
-                                   "LODs with their measured error, and conservative shells for `refine`.")
     p.add_argument("source", help="capture folder (from `photoimpostor synth`)")
     p.add_argument("--out", required=True, help="bundle folder to write")
     p.add_argument("--proxy-faces", type=int, nargs="+", default=list(DEFAULT_PROXY_FACES),
@@ -131,7 +134,6 @@ def add_bake(sub, common) -> None:
     pick.add_argument("--coverage", type=float, help="take views until this fraction of the surface is covered")
     p.add_argument("--no-source-mesh", action="store_true",
                    help="leave the source mesh out (it is only the `mesh` baseline's; the impostor never reads it)")
-    p.set_defaults(func=cmd_bake)
 
 
 def cmd_bake(args) -> int:
@@ -160,13 +162,15 @@ def _render_options(args):
                          vdtm_weights=args.vdtm_weights)
 
 
-def add_render(sub, common) -> None:
+def add_render(p: argparse.ArgumentParser) -> None:
+    """render a bundle at the cameras of a COLMAP model (PNG + depth .npy)
+
+    Render BUNDLE at every camera of a COLMAP text model; writes a capture folder (images/,
+    depth/, masks/, sparse/) named after the model's images.
+    """
     from impostor.methods import METHODS, RenderOptions
 
     defaults = RenderOptions()
-    p = sub.add_parser("render", parents=[common], help="render a bundle at the cameras of a COLMAP model (PNG + depth .npy)",
-                       description="Render BUNDLE at every camera of a COLMAP text model; writes a capture folder "
-                                   "(images/, depth/, masks/, sparse/) named after the model's images.")
     p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--cameras", metavar="SPARSE_DIR", help="COLMAP text model with the cameras")
@@ -187,7 +191,6 @@ def add_render(sub, common) -> None:
     p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")
     p.add_argument("--debug", action="store_true", help="also write source-view colorings (and error heatmaps "
                                                         "with --gt) to OUT/debug/")
-    p.set_defaults(func=cmd_render)
 
 
 def cmd_render(args) -> int:
@@ -229,19 +232,17 @@ def _load_scene(source, quiet: bool):
     return load_scene(source, progress=not quiet)
 
 
-_VIEWABLE = ("a bundle, a `run` output, a reconstruct WORK folder or a capture (the last two baked in memory "
-             "with the defaults)")
+def add_view(p: argparse.ArgumentParser) -> None:
+    """the interactive window on a bundle, run output, WORK folder or capture
 
-
-def add_view(sub, common) -> None:
+    Open a window on SOURCE, a bundle, a `run` output, a reconstruct WORK folder or a capture
+    (the last two baked in memory with the defaults). Orbit, pan and zoom with the mouse; switch
+    method, LOD and K, snap to reference and held-out cameras, compare with their images,
+    relight, record and play camera paths: press h in the window for the keys. --script drives
+    the window without a person.
+    """
     from impostor.methods import METHODS
 
-    p = sub.add_parser("view", parents=[common], help="the interactive window on a bundle, run output, WORK folder "
-                                                    "or capture",
-                       description=f"Open a window on SOURCE, {_VIEWABLE}. Orbit, pan and zoom with the mouse; "
-                                   "switch method, LOD and K, snap to reference and held-out cameras, compare "
-                                   "with their images, relight, record and play camera paths: press h in the "
-                                   "window for the keys. --script drives the window without a person.")
     p.add_argument("source", help="folder to look at")
     p.add_argument("--size", type=_size, default=(960, 720), help="window size (default: 960x720)")
     p.add_argument("--method", choices=METHODS, help="renderer to start with (default: perpixel)")
@@ -254,7 +255,6 @@ def add_view(sub, common) -> None:
                                                          "sparse/, in the bundle's frame) with b / n")
     p.add_argument("--record", metavar="FILE", help="keyframes added with space are saved to this camera path file")
     p.add_argument("--path", metavar="FILE", help="a camera path to play with enter")
-    p.set_defaults(func=cmd_view)
 
 
 def cmd_view(args) -> int:
@@ -279,20 +279,21 @@ def cmd_view(args) -> int:
     return 0
 
 
-def add_turntable(sub, common) -> None:
+def add_turntable(p: argparse.ArgumentParser) -> None:
+    """an orbit (or a camera path) rendered headless to MP4, GIF or PNG frames
+
+    Render SOURCE, a bundle, a `run` output, a reconstruct WORK folder or a capture (the last
+    two baked in memory with the defaults), along a closed orbit around its up axis (or a camera
+    path recorded in `view`) with a progress bar.
+    """
     from impostor.methods import METHODS
 
-    p = sub.add_parser("turntable", parents=[common], help="an orbit (or a camera path) rendered headless to "
-                                                         "MP4, GIF or PNG frames",
-                       description=f"Render SOURCE, {_VIEWABLE}, along a closed orbit around its up axis (or "
-                                   "a camera path recorded in `view`) with a progress bar.")
     p.add_argument("source", help="folder to render")
     p.add_argument("--out", required=True, help="FILE.mp4, FILE.gif or a folder for frame_NNNN.png")
     p.add_argument("--frames", type=int, default=60, help="frames (default: %(default)s)")
     p.add_argument("--size", type=_size, default=(480, 360), help="frame size (default: 480x360)")
     p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
     p.add_argument("--path", metavar="FILE", help="camera path file instead of the orbit")
-    p.set_defaults(func=cmd_turntable)
 
 
 def cmd_turntable(args) -> int:
@@ -374,21 +375,20 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                         "depth (default: %(default)s; 1 is fastest)")
 
 
-def add_reconstruct(sub, common) -> None:
-    p = sub.add_parser("reconstruct", parents=[common], help="photos or a capture -> calibrated, undistorted views, "
-                                                           "depth maps, dense mesh and proxy LODs (a WORK folder)",
-                       description="Stages: SfM (pycolmap: SIFT, matching, mapping or triangulation from given "
-                                   "poses, refinement), undistortion, plane-sweep MVS depth per view (torch), a "
-                                   "closed surface carved from the depth maps and masks (given or estimated), "
-                                   "reference depth refined around it and the surface snapped onto that depth, TSDF "
-                                   "fusion (Open3D), watertight proxy LODs of the snapped surface. "
-                                   "Writes WORK/sparse, images, masks, depth, normals, mesh/closed.ply, "
-                                   "mesh/surface.ply, mesh/dense.ply, proxy/*.ply and report.json; re-running skips stages that are "
-                                   "up to date.")
+def add_reconstruct(p: argparse.ArgumentParser) -> None:
+    """photos or a capture -> calibrated, undistorted views, depth maps, dense mesh and proxy LODs (a WORK folder)
+
+    Stages: SfM (pycolmap: SIFT, matching, mapping or triangulation from given poses,
+    refinement), undistortion, plane-sweep MVS depth per view (torch), a closed surface carved
+    from the depth maps and masks (given or estimated), reference depth refined around it and
+    the surface snapped onto that depth, TSDF fusion (Open3D), watertight proxy LODs of the
+    snapped surface. Writes WORK/sparse, images, masks, depth, normals, mesh/closed.ply,
+    mesh/surface.ply, mesh/dense.ply, proxy/*.ply and report.json; re-running skips stages that
+    are up to date.
+    """
     p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of images")
     p.add_argument("--out", required=True, metavar="WORK", help="WORK folder to write (or resume)")
     _add_reconstruct_options(p)
-    p.set_defaults(func=cmd_reconstruct)
 
 
 def cmd_reconstruct(args) -> int:
@@ -412,14 +412,15 @@ def cmd_reconstruct(args) -> int:
     return 0
 
 
-def add_evaluate(sub, common) -> None:
-    p = sub.add_parser("evaluate", parents=[common], help="a reconstruction (or a COLMAP model) against ground truth",
-                       description="Poses: registered count, relative rotation and translation-direction errors over "
-                                   "all image pairs (degrees, median and max), ATE after a similarity alignment. "
-                                   "For a WORK folder against a synthetic capture also depth (median absolute "
-                                   "relative error, valid and within-1%% fractions of object pixels) and dense mesh "
-                                   "and proxy accuracy, completeness and Chamfer distance (fractions of the GT "
-                                   "bounding-box diagonal). Images are matched by name.")
+def add_evaluate(p: argparse.ArgumentParser) -> None:
+    """a reconstruction (or a COLMAP model) against ground truth
+
+    Poses: registered count, relative rotation and translation-direction errors over all image
+    pairs (degrees, median and max), ATE after a similarity alignment. For a WORK folder against
+    a synthetic capture also depth (median absolute relative error, valid and within-1%
+    fractions of object pixels) and dense mesh and proxy accuracy, completeness and Chamfer
+    distance (fractions of the GT bounding-box diagonal). Images are matched by name.
+    """
     p.add_argument("estimate", help="WORK folder from `photoimpostor reconstruct`, or a COLMAP text model folder")
     truth = p.add_mutually_exclusive_group(required=True)
     truth.add_argument("--truth", help="capture folder, COLMAP text model folder, or a Middlebury *_par.txt")
@@ -427,7 +428,6 @@ def add_evaluate(sub, common) -> None:
                        help="virtual rephotography: bake without each of K photos spread over the capture, render "
                             "at its pose, compare with it inside its mask (PSNR, SSIM, IoU per method)")
     p.add_argument("--json", help="also write the figures to this JSON file")
-    p.set_defaults(func=cmd_evaluate)
 
 
 def cmd_evaluate(args) -> int:
@@ -482,15 +482,16 @@ def _leave_one_out(args) -> int:
     return 0
 
 
-def add_run(sub, common) -> None:
+def add_run(p: argparse.ArgumentParser) -> None:
+    """photos or a capture -> impostor, in one resumable command: reconstruct, bake, held-out renders, report
+
+    reconstruct SOURCE into OUT (its WORK layout: OUT/sparse is the final COLMAP model), bake
+    OUT/bundle, render held-out views with every method (new cameras of a synthetic capture,
+    against its re-rendered ground truth; or leave-one-out photos), and write OUT/report/
+    (report.md, report.json, images, plots).
+    """
     from .run import DEFAULT_FOLDS, DEFAULT_HELD_OUT
 
-    p = sub.add_parser("run", parents=[common], help="photos or a capture -> impostor, in one resumable command: "
-                                                   "reconstruct, bake, held-out renders, report",
-                       description="reconstruct SOURCE into OUT (its WORK layout: OUT/sparse is the final COLMAP "
-                                   "model), bake OUT/bundle, render held-out views with every method (new cameras "
-                                   "of a synthetic capture, against its re-rendered ground truth; or leave-one-out "
-                                   "photos), and write OUT/report/ (report.md, report.json, images, plots).")
     p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of photos")
     p.add_argument("--out", required=True, help="output folder (created, or resumed)")
     p.add_argument("--held-out", type=int, default=DEFAULT_HELD_OUT,
@@ -498,7 +499,6 @@ def add_run(sub, common) -> None:
     p.add_argument("--folds", type=int, default=DEFAULT_FOLDS,
                    help="leave-one-out photos rendered for a real capture (default: %(default)s; 0: none)")
     _add_reconstruct_options(p)
-    p.set_defaults(func=cmd_run)
 
 
 def cmd_run(args) -> int:
@@ -514,21 +514,21 @@ def cmd_run(args) -> int:
     return 0
 
 
-def add_bench(sub, common) -> None:
+def add_bench(p: argparse.ArgumentParser) -> None:
+    """benchmarks of every stage: time against error, baselines side by side (bench.json, bench.md, Pareto plots)
+
+    Run the benchmarks named (default: all): reconstruct (SfM with COLMAP's defaults beside
+    ours, MVS with the naive sweep yardstick, fusion, proxies), impostor (every renderer over
+    LODs, K and views; bundle storage) and end-to-end (photos -> impostor PSNR over the number
+    of depth views). Writes OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and
+    OUT/<name>/.
+    """
     from .bench import BENCHMARKS
 
-    p = sub.add_parser("bench", parents=[common], help="benchmarks of every stage: time against error, baselines "
-                                                      "side by side (bench.json, bench.md, Pareto plots)",
-                       description="Run the benchmarks named (default: all): reconstruct (SfM with COLMAP's "
-                                   "defaults beside ours, MVS with the naive sweep yardstick, fusion, proxies), "
-                                   "impostor (every renderer over LODs, K and views; bundle storage) and "
-                                   "end-to-end (photos -> impostor PSNR over the number of depth views). Writes "
-                                   "OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and OUT/<name>/.")
     p.add_argument("what", nargs="*", metavar="WHAT",
                    help=f"any of {', '.join(BENCHMARKS)} (default: all)")
     p.add_argument("--out", default="runs/bench", help="output folder (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="small sizes and fewer settings (4 to 7 minutes on 2 cores)")
-    p.set_defaults(func=cmd_bench)
 
 
 def cmd_bench(args) -> int:
@@ -538,16 +538,16 @@ def cmd_bench(args) -> int:
     return 0
 
 
-def add_demo(sub, common) -> None:
-    p = sub.add_parser("demo", parents=[common], help="the built-in default run on a synthetic scene: synth, bake, "
-                                                    "reconstruct, render, compare",
-                       description="Generate the default synthetic capture (with a ground-truth summary), then "
-                                   "`photoimpostor run` on it: reconstruct (calibrated poses), bake, render 8 held-out "
-                                   "cameras with every method and compare them with the ground truth there, beside "
-                                   "a bundle baked from the capture's exact depth; report in OUT/run/report/.")
+def add_demo(p: argparse.ArgumentParser) -> None:
+    """the built-in default run on a synthetic scene: synth, bake, reconstruct, render, compare
+
+    Generate the default synthetic capture (with a ground-truth summary), then `photoimpostor
+    run` on it: reconstruct (calibrated poses), bake, render 8 held-out cameras with every
+    method and compare them with the ground truth there, beside a bundle baked from the
+    capture's exact depth; report in OUT/run/report/.
+    """
     _add_synth_options(p)
     p.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
-    p.set_defaults(func=cmd_demo)
 
 
 def cmd_demo(args) -> int:
@@ -578,9 +578,16 @@ def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     sub = parser.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
-    for add in (add_synth, add_bake, add_render, add_reconstruct, add_run, add_evaluate, add_bench, add_view,
-                add_turntable, add_demo):
-        add(sub, common)
+    for add, handler in ((add_synth, cmd_synth), (add_bake, cmd_bake), (add_render, cmd_render),
+                         (add_reconstruct, cmd_reconstruct), (add_run, cmd_run), (add_evaluate, cmd_evaluate),
+                         (add_bench, cmd_bench), (add_view, cmd_view), (add_turntable, cmd_turntable),
+                         (add_demo, cmd_demo)):
+        # each add_<name>'s docstring is its subcommand's help (first line) and description (the rest)
+        summary, _, description = add.__doc__.partition("\n\n")
+        p = sub.add_parser(add.__name__.removeprefix("add_"), parents=[common], help=summary.strip(),
+                           description=" ".join(description.split()))
+        add(p)
+        p.set_defaults(func=handler)
     return parser
 
 
