@@ -32,6 +32,7 @@ from .encoding import (decode_depth, decode_field, decode_normals, depth_quantiz
 FORMAT = "photoimpostor-bundle"
 FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
+TUNED = "tuned.json"
 SOURCE_MESH = "source_mesh.ply"  # the surface the bundle was baked from (the `mesh` baseline), in the bundle
 
 
@@ -94,6 +95,8 @@ class Bundle:
     radius: float = 1.0
     provenance: dict = field(default_factory=dict)
     root: Path | None = None
+    # render options measured best for this bundle, per method (TUNED; photoimpostor.tune)
+    tuned: dict[str, dict] = field(default_factory=dict)
 
     def proxy(self, faces: int | None = None) -> Proxy:
         """The LOD with `faces` triangles (default: the largest)."""
@@ -324,4 +327,43 @@ def read_bundle(root) -> Bundle:
     if level is not None and len(ViewSphere.octahedron(level).vertices) != len(views):
         raise CaptureError(f"{mpath}: view_sphere level {level} does not match {len(views)} views")
     sphere = m.entry("bounding_sphere")
-    return Bundle(views, proxies, level, sphere.vector("center", 3), sphere.positive("radius"), provenance, root)
+    return Bundle(views, proxies, level, sphere.vector("center", 3), sphere.positive("radius"), provenance, root,
+                  read_tuned(root))
+
+
+def manifest_digest(root) -> str:
+    import hashlib
+
+    return hashlib.sha256((Path(root) / MANIFEST).read_bytes()).hexdigest()
+
+
+def read_tuned(root) -> dict[str, dict]:
+    """The render options of root/TUNED, per method, if that file was measured on this very manifest
+    (a bundle baked again since has other views or proxies: the file no longer applies)."""
+    from .methods import METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions
+
+    path = Path(root) / TUNED
+    if not path.is_file():
+        return {}
+    e = _Entry(read_json(path), str(path))
+    if e.value.get("manifest_sha256") != manifest_digest(root):
+        return {}
+    tuned = {}
+    for method, values in e.entry("render_options").value.items():
+        where = f"{path}: render_options.{method}"
+        if method not in METHODS or not isinstance(values, dict):
+            raise CaptureError(f"{where}: expected an object of options for one of {', '.join(METHODS)}")
+        unknown = sorted(set(values) - set(RECONSTRUCTION_DEFAULTS))
+        if unknown:
+            raise CaptureError(f"{where}: {', '.join(unknown)} cannot be tuned (only {', '.join(RECONSTRUCTION_DEFAULTS)})")
+        for key, value in values.items():
+            want = type(RECONSTRUCTION_DEFAULTS[key])
+            if isinstance(value, bool) != (want is bool) or not isinstance(value, (int, float)) or (
+                    want is int and not isinstance(value, int)):
+                raise CaptureError(f"{where}.{key}: must be {want.__name__}, got {value!r}")
+        try:
+            RenderOptions(**values)
+        except ValueError as err:
+            raise CaptureError(f"{where}: {err}") from None
+        tuned[method] = dict(values)
+    return tuned

@@ -35,7 +35,7 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
         raise ValueError("render cameras must be pinhole (undistorted)")
     if backend not in BACKENDS:
         raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
-    options = resolved(bundle, options)
+    options = resolved(bundle, options, method)
     if not is_centred(bundle):
         pose, bundle = shifted(pose, np.asarray(bundle.center, dtype=np.float64)), centred(bundle)
     if options.supersample > 1:
@@ -68,9 +68,11 @@ def from_reconstruction(bundle: Bundle) -> bool:
     return (bundle.provenance.get("shading") or {}).get("source") == "photographs"  # as bake marks a WORK folder's
 
 
-def resolved(bundle: Bundle, options: RenderOptions) -> RenderOptions:
-    """`options` with what it left None taken from the defaults for this kind of bundle."""
+def resolved(bundle: Bundle, options: RenderOptions, method: str | None = None) -> RenderOptions:
+    """`options` with what it left None taken from what was measured best for `method` on this bundle
+    (bundle.tuned), else from the defaults for this kind of bundle."""
     defaults = RECONSTRUCTION_DEFAULTS if from_reconstruction(bundle) else EXACT_DEPTH_DEFAULTS
+    defaults = {**defaults, **bundle.tuned.get(method, {})}
     missing = {k: v for k, v in defaults.items() if getattr(options, k) is None}
     return replace(options, **missing) if missing else options
 

@@ -207,8 +207,10 @@ def selection_ceiling(bundle, case: Case, depth: np.ndarray) -> dict:
     return {"psnr_interior": float(10 * np.log10(1 / max(mse, 1e-12))), "covered": float(covered.mean())}
 
 
-def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple[list[Case], list[dict], dict]:
-    """Virtual rephotography: for each of `folds` reference photos spread over the capture, a bundle
+def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: int = 0
+                        ) -> tuple[list[Case], list[dict], dict]:
+    """Virtual rephotography: for each of `folds` reference photos spread over the capture (from the
+    `first`-th on in the spread order), a bundle
     baked from `work` without it and without its near-duplicates (no depth map, no colour of them) is
     rendered at its calibrated pose and
     compared with the undistorted photo inside its mask. The closed surface, the proxies and the other
@@ -227,9 +229,10 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False) -> tuple
     references = sorted((v for v in capture if v.has("depth")), key=lambda v: v.name)
     if len(references) < 3:
         raise ValueError(f"--leave-one-out needs at least 3 reference views in {work}, found {len(references)}")
-    if not 1 <= folds < len(references):
-        raise ValueError(f"--leave-one-out must be between 1 and {len(references) - 1} here, got {folds}")
-    picked = spread_views(np.array([v.pose.center for v in references]), folds)
+    if not 1 <= folds < len(references) - first:
+        raise ValueError(f"--leave-one-out must be between 1 and {len(references) - 1 - first} here, got {folds}"
+                         + (f" (folds from the {first + 1}th photo of the spread order on)" if first else ""))
+    picked = spread_views(np.array([v.pose.center for v in references]), first + folds)[first:]
     poses = [v.pose for v in references]
     cases, per_fold, also_left_out, ceilings = [], [], {}, {}
     for i in tqdm(picked, desc="leave-one-out", unit="fold", disable=not progress):

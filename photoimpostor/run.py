@@ -36,12 +36,14 @@ class RunOptions:
 
 def render_rows(bundle, methods) -> list[tuple[str, object]]:
     """(method, RenderOptions) to judge a bundle by: perpixel, vdtm and mesh on the largest proxy, refine
-    on the next one (its march makes up for the proxy: `bench impostor` measured it best at 2k)."""
+    on the next one (its march makes up for the proxy: `bench impostor` measured it best at 2k), with
+    the options tuned for the bundle stated (so that leave-one-out bundles, baked without them, use them)."""
     from impostor.methods import RenderOptions
 
     faces = sorted(p.faces for p in bundle.proxies)
     largest, second = faces[-1], faces[-2] if len(faces) > 1 else faces[-1]
-    return [(m, RenderOptions(proxy_faces=second if m == "refine" else largest)) for m in methods]
+    return [(m, RenderOptions(proxy_faces=second if m == "refine" else largest, **bundle.tuned.get(m, {})))
+            for m in methods]
 
 
 def _bake_if_stale(out: Path, progress: bool):
@@ -59,6 +61,17 @@ def _bake_if_stale(out: Path, progress: bool):
     return bundle, False
 
 
+def _tune_if_stale(out: Path, bundle, progress: bool) -> dict:
+    """The render options measured for OUT/bundle (photoimpostor.tune), unless measured on it already."""
+    from impostor.bundle import TUNED
+
+    from .tune import tune
+
+    if bundle.tuned:  # read_bundle keeps a TUNED file only if it was measured on this manifest
+        return {"reused": True, **{k: v for k, v in read_json(out / "bundle" / TUNED).items() if k != "manifest_sha256"}}
+    return tune(out, bundle, progress)
+
+
 def run(source, out, options: RunOptions | None = None, progress: bool = True) -> dict:
     """Reconstruct `source` into `out`, bake, render held-out views, write out/report/."""
     from impostor.bake import bake
@@ -71,6 +84,9 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True) -
     t_bake = time.perf_counter()
     bundle, reused = _bake_if_stale(out, progress)
     bake_s = time.perf_counter() - t_bake
+    t_tune = time.perf_counter()
+    tuning = _tune_if_stale(out, bundle, progress)
+    tune_s = time.perf_counter() - t_tune
     t_held = time.perf_counter()
     synthetic = (source / "gt" / "mesh.ply").is_file()
     rows = render_rows(bundle, options.methods)
@@ -97,7 +113,8 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True) -
                           "reused": reused, "exposure_gains": bundle.provenance.get("exposure_gains"),
                           "left_out_for_image_size": bundle.provenance.get("left_out_for_image_size", [])},
                "stages_s": {k: v.get("wall_s") for k, v in recon["stages"].items()},
-               "bake_s": round(bake_s, 3), "held_out_s": round(held_s, 3),
+               "bake_s": round(bake_s, 3), "tune_s": round(tune_s, 3), "tuning": tuning,
+               "held_out_s": round(held_s, 3),
                "wall_s": round(time.perf_counter() - t0, 3),
                "held_out": {name: results for name, results, _, _ in sections}}
     write_report(out / "report", summary, recon, sections)
@@ -151,8 +168,16 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     if gains:
         g = np.array(list(gains.values()))
         lines.append(f"- exposure gains (per view, per channel): {g.min():.3f} .. {g.max():.3f}")
+    tuning = summary.get("tuning") or {}
+    if "skipped" in tuning:
+        lines.append(f"- render options: the defaults (not tuned: {tuning['skipped']})")
+    elif tuning:
+        lines.append(f"- render options tuned by leave-one-out of {', '.join(tuning['folds'])} (photoimpostor.tune): "
+                     + "; ".join(f"{m['method']} {m['setting']}: union {m['psnr_union']:.2f} dB" for m in tuning["measured"])
+                     + "; kept " + "; ".join(f"{method} {setting}" for method, setting in tuning["chosen"].items()))
     lines.append("- time: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["stages_s"].items() if v is not None)
-                 + f", bake {summary['bake_s']:.1f} s, held-out renders {summary['held_out_s']:.1f} s; "
+                 + f", bake {summary['bake_s']:.1f} s, tuning {summary['tune_s']:.1f} s, "
+                   f"held-out renders {summary['held_out_s']:.1f} s; "
                    f"total this run {summary['wall_s']:.1f} s")
     fig, ax = plt.subplots(figsize=(7, 4))
     for index, (name, results, images, cases) in enumerate(sections):

@@ -83,12 +83,20 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
                                                                       "exact depth (the synthetic capture's own)"}
     md = (tmp_path / "run" / "report" / "report.md").read_text()
     assert "| perpixel |" in md and "comparison_0.png" in md and (tmp_path / "run" / "report" / "comparison_0.png").is_file()
+    # render options measured on the bundle by leave-one-out, kept in it, and stated in the report
+    from impostor.bundle import read_bundle
+    from photoimpostor.tune import GRID
+
+    tuning = report["tuning"]
+    assert tuning["chosen"]["refine"] in GRID["refine"] and len(tuning["measured"]) == len(GRID["refine"])
+    assert read_bundle(tmp_path / "run" / "bundle").tuned == tuning["chosen"] and "render options tuned" in md
     # leave-one-out on the run's output: bundles without each photo, judged against it
     out = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "1", "--json", str(tmp_path / "loo.json")).stdout
     loo = json.loads((tmp_path / "loo.json").read_text())
     assert len(loo["views"]) == 1 and {r["method"] for r in loo["results"]} == {"vdtm", "perpixel", "refine", "mesh"}
     assert all(np.isfinite(r["psnr_interior"]) and 0 < r["iou"] <= 1 for r in loo["results"])
     assert "leave-one-out" in out
+    assert not set(loo["views"]) & set(tuning["folds"])  # tuned on other photos than those scored
     for view in loo["views"]:
         manifest = json.loads((tmp_path / "run" / "leave_one_out" / view.replace(".png", "") / "manifest.json").read_text())
         assert view not in [v["name"] for v in manifest["views"]]  # the photo judged is not in its bundle

@@ -379,6 +379,38 @@ def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
                           filled.mask)
 
 
+def test_options_tuned_for_a_bundle_fill_what_the_caller_leaves_unset(work, tmp_path):
+    import shutil
+
+    from capture import CaptureError
+    from capture.files import write_json
+    from impostor.bundle import TUNED, manifest_digest
+
+    root = tmp_path / "bundle"
+    shutil.copytree(work / "bundle", root)
+
+    def tuned_file(options, digest=None):
+        write_json(root / TUNED, {"manifest_sha256": digest or manifest_digest(root), "render_options": options})
+
+    tuned_file({"refine": {"refine_candidates": 5, "refine_fallback": True}})
+    bundle = read_bundle(root)
+    assert bundle.tuned == {"refine": {"refine_candidates": 5, "refine_fallback": True}}
+    picked = resolved(bundle, RenderOptions(), "refine")
+    assert picked.refine_candidates == 5 and picked.refine_fallback
+    assert picked.visibility_eps == resolved(bundle, RenderOptions()).visibility_eps  # not tuned: the default
+    assert resolved(bundle, RenderOptions(refine_candidates=2), "refine").refine_candidates == 2  # the caller wins
+    assert resolved(bundle, RenderOptions(), "perpixel") == resolved(bundle, RenderOptions())
+    tuned_file({"refine": {"refine_candidates": 5}}, digest="0" * 64)  # measured on another bake
+    assert read_bundle(root).tuned == {}
+    for options, message in (({"refine": {"march_steps": 3}}, "march_steps cannot be tuned"),
+                             ({"refine": {"refine_candidates": 4.5}}, "refine_candidates: must be int"),
+                             ({"refine": {"refine_candidates": 99}}, "refine_candidates must be in"),
+                             ({"warp": {}}, "warp: expected an object")):
+        tuned_file(options)
+        with pytest.raises(CaptureError, match=f"tuned.json: render_options.*{message}"):
+            read_bundle(root)
+
+
 @pytest.mark.slow
 def test_bench_bundles_are_baked_again_when_their_settings_change(work, tmp_path):
     from photoimpostor.bench_impostor import _bundle
