@@ -228,15 +228,21 @@ def _pareto(records: list[dict], stage: str, error: str, larger_is_better: bool,
 
     times = np.array([r["wall_s"] for r in rows], float)
     errors = np.array([r["errors"][error] for r in rows], float)
-    front = pareto_front(times, errors, larger_is_better)
+    # an SfM row that left images out is not comparable by the error of those it kept: off the front
+    whole = np.array([r["errors"].get("registered", 1) == r["errors"].get("of", 1) for r in rows])
+    front = np.flatnonzero(whole)[pareto_front(times[whole], errors[whole], larger_is_better)]
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    ax.scatter(times, errors, s=25, c="tab:blue")
+    ax.scatter(times[whole], errors[whole], s=25, c="tab:blue")
+    if not whole.all():
+        ax.scatter(times[~whole], errors[~whole], s=25, c="tab:gray", marker="x", label="images left out")
     ax.plot(times[front], errors[front], "-", c="tab:red", label="Pareto front")
     for r, x, y in zip(rows, times, errors):
-        p = r["parameters"]
+        p, e = r["parameters"], r["errors"]
         detail = " ".join(fmt.format(p[k]) for k, fmt in (("proxy_faces", "{}f"), ("K", "K{}"), ("target", "{} tris"))
                           if p.get(k) is not None)
-        ax.annotate(f"{r['method']} {detail}"[:44], (x, y), fontsize=6, xytext=(3, 2), textcoords="offset points")
+        if "registered" in e:
+            detail += f" {e['registered']}/{e['of']}"
+        ax.annotate(f"{r['method']} {detail}"[:48], (x, y), fontsize=6, xytext=(3, 2), textcoords="offset points")
     ax.set_xscale("log")
     ax.set_xlabel({"mvs": "seconds per view", "render": "seconds per frame"}.get(stage, "seconds"))
     ax.set_ylabel(error + (" (higher is better)" if larger_is_better else " (lower is better)"))
