@@ -33,6 +33,23 @@ def artifact_path(root, kind: str, name: str) -> Path:
     return contained(Path(root) / folder, str(PurePosixPath(name).with_suffix("")) + ext, f"image name in {root}")
 
 
+class _Loaded:
+    """A view's array of the kind named like the attribute: given, or read from its file on first use
+    (read-only: a view's arrays are replaced by making another view)."""
+
+    def __init__(self, doc: str):
+        self.__doc__ = doc
+
+    def __set_name__(self, owner, name: str):
+        self.kind = name
+
+    def __get__(self, view, owner=None):
+        return self if view is None else view._load(self.kind)
+
+    def __set__(self, view, value):
+        raise AttributeError(f"a View's {self.kind} is read-only")
+
+
 class View:
     """One calibrated image. Arrays given here win; otherwise they load lazily from `root`."""
 
@@ -70,25 +87,10 @@ class View:
             self._arrays[kind] = arr
         return self._arrays[kind]
 
-    @property
-    def image(self) -> np.ndarray | None:
-        """(H, W, 3) uint8 RGB."""
-        return self._load("image")
-
-    @property
-    def depth(self) -> np.ndarray | None:
-        """(H, W) float32 camera z, 0 = invalid."""
-        return self._load("depth")
-
-    @property
-    def normals(self) -> np.ndarray | None:
-        """(H, W, 3) float32 world-space unit normals, 0-vector = invalid."""
-        return self._load("normals")
-
-    @property
-    def mask(self) -> np.ndarray | None:
-        """(H, W) bool object mask."""
-        return self._load("mask")
+    image = _Loaded("(H, W, 3) uint8 RGB.")
+    depth = _Loaded("(H, W) float32 camera z, 0 = invalid.")
+    normals = _Loaded("(H, W, 3) float32 world-space unit normals, 0-vector = invalid.")
+    mask = _Loaded("(H, W) bool object mask.")
 
 
 @dataclass
