@@ -70,13 +70,16 @@ def _sfm_row(dataset: str, setting: str, images_dir: Path, names, truth, out: Pa
         model = colmap_defaults(images_dir, names, out)
     else:
         try:
-            run_sfm(images_dir, names, out, prior, "estimate", options=options, progress=False)
+            wide_baseline = run_sfm(images_dir, names, out, prior, "estimate", options=options,
+                                    progress=False)["wide_baseline"]
             model = read_model(out / "model")
         except Exception as e:  # a failed setting is a result too
             print(f"  {dataset} {setting}: failed: {e}")
             model = None
     seconds = time.perf_counter() - t
     row = {"dataset": dataset, "setting": setting, "seconds": seconds, "images": len(names)}
+    if options is not None and model is not None:
+        row["wide_baseline"] = wide_baseline
     if model is not None and truth is None:  # photos without calibration: registration alone
         row["registered"] = len(model.images)
     elif model is not None:
@@ -100,9 +103,10 @@ def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
         src = read_source(cap)
         truth = read_model(cap / "sparse")
         settings = [("COLMAP defaults", None), ("ours", ours)]
-        if dataset == "torus octa:1":  # the wide-baseline retry, needed here: without it, and from the start
-            settings += [("ours, no wide-baseline retry", replace(ours, wide_baseline="never")),
-                         ("ours, wide baseline from the start", replace(ours, wide_baseline="always"))]
+        if dataset == "torus octa:1":  # the wide-baseline retry, needed here: without it (and from the start)
+            settings += [("ours, no wide-baseline retry", replace(ours, wide_baseline="never"))]
+            if not quick:
+                settings += [("ours, wide baseline from the start", replace(ours, wide_baseline="always"))]
         if not quick:
             settings += [("ours, global mapper", replace(ours, mapper="global"))]
         if dataset == "torus octa:2" and not quick:

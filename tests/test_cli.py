@@ -169,7 +169,13 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     assert (tmp_path / "impostor" / "time_vs_psnr.png").stat().st_size > 10_000
 
     results = json.loads((tmp_path / "reconstruct" / "bench_reconstruct.json").read_text())
-    assert {r["setting"] for r in results["sfm"]} >= {"COLMAP defaults", "ours"}
+    # views 45 degrees apart (octa:1 at 640x480): plain SIFT registers 5, the wide-baseline retry (affine
+    # SIFT, fewer pose inliers, two-view tracks) all, and is kept because it registers more
+    sfm = {r["setting"]: r for r in results["sfm"]}
+    assert set(sfm) >= {"COLMAP defaults", "ours", "ours, no wide-baseline retry"}
+    ours, plain = sfm["ours"], sfm["ours, no wide-baseline retry"]
+    assert ours["wide_baseline"]["tried"] and ours["wide_baseline"]["kept"] and not plain["wide_baseline"]["tried"]
+    assert ours["registered"] >= 16 > plain["registered"] and ours["rotation_median_deg"] < 0.15
     assert all(r["median_abs_relative"] < 0.02 for r in results["mvs"])
     assert all(r["vga_ratio_to_yardstick"] > 0 for r in results["mvs"])
     assert any(r["variant"].startswith("GT mesh") for r in results["proxy"])

@@ -167,23 +167,6 @@ def test_the_matcher_follows_the_capture():
         SfmOptions(matcher="vocabtree")
 
 
-def test_views_45_degrees_apart_register_with_the_wide_baseline_retry(tmp_path):
-    """The torus octa:1 at 640x480 (18 views 45 degrees apart): plain SIFT registers 5, the retry with
-    affine-adapted features all of them, and is kept because it registers more."""
-    from capture import read_model
-    from sample_synthetic.synth import SynthSettings, synthesize
-
-    capture = tmp_path / "capture"
-    synthesize(capture, SynthSettings(scene="torus", layout="octa:1", supersample=1), progress=False)
-    names = sorted(p.name for p in (capture / "images").iterdir())
-    stats = run_sfm(capture / "images", names, tmp_path / "sfm", progress=False)
-    wide = stats["wide_baseline"]
-    assert wide["tried"] and wide["kept"] and wide["registered_plain"] < wide["registered_wide"]
-    assert stats["mapper"] == "incremental, wide baseline" and stats["registered"] >= 16
-    errors = pose_errors(read_model(tmp_path / "sfm" / "model"), read_model(capture / "sparse"))
-    assert errors["relative_rotation_deg"]["median"] < 0.15
-
-
 def test_spatial_matching_from_given_poses(capture_dir, tmp_path):
     from capture import read_model
 
