@@ -23,8 +23,8 @@ def contained(root: str | os.PathLike, name: str, what: str) -> Path:
     a relative POSIX path that stays inside `root`, through symbolic links too; anything else is a
     CaptureError naming `what`, before any file is opened or written."""
     pure = PurePosixPath(str(name))
-    if not str(name) or pure.is_absolute() or "\\" in str(name) or ".." in pure.parts or \
-            (pure.parts and ":" in pure.parts[0]):
+    if not pure.parts or pure.is_absolute() or "\\" in str(name) or ".." in pure.parts or \
+            ":" in pure.parts[0]:  # no parts: "" or ".", the folder itself
         raise CaptureError(f"{what}: {name!r} is not a relative path inside {root}")
     path = Path(root) / pure
     base = Path(root).resolve()

@@ -14,7 +14,7 @@ import numpy as np
 
 from capture import Camera, Pose, SparseModel, read_capture, read_model, write_model
 from capture.colmap import Points3D
-from capture.files import read_json
+from capture.files import contained, read_json
 from capture.layouts import ViewSphere, poses_from_directions
 
 METHODS = ("vdtm", "perpixel", "refine", "mesh")
@@ -207,6 +207,13 @@ def selection_ceiling(bundle, case: Case, depth: np.ndarray) -> dict:
     return {"psnr_interior": float(10 * np.log10(1 / max(mse, 1e-12))), "covered": float(covered.mean())}
 
 
+def fold_folder(work, name: str) -> Path:
+    """work/leave_one_out/<the photo's name without extension, / as __>: the folder a fold's bundle is
+    baked into (and emptied first, so the name must not lead to the folder itself or above it)."""
+    return contained(Path(work) / "leave_one_out", str(PurePosixPath(name).with_suffix("")).replace("/", "__"),
+                     f"image name in {work}")
+
+
 def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: int = 0
                         ) -> tuple[list[Case], list[dict], dict]:
     """Virtual rephotography: for each of `folds` reference photos spread over the capture (from the
@@ -240,7 +247,7 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
         exclude = (view.name,) + tuple(references[j].name for j in near_duplicates(poses, i))
         if len(exclude) >= len(references) - 1:
             raise ValueError(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
-        folder = work / "leave_one_out" / str(PurePosixPath(view.name).with_suffix("")).replace("/", "__")
+        folder = fold_folder(work, view.name)
         shutil.rmtree(folder, ignore_errors=True)
         bundle = bake(work, folder, exclude=exclude, progress=False)
         case = Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)

@@ -145,12 +145,19 @@ def test_paths_read_from_files_stay_in_their_folder(tmp_path):
     root = tmp_path / "out"
     root.mkdir()
     assert contained(root, "sub/a.png", "name") == root / "sub" / "a.png"
-    for hostile in ("../a.png", "sub/../../a.png", "/etc/passwd", "C:/a.png", "a\\..\\..\\b", ""):
+    for hostile in ("../a.png", "sub/../../a.png", "/etc/passwd", "C:/a.png", "a\\..\\..\\b", "", ".", "./"):
         with pytest.raises(CaptureError, match="name: .* is not a relative path inside"):
             contained(root, hostile, "name")
     (root / "link").symlink_to(tmp_path)
     with pytest.raises(CaptureError, match="leads outside .* symbolic link"):
         contained(root, "link/a.png", "name")
+    # a leave-one-out fold's folder is emptied before baking: "...png" must not name WORK itself
+    from photoimpostor.heldout import fold_folder
+
+    assert fold_folder(root, "sub/a.png") == root / "leave_one_out" / "sub__a"
+    for hostile in ("...png", "..png"):
+        with pytest.raises(CaptureError, match="image name in .* is not a relative path inside"):
+            fold_folder(root, hostile)
 
 
 @pytest.mark.parametrize("name", ["../escaped.png", "/tmp/escaped_absolute.png", "sub/../../escaped.png"])
