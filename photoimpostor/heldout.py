@@ -155,7 +155,7 @@ def score(bundle, cases: list[Case], rows: list[tuple[str, object]], backend: st
     return results, images
 
 
-def spread_views(centres: np.ndarray, count: int) -> list[int]:
+def farthest_cameras(centres: np.ndarray, count: int) -> list[int]:
     """Indices of `count` cameras spread over the capture (farthest-point order from the first)."""
     chosen = [0]
     distance = np.linalg.norm(centres - centres[0], axis=1)
@@ -239,7 +239,7 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
     if not 1 <= folds < len(references) - first:
         raise ValueError(f"--leave-one-out must be between 1 and {len(references) - 1 - first} here, got {folds}"
                          + (f" (folds from the {first + 1}th photo of the spread order on)" if first else ""))
-    picked = spread_views(np.array([v.pose.center for v in references]), first + folds)[first:]
+    picked = farthest_cameras(np.array([v.pose.center for v in references]), first + folds)[first:]
     poses = [v.pose for v in references]
     cases, per_fold, also_left_out, ceilings = [], [], {}, {}
     for i in tqdm(picked, desc="leave-one-out", unit="fold", disable=not progress):
