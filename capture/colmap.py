@@ -151,15 +151,16 @@ def read_points3d_txt(path: Path) -> Points3D:
                     np.stack([np.array(observed_point, np.int64), np.array(observed_image, np.int64)], -1))
 
 
-def read_model(sparse_dir) -> SparseModel:
-    """Read a COLMAP text model; points3D.txt is optional."""
+def read_model(sparse_dir, points: bool = True) -> SparseModel:
+    """Read a COLMAP text model; points3D.txt is optional, and not read with points=False (cameras
+    and poses only)."""
     sparse_dir = Path(sparse_dir)
     if not sparse_dir.is_dir():
         raise CaptureError(f"{sparse_dir}: COLMAP model folder not found")
     cameras = read_cameras_txt(sparse_dir / "cameras.txt")
     images = read_images_txt(sparse_dir / "images.txt", cameras)
     points_path = sparse_dir / "points3D.txt"
-    points = read_points3d_txt(points_path) if points_path.exists() else Points3D()
+    points = read_points3d_txt(points_path) if points and points_path.exists() else Points3D()
     return SparseModel(cameras, images, points)
 
 

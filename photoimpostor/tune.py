@@ -35,13 +35,14 @@ def tune(work, bundle, progress: bool = True) -> dict:
 
     work, root = Path(work), Path(bundle.root)
     base = dict(render_rows(replace(bundle, tuned={}), tuple(GRID)))
-    rows = [(method, replace(base[method], **setting)) for method, settings in GRID.items() for setting in settings]
+    trials = [(method, setting) for method, settings in GRID.items() for setting in settings]
     try:
-        cases, results, _ = leave_one_out_cases(work, FOLDS, rows, progress, first=FIRST_FOLD)
+        cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, replace(base[m], **s)) for m, s in trials],
+                                                progress, first=FIRST_FOLD)
     except ValueError as e:  # too few reference views: the defaults stay
         return {"skipped": str(e)}
     measured = [{"method": method, "setting": setting, **{k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}}
-                for (method, _), setting, r in zip(rows, [s for ss in GRID.values() for s in ss], results)]
+                for (method, setting), r in zip(trials, results)]
     chosen = {method: max((m for m in measured if m["method"] == method), key=lambda m: m["psnr_union"])["setting"]
               for method in GRID}
     write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), "render_options": chosen,

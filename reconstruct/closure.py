@@ -449,7 +449,7 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
         raise CaptureError(f"{capture_root or 'the source'}: --masks given needs masks/<stem>.png for every depth view")
     mode = "given" if masks == "given" or (masks == "auto" and have_given) else "estimate"
     capture = read_capture(work)
-    sfm_model = read_model(work / "sfm" / "model")
+    sfm_model = read_model(work / "sfm" / "model", points=False)
     sfm_cameras = {name: sfm_model.cameras[cid] for _, name, cid, _ in sfm_model.images}
 
     def given(view):

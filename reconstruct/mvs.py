@@ -283,22 +283,22 @@ def select_neighbours(model: SparseModel, name: str, count: int, min_angle_deg: 
     images whose optical axes are closest in angle, up to 90 degrees."""
     ids = {n: iid for iid, n, _, _ in model.images}
     names = {iid: n for n, iid in ids.items()}
-    centers = {iid: pose.center for iid, _, _, pose in model.images}
     me = ids[name]
+    image_ids = np.array(sorted(names))
+    centers = np.array([pose.center for _, _, _, pose in sorted(model.images, key=lambda im: im[0])]).reshape(-1, 3)
     observations = model.points.observations
     seen = np.zeros(len(model.points), bool)
     seen[observations[observations[:, 1] == me, 0]] = True
-    shared = observations[seen[observations[:, 0]] & (observations[:, 1] != me) & np.isin(observations[:, 1], list(names))]
+    shared = observations[seen[observations[:, 0]] & (observations[:, 1] != me) & np.isin(observations[:, 1], image_ids)]
     xyz = model.points.xyz[shared[:, 0]]
-    to_ref = centers[me] - xyz
-    to_other = np.array([centers[i] for i in shared[:, 1]]).reshape(-1, 3) - xyz
+    to_ref = centers[np.searchsorted(image_ids, me)] - xyz
+    to_other = centers[np.searchsorted(image_ids, shared[:, 1])] - xyz
     cos = (to_ref * to_other).sum(1) / (np.linalg.norm(to_ref, axis=1) * np.linalg.norm(to_other, axis=1))
     angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
     usable = (angle >= min_angle_deg) & (angle <= max_angle_deg)
-    scores: dict[int, float] = {}
-    for other, weight in zip(shared[usable, 1].tolist(), np.minimum(1.0, angle[usable] / 10.0).tolist()):
-        scores[other] = scores.get(other, 0.0) + weight
-    chosen = [i for i, _ in sorted(scores.items(), key=lambda kv: (-kv[1], names[kv[0]]))[:count]]
+    others, index = np.unique(shared[usable, 1], return_inverse=True)
+    scores = np.bincount(index, np.minimum(1.0, angle[usable] / 10.0), len(others))
+    chosen = [int(i) for _, _, i in sorted(zip(-scores, (names[i] for i in others.tolist()), others.tolist()))[:count]]
     if len(chosen) < count:
         axes = {iid: pose.axis for iid, _, _, pose in model.images}
         by_angle = []
