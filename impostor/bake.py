@@ -166,8 +166,9 @@ def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[Refe
     if not surface_path.is_file():
         raise CaptureError(f"{surface_path}: not found; re-run `photoimpostor reconstruct` (its reference stage "
                            "writes it)")
-    views = [ReferenceView(v.name, v.camera, v.pose, v.image, v.depth, v.normals) for v in capture
-             if v.has("depth") and v.has("normals")]
+    # by name: the model lists the images in SfM's order, which varies from run to run
+    views = [ReferenceView(v.name, v.camera, v.pose, v.image, v.depth, v.normals)
+             for v in sorted(capture, key=lambda v: v.name) if v.has("depth") and v.has("normals")]
     if not views:
         raise CaptureError(f"{source / 'depth'}: no reference depth and normals; re-run `photoimpostor reconstruct`")
     textured = source / "mesh" / "dense.ply"

@@ -88,7 +88,9 @@ def synthetic_cases(capture_root, work, out, count: int = 8, references: list[st
     center = np.asarray(read_json(capture_root / "gt" / "scene.json")["bounding_center"], float)
     distance = float(np.median([np.linalg.norm(v.pose.center - center) for v in truth]))
     camera = truth[0].camera.to_pinhole()
-    around = [truth[n] for n in references] if references else list(truth)
+    # by name: the bundle lists its views in SfM's image order, which varies from run to run, and
+    # between_views breaks its ties (octahedral layouts are full of them) by order
+    around = [truth[n] for n in sorted(references)] if references else sorted(truth, key=lambda v: v.name)
     directions = between_views(np.array([v.pose.center - center for v in around]), count)
     write_model(out / "cameras", held_out_cameras(camera, distance, directions, center))
     synth = SynthSettings(**_synth_fields(settings))
