@@ -169,11 +169,38 @@ def _end_to_end_ratios(raw: dict) -> dict:
     return ratios
 
 
+# --- scale: Ray against in process ---
+
+def _run_scale(out: Path, quick: bool, progress: bool) -> dict:
+    from .bench_scale import bench_scale
+
+    return bench_scale(out, quick=quick, progress=progress)
+
+
+def _scale_records(raw: dict, peak: float) -> list[dict]:
+    rows = [_record("scale", f"depth, {r['executor']}", "torus octa:1", r["wall_s"], peak,
+                    {"identical_to_in_process": r.get("identical_to_in_process")}, views=r["views"], size=r["size"])
+            for r in raw["mvs"]]
+    rows += [_record("scale", f"run, {r['executor']}", "torus octa:1", r["wall_s"], peak,
+                     {"perpixel_psnr_interior": r["perpixel_psnr_interior"]}, size=r["size"]) for r in raw["run"]]
+    rows.append(_record("scale", "Ray local cluster start", "", raw["cluster_start_s"], peak, {}, cpus=2))
+    return rows
+
+
+def _scale_ratios(raw: dict) -> dict:
+    depth = {r["executor"]: r["wall_s"] for r in raw["mvs"]}
+    runs = {r["executor"]: r["wall_s"] for r in raw["run"]}
+    return {f"scale: depth of {raw['mvs'][0]['views']} views, Ray / in process (2 cores), time": depth["ray"] / depth["in-process"],
+            "scale: run of one small capture, Ray / in process, time (cluster start aside)": runs["ray"] / runs["in-process"]}
+
+
 BENCHMARKS = {
     "reconstruct": Benchmark(_run_reconstruct, _reconstruct_records, _reconstruct_ratios),
     "impostor": Benchmark(_run_impostor, _impostor_records, _impostor_ratios),
     "end-to-end": Benchmark(_run_end_to_end, _end_to_end_records, _end_to_end_ratios),
+    "scale": Benchmark(_run_scale, _scale_records, _scale_ratios),
 }
+NAMED_ONLY_WHEN_QUICK = ("scale",)  # keeps --quick within its 10 minutes: `bench --quick scale` runs it
 
 # the error each stage's Pareto plot puts against time, and whether larger is better
 PARETO = {"sfm": ("rotation_median_deg", False), "mvs": ("median_abs_relative", False),
@@ -188,7 +215,7 @@ def bench(out: Path, what: list[str] | None = None, quick: bool = False, progres
     out.mkdir(parents=True, exist_ok=True)
     results = {"quick": quick, "benchmarks": {}, "records": [], "ratios": {}}
     t0 = time.perf_counter()
-    for name in what or list(BENCHMARKS):
+    for name in what or [n for n in BENCHMARKS if not (quick and n in NAMED_ONLY_WHEN_QUICK)]:
         b = BENCHMARKS[name]
         print(f"bench: {name}", flush=True)
         t = time.perf_counter()

@@ -3,6 +3,7 @@ modules' option classes) sits beside its handler (`cmd_<name>`), which calls one
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -15,7 +16,8 @@ Turn photographs of an object (or a synthetic capture) into a real-time impostor
 Stages: synth (ground-truth synthetic captures), bake (capture -> impostor bundle),
 render (bundle -> images at COLMAP cameras), reconstruct (photos -> depth, mesh, proxies),
 evaluate (a reconstruction against ground truth, or leave-one-out on photos),
-run (photos -> impostor + report in one command), bench (benchmarks), demo (run on the built-in scene),
+run (photos -> impostor + report in one command), batch (run per capture folder, on Ray if asked),
+bench (benchmarks), demo (run on the built-in scene),
 view (the interactive window on any of these folders), turntable (an orbit or camera path to video).
 Run `photoimpostor SUBCOMMAND --help` for each one's options."""
 
@@ -375,6 +377,23 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                         "depth (default: %(default)s; 1 is fastest)")
 
 
+def _add_executor_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="run the per-view depth (and batch's captures) as Ray tasks: on a local cluster started "
+                        "here, or on the existing one at ADDRESS (auto, ray://HOST:10001)")
+
+
+@contextlib.contextmanager
+def _executor(args):
+    from capture.executor import executor_for
+
+    executor = executor_for(args.ray)
+    try:
+        yield executor
+    finally:
+        executor.close()
+
+
 def add_reconstruct(p: argparse.ArgumentParser) -> None:
     """photos or a capture -> calibrated, undistorted views, depth maps, dense mesh and proxy LODs (a WORK folder)
 
@@ -389,13 +408,15 @@ def add_reconstruct(p: argparse.ArgumentParser) -> None:
     p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of images")
     p.add_argument("--out", required=True, metavar="WORK", help="WORK folder to write (or resume)")
     _add_reconstruct_options(p)
+    _add_executor_option(p)
 
 
 def cmd_reconstruct(args) -> int:
     from reconstruct.pipeline import reconstruct
 
     options = _reconstruct_options(args)
-    report = reconstruct(args.capture, args.out, options, progress=not args.quiet)
+    with _executor(args) as executor:
+        report = reconstruct(args.capture, args.out, options, progress=not args.quiet, executor=executor)
     stages = report["stages"]
     times = ", ".join(f"{name} {s['wall_s']:.1f} s" + (" (up to date)" if s.get("skipped") else "")
                       for name, s in stages.items())
@@ -490,22 +511,36 @@ def add_run(p: argparse.ArgumentParser) -> None:
     against its re-rendered ground truth; or leave-one-out photos), and write OUT/report/
     (report.md, report.json, images, plots).
     """
-    from .run import DEFAULT_FOLDS, DEFAULT_HELD_OUT
-
     p.add_argument("capture", help="capture folder (images/ + sparse/) or a plain folder of photos")
     p.add_argument("--out", required=True, help="output folder (created, or resumed)")
+    _add_run_options(p)
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options of run and batch: what is judged after baking, and how the reconstruction runs."""
+    from .run import DEFAULT_FOLDS, DEFAULT_HELD_OUT
+
     p.add_argument("--held-out", type=int, default=DEFAULT_HELD_OUT,
                    help="new cameras rendered for a synthetic capture (default: %(default)s)")
     p.add_argument("--folds", type=int, default=DEFAULT_FOLDS,
                    help="leave-one-out photos rendered for a real capture (default: %(default)s; 0: none)")
+    p.add_argument("--no-tune", dest="tune", action="store_false",
+                   help="keep the default render options (no leave-one-out tuning of the bundle)")
     _add_reconstruct_options(p)
+    _add_executor_option(p)
+
+
+def _run_options(args):
+    from .run import RunOptions
+
+    return RunOptions(_reconstruct_options(args), args.held_out, args.folds, tune=args.tune)
 
 
 def cmd_run(args) -> int:
-    from .run import RunOptions, run
+    from .run import run
 
-    summary = run(args.capture, args.out, RunOptions(_reconstruct_options(args), args.held_out, args.folds),
-                  progress=not args.quiet)
+    with _executor(args) as executor:
+        summary = run(args.capture, args.out, _run_options(args), progress=not args.quiet, executor=executor)
     print(f"run: {summary['registered']}/{summary['images']} images registered, bundle of "
           f"{summary['bundle']['views']} views and proxies {summary['bundle']['proxies']}, {summary['wall_s']:.0f} s")
     for name, results in summary["held_out"].items():
@@ -514,19 +549,49 @@ def cmd_run(args) -> int:
     return 0
 
 
+def add_batch(p: argparse.ArgumentParser) -> None:
+    """one `run` per capture folder, on this machine or a Ray cluster, and a summary table of them all
+
+    Every sub-folder of CAPTURES_DIR is a capture (a capture folder, or a folder of photos);
+    OUT/<name>/ is its `run` output, bundle included. OUT/summary.md and OUT/summary.json
+    tabulate every object (poses, depth, proxy, held-out PSNR, time); a capture that fails is
+    listed with its reason while the others go on. Resumes like `run`.
+    """
+    p.add_argument("captures", metavar="CAPTURES_DIR", help="folder with one sub-folder per capture")
+    p.add_argument("--out", required=True, help="output folder (created, or resumed)")
+    _add_run_options(p)
+
+
+def cmd_batch(args) -> int:
+    from .batch import batch
+
+    with _executor(args) as executor:
+        summary = batch(args.captures, args.out, _run_options(args), executor, progress=not args.quiet)
+    done = len(summary["objects"]) - len(summary["failed"])
+    print(f"batch: {done}/{len(summary['objects'])} captures turned into impostors in {summary['wall_s']:.0f} s "
+          f"({summary['executor']['executor']})")
+    for row in summary["objects"]:
+        if row["status"] != "done":
+            print(f"batch: {row['name']} failed: {row['reason']}")
+    print(f"batch: summary in {Path(args.out) / 'summary.md'}")
+    return 0 if done else 1
+
+
 def add_bench(p: argparse.ArgumentParser) -> None:
     """benchmarks of every stage: time against error, baselines side by side (bench.json, bench.md, Pareto plots)
 
     Run the benchmarks named (default: all): reconstruct (SfM with COLMAP's defaults beside
     ours, MVS with the naive sweep yardstick, fusion, proxies), impostor (every renderer over
-    LODs, K and views; bundle storage) and end-to-end (photos -> impostor PSNR over the number
-    of depth views). Writes OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and
+    LODs, K and views; bundle storage), end-to-end (photos -> impostor PSNR over the number
+    of depth views) and scale (a local Ray cluster against in process: depth of 18 views, a
+    small capture's run). Writes OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and
     OUT/<name>/.
     """
-    from .bench import BENCHMARKS
+    from .bench import BENCHMARKS, NAMED_ONLY_WHEN_QUICK
 
     p.add_argument("what", nargs="*", metavar="WHAT",
-                   help=f"any of {', '.join(BENCHMARKS)} (default: all)")
+                   help=f"any of {', '.join(BENCHMARKS)} (default: all; with --quick all but "
+                        f"{', '.join(NAMED_ONLY_WHEN_QUICK)})")
     p.add_argument("--out", default="runs/bench", help="output folder (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="small sizes and fewer settings (4 to 7 minutes on 2 cores)")
 
@@ -579,7 +644,8 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     sub = parser.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
     for add, handler in ((add_synth, cmd_synth), (add_bake, cmd_bake), (add_render, cmd_render),
-                         (add_reconstruct, cmd_reconstruct), (add_run, cmd_run), (add_evaluate, cmd_evaluate),
+                         (add_reconstruct, cmd_reconstruct), (add_run, cmd_run), (add_batch, cmd_batch),
+                         (add_evaluate, cmd_evaluate),
                          (add_bench, cmd_bench), (add_view, cmd_view), (add_turntable, cmd_turntable),
                          (add_demo, cmd_demo)):
         # each add_<name>'s docstring is its subcommand's help (first line) and description (the rest)

@@ -216,8 +216,36 @@ def fold_folder(work, name: str) -> Path:
                      f"image name in {work}")
 
 
-def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: int = 0
-                        ) -> tuple[list[Case], list[dict], dict]:
+@dataclass(frozen=True)
+class _FoldTask:
+    work: str
+    name: str
+    exclude: tuple[str, ...]   # the photo and its near-duplicates
+    rows: tuple                # (method, RenderOptions) pairs
+
+
+def _fold(task: _FoldTask) -> tuple[dict, tuple[list[dict], dict]]:
+    """One leave-one-out fold, as an executor runs it: the bundle baked without the photo into its
+    fold folder, scored at the photo's pose; (selection ceiling, score()'s results and images)."""
+    import shutil
+
+    from impostor.bake import bake
+
+    view = read_capture(task.work)[task.name]
+    folder = fold_folder(task.work, task.name)
+    shutil.rmtree(folder, ignore_errors=True)
+    bundle = bake(task.work, folder, exclude=task.exclude, progress=False)
+    case = _photo_case(view)
+    return selection_ceiling(bundle, case, view.depth), score(bundle, [case], list(task.rows))
+
+
+def _photo_case(view) -> Case:
+    """A photo as the truth at its calibrated pose: its undistorted colours inside its mask."""
+    return Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
+
+
+def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: int = 0,
+                        executor=None) -> tuple[list[Case], list[dict], dict]:
     """Virtual rephotography: for each of `folds` reference photos spread over the capture (from the
     `first`-th on in the spread order), a bundle
     baked from `work` without it and without its near-duplicates (no depth map, no colour of them) is
@@ -225,13 +253,11 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
     compared with the undistorted photo inside its mask. The closed surface, the proxies and the other
     views' depth were made with every photo, so geometry still owes it a little; colour does not.
     Returns the cases and score()'s (results, images) pooled over the folds; each result's per-view
-    figures carry that view's selection_ceiling."""
-    import shutil
+    figures carry that view's selection_ceiling. One task per fold on `executor` (capture.executor;
+    in process by default)."""
+    from capture.executor import InProcess, Resources
 
-    from tqdm import tqdm
-
-    from impostor.bake import bake
-
+    executor = executor or InProcess()
     work = Path(work)
     capture = read_capture(work)
     # by name: the model's image ids follow the order SfM ingested the photos in, which varies from run to run
@@ -243,20 +269,18 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
                          + (f" (folds from the {first + 1}th photo of the spread order on)" if first else ""))
     picked = farthest_cameras(np.array([v.pose.center for v in references]), first + folds)[first:]
     poses = [v.pose for v in references]
-    cases, per_fold, also_left_out, ceilings = [], [], {}, {}
-    for i in tqdm(picked, desc="leave-one-out", unit="fold", disable=not progress):
+    cases, tasks, also_left_out = [], [], {}
+    for i in picked:
         view = references[i]
         exclude = (view.name,) + tuple(references[j].name for j in near_duplicates(poses, i))
         if len(exclude) >= len(references) - 1:
             raise ValueError(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
-        folder = fold_folder(work, view.name)
-        shutil.rmtree(folder, ignore_errors=True)
-        bundle = bake(work, folder, exclude=exclude, progress=False)
-        case = Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
-        cases.append(case)
+        cases.append(_photo_case(view))
         also_left_out[view.name] = list(exclude[1:])
-        ceilings[view.name] = selection_ceiling(bundle, case, view.depth)
-        per_fold.append(score(bundle, [case], rows))
+        tasks.append(_FoldTask(str(work), view.name, exclude, tuple(rows)))
+    done = executor.map(_fold, tasks, Resources(cpus=1), "leave-one-out", progress)
+    ceilings = {c.name: ceiling for c, (ceiling, _) in zip(cases, done)}
+    per_fold = [scored for _, scored in done]
     images = {k: v for _, fold_images in per_fold for k, v in fold_images.items()}
     results = []
     for i, (method, options) in enumerate(rows):

@@ -32,6 +32,7 @@ class RunOptions:
     held_out: int = DEFAULT_HELD_OUT    # new cameras of a synthetic capture
     folds: int = DEFAULT_FOLDS          # leave-one-out folds for photographs (0: none)
     methods: tuple[str, ...] = ("vdtm", "perpixel", "refine", "mesh")
+    tune: bool = True                   # measure the render options for the bundle (photoimpostor.tune)
 
 
 def render_rows(bundle, methods) -> list[tuple[str, object]]:
@@ -61,7 +62,7 @@ def _bake_if_stale(out: Path, progress: bool):
     return bundle, False
 
 
-def _tune_if_stale(out: Path, bundle, progress: bool) -> dict:
+def _tune_if_stale(out: Path, bundle, progress: bool, executor) -> dict:
     """The render options measured for OUT/bundle (photoimpostor.tune), unless measured on it already."""
     from impostor.bundle import TUNED
 
@@ -69,23 +70,24 @@ def _tune_if_stale(out: Path, bundle, progress: bool) -> dict:
 
     if bundle.tuned:  # read_bundle keeps a TUNED file only if it was measured on this manifest
         return {"reused": True, **{k: v for k, v in read_json(out / "bundle" / TUNED).items() if k != "manifest_sha256"}}
-    return tune(out, bundle, progress)
+    return tune(out, bundle, progress, executor)
 
 
-def run(source, out, options: RunOptions | None = None, progress: bool = True) -> dict:
-    """Reconstruct `source` into `out`, bake, render held-out views, write out/report/."""
+def run(source, out, options: RunOptions | None = None, progress: bool = True, executor=None) -> dict:
+    """Reconstruct `source` into `out`, bake, render held-out views, write out/report/. The per-view
+    depth and the leave-one-out folds run on `executor` (capture.executor; in process by default)."""
     from impostor.bake import bake
     from reconstruct.pipeline import ReconstructOptions, reconstruct
 
     options = options or RunOptions()
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
-    recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress)
+    recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor)
     t_bake = time.perf_counter()
     bundle, reused = _bake_if_stale(out, progress)
     bake_s = time.perf_counter() - t_bake
     t_tune = time.perf_counter()
-    tuning = _tune_if_stale(out, bundle, progress)
+    tuning = _tune_if_stale(out, bundle, progress, executor) if options.tune else {"skipped": "not asked for (--no-tune)"}
     tune_s = time.perf_counter() - t_tune
     t_held = time.perf_counter()
     synthetic = (source / "gt" / "mesh.ply").is_file()
@@ -102,7 +104,7 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True) -
         gt_results, gt_images = score(truth_bundle, truth_cases, render_rows(truth_bundle, options.methods))
         sections.append(("exact depth (the synthetic capture's own)", gt_results, gt_images, truth_cases))
     elif options.folds > 0:
-        cases, results, images = leave_one_out_cases(out, options.folds, rows, progress)
+        cases, results, images = leave_one_out_cases(out, options.folds, rows, progress, executor=executor)
         sections.append(("leave-one-out", results, images, cases))
     if sections:
         write_cases(sections[0][3], out / "held_out" / "in_bundle_frame")  # `photoimpostor view OUT` steps through these

@@ -24,7 +24,7 @@ FOLDS = 2
 FIRST_FOLD = 4   # the spread order's first four photos are the scored ones
 
 
-def tune(work, bundle, progress: bool = True) -> dict:
+def tune(work, bundle, progress: bool = True, executor=None) -> dict:
     """Leave-one-out over GRID on `work`'s photos for `bundle` (read from work/bundle); writes
     bundle.TUNED next to its manifest and sets bundle.tuned. Returns what was measured and chosen;
     {"skipped": reason} when the capture has too few reference views for folds unseen by the scoring."""
@@ -38,7 +38,7 @@ def tune(work, bundle, progress: bool = True) -> dict:
     trials = [(method, setting) for method, settings in GRID.items() for setting in settings]
     try:
         cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, replace(base[m], **s)) for m, s in trials],
-                                                progress, first=FIRST_FOLD)
+                                                progress, first=FIRST_FOLD, executor=executor)
     except ValueError as e:  # too few reference views: the defaults stay
         return {"skipped": str(e)}
     measured = [{"method": method, "setting": setting, **{k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}}

@@ -28,6 +28,8 @@ from capture.files import contained
 
 _DENOMINATOR_EPS = 1e-6   # ZNCC: variance products below this are untextured
 _RANGE_MARGIN = 0.1       # widen the sparse depth range by this fraction each side
+OBJECT_FRAMED_SHARE = 0.8 # a point is the object's if at least this share of the views frame it
+_MIN_OBJECT_POINTS = 50   # fewer than this framed by most views: no common field, keep every point
 
 
 @dataclass
@@ -312,6 +314,33 @@ def select_neighbours(model: SparseModel, name: str, count: int, min_angle_deg: 
     return [names[i] for i in chosen]
 
 
+def object_points(model: SparseModel) -> SparseModel:
+    """The model with only its sparse points framed by at least OBJECT_FRAMED_SHARE of its views: the
+    object they are all aimed at. A textured background (a room, a forest) is framed only by the views
+    that face it, and its points can outnumber the object's (5186 of 5610 on the torus in a room): left
+    in, they stretch every depth range across the room and pick neighbours that share the room rather
+    than the object (object depth on 19-46 % of an edge-on view's object pixels, against 57-70 % with
+    the object's points only). The model as it is when fewer than _MIN_OBJECT_POINTS are framed by most
+    views (captures with no common field)."""
+    from capture.colmap import Points3D
+
+    points = model.points
+    framed = np.zeros(len(points), np.int64)
+    for _, _, cid, pose in model.images:
+        camera = model.cameras[cid]
+        uv, z = camera.project(pose.apply(points.xyz))
+        with np.errstate(invalid="ignore"):
+            framed += (z > 0) & np.all((uv >= 0) & (uv < [camera.width, camera.height]), axis=1)
+    keep = framed >= OBJECT_FRAMED_SHARE * len(model.images)
+    if keep.sum() < _MIN_OBJECT_POINTS or keep.all():
+        return model
+    index = np.cumsum(keep) - 1
+    observations = points.observations[keep[points.observations[:, 0]]]
+    observations = np.stack([index[observations[:, 0]], observations[:, 1]], -1)
+    return SparseModel(model.cameras, model.images,
+                       Points3D(points.xyz[keep], points.rgb[keep], points.error[keep], observations))
+
+
 def depth_range(model: SparseModel, name: str) -> tuple[float, float] | None:
     """Near and far depth of the sparse points in the image's view frustum (1st/99th percentile,
     widened). All of them, not only those it observes: with few tracks (given poses, small images)
@@ -411,56 +440,94 @@ def filtered_depth_path(work, name: str) -> Path:
     return contained(Path(work) / "mvs" / "filtered", str(PurePosixPath(name).with_suffix("")) + ".npy", "image name")
 
 
+@dataclass(frozen=True)
+class _ViewTask:
+    """One view's photometric depth, as an executor runs it: everything but the pictures, which the
+    task reads from the work folder itself (a Ray worker gets paths, not megabytes of pixels)."""
+
+    work: str
+    name: str
+    geometry: tuple          # (K, R, t) of the view
+    neighbours: tuple        # ((name, K, R, t), ...)
+    span: tuple[float, float]
+    options: MvsOptions
+    device: str | None       # None: the worker's own default_device()
+
+
+def _picture(work, name: str, color: bool) -> np.ndarray:
+    from capture.files import read_image
+
+    pixels = read_image(artifact_path(work, "image", name))
+    return (pixels[..., :3].astype(np.float32) / 255) if color else to_gray(pixels)
+
+
+def _photometric_depth(task: _ViewTask) -> dict:
+    """Plane sweep of one view, written atomically to work/mvs/: the per-view task of dense_depth."""
+    from capture.files import write_npy
+
+    device = torch.device(task.device) if task.device else default_device()
+    color = task.options.color
+    others = [(_picture(task.work, other, color), K, R, t) for other, K, R, t in task.neighbours]
+    options = replace(task.options, best_of=min(task.options.best_of, len(others)))
+    t0 = time.perf_counter()
+    depth, confidence = plane_sweep(_picture(task.work, task.name, color), *task.geometry, others,
+                                    task.span[0], task.span[1], options, device)
+    seconds = round(time.perf_counter() - t0, 3)
+    raw, conf = photometric_paths(task.work, task.name)
+    write_npy(raw, depth)
+    write_npy(conf, confidence)
+    return {"seconds": seconds, "device": str(device)}
+
+
+def depth_task_memory_mb(camera: Camera, options: MvsOptions) -> float:
+    """Memory one view's sweep needs, as declared to a cluster: the warped neighbours of a chunk of
+    planes and their ZNCC terms (about 8 float32 maps each), plus the interpreter and torch."""
+    return 400 + 8 * 4 * options.chunk * options.neighbours * camera.width * camera.height / 2 ** 20
+
+
 def dense_depth(work, names: list[str], options: MvsOptions | None = None, device: torch.device | None = None,
-                progress: bool = True) -> dict:
+                progress: bool = True, executor=None) -> dict:
     """Depth for each of `names` (registered images of work/sparse, pictures in work/images):
-    photometric depth and confidence in work/mvs/ (kept, so an interrupted run resumes per view),
-    then the geometric-consistency-filtered depth in work/mvs/filtered/<stem>.npy."""
+    photometric depth and confidence in work/mvs/ (kept, so an interrupted run resumes per view; one
+    task per view on `executor`, capture.executor, in process by default), then the
+    geometric-consistency-filtered depth in work/mvs/filtered/<stem>.npy."""
     from tqdm import tqdm
 
     from capture import read_model
-    from capture.files import read_image, read_npy, write_npy
+    from capture.executor import InProcess, Resources
+    from capture.files import read_npy, write_npy
 
     options = options or MvsOptions()
-    device = device or default_device()
+    executor = executor or InProcess()
     work = Path(work)
-    model = read_model(work / "sparse")
+    model = object_points(read_model(work / "sparse"))
     cameras = {name: model.cameras[cid] for _, name, cid, _ in model.images}
     missing = [n for n in names if n not in cameras]
     if missing:
         raise CaptureError(f"{work / 'sparse'}: not registered, no depth possible: {', '.join(missing)}")
-    pictures: dict[str, np.ndarray] = {}
 
-    def load(name):
-        if name not in pictures:
-            pixels = read_image(artifact_path(work, "image", name))
-            pictures[name] = (pixels[..., :3].astype(np.float32) / 255) if options.color else to_gray(pixels)
-        return pictures[name]
-
-    per_view = {}
+    per_view, tasks = {}, []
     geometry = {name: view_geometry(model, name) for name in names}
-    for name in tqdm(names, desc="depth", unit="view", disable=not progress):
+    for name in names:
         camera = cameras[name]
         raw, conf = photometric_paths(work, name)
         neighbours = select_neighbours(model, name, options.neighbours)
         span = depth_range(model, name)
-        info = {"neighbours": neighbours, "depth_range": list(span) if span else None}
+        per_view[name] = {"neighbours": neighbours, "depth_range": list(span) if span else None}
         if raw.is_file() and conf.is_file():
-            per_view[name] = info
             continue
         if len(neighbours) < 2 or span is None:
-            depth = confidence = np.zeros((camera.height, camera.width), np.float32)
-            info["skipped"] = "too few neighbour views or sparse points"
-        else:
-            K, R, t = geometry[name]
-            others = [(load(other),) + view_geometry(model, other) for other in neighbours]
-            t0 = time.perf_counter()
-            usable = replace(options, best_of=min(options.best_of, len(others)))
-            depth, confidence = plane_sweep(load(name), K, R, t, others, span[0], span[1], usable, device)
-            info["seconds"] = round(time.perf_counter() - t0, 3)
-        write_npy(raw, depth)
-        write_npy(conf, confidence)
-        per_view[name] = info
+            write_npy(raw, np.zeros((camera.height, camera.width), np.float32))
+            write_npy(conf, np.zeros((camera.height, camera.width), np.float32))
+            per_view[name]["skipped"] = "too few neighbour views or sparse points"
+            continue
+        tasks.append(_ViewTask(str(work), name, geometry[name],
+                               tuple((other,) + view_geometry(model, other) for other in neighbours),
+                               span, options, None if device is None else str(device)))
+    memory = max((depth_task_memory_mb(cameras[t.name], options) for t in tasks), default=None)
+    done = executor.map(_photometric_depth, tasks, Resources(cpus=1, memory_mb=memory, gpu=True), "depth", progress)
+    for task, result in zip(tasks, done):
+        per_view[task.name].update(result)
 
     raw_depth = {n: read_npy(photometric_paths(work, n)[0], (cameras[n].height, cameras[n].width)) for n in names}
     for name in tqdm(names, desc="depth: consistency", unit="view", disable=not progress):
@@ -475,7 +542,9 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
         per_view[name].update({"photometric_valid": float((raw_depth[name] > 0).sum() / total),
                                "valid": float((depth > 0).sum() / total),
                                "rejected_by_consistency": int(((raw_depth[name] > 0) & (depth == 0)).sum())})
-    return {"device": str(device), "views": per_view, "options": asdict(options)}
+    devices = sorted({r["device"] for r in done}) or [str(device or default_device())]
+    return {"device": ", ".join(devices), "executor": executor.describe(), "views": per_view,
+            "options": asdict(options)}
 
 
 def depth_settings(names: list[str], options: MvsOptions) -> dict:
@@ -483,7 +552,8 @@ def depth_settings(names: list[str], options: MvsOptions) -> dict:
     return {"views": names, **asdict(options)}
 
 
-def depth_stage(work, names: list[str], options: MvsOptions, upstream: str, progress: bool = True) -> dict:
+def depth_stage(work, names: list[str], options: MvsOptions, upstream: str, progress: bool = True,
+                executor=None) -> dict:
     """Stage entry: `dense_depth` of `names`, resumable per view. The photometric depth in work/mvs/ is
     reused only if it was made with these settings from this model (`upstream`: the stage key before);
     the filtered depth is rebuilt (maps of views no longer chosen must go)."""
@@ -499,4 +569,4 @@ def depth_stage(work, names: list[str], options: MvsOptions, upstream: str, prog
         shutil.rmtree(work / "mvs", ignore_errors=True)
         write_json(stamp, mine)
     shutil.rmtree(work / "mvs" / "filtered", ignore_errors=True)
-    return dense_depth(work, names, options, progress=progress)
+    return dense_depth(work, names, options, progress=progress, executor=executor)

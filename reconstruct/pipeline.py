@@ -26,7 +26,7 @@ from capture.measure import PeakMemory
 
 from .closure import MASK_MODES, ClosureOptions, close
 from .fusion import FusionOptions, fusion_stage
-from .mvs import MvsOptions, coverage_views, depth_settings, depth_stage, filtered_depth_path
+from .mvs import MvsOptions, coverage_views, depth_settings, depth_stage, filtered_depth_path, object_points
 from .proxy import proxy_stage
 from .reference import SURFACE, ReferenceOptions, reference_stage
 from .sfm import SfmOptions, run_sfm
@@ -126,8 +126,10 @@ class _Report:
         return key, stats
 
 
-def reconstruct(source, work, options: ReconstructOptions | None = None, progress: bool = True) -> dict:
-    """Run (or resume) every stage of `source` (see read_source) into the folder `work`; returns the report."""
+def reconstruct(source, work, options: ReconstructOptions | None = None, progress: bool = True,
+                executor=None) -> dict:
+    """Run (or resume) every stage of `source` (see read_source) into the folder `work`; returns the
+    report. The per-view depth runs on `executor` (capture.executor; in process by default)."""
     options = options or ReconstructOptions()
     work = Path(work)
     src = read_source(source)
@@ -151,10 +153,10 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
                         lambda: undistort(work / "sfm" / "images", work / "sfm" / "model", work, progress,
                                           options.dense_max_size))
 
-    names = coverage_views(read_model(work / "sparse"), options.depth_views)
+    names = coverage_views(object_points(read_model(work / "sparse")), options.depth_views)
     depth_outputs = [filtered_depth_path(work, n) for n in names]
     key, _ = report.run("depth", depth_settings(names, options.mvs), key, depth_outputs,
-                        lambda: depth_stage(work, names, options.mvs, key, progress))
+                        lambda: depth_stage(work, names, options.mvs, key, progress, executor))
 
     capture_root = Path(source) if src.prior is not None else None
     key, _ = report.run("closure", {"masks": options.masks, **asdict(options.closure)}, key,

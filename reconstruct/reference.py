@@ -167,7 +167,7 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
     from capture import read_model
     from capture.files import read_image, write_npy
 
-    from .mvs import MvsOptions, refine_around, select_neighbours, view_geometry
+    from .mvs import MvsOptions, object_points, refine_around, select_neighbours, view_geometry
 
     options = options or ReferenceOptions()
     mvs = mvs or MvsOptions()
@@ -176,7 +176,7 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
     if not closed_path.is_file():
         raise CaptureError(f"{closed_path}: not found (the closure stage writes it)")
     surface = outward(read_mesh(closed_path)).with_normals()
-    model = read_model(work / "sparse")   # with the sparse points' tracks, for the neighbours
+    model = object_points(read_model(work / "sparse"))   # the object's tracks, for the neighbours
     capture = read_capture(work)
     pictures, masks = {}, {}
 

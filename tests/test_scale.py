@@ -1,0 +1,199 @@
+"""Scale-out (capture.executor): a local Ray cluster of 2 CPUs runs the per-view depth and a batch of
+captures with the in-process outputs, bit for bit; a worker killed mid-run loses nothing."""
+import json
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from capture.executor import InProcess, RayExecutor, Resources, executor_for
+from reconstruct.mvs import dense_depth, filtered_depth_path, photometric_paths
+
+
+def _square(x):
+    if x < 0:
+        raise ValueError(f"negative item {x}")
+    return x * x
+
+
+def test_in_process_map_keeps_the_order_and_raises_the_item_error():
+    assert InProcess().map(_square, [3, 1, 2], progress=False) == [9, 1, 4]
+    with pytest.raises(ValueError, match="negative item -1"):
+        InProcess().map(_square, [1, -1], progress=False)
+    assert isinstance(executor_for(None), InProcess)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from ray import cloudpickle
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers cannot import a test module
+    executor = RayExecutor(num_cpus=2)
+    yield executor
+    executor.close()
+
+
+@pytest.mark.slow
+def test_ray_map_keeps_the_order_declares_resources_and_raises_the_item_error(cluster):
+    assert cluster.map(_square, list(range(6)), Resources(cpus=1, memory_mb=100), progress=False) == \
+        [i * i for i in range(6)]
+    with pytest.raises(ValueError, match="negative item -2"):  # the task's own exception type
+        cluster.map(_square, [1, -2], progress=False)
+    assert cluster.describe() == {"executor": "ray", "address": "local", "cpus": 2.0, "gpus": 0}
+    # a GPU is asked for only where the cluster has one, or the task would never be scheduled
+    assert "num_gpus" not in cluster._options(Resources(gpu=True))
+
+
+def _depth_work(torus_work, folder):
+    """A copy of the shared torus reconstruction's inputs to depth (model and undistorted pictures)."""
+    _, work, report = torus_work
+    for part in ("sparse", "images"):
+        shutil.copytree(work / part, folder / part)
+    return folder, report["depth_views"]
+
+
+def _same_depth(work_a, work_b, names):
+    for name in names:
+        for a, b in zip(photometric_paths(work_a, name) + (filtered_depth_path(work_a, name),),
+                        photometric_paths(work_b, name) + (filtered_depth_path(work_b, name),)):
+            assert np.array_equal(np.load(a), np.load(b)), (name, a.name)
+
+
+@pytest.fixture(scope="module")
+def in_process_depth(torus_work, tmp_path_factory):
+    work, names = _depth_work(torus_work, tmp_path_factory.mktemp("depth_in_process"))
+    dense_depth(work, names, progress=False)
+    return work, names
+
+
+@pytest.mark.slow
+def test_ray_depth_is_the_in_process_depth_bit_for_bit(torus_work, in_process_depth, cluster, tmp_path):
+    reference, names = in_process_depth
+    work, _ = _depth_work(torus_work, tmp_path)
+    stats = dense_depth(work, names, progress=False, executor=cluster)
+    assert stats["executor"]["executor"] == "ray"
+    _same_depth(reference, work, names)
+
+
+def _kill_first_depth_worker(killed: list, stop: threading.Event):
+    """SIGKILL the first Ray worker seen running a depth task (its process title names the task)."""
+    while not stop.is_set():
+        for process in psutil.process_iter(["cmdline"]):
+            if any("_photometric_depth" in part for part in process.info["cmdline"] or []):
+                os.kill(process.pid, signal.SIGKILL)
+                killed.append(process.pid)
+                return
+        time.sleep(0.002)
+
+
+@pytest.mark.slow
+def test_a_depth_worker_killed_mid_run_loses_nothing(torus_work, in_process_depth, cluster, tmp_path):
+    reference, names = in_process_depth
+    work, _ = _depth_work(torus_work, tmp_path)
+    killed, stop = [], threading.Event()
+    killer = threading.Thread(target=_kill_first_depth_worker, args=(killed, stop))
+    killer.start()
+    try:
+        dense_depth(work, names, progress=False, executor=cluster)  # Ray reruns the killed task
+    finally:
+        stop.set()
+        killer.join()
+    assert killed, "no depth task was seen running: nothing was killed"
+    _same_depth(reference, work, names)
+    # and a rerun (a run killed as a whole) keeps every view already written: nothing is swept again
+    before = {n: photometric_paths(work, n)[0].stat().st_mtime_ns for n in names}
+    stats = dense_depth(work, names, progress=False, executor=cluster)
+    assert all("seconds" not in stats["views"][n] for n in names)
+    assert before == {n: photometric_paths(work, n)[0].stat().st_mtime_ns for n in names}
+
+
+def _bundle_files(out):
+    """Every file of a run's bundle but the TSDF mesh it keeps (Open3D's fusion is multi-threaded: its
+    vertices come out in varying order) and the stamps naming the run."""
+    bundle = out / "bundle"
+    return {p.relative_to(bundle): p.read_bytes() for p in sorted(bundle.rglob("*"))
+            if p.is_file() and p.name not in ("source_mesh.ply", "manifest.json", "run_key.txt")}
+
+
+@pytest.mark.slow
+def test_batch_on_ray_gives_the_in_process_impostors_and_lists_what_failed(cluster, tmp_path):
+    from photoimpostor.batch import batch
+    from photoimpostor.run import RunOptions
+    from reconstruct.pipeline import ReconstructOptions
+    from reconstruct.reference import ReferenceOptions
+    from sample_synthetic.synth import SynthSettings, synthesize
+
+    captures = tmp_path / "captures"
+    for scene in ("rock", "torus"):
+        synthesize(captures / scene, SynthSettings(scene=scene, layout="octa:1", size=(96, 72)), progress=False)
+        shutil.rmtree(captures / scene / "gt")  # calibrated photos, as far as run can tell: leave-one-out
+    (captures / "broken").mkdir()
+    (captures / "broken" / "notes.txt").write_text("not a photograph")
+    recon = ReconstructOptions(depth_views=8, proxy_faces=(200, 800), reference=ReferenceOptions(passes=1))
+    recon.closure.voxels = 64
+    options = RunOptions(recon, folds=1, methods=("perpixel",), tune=False)
+    local = batch(captures, tmp_path / "local", options, progress=False)
+    remote = batch(captures, tmp_path / "ray", options, cluster, progress=False)
+    assert local["failed"] == remote["failed"] == ["broken"]
+    assert "broken" in remote["objects"][0]["reason"]
+    for mine, theirs in zip(local["objects"][1:], remote["objects"][1:]):
+        assert mine["registered"] == theirs["registered"] == 18
+        assert mine["held_out"] == theirs["held_out"]
+        assert _bundle_files(tmp_path / "local" / mine["name"]) == _bundle_files(tmp_path / "ray" / mine["name"])
+    summary = (tmp_path / "ray" / "summary.md").read_text()
+    assert "| rock | done |" in summary and "| torus | done |" in summary and "| broken | failed:" in summary
+    assert remote["executor"]["executor"] == "ray"
+
+
+_CLUSTER = """
+import sys, ray
+context = ray.init(num_cpus=2, include_dashboard=False)
+print(context.address_info["gcs_address"], flush=True)
+sys.stdin.read()  # up until the test closes this pipe
+ray.shutdown()
+"""
+
+
+@pytest.mark.slow
+def test_batch_command_runs_on_an_existing_cluster_and_names_the_capture_that_failed(tmp_path):
+    import subprocess
+
+    (tmp_path / "captures" / "broken").mkdir(parents=True)
+    (tmp_path / "captures" / "broken" / "notes.txt").write_text("not a photograph")
+    head = subprocess.Popen([sys.executable, "-c", _CLUSTER], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        address = head.stdout.readline().strip()
+        assert address, "the cluster did not start"
+        done = subprocess.run([sys.executable, "-m", "photoimpostor", "batch", str(tmp_path / "captures"),
+                               "--out", str(tmp_path / "out"), "--ray", address, "-q"],
+                              capture_output=True, text=True, timeout=300)
+    finally:
+        head.stdin.close()
+        head.wait(timeout=60)
+    assert done.returncode == 1, done.stderr  # no capture turned into an impostor
+    assert "batch: broken failed:" in done.stdout
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["executor"] == {"executor": "ray", "address": address, "cpus": 2.0, "gpus": 0}
+    assert summary["failed"] == ["broken"]
+
+
+@pytest.mark.slow
+def test_leave_one_out_folds_on_ray_score_as_in_process(torus_work, cluster, tmp_path):
+    from impostor.methods import RenderOptions
+    from photoimpostor.heldout import leave_one_out_cases
+
+    _, work, _ = torus_work
+    shutil.copytree(work, tmp_path / "work", ignore=shutil.ignore_patterns("leave_one_out"))
+    rows = [("perpixel", RenderOptions(proxy_faces=1200))]
+    _, mine, my_images = leave_one_out_cases(tmp_path / "work", 2, rows)
+    _, theirs, their_images = leave_one_out_cases(tmp_path / "work", 2, rows, executor=cluster)
+    untimed = lambda results: [{k: v for k, v in r.items() if k != "ms_per_frame"} for r in results]
+    assert untimed(mine) == untimed(theirs) and len(mine[0]["per_view"]) == 2
+    assert my_images.keys() == their_images.keys()
+    assert all(np.array_equal(my_images[k], their_images[k]) for k in my_images)
