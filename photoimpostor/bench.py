@@ -184,6 +184,9 @@ def _scale_records(raw: dict, peak: float) -> list[dict]:
     rows += [_record("scale", f"run, {r['executor']}", "torus octa:1", r["wall_s"], peak,
                      {"perpixel_psnr_interior": r["perpixel_psnr_interior"]}, size=r["size"]) for r in raw["run"]]
     rows.append(_record("scale", "Ray local cluster start", "", raw["cluster_start_s"], peak, {}, cpus=2))
+    rows += [_record("scale", f"sfm {r['mapper']}", f"torus {r['dataset']}", r["seconds"], r["peak_rss_mb"],
+                     {"registered": r["registered"], "of": r["images"], "rotation_median_deg": r.get("rotation_median_deg")},
+                     photos=r["photos"], piece_images=r["piece_images"]) for r in raw.get("large_captures", [])]
     return rows
 
 

@@ -320,7 +320,8 @@ def _reconstruct_options(args):
     return ReconstructOptions(
         poses=args.poses, depth_views=args.depth_views, proxy_faces=tuple(args.proxy_faces),
         proxy_error=args.proxy_error, masks=args.masks, dense_max_size=args.dense_max_size,
-        sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, wide_baseline=args.wide_baseline,
+        sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, hierarchical_piece_images=args.piece_images,
+                       wide_baseline=args.wide_baseline,
                        camera_model=args.camera_model,
                        fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
                        vocab_tree=args.vocab_tree, max_image_size=args.max_image_size, strict=args.strict),
@@ -344,7 +345,10 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--matcher", choices=MATCHERS, default=defaults.sfm.matcher,
                    help="image pairing (default: sequential for hand-held frames, exhaustive up to 300 images)")
     p.add_argument("--mapper", choices=MAPPERS, default=defaults.sfm.mapper,
-                   help="SfM mapper (default: %(default)s, see bench reconstruct)")
+                   help="SfM mapper: hierarchical maps overlapping pieces of a large capture apart and merges "
+                        "them (default: %(default)s, see bench reconstruct)")
+    p.add_argument("--piece-images", type=int, default=defaults.sfm.hierarchical_piece_images,
+                   help="images per piece of --mapper hierarchical (default: %(default)s)")
     p.add_argument("--wide-baseline", choices=WIDE_BASELINE, default=defaults.sfm.wide_baseline,
                    help="SfM again with affine-adapted SIFT for views far apart: auto = when the first try "
                         "leaves photos unregistered, kept if it registers more (default: %(default)s)")

@@ -31,7 +31,7 @@ from capture.camera import CAMERA_MODELS
 from .ingest import DEFAULT_MAX_SIZE, WorkingImages, ingest
 
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "vocabtree")
-MAPPERS = ("incremental", "global")
+MAPPERS = ("incremental", "global", "hierarchical")
 WIDE_BASELINE = ("auto", "always", "never")
 EXHAUSTIVE_MAX_IMAGES = 300   # beyond this, exhaustive matching's n^2 pairs cost more than SfM itself
 _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
@@ -49,6 +49,9 @@ class SfmOptions:
     # all views with relative rotations tens of degrees off at sub-pixel reprojection error, where
     # incremental registers 5 correctly; on the 66-view one both register all, equally accurate
     mapper: str = "incremental"
+    # mapper 'hierarchical' (large captures): the scene cut into overlapping pieces of at most this many
+    # images, each mapped incrementally, then merged (pycolmap.hierarchical_mapping)
+    hierarchical_piece_images: int = 500
     camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per image size
     fix_intrinsics: bool = False          # keep given intrinsics fixed while estimating poses
     # principal point in a last bundle adjustment: 'auto' keeps it only where it lowers the mean
@@ -85,6 +88,8 @@ class SfmOptions:
             raise ValueError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
         if self.mapper not in MAPPERS:
             raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
+        if self.hierarchical_piece_images < 3:
+            raise ValueError(f"hierarchical_piece_images must be at least 3, got {self.hierarchical_piece_images}")
         if self.wide_baseline not in WIDE_BASELINE:
             raise ValueError(f"wide_baseline must be one of {', '.join(WIDE_BASELINE)}, got {self.wide_baseline!r}")
         if self.refine_principal_point not in ("auto", "yes", "no"):
@@ -403,8 +408,12 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
             triangulation.triangulation.ignore_two_view_tracks = False  # poses are known: two views suffice
             return pycolmap.triangulate_points(_model_from_database(database, prior), database, working.images_dir,
                                                scratch, options=triangulation), "triangulation (given poses)"
-        if options.mapper == "incremental":
-            mapping = pycolmap.IncrementalPipelineOptions()
+        if options.mapper == "global":
+            models = pycolmap.global_mapping(database, working.images_dir, scratch)
+        else:
+            hierarchy = pycolmap.HierarchicalPipelineOptions()
+            mapping = hierarchy.incremental_options if options.mapper == "hierarchical" else \
+                pycolmap.IncrementalPipelineOptions()
             if wide:
                 mapping.mapper.abs_pose_min_num_inliers = options.wide_baseline_pose_inliers
                 # most correspondences between views 45 degrees apart are in two views only, and they
@@ -413,9 +422,12 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
                 mapping.triangulation.ignore_two_view_tracks = False
             if prior is not None and options.fix_intrinsics:
                 mapping.ba_refine_focal_length = mapping.ba_refine_extra_params = False
-            models = pycolmap.incremental_mapping(database, working.images_dir, scratch, mapping)
-        else:
-            models = pycolmap.global_mapping(database, working.images_dir, scratch)
+            if options.mapper == "hierarchical":
+                # pieces of at most this many images, overlapping, mapped apart and merged
+                hierarchy.clustering_options.leaf_max_num_images = options.hierarchical_piece_images
+                models = pycolmap.hierarchical_mapping(database, working.images_dir, scratch, hierarchy)
+            else:
+                models = pycolmap.incremental_mapping(database, working.images_dir, scratch, mapping)
         best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D())) if models else None
         return best, options.mapper
     finally:

@@ -197,3 +197,26 @@ def test_leave_one_out_folds_on_ray_score_as_in_process(torus_work, cluster, tmp
     assert untimed(mine) == untimed(theirs) and len(mine[0]["per_view"]) == 2
     assert my_images.keys() == their_images.keys()
     assert all(np.array_equal(my_images[k], their_images[k]) for k in my_images)
+
+
+@pytest.mark.slow
+def test_hierarchical_mapping_registers_a_walk_in_pieces_as_accurately(tmp_path):
+    from capture import read_model
+    from reconstruct.evaluate import pose_errors
+    from reconstruct.pipeline import read_source
+    from reconstruct.sfm import SfmOptions, run_sfm
+    from sample_synthetic.synth import SynthSettings, synthesize
+
+    capture = synthesize(tmp_path / "walk", SynthSettings(scene="torus", layout="handheld:30", size=(320, 240)),
+                         progress=False)
+    src = read_source(capture.root)
+    errors = {}
+    for mapper in ("incremental", "hierarchical"):
+        stats = run_sfm(src.images_dir, src.names, tmp_path / mapper, poses="estimate", ordered=True,
+                        options=SfmOptions(mapper=mapper, hierarchical_piece_images=10), progress=False)
+        assert stats["mapper"] == mapper
+        errors[mapper] = pose_errors(read_model(tmp_path / mapper / "model"), read_model(capture.root / "sparse"))
+    assert errors["hierarchical"]["registered"] == errors["incremental"]["registered"] == 30
+    assert errors["hierarchical"]["relative_rotation_deg"]["median"] < 1.5 * errors["incremental"]["relative_rotation_deg"]["median"] + 0.05
+    with pytest.raises(ValueError, match="hierarchical_piece_images"):
+        SfmOptions(mapper="hierarchical", hierarchical_piece_images=2)
