@@ -1,12 +1,14 @@
 """Where independent work items run: in this process (the default), or as Ray tasks on a cluster.
 
-The stages that loop over independent items (MVS per view, `batch`'s `run` per capture) hand the loop
-to an executor: `executor.map(function, items, resources)` returns the function's results in the
-items' order. The function is a module-level function of one picklable item; it writes its own
-outputs atomically and returns a small summary, so a killed worker loses only the items in flight
-(Ray runs a task again when its worker dies, up to _RETRIES times) and a killed run resumes from the
-outputs already written. The same code runs in process and on Ray, so the outputs are the same, bit
-for bit where the math is deterministic.
+The stages that loop over independent items (MVS per view, leave-one-out and tuning per fold,
+`batch`'s `run` per capture) hand the loop to an executor: `executor.map(function, items, resources)`
+returns the function's results in the items' order. The function is a module-level function of one
+picklable item (paths, not pixels: every path absolute, since a worker's working folder is not the
+caller's); it writes its own outputs atomically and returns what the caller needs (a summary, a
+fold's renders), so a killed worker loses only the items in flight (Ray runs a task again when its
+worker dies, up to _RETRIES times) and a killed run resumes from the outputs already written. The
+same code runs in process and on Ray, so the outputs are the same, bit for bit where the math is
+deterministic.
 
 A Ray cluster is a local one started on the spot (`RayExecutor()`, `--ray`), or an existing one
 (`RayExecutor("ray://HOST:10001")` or "auto", `--ray ADDRESS`); its nodes need this package installed
@@ -37,10 +39,20 @@ class InProcess:
     name = "in-process"
 
     def map(self, function: Callable, items: Sequence, resources: Resources = Resources(),
-            desc: str | None = None, progress: bool = True) -> list:
+            desc: str | None = None, progress: bool = True, return_errors: bool = False) -> list:
+        """function(item) for each item, in order. An item's exception is raised, or with
+        return_errors it takes the item's place in the results (the other items go on)."""
         from tqdm import tqdm
 
-        return [function(item) for item in tqdm(list(items), desc=desc, unit="item", disable=not progress)]
+        results = []
+        for item in tqdm(list(items), desc=desc, unit="item", disable=not progress):
+            try:
+                results.append(function(item))
+            except Exception as error:
+                if not return_errors:
+                    raise
+                results.append(error)
+        return results
 
     def close(self) -> None:
         pass
@@ -56,41 +68,47 @@ class RayExecutor:
 
     name = "ray"
 
-    def __init__(self, address: str | None = None, num_cpus: int | None = None):
+    def __init__(self, address: str | None = None, num_cpus: int | None = None, num_gpus: int | None = None):
         import ray
 
+        if ray.is_initialized() and address is not None:
+            raise ValueError(f"Ray is already connected in this process; cannot connect to {address} as well")
         self.address = address
         self._started = not ray.is_initialized()
         if self._started:
             if address is None:
-                ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+                ray.init(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False, log_to_driver=False)
             else:
                 ray.init(address=address, log_to_driver=False)
         self._ray = ray
 
-    def _options(self, resources: Resources) -> dict:
-        options = {"num_cpus": resources.cpus, "max_retries": _RETRIES}
-        if resources.memory_mb is not None:
-            options["memory"] = int(resources.memory_mb * 2 ** 20)
-        if resources.gpu and self._ray.cluster_resources().get("GPU", 0) >= 1:
-            options["num_gpus"] = 1
-        return options
-
     def map(self, function: Callable, items: Sequence, resources: Resources = Resources(),
-            desc: str | None = None, progress: bool = True) -> list:
+            desc: str | None = None, progress: bool = True, return_errors: bool = False) -> list:
+        """As InProcess.map, each item a Ray task; a task whose worker died after its retries is an
+        item's error like any other. The tasks still pending when an error is raised are cancelled."""
         from tqdm import tqdm
 
-        remote = self._ray.remote(function).options(**self._options(resources))
+        nodes = [n["Resources"] for n in self._ray.nodes() if n["Alive"]]
+        remote = self._ray.remote(function).options(**ray_task_options(resources, nodes))
         refs = [remote.remote(item) for item in items]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list = [None] * len(refs)
         pending = list(refs)
-        with tqdm(total=len(refs), desc=desc, unit="item", disable=not progress) as bar:
-            while pending:
-                done, pending = self._ray.wait(pending, num_returns=1)
-                for ref in done:
-                    results[index[ref]] = self._ray.get(ref)  # a task's error is raised here, as its own type
-                bar.update(len(done))
+        try:
+            with tqdm(total=len(refs), desc=desc, unit="item", disable=not progress) as bar:
+                while pending:
+                    done, pending = self._ray.wait(pending, num_returns=1)
+                    for ref in done:
+                        try:
+                            results[index[ref]] = self._ray.get(ref)  # a task's error is raised as its own type
+                        except Exception as error:
+                            if not return_errors:
+                                raise
+                            results[index[ref]] = error
+                    bar.update(len(done))
+        finally:
+            for ref in pending:
+                self._ray.cancel(ref)
         return results
 
     def close(self) -> None:
@@ -101,6 +119,24 @@ class RayExecutor:
         resources = self._ray.cluster_resources()
         return {"executor": self.name, "address": self.address or "local",
                 "cpus": resources.get("CPU"), "gpus": resources.get("GPU", 0)}
+
+
+def ray_task_options(resources: Resources, nodes: list[dict]) -> dict:
+    """Ray's options for a task needing `resources` on a cluster whose live nodes have `nodes` (each
+    node's resource totals, as ray.nodes() gives them): a GPU only where some node has one, and memory
+    that some node can hold (a task asking more would wait for ever)."""
+    options = {"num_cpus": resources.cpus, "max_retries": _RETRIES}
+    if resources.memory_mb is not None:
+        memory = int(resources.memory_mb * 2 ** 20)
+        largest = max((n.get("memory", 0) for n in nodes), default=0)
+        if memory > largest:
+            raise ValueError(f"a task needs {resources.memory_mb:.0f} MB, more than any node of the cluster has "
+                             f"for tasks ({largest / 2 ** 20:.0f} MB): use smaller images (--dense-max-size) or "
+                             "bigger nodes")
+        options["memory"] = memory
+    if resources.gpu and any(n.get("GPU", 0) >= 1 for n in nodes):
+        options["num_gpus"] = 1
+    return options
 
 
 def executor_for(ray: str | None) -> InProcess | RayExecutor:

@@ -27,12 +27,14 @@ class _RunTask:
     options: RunOptions
 
 
-def capture_folders(root) -> list[Path]:
-    """The captures of a batch: the sub-folders of `root`, by name."""
+def capture_folders(root, out=None) -> list[Path]:
+    """The captures of a batch: the sub-folders of `root`, by name (but the batch's own `out`, when it
+    lies there)."""
     root = Path(root)
     if not root.is_dir():
         raise CaptureError(f"{root}: not a folder of captures")
-    folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    skip = Path(out).resolve() if out is not None else None
+    folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and p.resolve() != skip)
     if not folders:
         raise CaptureError(f"{root}: no capture folders in it (one sub-folder per object)")
     return folders
@@ -46,14 +48,18 @@ def _held_out_row(summary: dict) -> dict:
     return {r["method"]: {k: round(r[k], 3) for k in ("psnr_interior", "psnr_union", "iou")} for r in sections[0]}
 
 
+def _failed(name: str, error: BaseException, seconds: float | None) -> dict:
+    return {"name": name, "status": "failed", "reason": f"{type(error).__name__}: {error}",
+            "wall_s": None if seconds is None else round(seconds, 3)}
+
+
 def _run_one(task: _RunTask) -> dict:
     """One capture's `run`, as a batch task: its summary row, or the reason it failed."""
     t0 = time.perf_counter()
     try:
         summary = run(task.source, task.out, task.options, progress=False)
     except Exception as error:  # one broken capture must not stop the batch: its reason goes in the table
-        return {"name": task.name, "status": "failed", "reason": f"{type(error).__name__}: {error}",
-                "wall_s": round(time.perf_counter() - t0, 3)}
+        return _failed(task.name, error, time.perf_counter() - t0)
     recon = read_json(Path(task.out) / "report.json")
     return {"name": task.name, "status": "done", "poses": recon["poses"], "registered": summary["registered"],
             "images": summary["images"], "depth_views": len(recon["depth_views"]),
@@ -67,12 +73,14 @@ def batch(captures_dir, out, options: RunOptions | None = None, executor=None, p
     from capture.executor import InProcess, Resources
 
     executor = executor or InProcess()
-    out = Path(out)
-    tasks = [_RunTask(folder.name, str(folder), str(contained(out, folder.name, "capture name")),
-                      options or RunOptions()) for folder in capture_folders(captures_dir)]
+    out = Path(out).resolve()  # tasks get absolute paths: a Ray worker's working folder is not ours
+    tasks = [_RunTask(folder.name, str(folder.resolve()), str(contained(out, folder.name, "capture name")),
+                      options or RunOptions()) for folder in capture_folders(captures_dir, out)]
     t0 = time.perf_counter()
-    # a run's MVS takes the GPU where the cluster has one; everything else in it is CPU work
-    rows = executor.map(_run_one, tasks, Resources(cpus=1, gpu=True), "batch", progress)
+    # one CPU per run, each run in process inside its task (its depth on the task's own CPU); a worker
+    # that died after its retries is that capture's failure, not the batch's
+    done = executor.map(_run_one, tasks, Resources(cpus=1), "batch", progress, return_errors=True)
+    rows = [row if isinstance(row, dict) else _failed(task.name, row, None) for task, row in zip(tasks, done)]
     summary = {"captures": str(Path(captures_dir).resolve()), "executor": executor.describe(),
                "wall_s": round(time.perf_counter() - t0, 3), "objects": rows,
                "failed": [r["name"] for r in rows if r["status"] != "done"]}

@@ -203,7 +203,7 @@ BENCHMARKS = {
     "end-to-end": Benchmark(_run_end_to_end, _end_to_end_records, _end_to_end_ratios),
     "scale": Benchmark(_run_scale, _scale_records, _scale_ratios),
 }
-NAMED_ONLY_WHEN_QUICK = ("scale",)  # keeps --quick within its 10 minutes: `bench --quick scale` runs it
+QUICK_SKIPS = ("scale",)  # what --quick leaves out unless named, to keep within its 10 minutes
 
 # the error each stage's Pareto plot puts against time, and whether larger is better
 PARETO = {"sfm": ("rotation_median_deg", False), "mvs": ("median_abs_relative", False),
@@ -218,7 +218,7 @@ def bench(out: Path, what: list[str] | None = None, quick: bool = False, progres
     out.mkdir(parents=True, exist_ok=True)
     results = {"quick": quick, "benchmarks": {}, "records": [], "ratios": {}}
     t0 = time.perf_counter()
-    for name in what or [n for n in BENCHMARKS if not (quick and n in NAMED_ONLY_WHEN_QUICK)]:
+    for name in what or [n for n in BENCHMARKS if not (quick and n in QUICK_SKIPS)]:
         b = BENCHMARKS[name]
         print(f"bench: {name}", flush=True)
         t = time.perf_counter()

@@ -383,8 +383,8 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
 
 def _add_executor_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
-                   help="run the per-view depth (and batch's captures) as Ray tasks: on a local cluster started "
-                        "here, or on the existing one at ADDRESS (auto, ray://HOST:10001)")
+                   help="run the per-view depth, the leave-one-out folds and batch's captures as Ray tasks: on "
+                        "a local cluster started here, or on the existing one at ADDRESS (HOST:6379, auto)")
 
 
 @contextlib.contextmanager
@@ -591,11 +591,11 @@ def add_bench(p: argparse.ArgumentParser) -> None:
     small capture's run). Writes OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and
     OUT/<name>/.
     """
-    from .bench import BENCHMARKS, NAMED_ONLY_WHEN_QUICK
+    from .bench import BENCHMARKS, QUICK_SKIPS
 
     p.add_argument("what", nargs="*", metavar="WHAT",
                    help=f"any of {', '.join(BENCHMARKS)} (default: all; with --quick all but "
-                        f"{', '.join(NAMED_ONLY_WHEN_QUICK)})")
+                        f"{', '.join(QUICK_SKIPS)})")
     p.add_argument("--out", default="runs/bench", help="output folder (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="small sizes and fewer settings (4 to 7 minutes on 2 cores)")
 

@@ -277,7 +277,7 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
             raise ValueError(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
         cases.append(_photo_case(view))
         also_left_out[view.name] = list(exclude[1:])
-        tasks.append(_FoldTask(str(work), view.name, exclude, tuple(rows)))
+        tasks.append(_FoldTask(str(work.resolve()), view.name, exclude, tuple(rows)))
     done = executor.map(_fold, tasks, Resources(cpus=1), "leave-one-out", progress)
     ceilings = {c.name: ceiling for c, (ceiling, _) in zip(cases, done)}
     per_fold = [scored for _, scored in done]

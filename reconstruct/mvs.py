@@ -521,7 +521,7 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
             write_npy(conf, np.zeros((camera.height, camera.width), np.float32))
             per_view[name]["skipped"] = "too few neighbour views or sparse points"
             continue
-        tasks.append(_ViewTask(str(work), name, geometry[name],
+        tasks.append(_ViewTask(str(work.resolve()), name, geometry[name],
                                tuple((other,) + view_geometry(model, other) for other in neighbours),
                                span, options, None if device is None else str(device)))
     memory = max((depth_task_memory_mb(cameras[t.name], options) for t in tasks), default=None)

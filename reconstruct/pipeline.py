@@ -147,6 +147,8 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
         options = replace(options, sfm=replace(options.sfm, feature_masks=False))
     prior = src.prior if poses == "given" else _intrinsics_prior(src.prior, options.sfm.camera_model)
     sfm_settings = {"poses": poses, "names": src.names, "prior": _model_digest(prior), **asdict(options.sfm)}
+    if options.sfm.mapper != "hierarchical":  # its piece size changes nothing else: no reason to map again
+        del sfm_settings["hierarchical_piece_images"]
     key, sfm_stats = report.run("sfm", sfm_settings, "", [work / "sfm" / "model"], lambda: run_sfm(
         src.images_dir, src.names, work / "sfm", prior, poses, src.ordered, options.sfm, progress))
     key, _ = report.run("undistort", {"max_size": options.dense_max_size}, key, [work / "sparse", work / "images"],

@@ -33,6 +33,7 @@ from .ingest import DEFAULT_MAX_SIZE, WorkingImages, ingest
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "vocabtree")
 MAPPERS = ("incremental", "global", "hierarchical")
 WIDE_BASELINE = ("auto", "always", "never")
+HIERARCHICAL_OVERLAP_FRACTION = 4  # pieces of the hierarchical mapper share a quarter of their images
 EXHAUSTIVE_MAX_IMAGES = 300   # beyond this, exhaustive matching's n^2 pairs cost more than SfM itself
 _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
@@ -49,8 +50,9 @@ class SfmOptions:
     # all views with relative rotations tens of degrees off at sub-pixel reprojection error, where
     # incremental registers 5 correctly; on the 66-view one both register all, equally accurate
     mapper: str = "incremental"
-    # mapper 'hierarchical' (large captures): the scene cut into overlapping pieces of at most this many
-    # images, each mapped incrementally, then merged (pycolmap.hierarchical_mapping)
+    # mapper 'hierarchical' (large captures): the scene cut into pieces of at most this many images,
+    # each sharing a quarter of that with its neighbours, mapped incrementally, then merged
+    # (pycolmap.hierarchical_mapping)
     hierarchical_piece_images: int = 500
     camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per image size
     fix_intrinsics: bool = False          # keep given intrinsics fixed while estimating poses
@@ -395,8 +397,8 @@ def capture_masks_dir(images_dir: Path) -> Path | None:
 def map_images(database: Path, working: WorkingImages, prior: SparseModel | None, poses: str,
                options: SfmOptions, scratch: Path, wide: bool = False):
     """The model of the matched database: triangulated at `prior`'s poses (poses='given'), else mapped
-    (incremental or global; the model with most registered images; `wide`: incremental mapping for
-    views far apart). `scratch` is emptied and removed.
+    (incremental, global, or hierarchical: overlapping pieces mapped incrementally and merged; the
+    model with most registered images; `wide`: incremental mapping for views far apart). `scratch` is emptied and removed.
     Returns (pycolmap Reconstruction or None if mapping made no model, the mapper in words)."""
     import pycolmap
 
@@ -411,9 +413,8 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
         if options.mapper == "global":
             models = pycolmap.global_mapping(database, working.images_dir, scratch)
         else:
-            hierarchy = pycolmap.HierarchicalPipelineOptions()
-            mapping = hierarchy.incremental_options if options.mapper == "hierarchical" else \
-                pycolmap.IncrementalPipelineOptions()
+            hierarchy = pycolmap.HierarchicalPipelineOptions() if options.mapper == "hierarchical" else None
+            mapping = hierarchy.incremental_options if hierarchy else pycolmap.IncrementalPipelineOptions()
             if wide:
                 mapping.mapper.abs_pose_min_num_inliers = options.wide_baseline_pose_inliers
                 # most correspondences between views 45 degrees apart are in two views only, and they
@@ -422,9 +423,12 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
                 mapping.triangulation.ignore_two_view_tracks = False
             if prior is not None and options.fix_intrinsics:
                 mapping.ba_refine_focal_length = mapping.ba_refine_extra_params = False
-            if options.mapper == "hierarchical":
-                # pieces of at most this many images, overlapping, mapped apart and merged
-                hierarchy.clustering_options.leaf_max_num_images = options.hierarchical_piece_images
+            if hierarchy:
+                clusters = hierarchy.clustering_options
+                clusters.leaf_max_num_images = options.hierarchical_piece_images
+                # COLMAP's overlap is 50 images whatever the piece size: pieces of 40 would each hold
+                # most of a 160-photo walk
+                clusters.image_overlap = max(2, options.hierarchical_piece_images // HIERARCHICAL_OVERLAP_FRACTION)
                 models = pycolmap.hierarchical_mapping(database, working.images_dir, scratch, hierarchy)
             else:
                 models = pycolmap.incremental_mapping(database, working.images_dir, scratch, mapping)
