@@ -1,7 +1,7 @@
 """Where independent work items run: in this process (the default), or as Ray tasks on a cluster.
 
 The stages that loop over independent items (MVS per view, leave-one-out and tuning per fold,
-`batch`'s `run` per capture) hand the loop to an executor: `executor.map(function, items, resources)`
+render per camera, `batch`'s `run` per capture) hand the loop to an executor: `executor.map(function, items, resources)`
 returns the function's results in the items' order. The function is a module-level function of one
 picklable item (paths, not pixels: every path absolute, since a worker's working folder is not the
 caller's); it writes its own outputs atomically and returns what the caller needs (a summary, a

@@ -193,6 +193,7 @@ def add_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")
     p.add_argument("--debug", action="store_true", help="also write source-view colorings (and error heatmaps "
                                                         "with --gt) to OUT/debug/")
+    _add_executor_option(p)
 
 
 def cmd_render(args) -> int:
@@ -200,10 +201,10 @@ def cmd_render(args) -> int:
 
     from impostor.render_cameras import render_cameras
 
-    with tempfile.TemporaryDirectory(prefix="photoimpostor-path-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="photoimpostor-path-") as tmp, _executor(args) as executor:
         cameras = args.cameras if args.path is None else _path_cameras(args.path, args.frames, args.size, Path(tmp))
         report = render_cameras(args.bundle, cameras, args.out, args.method, _render_options(args),
-                                args.backend, args.gt, args.debug, progress=not args.quiet)
+                                args.backend, args.gt, args.debug, progress=not args.quiet, executor=executor)
     ms = [v["ms"] for v in report["views"].values()]
     line = f"render: {len(ms)} views with {args.method} ({args.backend}) to {args.out}, median {np.median(ms):.1f} ms/view"
     if args.gt:
@@ -383,8 +384,9 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
 
 def _add_executor_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
-                   help="run the per-view depth, the leave-one-out folds and batch's captures as Ray tasks: on "
-                        "a local cluster started here, or on the existing one at ADDRESS (HOST:6379, auto)")
+                   help="run the independent items (depth per view, leave-one-out folds, renders per camera, "
+                        "batch's captures) as Ray tasks: on a local cluster started here, or on the existing "
+                        "one at ADDRESS (HOST:6379, auto)")
 
 
 @contextlib.contextmanager

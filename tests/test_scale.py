@@ -230,3 +230,23 @@ def test_hierarchical_mapping_registers_a_walk_mapped_in_pieces(tmp_path):
     assert errors["registered"] == 30 and errors["relative_rotation_deg"]["median"] < 1.0
     with pytest.raises(ValueError, match="hierarchical_piece_images"):
         SfmOptions(mapper="hierarchical", hierarchical_piece_images=2)
+
+
+@pytest.mark.slow
+def test_renders_per_camera_on_ray_are_the_in_process_renders(torus_work, cluster, tmp_path):
+    from impostor.bake import bake
+    from impostor.methods import RenderOptions
+    from impostor.render_cameras import render_cameras
+
+    _, work, _ = torus_work
+    bake(work, tmp_path / "bundle", progress=False)
+    options = RenderOptions(proxy_faces=1200)
+    mine = render_cameras(tmp_path / "bundle", work / "sparse", tmp_path / "local", "perpixel", options, progress=False)
+    theirs = render_cameras(tmp_path / "bundle", work / "sparse", tmp_path / "ray", "perpixel", options,
+                            progress=False, executor=cluster)
+    assert mine["views"].keys() == theirs["views"].keys() and len(mine["views"]) == 18
+    for kind in ("images", "depth", "masks"):
+        files = sorted(p.name for p in (tmp_path / "local" / kind).iterdir())
+        assert files == sorted(p.name for p in (tmp_path / "ray" / kind).iterdir()) and len(files) == 18
+        assert all((tmp_path / "local" / kind / f).read_bytes() == (tmp_path / "ray" / kind / f).read_bytes()
+                   for f in files), kind
