@@ -71,6 +71,8 @@ class RayExecutor:
     def __init__(self, address: str | None = None, num_cpus: int | None = None, num_gpus: int | None = None):
         import ray
 
+        if address is not None:
+            _check_reachable(address)
         if ray.is_initialized() and address is not None:
             raise ValueError(f"Ray is already connected in this process; cannot connect to {address} as well")
         self.address = address
@@ -119,6 +121,20 @@ class RayExecutor:
         resources = self._ray.cluster_resources()
         return {"executor": self.name, "address": self.address or "local",
                 "cpus": resources.get("CPU"), "gpus": resources.get("GPU", 0)}
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail at once, naming the address, where nothing listens at HOST:PORT: ray.init would retry for
+    minutes. "auto" and ray:// client addresses are left to Ray."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if address == "auto" or "://" in address or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as error:
+        raise ValueError(f"--ray {address}: no Ray cluster answers there ({error})") from None
 
 
 def ray_task_options(resources: Resources, nodes: list[dict]) -> dict:

@@ -91,7 +91,8 @@ class SfmOptions:
         if self.mapper not in MAPPERS:
             raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
         if self.hierarchical_piece_images < 3:
-            raise ValueError(f"hierarchical_piece_images must be at least 3, got {self.hierarchical_piece_images}")
+            raise ValueError(f"hierarchical_piece_images (--piece-images) must be at least 3, "
+                             f"got {self.hierarchical_piece_images}")
         if self.wide_baseline not in WIDE_BASELINE:
             raise ValueError(f"wide_baseline must be one of {', '.join(WIDE_BASELINE)}, got {self.wide_baseline!r}")
         if self.refine_principal_point not in ("auto", "yes", "no"):

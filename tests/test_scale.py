@@ -40,6 +40,12 @@ def test_ray_tasks_ask_for_a_gpu_only_where_there_is_one_and_never_more_memory_t
         ray_task_options(Resources(memory_mb=9000), [cpu_node, gpu_node])
 
 
+def test_an_address_where_no_cluster_listens_fails_at_once_naming_it():
+    # checked before ray.init, which retries for minutes against a closed port
+    with pytest.raises(ValueError, match="--ray 127.0.0.1:1: no Ray cluster answers there"):
+        RayExecutor("127.0.0.1:1")
+
+
 @pytest.fixture(scope="module")
 def cluster():
     from ray import cloudpickle
