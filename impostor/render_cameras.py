@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import Capture, CaptureError, View, read_capture, read_model, write_capture
+from capture import Camera, Capture, CaptureError, Pose, View, read_capture, read_model, write_capture
 from capture.files import write_image, write_json
 from capture.model import artifact_path
 
@@ -24,8 +24,9 @@ from .render import render
 @dataclass(frozen=True)
 class _CameraTask:
     bundle: str
-    cameras: str             # the COLMAP model folder
-    name: str                # the camera's image name in it
+    name: str                # the camera's image name in the model
+    camera: Camera
+    pose: Pose
     out: str
     method: str
     options: RenderOptions
@@ -53,9 +54,7 @@ def _render_camera(task: _CameraTask) -> dict:
     """One camera of render_cameras, as an executor runs it: writes its image, depth and mask (and
     debug images) into task.out; returns its timing and, with a ground truth, its metrics."""
     bundle = _bundle(task.bundle, _stamp(task.bundle))
-    model = read_model(task.cameras)
-    _, name, cid, pose = next(im for im in model.images if im[1] == task.name)
-    camera, out = model.cameras[cid], Path(task.out)
+    name, camera, pose, out = task.name, task.camera, task.pose, Path(task.out)
     t = time.perf_counter()
     r = render(bundle, camera, pose, task.method, task.options, task.backend)
     entry = {"ms": (time.perf_counter() - t) * 1e3}
@@ -88,11 +87,11 @@ def render_cameras(bundle_dir, cameras, out, method: str = "perpixel", options: 
         raise CaptureError(f"{cameras}: render cameras must be pinhole; distorted: {', '.join(distorted[:5])}")
     if gt is not None:
         read_capture(gt)
-    tasks = [_CameraTask(str(bundle_dir), str(Path(cameras).resolve()), name, str(out), method,
-                         options, backend, None if gt is None else str(Path(gt).resolve()), debug)
-             for _, name, _, _ in model.images]
+    tasks = [_CameraTask(str(bundle_dir), name, model.cameras[cid], pose, str(out), method, options, backend,
+                         None if gt is None else str(Path(gt).resolve()), debug)
+             for _, name, cid, pose in model.images]
     entries = (executor or InProcess()).map(_render_camera, tasks, Resources(cpus=1), f"render: {method}", progress)
-    views = [View(name, model.cameras[cid], pose, root=out) for _, name, cid, pose in model.images]
+    views = [View(t.name, t.camera, t.pose, root=out) for t in tasks]
     write_capture(Capture(views, metadata={"generator": "photoimpostor render", "bundle": str(bundle_dir),
                                            "method": method}), out, kinds=())
     report = {"method": method, "backend": backend, "options": vars(options),
