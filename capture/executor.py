@@ -71,10 +71,10 @@ class RayExecutor:
     def __init__(self, address: str | None = None, num_cpus: int | None = None, num_gpus: int | None = None):
         import ray
 
-        if address is not None:
-            _check_reachable(address)
         if ray.is_initialized() and address is not None:
             raise ValueError(f"Ray is already connected in this process; cannot connect to {address} as well")
+        if address is not None:
+            _check_reachable(address)
         self.address = address
         self._started = not ray.is_initialized()
         if self._started:
