@@ -7,7 +7,7 @@ from it let rays through and `refine`'s inside tests fail. Here every voxel gets
   through it: it projects onto known background (a mask's 0 or a uniform backdrop) or lies in front of
   that view's depth by more than the truncation; in views without a model of their background (a
   textured room, a forest), a pixel far from any depth of the object counts too, where those views
-  outnumber the views that see a surface in front of the voxel (MVS leaves holes in the object);
+  make at least `empty_share` of the views that see into the voxel (MVS leaves holes in the object);
 - otherwise, near a depth map's surface, the mean truncated signed distance (sub-voxel surface);
 - otherwise inside (-1): space no view could carve is not free space (Kutulakos & Seitz 2000).
 An object standing on a support (a turntable's cloth, a table, the ground) would be closed together
@@ -34,6 +34,12 @@ _REGION_MARGIN = 0.08     # of the region's extent, added each side
 _EMPTY_HOLE = 0.03        # of the image's smaller side: the radius of the closing that fills holes in the
                           # object's depth (up to about twice this across)
 _EMPTY_CLEARANCE = 0.02   # ... and pixels this close to its depth are not empty
+_EMPTY_SPECK = 0.02       # of the image's smaller side: pieces of that depth smaller than this squared are
+                          # stray matches of the background within the object's depth range (hundreds in a
+                          # 640x480 view of a room), which would keep the background around them from carving
+_MAX_DEPTH_OUTSIDE = 0.75 # of the object's depth points: on the surface, half lie outside it (a level set through
+                          # noise); 0.55-0.64 in the room's 320x240 and 640x480 views, 0.97 where carving ate it
+_DEPTH_CHECK_POINTS = 3000  # of them per view, sampled
 _CHUNK = 1 << 19          # points projected at once (memory ~ 200 bytes each)
 _COARSE = 4               # coarse-to-fine factor of the occupancy grid
 _PLANE_SAMPLE = 40_000    # depth points the support-plane RANSAC scores hypotheses on
@@ -59,6 +65,11 @@ class ClosureOptions:
     voxels: int = 200          # voxels along the longest side of the object's region
     truncation: float = 3.0    # signed-distance truncation, in voxels
     free_votes: int = 2        # views that must see through a voxel to carve it (one outlier cannot)
+    empty_share: float = 0.3   # ... and, counting pixels far from the object's depth (no background model),
+                               # this share of the views that see into it, the rest having depth at or in
+                               # front of it: a torus's hole is seen through by the few views aimed through
+                               # it (a majority, 0.5, kept it closed: mask IoU 0.72 in a room at 320x240);
+                               # 0.35-0.4 and 0.2 still pass 0.95 at 320x240 or 640x480, not both
     smoothing: float = 1.0     # Gaussian sigma of the field, in voxels: without it, depth noise leaves
                                # hundreds of tiny handles (genus 490 on the torus) that decimation folds
                                # into self-intersections; at 1 voxel the torus comes out of genus 1
@@ -74,6 +85,8 @@ class ClosureOptions:
             raise ValueError(f"closure smoothing must be non-negative, got {self.smoothing}")
         if self.free_votes < 1:
             raise ValueError(f"closure free_votes must be at least 1, got {self.free_votes}")
+        if not 0 < self.empty_share <= 1:
+            raise ValueError(f"closure empty_share must be in (0, 1], got {self.empty_share}")
 
 
 @dataclass
@@ -248,11 +261,9 @@ def object_region(points: np.ndarray, views: list[DepthView]) -> tuple[np.ndarra
     return lo - pad, hi + pad
 
 
-def _empty_pixels(view: DepthView, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(H, W) bool: pixels of `view` farther than _EMPTY_CLEARANCE (of the image's smaller side) from
-    its depth inside the region (lo, hi), once that depth is closed with a disk of radius _EMPTY_HOLE
-    (holes up to about twice that across filled): MVS leaves holes in the object (grazing limbs, weak
-    texture) that must not carve it."""
+def _object_depth(view: DepthView, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The view's depth of the object: (H, W) bool, its pixels whose depth lies inside the region
+    (lo, hi) less the stray specks (_EMPTY_SPECK), and their world points (N, 3) in row-major order."""
     import cv2
 
     h, w = view.depth.shape
@@ -260,17 +271,32 @@ def _empty_pixels(view: DepthView, lo: np.ndarray, hi: np.ndarray) -> np.ndarray
     X = view.pose.inverse().apply(view.camera.unproject(np.stack([u + 0.5, v + 0.5], -1),
                                                         view.depth[v, u].astype(np.float64)))
     within = np.all((X >= lo) & (X <= hi), axis=1)
-    near = np.zeros((h, w), np.uint8)
-    near[v[within], u[within]] = 1
+    pixels = np.zeros((h, w), np.uint8)
+    pixels[v[within], u[within]] = 1
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(pixels, connectivity=8)
+    pieces = stats[:, cv2.CC_STAT_AREA] >= (_EMPTY_SPECK * min(h, w)) ** 2
+    pieces[0] = False  # label 0: no depth
+    kept = pieces[labels]
+    return kept, X[kept[v, u]]
+
+
+def _empty_pixels(object_depth: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels farther than _EMPTY_CLEARANCE (of the image's smaller side) from the
+    object's depth (_object_depth), once that is closed with a disk of radius _EMPTY_HOLE (holes up
+    to about twice that across filled): MVS leaves holes in the object (grazing limbs, weak texture)
+    that must not carve it."""
+    import cv2
+
+    h, w = object_depth.shape
     r = max(1, int(round(_EMPTY_HOLE * min(h, w))))
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    near = cv2.morphologyEx(near, cv2.MORPH_CLOSE, disk)
+    near = cv2.morphologyEx(object_depth.astype(np.uint8), cv2.MORPH_CLOSE, disk)
     c = max(1, int(round(_EMPTY_CLEARANCE * min(h, w))))
     near = cv2.dilate(near, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * c + 1, 2 * c + 1)))
     return near == 0
 
 
-def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: int,
+def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, options: ClosureOptions,
               plane: SupportPlane | None) -> np.ndarray:
     """The field's value (see the module docstring) at world points X (N, 3), in chunks."""
     out = np.empty(len(X), np.float32)
@@ -278,7 +304,7 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: i
         P = X[start:start + _CHUNK]
         free = np.zeros(len(P), np.int32)
         empty = np.zeros(len(P), np.int32)
-        hidden = np.zeros(len(P), np.int32)
+        covered = np.zeros(len(P), np.int32)
         framed = np.zeros(len(P), np.int32)
         sdf_sum = np.zeros(len(P))
         sdf_weight = np.zeros(len(P), np.int32)
@@ -289,9 +315,12 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: i
             near = inside & ~background & (d > 0) & (np.abs(z - d) <= trunc)
             sees = background | (inside & (d > 0) & (z < d - trunc))
             free += sees
+            open_ = inside & ~sees
             if view.empty is not None:  # one vote per view: a pixel with depth far behind is both
-                empty += inside & ~sees & view.empty[row, col]
-            hidden += inside & ~background & (d > 0) & (z > d + trunc)
+                is_empty = open_ & view.empty[row, col]
+                empty += is_empty
+                open_ &= ~is_empty
+            covered += open_ & ~background & (d > 0)
             framed += inside
             sdf_sum += np.where(near, (d - z) / trunc, 0)
             sdf_weight += near
@@ -299,9 +328,12 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, free_votes: i
         # carved: outside, but a voxel just in front of a surface keeps its distance, or the level set
         # would be pulled inwards there (carving sets +1 on one side of it, never -1 on the other).
         # Where no view models its background, a pixel without depth is weaker evidence (the object has
-        # MVS holes too): it carves only with the majority of the views that see the voxel, against
-        # those that see a surface in front of it.
-        carved = (free >= free_votes) | (framed == 0) | ((free + empty >= free_votes) & (free + empty > hidden))
+        # MVS holes too): it carves only with a share of the views that see into the voxel, against
+        # those whose depth lies at or in front of it: a voxel inside the object is covered in most
+        # views, one in a hole of the object is seen through by the few views aimed through it.
+        seen_into = free + empty
+        carved = ((free >= options.free_votes) | (framed == 0)
+                  | ((seen_into >= options.free_votes) & (seen_into >= options.empty_share * (seen_into + covered))))
         if plane is not None:
             carved |= plane.beyond(P)
         value = np.where(carved, np.where(sdf > 0, sdf, 1.0), sdf)
@@ -328,7 +360,7 @@ def occupancy_field(views: list[DepthView], lo: np.ndarray, hi: np.ndarray, opti
     trunc = options.truncation * spacing
     coarse_origin = lo + 0.5 * spacing * _COARSE
     coarse = _field_at(views, _centres(coarse_origin, spacing * _COARSE, coarse_shape), trunc,
-                       options.free_votes, plane).reshape(coarse_shape)
+                       options, plane).reshape(coarse_shape)
     from scipy.ndimage import maximum_filter, minimum_filter
 
     uniform = (minimum_filter(coarse, 3, mode="nearest") == maximum_filter(coarse, 3, mode="nearest")) \
@@ -336,9 +368,37 @@ def occupancy_field(views: list[DepthView], lo: np.ndarray, hi: np.ndarray, opti
     field = np.repeat(np.repeat(np.repeat(coarse, _COARSE, 0), _COARSE, 1), _COARSE, 2)
     mixed = ~np.repeat(np.repeat(np.repeat(uniform, _COARSE, 0), _COARSE, 1), _COARSE, 2)
     iz, iy, ix = np.nonzero(mixed)
-    field[mixed] = _field_at(views, origin + spacing * np.stack([ix, iy, iz], -1), trunc, options.free_votes,
-                             plane)
+    field[mixed] = _field_at(views, origin + spacing * np.stack([ix, iy, iz], -1), trunc, options, plane)
     return field, origin, spacing
+
+
+def _carve(views: list[DepthView], lo: np.ndarray, hi: np.ndarray, options: ClosureOptions,
+           plane: SupportPlane | None):
+    """occupancy_field of the views, with pixels far from the object's depth seeing through in the
+    views that have no background model; and what that carving did. Where it carved the object's own
+    depth away (more than _MAX_DEPTH_OUTSIDE of those points outside the surface: MVS found too little
+    of the object, e.g. in 160x120 views), such pixels count again by majority (empty_share 0.5)."""
+    from scipy.ndimage import map_coordinates
+
+    views, object_points = list(views), []
+    for i, view in enumerate(views):
+        if view.empty_sees_through:
+            pixels, X = _object_depth(view, lo, hi)
+            views[i] = replace(view, empty=_empty_pixels(pixels))
+            object_points.append(X[np.random.default_rng(i).permutation(len(X))[:_DEPTH_CHECK_POINTS]])
+    field, origin, spacing = occupancy_field(views, lo, hi, options, plane)
+    if not object_points:
+        return field, origin, spacing, {"empty_share": None}
+    points = np.concatenate(object_points)
+    outside = lambda f: float((map_coordinates(f, ((points - origin) / spacing)[:, ::-1].T, order=1,
+                                               mode="nearest") > 0).mean()) if len(points) else 0.0
+    carving = {"empty_share": options.empty_share, "object_depth_outside": outside(field)}
+    if carving["object_depth_outside"] > _MAX_DEPTH_OUTSIDE and options.empty_share < 0.5:
+        field, origin, spacing = occupancy_field(views, lo, hi, replace(options, empty_share=0.5), plane)
+        carving.update(empty_share=0.5, object_depth_outside=outside(field),
+                       retried=f"{carving['object_depth_outside']:.0%} of the object's depth points were carved "
+                               f"outside at empty_share {options.empty_share}")
+    return field, origin, spacing, carving
 
 
 def close_surface(views: list[DepthView], options: ClosureOptions | None = None) -> tuple[Mesh, dict]:
@@ -353,8 +413,7 @@ def close_surface(views: list[DepthView], options: ClosureOptions | None = None)
         views = [_without_support(view, plane) for view in views]
         points = points[~plane.support(points, colours)]
     lo, hi = object_region(points, views)
-    views = [replace(view, empty=_empty_pixels(view, lo, hi)) if view.empty_sees_through else view for view in views]
-    field, origin, spacing = occupancy_field(views, lo, hi, options, plane)
+    field, origin, spacing, carving = _carve(views, lo, hi, options, plane)
     inside, surface = float((field < 0).mean()), float((np.abs(field) < 1).mean())
     if options.smoothing > 0:
         from scipy.ndimage import gaussian_filter
@@ -371,7 +430,7 @@ def close_surface(views: list[DepthView], options: ClosureOptions | None = None)
     check = manifold_check(mesh)
     if not check["watertight"]:
         raise CaptureError(f"the closed surface is not watertight: {check}")
-    return mesh, {"support_plane": plane_stats, "region": [lo.tolist(), hi.tolist()], "voxel": spacing, "grid": list(field.shape[::-1]),
+    return mesh, {"support_plane": plane_stats, "carving": carving, "region": [lo.tolist(), hi.tolist()], "voxel": spacing, "grid": list(field.shape[::-1]),
                   "inside_fraction": inside, "surface_fraction": surface,
                   "triangles": int(len(mesh.faces)), **check, "options": asdict(options)}
 
@@ -431,14 +490,15 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
     """Stage entry: the closed surface of the filtered MVS depth of `names` into work/mesh/closed.ply,
     and a mask per registered image into work/masks/<stem>.png. masks='given' reads them from the
     capture folder `capture_root` (its masks/, in the original image geometry); 'estimate' carves a
-    uniform backdrop and writes the closed surface's silhouettes; 'auto' is 'given' when the capture
+    uniform backdrop and writes the closed surface's silhouettes, snapped to the image's edges
+    (masks.snap_to_image); 'auto' is 'given' when the capture
     has every depth view's mask."""
     from tqdm import tqdm
 
     from capture import artifact_path, read_capture, read_model
     from capture.files import contained, read_npy, write_image
 
-    from .masks import read_given_mask, silhouette
+    from .masks import read_given_mask, silhouette, snap_to_image
     from .mvs import filtered_depth_path
 
     if masks not in MASK_MODES:
@@ -470,7 +530,7 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
     mesh, stats = close_surface(views, options)
     mesh.write_ply(work / "mesh" / "closed.ply")
     for view in tqdm(list(capture), desc="closure: silhouettes", unit="view", disable=not progress):
-        mask = given(view) if mode == "given" else silhouette(mesh, view.camera, view.pose)
+        mask = given(view) if mode == "given" else snap_to_image(view.image, silhouette(mesh, view.camera, view.pose))
         write_image(artifact_path(work, "mask", view.name), mask)
     backdrops = [v["background"] for v in per_view.values()]
     return {**stats, "masks": mode, "backdrop_views": sum(b is not None for b in backdrops) if mode == "estimate" else None,

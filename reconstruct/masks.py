@@ -4,7 +4,9 @@ Estimated masks are the silhouettes of the closed surface (reconstruct.closure),
 cut out of the views' depth and, for studio captures, of a uniform backdrop: the pixels connected to
 the image border whose colour matches the border's (a turntable on a black or white sheet). A
 textured background (a room, a forest) has no such model: its MVS depth behind the object carves it,
-and so, by majority, do its pixels far from any depth of the object (closure._empty_pixels).
+and so do its pixels far from any depth of the object (closure._empty_pixels). The silhouette is a
+voxel or two off where MVS had no depth near the object's edge, so its edge is then moved to the
+image's own edges within a narrow band (`snap_to_image`).
 Masks are (H, W) bool, True on the object; files are 8-bit PNG, 255 on the object.
 """
 from __future__ import annotations
@@ -27,6 +29,10 @@ _HOLE_MIN_AREA = 1e-3     # of the image: enclosed backdrop regions at least thi
 _HOLE_MAX_DEPTH = 0.35    # ... if MVS found depth on at most this fraction of them (templeSparseRing's gaps
                           # between columns: 2-26 %, the window's bleed from the columns and noise)
 _BACKDROP_SAFETY_PX = 2   # backdrop eroded by this much: carving must not bite into the object's edge
+_SNAP_BAND = 0.015        # of the image's smaller side (at least _SNAP_MIN_PX): how far snap_to_image may move
+_SNAP_MIN_PX = 2          # the silhouette's edge (the closed surface is within a voxel or two of the object)
+_SNAP_CONTEXT = 4         # bands of context around it whose colours model the local background
+_SNAP_ITERATIONS = 5      # GrabCut's EM rounds (colour models, then cut)
 
 
 def backdrop(image: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray | None:
@@ -57,6 +63,35 @@ def backdrop(image: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray |
     safety = 2 * _BACKDROP_SAFETY_PX + 1
     return cv2.erode(connected.astype(np.uint8), np.ones((safety, safety), np.uint8),
                      borderType=cv2.BORDER_REPLICATE) > 0
+
+
+def snap_to_image(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: `mask` with its edge moved onto the image's colour edges, at most a band of
+    _SNAP_BAND away: GrabCut (Rother et al. 2004; colour models of the object and of its local
+    background, then a contrast-sensitive graph cut) where the mask's erosion by the band is object
+    and what lies beyond its dilation is background. image (H, W, 3) or (H, W) uint8."""
+    h, w = mask.shape
+    band = max(_SNAP_MIN_PX, int(round(_SNAP_BAND * min(h, w))))
+    kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+    inner = cv2.erode(mask.astype(np.uint8), kernel) > 0
+    outer = cv2.dilate(mask.astype(np.uint8), kernel) > 0
+    if not inner.any() or outer.all():
+        return mask  # nothing sure on one side: no model to cut with
+    rows, cols = np.nonzero(outer)
+    pad = _SNAP_CONTEXT * band
+    r0, r1 = max(rows.min() - pad, 0), min(rows.max() + pad + 1, h)
+    c0, c1 = max(cols.min() - pad, 0), min(cols.max() + pad + 1, w)
+    crop = (slice(r0, r1), slice(c0, c1))
+    labels = np.where(inner, cv2.GC_FGD, np.where(~outer, cv2.GC_BGD,
+                      np.where(mask, cv2.GC_PR_FGD, cv2.GC_PR_BGD)))[crop].astype(np.uint8)
+    if not (labels == cv2.GC_BGD).any():
+        return mask
+    pixels = image[crop] if image.ndim == 3 else np.repeat(image[crop][..., None], 3, -1)
+    bgr = np.ascontiguousarray(pixels[..., 2::-1])
+    cv2.grabCut(bgr, labels, None, np.zeros((1, 65)), np.zeros((1, 65)), _SNAP_ITERATIONS, cv2.GC_INIT_WITH_MASK)
+    out = np.zeros_like(mask, dtype=bool)
+    out[crop] = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+    return out
 
 
 def read_given_mask(path: Path, camera: Camera, distorted: Camera | None = None) -> np.ndarray:

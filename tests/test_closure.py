@@ -9,7 +9,7 @@ from capture import Camera, CaptureError, Pose, read_capture
 from capture.layouts import layout_poses
 from capture.mesh import Mesh, read_mesh, surface_samples
 from reconstruct.closure import ClosureOptions, DepthView, close_surface, manifold_check
-from reconstruct.masks import backdrop, mask_iou, silhouette
+from reconstruct.masks import backdrop, mask_iou, silhouette, snap_to_image
 from reconstruct.proxy import decimate_closed, proxy_lods
 from reconstruct.reference import surface_depth
 from sample_synthetic.scenes import icosphere
@@ -122,21 +122,28 @@ def test_one_view_seeing_through_the_object_does_not_carve_it(torus):
 
 
 def test_without_a_background_model_pixels_far_from_depth_carve_but_holes_in_the_object_do_not(torus):
-    """A textured background (no backdrop, no masks) where MVS found no depth: pixels far from the
-    object's depth carve by majority; holes punched in the object's depth (MVS's misses) do not."""
+    """A textured background (no backdrop, no masks) where MVS found no depth but stray specks:
+    pixels far from the object's depth carve with a share of the views that see into a voxel, the
+    specks do not stop them, and holes punched in the object's depth (MVS's misses) do not carve."""
     rng = np.random.default_rng(3)
+    gt = read_mesh(torus.root / "gt" / "mesh.ply")
     views = []
     for v in torus:
         depth = v.depth.copy()
         for _ in range(6):  # holes 3 px across, over the object and its rim
             r, c = rng.integers(0, depth.shape[0] - 3), rng.integers(0, depth.shape[1] - 3)
             depth[r:r + 3, c:c + 3] = 0
+        background = np.argwhere(~v.mask)
+        for r, c in background[rng.choice(len(background), 40, replace=False)]:  # stray matches at the object's depth
+            depth[r:r + 2, c:c + 2] = np.median(v.depth[v.mask])
         views.append(DepthView(v.name, v.camera, v.pose, depth, None, empty_sees_through=True))
-    mesh, _ = close_surface(views, ClosureOptions(voxels=80))
-    gt = read_mesh(torus.root / "gt" / "mesh.ply")
+    mesh, stats = close_surface(views, ClosureOptions(voxels=80))
+    assert stats["carving"]["empty_share"] == 0.3 and "retried" not in stats["carving"]
     points, normals = surface_samples(gt, 5000)
     assert _inside(mesh, points - 0.03 * normals).mean() > 0.97  # holes did not carve the object
     assert not _inside(mesh, points + 0.08 * normals).any()        # and the space around it is carved
+    # the hole, seen through by the few views aimed through it and hidden behind the tube from the rest
+    assert not _inside(mesh, gt.bounding_sphere()[0][None])[0]
     lo, hi = gt.vertices.min(0), gt.vertices.max(0)
     corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)
     assert not _inside(mesh, corners).any()  # the corners of its box too, seen in front of nothing
@@ -191,6 +198,25 @@ def test_backdrop_masks_a_uniform_background_and_holes_without_depth(rng):
     assert backdrop(image, None)[60, 80] == False  # noqa: E712 (without depth, an enclosed region is kept)
     textured = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
     assert backdrop(textured) is None
+
+
+def test_snapping_moves_a_mask_onto_the_image_edges_within_its_band(rng):
+    """A textured object on a textured background, its mask 3 px too wide on one side and 2 px short on
+    another (a closed surface a voxel or two off): snapped onto the object's edges; a mask with nothing
+    sure on one side is returned as it is."""
+    h, w = 240, 320
+    image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)          # a room's texture ...
+    yy, xx = np.mgrid[0:h, 0:w]
+    truth = (yy - 120) ** 2 / 60 ** 2 + (xx - 160) ** 2 / 90 ** 2 <= 1  # ... behind an ellipse
+    image[truth] = rng.integers(20, 90, (truth.sum(), 3)) * np.array([1, 1.8, 0.6])  # darker, greener texture
+    off = (yy - 120) ** 2 / 60 ** 2 + (xx - 163) ** 2 / 91 ** 2 <= 1      # shifted and stretched
+    snapped = snap_to_image(image, off)
+    print(f"snapping: IoU {mask_iou(off, truth):.3f} -> {mask_iou(snapped, truth):.3f}")
+    assert mask_iou(off, truth) < 0.96 and mask_iou(snapped, truth) > 0.975
+    far = (yy - 120) ** 2 / 40 ** 2 + (xx - 160) ** 2 / 60 ** 2 <= 1       # more than the band off
+    assert (snap_to_image(image, far) <= truth).all()  # the band bounds the move: never beyond the truth here
+    full = np.ones((h, w), bool)
+    assert snap_to_image(image, full).all() and not snap_to_image(image, ~full).any()
 
 
 def test_estimated_masks_match_the_truth(torus):

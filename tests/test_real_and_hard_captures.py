@@ -26,19 +26,21 @@ def _assert_every_level_closed(work):
 
 def test_room_background_masks_are_estimated_and_proxies_closed(tmp_path):
     capture = tmp_path / "room"
-    synthesize(capture, SynthSettings(scene="torus", layout="octa:1", size=(160, 120), background="room"),
+    # 320x240: at 160x120 MVS finds too little of the object for its empty pixels to tell (the closure
+    # falls back to a majority of them, IoU 0.76 min)
+    synthesize(capture, SynthSettings(scene="torus", layout="octa:1", size=(320, 240), background="room"),
                progress=False)
     work = tmp_path / "work"
     options = ReconstructOptions(proxy_faces=(400, 1600), masks="estimate")
-    options.closure.voxels = 128  # 0.02 IoU below the default 200's, at half the closure's time
     report = reconstruct(capture, work, options, progress=False)
-    assert report["stages"]["closure"]["statistics"]["masks"] == "estimate"
+    closure = report["stages"]["closure"]["statistics"]
+    assert closure["masks"] == "estimate" and closure["carving"]["empty_share"] == 0.3
     _assert_every_level_closed(work)
     masks = evaluate_reconstruction(work, capture)["masks"]
     print(f"room background, estimated masks against GT: IoU min {masks['iou_min']:.3f}, mean {masks['iou_mean']:.3f}")
-    # 0.17 when pixels without depth told nothing (the whole region closed); the issue's target is 0.95:
-    # the torus's hole, seen through by 2 of 18 views only, and a pixel of rim are what is left
-    assert masks["iou_min"] > 0.68 and masks["iou_mean"] > 0.78
+    # the issue's target; 0.72 min when the torus's hole, seen through by 4 of the 12 views that see
+    # into it, stayed closed by a majority rule, 0.90 before the silhouettes were snapped to the image
+    assert masks["iou_min"] >= 0.95
 
 
 def test_temple_photographs_give_closed_proxies_and_masks(temple_work):
