@@ -169,6 +169,34 @@ def _end_to_end_ratios(raw: dict) -> dict:
     return ratios
 
 
+# --- skips: each skip decision with and without ---
+
+def _run_skips(out: Path, quick: bool, progress: bool) -> dict:
+    from .bench_skips import bench_skips
+
+    return bench_skips(out, quick=quick, progress=progress)
+
+
+def _skips_records(raw: dict, peak: float) -> list[dict]:
+    return [_record("skip", f"{r['decision']}: {r['setting']}", "torus hand-held walk", r["seconds"], peak,
+                    {"registered": r["registered"], "of": r["of"], "rotation_median_deg": r["rotation_median_deg"],
+                     "screened": r["screened"]}, photos=r["photos"], matcher=r["matcher"], size=raw["size"])
+            for r in raw["rows"]]
+
+
+def _skips_ratios(raw: dict) -> dict:
+    from .bench_skips import skip_pairs
+
+    ratios = {}
+    for with_skip, without in skip_pairs(raw["rows"]):
+        label = f"skip {with_skip['decision']} ({with_skip['setting']} / {without['setting']})"
+        ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
+        if with_skip["rotation_median_deg"] is not None and without["rotation_median_deg"] is not None:
+            ratios[f"{label}, median rotation error change (deg)"] = \
+                with_skip["rotation_median_deg"] - without["rotation_median_deg"]
+    return ratios
+
+
 # --- scale: Ray against in process ---
 
 def _run_scale(out: Path, quick: bool, progress: bool) -> dict:
@@ -201,6 +229,7 @@ BENCHMARKS = {
     "reconstruct": Benchmark(_run_reconstruct, _reconstruct_records, _reconstruct_ratios),
     "impostor": Benchmark(_run_impostor, _impostor_records, _impostor_ratios),
     "end-to-end": Benchmark(_run_end_to_end, _end_to_end_records, _end_to_end_ratios),
+    "skips": Benchmark(_run_skips, _skips_records, _skips_ratios),
     "scale": Benchmark(_run_scale, _scale_records, _scale_ratios),
 }
 QUICK_SKIPS = ("scale",)  # what --quick leaves out unless named, to keep within its 10 minutes

@@ -325,7 +325,8 @@ def _reconstruct_options(args):
                        wide_baseline=args.wide_baseline,
                        camera_model=args.camera_model,
                        fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
-                       vocab_tree=args.vocab_tree, max_image_size=args.max_image_size, strict=args.strict),
+                       vocab_tree=args.vocab_tree, max_image_size=args.max_image_size, strict=args.strict,
+                       screen_photos=not args.keep_all_photos),
         mvs=MvsOptions(neighbours=args.neighbours, planes=args.planes, best_of=min(3, args.neighbours)),
         closure=ClosureOptions(voxels=args.closure_voxels), reference=ReferenceOptions(passes=args.reference_passes),
         fusion=FusionOptions(voxels=args.voxels))
@@ -364,6 +365,9 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                    help="longest side of the undistorted images for depth and reference views (default: %(default)s)")
     p.add_argument("--strict", action="store_true",
                    help="an unreadable or corrupt photo is an error (default: skipped and named in the report)")
+    p.add_argument("--keep-all-photos", action="store_true",
+                   help="give SfM blurry, badly exposed and near-duplicate photos too (default: set aside, "
+                        "each named in the report with its reason)")
     p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
     p.add_argument("--neighbours", type=int, default=defaults.mvs.neighbours, help="views compared per depth map (default: %(default)s)")
     p.add_argument("--planes", type=int, default=defaults.mvs.planes, help="depth planes of the half-resolution sweep (default: %(default)s)")
@@ -589,8 +593,9 @@ def add_bench(p: argparse.ArgumentParser) -> None:
     Run the benchmarks named (default: all): reconstruct (SfM with COLMAP's defaults beside
     ours, MVS with the naive sweep yardstick, fusion, proxies), impostor (every renderer over
     LODs, K and views; bundle storage), end-to-end (photos -> impostor PSNR over the number
-    of depth views) and scale (a local Ray cluster against in process: depth of 18 views, a
-    small capture's run). Writes OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and
+    of depth views), skips (each skip decision of the reconstruction with and without: photos
+    screened before SfM, sequential matching) and scale (a local Ray cluster against in
+    process: depth of 18 views, a small capture's run). Writes OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and
     OUT/<name>/.
     """
     from .bench import BENCHMARKS, QUICK_SKIPS

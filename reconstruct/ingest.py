@@ -48,9 +48,10 @@ class CameraGroup:
 
 @dataclass
 class WorkingImages:
-    """What `ingest` prepared: `names` (readable, in input order) in `images_dir`, their masks in
-    `masks_dir` when the capture has masks, the scale working / original per image, the camera groups
-    and the files skipped, each {"name", "reason"}."""
+    """What `ingest` prepared: `names` (readable and not screened out, in input order) in `images_dir`,
+    their masks in `masks_dir` when the capture has masks, the scale working / original per image, the
+    camera groups, the files skipped (unreadable) and the photos screened out (blurry, badly exposed,
+    near-duplicates: reconstruct.screen), each {"name", "reason"}."""
 
     images_dir: Path
     masks_dir: Path | None
@@ -58,13 +59,17 @@ class WorkingImages:
     scale: dict[str, float]
     groups: list[CameraGroup]
     skipped: list[dict[str, str]]
+    screened: list[dict[str, str]] = field(default_factory=list)
 
 
 def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SIZE, strict: bool = False,
-           masks_dir=None) -> WorkingImages:
+           masks_dir=None, screen_photos: bool = True) -> WorkingImages:
     """Prepare `names` of `source_dir` for SfM into `out_dir`/images (and `out_dir`/masks from the
     capture masks `masks_dir`/<stem>.png, white = object, when that folder exists). An unreadable
-    image is skipped with its reason, or raises CaptureError naming it when `strict`."""
+    image is skipped with its reason, or raises CaptureError naming it when `strict`; with
+    `screen_photos`, blurry, badly exposed and near-duplicate photos are set aside with theirs."""
+    from .screen import photo_figures, screen
+
     source_dir, out_dir = Path(source_dir), Path(out_dir)
     if max_size < 64:
         raise ValueError(f"max_size (longest side of the working images) must be at least 64 px, got {max_size}")
@@ -73,7 +78,7 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
         raise ValueError(f"{source_dir}: the working images cannot overwrite the originals")
     _clear(images_out, masks_out)  # files of an earlier run (other names, other masks) must not linger
     masks_dir = Path(masks_dir) if masks_dir is not None and Path(masks_dir).is_dir() else None
-    kept, scale, skipped, groups = [], {}, [], {}
+    kept, scale, skipped, groups, figures = [], {}, [], {}, {}
     for name in names:  # names from a model file: none may read or write outside the folders
         contained(source_dir, name, "image name")
         contained(images_out, name, "image name")
@@ -87,13 +92,22 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
             continue
         exif = image.getexif()
         orientation = exif.get(_ORIENTATION, 1)
-        size, scale[name] = _write_working_image(data, image, orientation, max_size, images_out / name)
+        size, scale[name], working = _write_working_image(data, image, orientation, max_size, images_out / name)
+        if screen_photos:
+            figures[name] = photo_figures(np.asarray(working if working.mode in ("L", "RGB") else working.convert("RGB")))
         if masks_dir is not None:
             _write_working_mask(masks_dir, name, image.size, orientation, size, masks_out)
         _group(groups, exif, image.size, size, scale[name]).names.append(name)
         kept.append(name)
-    return WorkingImages(images_out, masks_out if masks_dir is not None else None, kept, scale,
-                         list(groups.values()), skipped)
+    screened = screen(figures)[1] if screen_photos else []
+    if len(screened) > len(kept) - 2:  # a capture screened down to nothing tells more with all its photos
+        screened = []
+    out = {s["name"] for s in screened}
+    for group in groups.values():
+        group.names = [n for n in group.names if n not in out]
+    return WorkingImages(images_out, masks_out if masks_dir is not None else None,
+                         [n for n in kept if n not in out], scale, [g for g in groups.values() if g.names],
+                         skipped, screened)
 
 
 def working_size(size: tuple[int, int], max_size: int) -> tuple[tuple[int, int], float]:
@@ -146,20 +160,20 @@ def _upright(image, orientation: int):
 
 def _write_working_image(data: bytes, image, orientation: int, max_size: int, out: Path):
     """Upright and at most `max_size` px; a file that needs neither is copied as it is (no re-encoding).
-    Returns the working size and the scale working / original."""
+    Returns the working size, the scale working / original and the working image (PIL)."""
     from PIL import Image
 
     upright = _upright(image, orientation)
     size, factor = working_size(upright.size, max_size)
     if upright is image and size == image.size:
         write_bytes(out, data)
-        return size, factor
+        return size, factor, image
     if upright.mode not in ("L", "RGB"):
         upright = upright.convert("RGB")
     if upright.size != size:
         upright = upright.resize(size, Image.Resampling.LANCZOS, reducing_gap=3.0)
     write_image(out, np.asarray(upright))
-    return size, factor
+    return size, factor, upright
 
 
 def _group(groups: dict, exif, stored_size: tuple[int, int], size: tuple[int, int], factor: float) -> CameraGroup:

@@ -64,6 +64,7 @@ class SfmOptions:
     max_features: int | None = None   # None: by image size (UPSAMPLED_FEATURES / LARGE_IMAGE_FEATURES)
     first_octave: int | None = None   # None: -1 (2x upsampled) up to UPSAMPLED_MAX_SIZE px, else 0
     strict: bool = False              # an unreadable image is an error instead of being skipped
+    screen_photos: bool = True        # blurry, badly exposed and near-duplicate photos set aside (reconstruct.screen)
     feature_masks: bool = True        # a capture's masks/ (white = object): no SIFT features elsewhere
     peak_threshold: float = 0.004
     # views too far apart for plain SIFT (torus octa:1, 45 degrees apart: 5/18 registered): when
@@ -451,7 +452,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     if poses == "given" and prior is None:
         raise ValueError("poses='given' needs a prior model with the poses")
     working = ingest(images_dir, names, out_dir, options.max_image_size, options.strict,
-                     capture_masks_dir(images_dir) if options.feature_masks else None)
+                     capture_masks_dir(images_dir) if options.feature_masks else None, options.screen_photos)
     _check_readable(images_dir, working)
     plans = camera_plans(working, prior, options.camera_model)
     quiet_colmap()
@@ -497,11 +498,12 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         raise CaptureError(f"SfM registered {len(registered)} image(s); a model needs two. Images: "
                            f"{', '.join(working.names)}")
     unregistered = {s["name"]: f"skipped: {s['reason']}" for s in working.skipped}
+    unregistered.update({s["name"]: f"screened out: {s['reason']}" for s in working.screened})
     unregistered.update(unregistered_reasons(working.names, registered, features, links))
     return {
         "matcher": matcher, "guided_matching": guided, "mapper": mapper_used, "wide_baseline": wide_baseline,
         "options": asdict(options), "images": len(names), "registered": len(registered),
-        "unregistered": unregistered, "skipped": working.skipped,
+        "unregistered": unregistered, "skipped": working.skipped, "screened": working.screened,
         "working_images": str(working.images_dir), "masks": working.masks_dir is not None,
         "camera_groups": _group_statistics(plans, working, options),
         "features_median": int(np.median(list(features.values()))),

@@ -1,5 +1,6 @@
 """Photos as cameras give them: EXIF orientation, focal length priors, working resolution, unreadable
-files skipped with their reason; and SfM on real phone photos stored sideways."""
+files skipped with their reason, blurry, badly exposed and near-duplicate photos set aside; and SfM on
+real phone photos stored sideways."""
 import time
 from pathlib import Path
 
@@ -94,6 +95,57 @@ def test_truncated_and_non_image_files_are_skipped_with_their_reason(tmp_path):
     assert reasons["bomb.png"].startswith("too many pixels")
     with pytest.raises(CaptureError, match="truncated.jpg: truncated or corrupt"):
         ingest(src, ["good.jpg", "truncated.jpg"], tmp_path / "strict", strict=True)
+
+
+def _scene(rng, size=(320, 240)) -> np.ndarray:
+    """A photo of a view of its own: smooth random shading under sharp dark dots."""
+    import cv2
+
+    w, h = size
+    shading = cv2.GaussianBlur(rng.uniform(40, 220, (h, w, 3)).astype(np.float32), (0, 0), 12)
+    picture = np.clip((shading - shading.mean()) * 4 + 128, 0, 255).astype(np.uint8)
+    for x, y, r in zip(rng.integers(0, w, 150), rng.integers(0, h, 150), rng.integers(1, 5, 150)):
+        cv2.circle(picture, (int(x), int(y)), int(r), (10, 10, 10), -1)
+    return picture
+
+
+def test_blurry_badly_exposed_and_duplicate_photos_are_set_aside_with_their_reason(tmp_path, rng):
+    import cv2
+
+    pictures = {f"view_{i}.png": _scene(rng) for i in range(6)}
+    pictures["blurred.png"] = cv2.GaussianBlur(pictures["view_0.png"], (0, 0), 1.5)
+    pictures["dark.png"] = (pictures["view_1.png"] * 0.04).astype(np.uint8)
+    pictures["washed_out.png"] = (240 + pictures["view_2.png"] * 0.05).astype(np.uint8)
+    pictures["blown.png"] = np.where(pictures["view_3.png"] > 60, 255, pictures["view_3.png"]).astype(np.uint8)
+    pictures["again.png"] = np.clip(pictures["view_4.png"] * 1.1, 0, 255).astype(np.uint8)  # shot again, brighter
+    (tmp_path / "src").mkdir()
+    for name, picture in pictures.items():
+        Image.fromarray(picture).save(tmp_path / "src" / name)
+    working = ingest(tmp_path / "src", list(pictures), tmp_path / "sfm")
+    reasons = {s["name"]: s["reason"] for s in working.screened}
+    print(reasons)
+    assert reasons.pop("blurred.png").startswith("blurry")
+    assert reasons.pop("dark.png").startswith("too dark")
+    assert reasons.pop("washed_out.png").startswith("washed out")
+    assert reasons.pop("blown.png").startswith("overexposed")
+    (twin,) = reasons  # of the two shots of view 4, the sharper is kept
+    assert twin in ("view_4.png", "again.png") and "near-duplicate of" in reasons[twin]
+    assert working.names == [n for n in pictures if n not in {"blurred.png", "dark.png", "washed_out.png",
+                                                              "blown.png", twin}]
+    assert sum(len(g.names) for g in working.groups) == len(working.names)
+    everything = ingest(tmp_path / "src", list(pictures), tmp_path / "sfm_all", screen_photos=False)
+    assert everything.names == list(pictures) and everything.screened == []
+
+
+def test_photos_that_differ_only_by_a_blur_they_all_share_are_all_kept(tmp_path, rng):
+    import cv2
+
+    (tmp_path / "src").mkdir()
+    names = []
+    for i in range(5):  # a soft lens, or synth --blur: every photo alike
+        Image.fromarray(cv2.GaussianBlur(_scene(rng), (0, 0), 2.0)).save(tmp_path / "src" / f"v{i}.png")
+        names.append(f"v{i}.png")
+    assert ingest(tmp_path / "src", names, tmp_path / "sfm").names == names
 
 
 def test_working_size_caps_the_longest_side():
