@@ -95,8 +95,10 @@ class Bundle:
     radius: float = 1.0
     provenance: dict = field(default_factory=dict)
     root: Path | None = None
-    # render options measured best for this bundle, per method (TUNED; photoimpostor.tune)
+    # render options measured best for this bundle, per method, and the renderer chosen for it (TUNED;
+    # photoimpostor.tune): what render, view and turntable draw with when no method is asked for
     tuned: dict[str, dict] = field(default_factory=dict)
+    method: str | None = None
 
     def proxy(self, faces: int | None = None) -> Proxy:
         """The LOD with `faces` triangles (default: the largest)."""
@@ -328,7 +330,7 @@ def read_bundle(root) -> Bundle:
         raise CaptureError(f"{mpath}: view_sphere level {level} does not match {len(views)} views")
     sphere = m.entry("bounding_sphere")
     return Bundle(views, proxies, level, sphere.vector("center", 3), sphere.positive("radius"), provenance, root,
-                  read_tuned(root))
+                  *read_tuned(root))
 
 
 def manifest_digest(root) -> str:
@@ -337,17 +339,21 @@ def manifest_digest(root) -> str:
     return hashlib.sha256((Path(root) / MANIFEST).read_bytes()).hexdigest()
 
 
-def read_tuned(root) -> dict[str, dict]:
-    """The render options of root/TUNED, per method, if that file was measured on this very manifest
-    (a bundle baked again since has other views or proxies: the file no longer applies)."""
+def read_tuned(root) -> tuple[dict[str, dict], str | None]:
+    """The render options of root/TUNED, per method, and the method chosen, if that file was measured
+    on this very manifest (a bundle baked again since has other views or proxies: the file no longer
+    applies); ({}, None) otherwise."""
     from .methods import METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions
 
     path = Path(root) / TUNED
     if not path.is_file():
-        return {}
+        return {}, None
     e = _Entry(read_json(path), str(path))
     if e.value.get("manifest_sha256") != manifest_digest(root):
-        return {}
+        return {}, None
+    chosen = e.value.get("method")
+    if chosen is not None and chosen not in METHODS:
+        raise CaptureError(f"{path}: method must be one of {', '.join(METHODS)}, got {chosen!r}")
     tuned = {}
     for method, values in e.entry("render_options").value.items():
         where = f"{path}: render_options.{method}"
@@ -366,4 +372,4 @@ def read_tuned(root) -> dict[str, dict]:
         except ValueError as err:
             raise CaptureError(f"{where}: {err}") from None
         tuned[method] = dict(values)
-    return tuned
+    return tuned, chosen

@@ -181,7 +181,8 @@ def add_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=60, help="with --path: cameras along it (default: %(default)s)")
     p.add_argument("--size", type=_size, default=(640, 480), help="with --path: image size (default: 640x480)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
+    p.add_argument("--method", choices=METHODS,
+                   help="renderer (default: the one tuning chose for the bundle, else perpixel)")
     p.add_argument("--backend", choices=("gl", "cpu"), default="gl", help="GL shaders or the CPU reference")
     p.add_argument("--proxy-faces", type=int, help="proxy LOD to use (default: the largest)")
     p.add_argument("--candidates", type=int, default=defaults.candidates,
@@ -201,6 +202,9 @@ def cmd_render(args) -> int:
 
     from impostor.render_cameras import render_cameras
 
+    from impostor.bundle import read_tuned
+
+    args.method = args.method or read_tuned(args.bundle)[1] or "perpixel"
     with tempfile.TemporaryDirectory(prefix="photoimpostor-path-") as tmp, _executor(args) as executor:
         cameras = args.cameras if args.path is None else _path_cameras(args.path, args.frames, args.size, Path(tmp))
         report = render_cameras(args.bundle, cameras, args.out, args.method, _render_options(args),
@@ -248,7 +252,8 @@ def add_view(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("source", help="folder to look at")
     p.add_argument("--size", type=_size, default=(960, 720), help="window size (default: 960x720)")
-    p.add_argument("--method", choices=METHODS, help="renderer to start with (default: perpixel)")
+    p.add_argument("--method", choices=METHODS,
+                   help="renderer to start with (default: the one tuning chose for the bundle, else perpixel)")
     p.add_argument("--script", metavar="FILE", help="JSON steps (keys, drags, orbits, screenshots; see viewer/window.py), "
                                                    "then exit")
     p.add_argument("--frames", type=int, help="draw this many frames (after the script), then exit")
@@ -295,18 +300,21 @@ def add_turntable(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="FILE.mp4, FILE.gif or a folder for frame_NNNN.png")
     p.add_argument("--frames", type=int, default=60, help="frames (default: %(default)s)")
     p.add_argument("--size", type=_size, default=(480, 360), help="frame size (default: 480x360)")
-    p.add_argument("--method", choices=METHODS, default="perpixel", help="renderer (default: %(default)s)")
+    p.add_argument("--method", choices=METHODS,
+                   help="renderer (default: the one tuning chose for the bundle, else perpixel)")
     p.add_argument("--path", metavar="FILE", help="camera path file instead of the orbit")
 
 
 def cmd_turntable(args) -> int:
+    from viewer import frames as F
     from viewer.camera import CameraPath
     from viewer.turntable import render_turntable
 
     path = CameraPath.read(args.path) if args.path else None
     scene = _load_scene(args.source, args.quiet)
     out = render_turntable(scene, args.out, args.frames, args.size, args.method, path, progress=not args.quiet)
-    print(f"turntable: {args.frames} frames of {args.method} at {args.size[0]}x{args.size[1]} to {out}")
+    method = args.method or F.initial_state(scene, args.size).method
+    print(f"turntable: {args.frames} frames of {method} at {args.size[0]}x{args.size[1]} to {out}")
     return 0
 
 

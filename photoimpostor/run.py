@@ -170,13 +170,21 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     if gains:
         g = np.array(list(gains.values()))
         lines.append(f"- exposure gains (per view, per channel): {g.min():.3f} .. {g.max():.3f}")
+    from .tune import METHOD_TOLERANCE_DB
+
     tuning = summary.get("tuning") or {}
     if "skipped" in tuning:
         lines.append(f"- render options: the defaults (not tuned: {tuning['skipped']})")
     elif tuning:
         lines.append(f"- render options tuned by leave-one-out of {', '.join(tuning['folds'])} (photoimpostor.tune): "
-                     + "; ".join(f"{m['method']} {m['setting']}: union {m['psnr_union']:.2f} dB" for m in tuning["measured"])
+                     + "; ".join(f"{m['method']}{' ' + str(m['setting']) if m['setting'] else ''}: union "
+                                 f"{m['psnr_union']:.2f} dB" + (f", {m['ms_per_frame']:.0f} ms" if "ms_per_frame" in m else "")
+                                 for m in tuning["measured"])
                      + "; kept " + "; ".join(f"{method} {setting}" for method, setting in tuning["chosen"].items()))
+        if tuning.get("method"):
+            lines.append(f"- renderer chosen for this bundle (render, view and turntable draw with it unless told "
+                         f"otherwise): {tuning['method']}, the fastest within {METHOD_TOLERANCE_DB} dB of the best "
+                         f"union PSNR in those folds")
     lines.append("- time: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["stages_s"].items() if v is not None)
                  + f", bake {summary['bake_s']:.1f} s, tuning {summary['tune_s']:.1f} s, "
                    f"held-out renders {summary['held_out_s']:.1f} s; "

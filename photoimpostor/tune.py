@@ -11,6 +11,11 @@ templeSparseRing's first four leave-one-out folds no fallback gave 25.70 / 19.38
 19.17. The folds tuned on are photos other than those that `run` and `evaluate --leave-one-out 4`
 score (the 5th and 6th in their spread order), so the figures reported are not the ones the choice
 was made on.
+
+The same folds choose the renderer the bundle is drawn with by default (render, view, turntable): of
+vdtm, perpixel and refine (at its tuned setting), the fastest whose union PSNR is within
+METHOD_TOLERANCE_DB of the best. vdtm wins where parallax is negligible (its frame is the cheapest),
+perpixel or refine where it is not.
 """
 from __future__ import annotations
 
@@ -20,6 +25,8 @@ from pathlib import Path
 from capture.files import write_json
 
 GRID = {"refine": [{"refine_candidates": c, "refine_fallback": f} for c in (3, 4) for f in (True, False)]}
+METHOD_CHOICES = ("vdtm", "perpixel", "refine")  # mesh needs a source mesh and is no impostor
+METHOD_TOLERANCE_DB = 0.3  # union PSNR a faster renderer may lose and still be chosen
 FOLDS = 2
 FIRST_FOLD = 4   # the spread order's first four photos are the scored ones
 
@@ -34,8 +41,8 @@ def tune(work, bundle, progress: bool = True, executor=None) -> dict:
     from .run import render_rows
 
     work, root = Path(work), Path(bundle.root)
-    base = dict(render_rows(replace(bundle, tuned={}), tuple(GRID)))
-    trials = [(method, setting) for method, settings in GRID.items() for setting in settings]
+    base = dict(render_rows(replace(bundle, tuned={}), METHOD_CHOICES))
+    trials = [(method, setting) for method in METHOD_CHOICES for setting in GRID.get(method, [{}])]
     try:
         cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, replace(base[m], **s)) for m, s in trials],
                                                 progress, first=FIRST_FOLD, executor=executor)
@@ -43,9 +50,21 @@ def tune(work, bundle, progress: bool = True, executor=None) -> dict:
         return {"skipped": str(e)}
     measured = [{"method": method, "setting": setting, **{k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}}
                 for (method, setting), r in zip(trials, results)]
-    chosen = {method: max((m for m in measured if m["method"] == method), key=lambda m: m["psnr_union"])["setting"]
-              for method in GRID}
-    write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), "render_options": chosen,
+    for m, r in zip(measured, results):
+        m["ms_per_frame"] = r["ms_per_frame"]
+    best = {method: max((m for m in measured if m["method"] == method), key=lambda m: m["psnr_union"])
+            for method in METHOD_CHOICES}
+    chosen = {method: best[method]["setting"] for method in GRID}
+    method = choose_method(best)
+    write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), "render_options": chosen, "method": method,
                               "folds": [c.name for c in cases], "measured": measured})
-    bundle.tuned = chosen
-    return {"folds": [c.name for c in cases], "chosen": chosen, "measured": measured}
+    bundle.tuned, bundle.method = chosen, method
+    return {"folds": [c.name for c in cases], "chosen": chosen, "method": method, "measured": measured}
+
+
+def choose_method(best: dict[str, dict]) -> str:
+    """Of each method's best measured row ({"psnr_union", "ms_per_frame"}), the fastest within
+    METHOD_TOLERANCE_DB of the best union PSNR."""
+    top = max(r["psnr_union"] for r in best.values())
+    return min((m for m, r in best.items() if r["psnr_union"] >= top - METHOD_TOLERANCE_DB),
+               key=lambda m: (best[m]["ms_per_frame"], m))

@@ -85,11 +85,14 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     assert "| perpixel |" in md and "comparison_0.png" in md and (tmp_path / "run" / "report" / "comparison_0.png").is_file()
     # render options measured on the bundle by leave-one-out, kept in it, and stated in the report
     from impostor.bundle import read_bundle
-    from photoimpostor.tune import GRID
+    from photoimpostor.tune import GRID, METHOD_CHOICES
 
     tuning = report["tuning"]
-    assert tuning["chosen"]["refine"] in GRID["refine"] and len(tuning["measured"]) == len(GRID["refine"])
-    assert read_bundle(tmp_path / "run" / "bundle").tuned == tuning["chosen"] and "render options tuned" in md
+    assert tuning["chosen"]["refine"] in GRID["refine"] and len(tuning["measured"]) == len(GRID["refine"]) + 2
+    bundle = read_bundle(tmp_path / "run" / "bundle")
+    assert bundle.tuned == tuning["chosen"] and "render options tuned" in md
+    # and the renderer drawn by default: measured in the same folds, stated in the report
+    assert tuning["method"] in METHOD_CHOICES and bundle.method == tuning["method"] and "renderer chosen" in md
     # leave-one-out on the run's output: bundles without each photo, judged against it
     out = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "1", "--json", str(tmp_path / "loo.json")).stdout
     loo = json.loads((tmp_path / "loo.json").read_text())

@@ -394,7 +394,7 @@ def test_options_tuned_for_a_bundle_fill_what_the_caller_leaves_unset(work, tmp_
 
     tuned_file({"refine": {"refine_candidates": 5, "refine_fallback": True}})
     bundle = read_bundle(root)
-    assert bundle.tuned == {"refine": {"refine_candidates": 5, "refine_fallback": True}}
+    assert bundle.tuned == {"refine": {"refine_candidates": 5, "refine_fallback": True}} and bundle.method is None
     picked = resolved(bundle, RenderOptions(), "refine")
     assert picked.refine_candidates == 5 and picked.refine_fallback
     assert picked.visibility_eps == resolved(bundle, RenderOptions()).visibility_eps  # not tuned: the default
@@ -409,6 +409,23 @@ def test_options_tuned_for_a_bundle_fill_what_the_caller_leaves_unset(work, tmp_
         tuned_file(options)
         with pytest.raises(CaptureError, match=f"tuned.json: render_options.*{message}"):
             read_bundle(root)
+    write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), "render_options": {}, "method": "vdtm"})
+    assert read_bundle(root).method == "vdtm"
+    write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), "render_options": {}, "method": "warp"})
+    with pytest.raises(CaptureError, match="tuned.json: method must be one of"):
+        read_bundle(root)
+
+
+def test_the_renderer_chosen_is_the_fastest_within_the_tolerance_of_the_best():
+    from photoimpostor.tune import METHOD_TOLERANCE_DB, choose_method
+
+    best = {"vdtm": {"psnr_union": 20.0, "ms_per_frame": 10.0}, "perpixel": {"psnr_union": 20.2, "ms_per_frame": 12.0},
+            "refine": {"psnr_union": 20.25, "ms_per_frame": 40.0}}
+    assert choose_method(best) == "vdtm"  # negligible parallax: blending alone is within the tolerance
+    best["refine"]["psnr_union"] = 20.0 + METHOD_TOLERANCE_DB + 0.01
+    assert choose_method(best) == "perpixel"
+    best["refine"]["psnr_union"] = 22.0
+    assert choose_method(best) == "refine"  # what parallax costs the others is more than its frame time
 
 
 @pytest.mark.slow

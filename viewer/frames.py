@@ -94,7 +94,8 @@ def initial_state(scene: Scene, size, method: str | None = None) -> ViewState:
     methods = methods_of(scene)
     if method is not None and method not in methods:
         raise ValueError(f"method must be one of {', '.join(methods)} for {scene.source}, got {method!r}")
-    return ViewState(home_orbit(scene, size), method or "perpixel")
+    tuned = getattr(scene.bundle, "method", None)  # the renderer tuning chose for this bundle
+    return ViewState(home_orbit(scene, size), method or (tuned if tuned in methods else "perpixel"))
 
 
 def light_direction(state: ViewState) -> tuple[float, float, float]:

@@ -22,7 +22,7 @@ def turntable_poses(scene: Scene, size, frames: int, path: CameraPath | None = N
     return (path or orbit_path(F.home_orbit(scene, size))).poses(frames)
 
 
-def render_turntable(scene: Scene, out, frames: int = 60, size=(480, 360), method: str = "perpixel",
+def render_turntable(scene: Scene, out, frames: int = 60, size=(480, 360), method: str | None = None,
                      path: CameraPath | None = None, progress: bool = True, backend: str = "gl") -> Path:
     """Render `frames` views along `path` (default: a closed orbit at the home pitch) and write `out`:
     .mp4 (H.264 through imageio-ffmpeg), .gif, or a folder of frame_NNNN.png."""
