@@ -3,7 +3,7 @@
 - Photos screened before SfM (reconstruct.screen): a hand-held walk of 40 photos around the torus
   (320x240), once as it is and once with 12 bad photos added (4 blurred, 2 too dark, 2 washed out,
   4 shot again), SfM with and without screening: time, and registration and median rotation error of
-  the 40 good photos against their true poses.
+  the 40 good photos against their true poses (the clean walk's pair is left out by --quick).
 - Matching restricted by order (sfm.choose_matcher picks sequential for an ordered capture): the walk
   with sequential matching (10 neighbours) against exhaustive.
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
@@ -83,9 +83,13 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
         _row("screening", "12 bad photos added, screened", bad_dir, names + bad, truth, out / "screened", sequential),
         _row("screening", "12 bad photos added, all kept", bad_dir, names + bad, truth, out / "unscreened",
              replace(sequential, screen_photos=False)),
-        _row("screening", "clean walk, screened", walk.root / "images", names, truth, out / "clean_screened", sequential),
-        _row("screening", "clean walk, all kept", walk.root / "images", names, truth, out / "clean_unscreened",
-             replace(sequential, screen_photos=False)),
+    ]
+    if not quick:  # what screening costs where it drops nothing
+        rows += [_row("screening", "clean walk, screened", walk.root / "images", names, truth, out / "clean_screened",
+                      sequential),
+                 _row("screening", "clean walk, all kept", walk.root / "images", names, truth, out / "clean_unscreened",
+                      replace(sequential, screen_photos=False))]
+    rows += [
         _row("sequential matching", "sequential (auto, ordered capture)", walk.root / "images", names, truth,
              out / "sequential", sequential),
         _row("sequential matching", "exhaustive", walk.root / "images", names, truth, out / "exhaustive",

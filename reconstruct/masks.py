@@ -32,7 +32,8 @@ _BACKDROP_SAFETY_PX = 2   # backdrop eroded by this much: carving must not bite 
 _SNAP_BAND = 0.015        # of the image's smaller side (at least _SNAP_MIN_PX): how far snap_to_image may move
 _SNAP_MIN_PX = 2          # the silhouette's edge (the closed surface is within a voxel or two of the object)
 _SNAP_CONTEXT = 4         # bands of context around it whose colours model the local background
-_SNAP_ITERATIONS = 5      # GrabCut's EM rounds (colour models, then cut)
+_SNAP_ITERATIONS = 1      # GrabCut's rounds (colour models, then a cut): on the room at 640x480, 1 round gave
+                          # 0.975 min IoU at 0.11 s a view, 5 rounds 0.973 at 0.31 s (the silhouette is close)
 
 
 def backdrop(image: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray | None:

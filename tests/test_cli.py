@@ -160,6 +160,21 @@ def test_reconstruct_resumes_and_evaluate_judges_it(torus_work, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.slow
+def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
+    run("bench", "skips", "--quick", "--out", str(tmp_path))
+    raw = json.loads((tmp_path / "skips" / "bench_skips.json").read_text())
+    rows = {(r["decision"], r["setting"]): r for r in raw["rows"]}
+    screened = rows[("screening", "12 bad photos added, screened")]
+    kept = rows[("screening", "12 bad photos added, all kept")]
+    print({k: (r["seconds"], r["registered"], r["rotation_median_deg"], r["screened"]) for k, r in rows.items()})
+    assert screened["screened"] == 12 and kept["screened"] == 0 and screened["photos"] == kept["photos"] == 52
+    assert screened["registered"] == screened["of"] == 40 and screened["rotation_median_deg"] < 0.5
+    assert {r["matcher"] for r in raw["rows"] if r["decision"] == "sequential matching"} == {"sequential", "exhaustive"}
+    ratios = json.loads((tmp_path / "bench.json").read_text())["ratios"]
+    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 2  # one per decision measured
+
+
 def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     out = run("bench", "impostor", "reconstruct", "--quick", "--out", str(tmp_path)).stdout
     assert "bench: impostor" in out and "bench: reconstruct" in out and "end-to-end" not in out
