@@ -180,7 +180,8 @@ def _run_skips(out: Path, quick: bool, progress: bool) -> dict:
 def _skips_records(raw: dict, peak: float) -> list[dict]:
     return [_record("skip", f"{r['decision']}: {r['setting']}", "torus hand-held walk", r["seconds"], peak,
                     {"registered": r["registered"], "of": r["of"], "rotation_median_deg": r["rotation_median_deg"],
-                     "screened": r["screened"]}, photos=r["photos"], matcher=r["matcher"], size=raw["size"])
+                     "screened": r["screened"], "screening_s": r.get("screening_s")},
+                    photos=r["photos"], matcher=r["matcher"], size=raw["size"])
             for r in raw["rows"]]
 
 

@@ -2,10 +2,11 @@
 
 - Photos screened before SfM (reconstruct.screen): a hand-held walk of 40 photos around the torus
   (320x240), once as it is and once with 12 bad photos added (4 blurred, 2 too dark, 2 washed out,
-  4 shot again), SfM with and without screening: time, and registration and median rotation error of
+  4 shot again a little softer), SfM with and without screening: time, and registration and median rotation error of
   the 40 good photos against their true poses (the clean walk's pair is left out by --quick).
-- Matching restricted by order (sfm.choose_matcher picks sequential for an ordered capture): the walk
-  with sequential matching (10 neighbours) against exhaustive.
+- Matching restricted by order (sfm.choose_matcher picks sequential for an ordered capture of at
+  least sfm.SEQUENTIAL_MIN_IMAGES frames): the walk with sequential matching (10 neighbours) against
+  exhaustive; 40 frames, below that size, where it is measured to cost accuracy.
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
 passes by the end-to-end benchmark, the wide-baseline retry by the reconstruct one.
 """
@@ -47,7 +48,7 @@ def _bad_photos(images: Path, names: list[str], out: Path, rng) -> list[str]:
         elif k < 8:
             bad, kind = 235 + picture * 0.06, "washed_out"
         else:
-            bad, kind = picture * 1.05 + rng.normal(0, 1.0, picture.shape), "again"
+            bad, kind = cv2.GaussianBlur(picture, (0, 0), 0.5) * 1.05, "again"  # shot again, a little softer
         made.append(f"{kind}_{k}.png")
         write_image(out / made[-1], np.clip(bad, 0, 255).astype(np.uint8))
     return made
@@ -59,12 +60,14 @@ def _row(decision: str, setting: str, images: Path, names: list[str], truth, out
     seconds = time.perf_counter() - t
     e = pose_errors(read_model(out / "model"), truth)
     row = {"decision": decision, "setting": setting, "seconds": seconds, "photos": len(names),
-           "screened": len(stats.get("screened") or []), "matcher": stats["matcher"],
+           "screened": len(stats.get("screened") or []), "screening_s": stats.get("screening_s"),
+           "matcher": stats["matcher"],
            "registered": e["registered"], "of": e["images"],
            "rotation_median_deg": (e.get("relative_rotation_deg") or {}).get("median")}
     print(f"  {decision:<22} {setting:<34} {row['registered']:>3}/{row['of']} good photos registered, "
           f"median rotation {row['rotation_median_deg'] or float('nan'):.4f} deg, {seconds:.1f} s"
-          + (f", {row['screened']} screened out" if row["screened"] else ""), flush=True)
+          + (f", {row['screened']} screened out" if row["screened"] else "")
+          + (f" (screening {row['screening_s']:.2f} s)" if row["screening_s"] else ""), flush=True)
     return row
 
 
@@ -76,7 +79,7 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
     names = sorted(v.name for v in walk)
     bad_dir = out / "walk_with_bad_photos"
     bad = _bad_photos(walk.root / "images", names, bad_dir, np.random.default_rng(7))
-    sequential = SfmOptions(matcher="sequential")  # what auto picks for this ordered capture
+    sequential = SfmOptions(matcher="sequential")
     t0 = time.perf_counter()
     print("Skip decisions, with and without:", flush=True)
     rows = [
@@ -90,10 +93,10 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
                  _row("screening", "clean walk, all kept", walk.root / "images", names, truth, out / "clean_unscreened",
                       replace(sequential, screen_photos=False))]
     rows += [
-        _row("sequential matching", "sequential (auto, ordered capture)", walk.root / "images", names, truth,
+        _row("sequential matching", "sequential", walk.root / "images", names, truth,
              out / "sequential", sequential),
-        _row("sequential matching", "exhaustive", walk.root / "images", names, truth, out / "exhaustive",
-             SfmOptions(matcher="exhaustive")),
+        _row("sequential matching", "exhaustive (auto, under 120 frames)", walk.root / "images", names, truth,
+             out / "exhaustive", SfmOptions(matcher="exhaustive")),
     ]
     results = {"rows": rows, "size": list(SIZE), "wall_s": time.perf_counter() - t0}
     write_json(out / "bench_skips.json", results)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import math
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,6 +61,7 @@ class WorkingImages:
     groups: list[CameraGroup]
     skipped: list[dict[str, str]]
     screened: list[dict[str, str]] = field(default_factory=list)
+    screening_s: float = 0.0     # what screening cost (figures of every photo, then the decisions)
 
 
 def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SIZE, strict: bool = False,
@@ -78,7 +80,7 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
         raise ValueError(f"{source_dir}: the working images cannot overwrite the originals")
     _clear(images_out, masks_out)  # files of an earlier run (other names, other masks) must not linger
     masks_dir = Path(masks_dir) if masks_dir is not None and Path(masks_dir).is_dir() else None
-    kept, scale, skipped, groups, figures = [], {}, [], {}, {}
+    kept, scale, skipped, groups, figures, screening_s = [], {}, [], {}, {}, 0.0
     for name in names:  # names from a model file: none may read or write outside the folders
         contained(source_dir, name, "image name")
         contained(images_out, name, "image name")
@@ -94,12 +96,16 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
         orientation = exif.get(_ORIENTATION, 1)
         size, scale[name], working = _write_working_image(data, image, orientation, max_size, images_out / name)
         if screen_photos:
+            t = time.perf_counter()
             figures[name] = photo_figures(np.asarray(working if working.mode in ("L", "RGB") else working.convert("RGB")))
+            screening_s += time.perf_counter() - t
         if masks_dir is not None:
             _write_working_mask(masks_dir, name, image.size, orientation, size, masks_out)
         _group(groups, exif, image.size, size, scale[name]).names.append(name)
         kept.append(name)
+    t = time.perf_counter()
     screened = screen(figures)[1] if screen_photos else []
+    screening_s += time.perf_counter() - t
     if len(screened) > len(kept) - 2:  # a capture screened down to nothing tells more with all its photos
         screened = []
     out = {s["name"] for s in screened}
@@ -107,7 +113,7 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
         group.names = [n for n in group.names if n not in out]
     return WorkingImages(images_out, masks_out if masks_dir is not None else None,
                          [n for n in kept if n not in out], scale, [g for g in groups.values() if g.names],
-                         skipped, screened)
+                         skipped, screened, screening_s)
 
 
 def working_size(size: tuple[int, int], max_size: int) -> tuple[tuple[int, int], float]:

@@ -35,6 +35,11 @@ MAPPERS = ("incremental", "global", "hierarchical")
 WIDE_BASELINE = ("auto", "always", "never")
 HIERARCHICAL_OVERLAP_FRACTION = 4  # pieces of the hierarchical mapper share a quarter of their images
 EXHAUSTIVE_MAX_IMAGES = 300   # beyond this, exhaustive matching's n^2 pairs cost more than SfM itself
+# ordered frames (a hand-held walk) are matched with their neighbours in order from this many on: on
+# walks around the torus at 320x240 (bench skips and one-off runs), sequential against exhaustive took
+# 0.83x / 0.81x / 0.56x the time at 40 / 80 / 160 frames, at a median rotation error 0.10 deg / 0.15 deg
+# worse, then 0.02 deg better (without loop closure, a short walk's ends drift apart)
+SEQUENTIAL_MIN_IMAGES = 120
 _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
 # SIFT on the 2x-upsampled image helps small images (templeSparseRing and the torus at 640x480);
@@ -113,7 +118,7 @@ def choose_matcher(count: int, ordered: bool, has_pose_priors: bool, options: Sf
     """The pairing strategy for `count` images (overridable with options.matcher)."""
     if options.matcher != "auto":
         return options.matcher
-    if ordered:
+    if ordered and count >= SEQUENTIAL_MIN_IMAGES:
         return "sequential"
     if count <= EXHAUSTIVE_MAX_IMAGES:
         return "exhaustive"
@@ -504,6 +509,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         "matcher": matcher, "guided_matching": guided, "mapper": mapper_used, "wide_baseline": wide_baseline,
         "options": asdict(options), "images": len(names), "registered": len(registered),
         "unregistered": unregistered, "skipped": working.skipped, "screened": working.screened,
+        "screening_s": round(working.screening_s, 3),
         "working_images": str(working.images_dir), "masks": working.masks_dir is not None,
         "camera_groups": _group_statistics(plans, working, options),
         "features_median": int(np.median(list(features.values()))),

@@ -160,7 +160,8 @@ def test_the_matcher_follows_the_capture():
 
     auto = SfmOptions()
     assert choose_matcher(66, ordered=False, has_pose_priors=False, options=auto) == "exhaustive"
-    assert choose_matcher(66, ordered=True, has_pose_priors=False, options=auto) == "sequential"
+    assert choose_matcher(66, ordered=True, has_pose_priors=False, options=auto) == "exhaustive"  # short walk
+    assert choose_matcher(200, ordered=True, has_pose_priors=False, options=auto) == "sequential"
     assert choose_matcher(1000, ordered=False, has_pose_priors=True, options=auto) == "spatial"
     assert choose_matcher(1000, ordered=False, has_pose_priors=False,
                           options=SfmOptions(vocab_tree="tree.bin")) == "vocabtree"

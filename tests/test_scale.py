@@ -230,7 +230,8 @@ def test_hierarchical_mapping_registers_a_walk_mapped_in_pieces(tmp_path):
     src = read_source(capture.root)
     # pieces of 20 photos sharing 5: 30/30 at 0.45 deg median (incremental: 0.34); pieces of 10 merged 15/30
     stats = run_sfm(src.images_dir, src.names, tmp_path / "sfm", poses="estimate", ordered=True,
-                    options=SfmOptions(mapper="hierarchical", hierarchical_piece_images=20), progress=False)
+                    options=SfmOptions(matcher="sequential", mapper="hierarchical", hierarchical_piece_images=20),
+                    progress=False)
     assert stats["mapper"] == "hierarchical"  # no wide-baseline retry: the first mapping registered all
     errors = pose_errors(read_model(tmp_path / "sfm" / "model"), read_model(capture.root / "sparse"))
     assert errors["registered"] == 30 and errors["relative_rotation_deg"]["median"] < 1.0
