@@ -136,7 +136,7 @@ def _run_end_to_end(out: Path, quick: bool, progress: bool) -> dict:
         rows.append({"variant": name, "layout": layout, "size": list(size), "wall_s": summary["wall_s"],
                      "stages_s": summary["stages_s"], "peak_rss_mb": memory.peak / 2 ** 20,
                      "registered": summary["registered"], "views": len(capture), "depth_views": depth_views,
-                     "reference_passes": reference_passes,
+                     "reference_passes": reference_passes, "tuning": summary.get("tuning"),
                      "held_out": {r["method"]: {k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}
                                   for r in held}})
         print(f"  end to end {layout} {name}: {summary['wall_s']:.0f} s, "
@@ -166,6 +166,16 @@ def _end_to_end_ratios(raw: dict) -> dict:
         ratios[f"end to end: {a['variant']} / {b['variant']}, time"] = a["wall_s"] / b["wall_s"]
         ratios[f"end to end: {a['variant']} - {b['variant']}, perpixel dB"] = \
             a["held_out"]["perpixel"]["psnr_interior"] - b["held_out"]["perpixel"]["psnr_interior"]
+    tuning = (at_default[-1] if at_default else rows[-1]).get("tuning") or {}
+    if tuning.get("method"):  # the renderer tuning chose against the most accurate one, in its folds
+        best = {}
+        for m in tuning["measured"]:
+            if m["method"] not in best or m["psnr_union"] > best[m["method"]]["psnr_union"]:
+                best[m["method"]] = m
+        chosen, top = best[tuning["method"]], max(best.values(), key=lambda m: m["psnr_union"])
+        label = f"end to end: renderer chosen ({chosen['method']}) / most accurate ({top['method']})"
+        ratios[f"{label}, frame time"] = chosen["ms_per_frame"] / top["ms_per_frame"]
+        ratios[f"{label}, union dB"] = chosen["psnr_union"] - top["psnr_union"]
     return ratios
 
 
