@@ -12,8 +12,11 @@ a blur shared by every photo) drops nothing:
 - exposure: the 99th percentile of luminance under 0.08 (nothing lit), the 1st over 0.92 (washed out),
   or over 40 % of the pixels clipped white.
 - near-duplicates: 32x24 thumbnails, each over its mean (exposure aside), mean absolute difference.
-  Distinct views of those captures lie 0.17-0.41 apart (nearest neighbour); templeSparseRing's 0001
-  and 0011, one view shot twice, 0.009. Of two such photos the sharper is kept.
+  Distinct views of those captures lie 0.17-0.41 apart (nearest neighbour), a copy of a photo
+  brightened or re-encoded about 0.001. templeSparseRing's 0001 and 0011, one viewpoint shot twice,
+  lie 0.009 apart and both are kept: with 0011 set aside, leave-one-out of 4 photos scored 25.08 dB
+  perpixel against 26.41 with it (one run each), its second look helps MVS. So only what is the
+  same picture within noise goes. Of two such photos the sharper is kept.
 """
 from __future__ import annotations
 
@@ -27,7 +30,7 @@ _BLUR_RATIO = 0.4         # sharpness below this fraction of the capture's media
 _DARK_P99 = 0.08          # 99th percentile of luminance (in [0, 1]) below this: too dark
 _BRIGHT_P1 = 0.92         # 1st percentile above this: washed out
 _CLIPPED_SHARE = 0.4      # share of pixels at 0.99 or more above this: overexposed
-_DUPLICATE_DISTANCE = 0.02  # thumbnails closer than this (mean absolute difference): near-duplicates
+_DUPLICATE_DISTANCE = 0.005  # thumbnails closer than this (mean absolute difference): near-duplicates
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ def test_room_background_masks_are_estimated_and_proxies_closed(tmp_path):
 
 def test_temple_photographs_give_closed_proxies_and_masks(temple_work):
     work, report = temple_work
-    assert report["registered"] == 15  # of 16: templeSR0011, a near-duplicate of templeSR0001, set aside
+    assert report["registered"] == 16
     closure = report["stages"]["closure"]["statistics"]
     assert closure["masks"] == "estimate" and closure["backdrop_views"] == 6  # the black sheet is found
     # and the dark cloth the temple stands on, carved away (it was closed with the temple, and its

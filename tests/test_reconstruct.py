@@ -110,10 +110,8 @@ def test_sfm_on_the_temple_photographs_against_their_calibration(shared_data, te
     truth = read_middlebury(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt")
     e = pose_errors(read_model(work / "sfm" / "model"), truth)
     print(e["relative_rotation_deg"], stats["cameras"], stats["principal_point_refined"])
-    # templeSR0011 is templeSR0001 shot again from the same place: set aside before SfM
-    assert [s["name"] for s in stats["screened"]] == ["templeSR0011.png"]
-    assert "near-duplicate of templeSR0001.png" in stats["screened"][0]["reason"]
-    assert stats["registered"] == 15 and e["registered"] == 15
+    # templeSR0011 is templeSR0001's viewpoint shot again, but not the same picture: screening keeps it
+    assert stats["screened"] == [] and stats["registered"] == 16 and e["registered"] == 16
     assert e["relative_rotation_deg"]["median"] < 0.3
 
 
