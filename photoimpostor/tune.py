@@ -14,8 +14,9 @@ was made on.
 
 The same folds choose the renderer the bundle is drawn with by default (render, view, turntable): of
 vdtm, perpixel and refine (at its tuned setting), the fastest whose union PSNR is within
-METHOD_TOLERANCE_DB of the best. vdtm wins where parallax is negligible (its frame is the cheapest),
-perpixel or refine where it is not.
+METHOD_TOLERANCE_DB of the best: refine where its march pays for its frame time, a cheaper renderer
+where parallax is small enough that it loses little. Frame times are measured too, not assumed: on
+llvmpipe perpixel drew the demo's folds faster than vdtm (344 against 408 ms).
 """
 from __future__ import annotations
 

@@ -69,7 +69,7 @@ class ClosureOptions:
                                # this share of the views that see into it, the rest having depth at or in
                                # front of it: a torus's hole is seen through by the few views aimed through
                                # it (a majority, 0.5, kept it closed: mask IoU 0.72 in a room at 320x240);
-                               # 0.35-0.4 and 0.2 still pass 0.95 at 320x240 or 640x480, not both
+                               # 0.35 passes 0.95 at 320x240 and 640x480 too, 0.2 and 0.4 at one of them
     smoothing: float = 1.0     # Gaussian sigma of the field, in voxels: without it, depth noise leaves
                                # hundreds of tiny handles (genus 490 on the torus) that decimation folds
                                # into self-intersections; at 1 voxel the torus comes out of genus 1
