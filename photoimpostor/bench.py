@@ -146,7 +146,7 @@ def _run_end_to_end(out: Path, quick: bool, progress: bool) -> dict:
 
 def _end_to_end_records(raw: dict, peak: float) -> list[dict]:
     return [_record("end_to_end", r["variant"], f"torus {r['layout']}", r["wall_s"], r["peak_rss_mb"],
-                    {"registered": r["registered"], **{f"{m}_psnr_interior": h["psnr_interior"]
+                    {"registered": r["registered"], "of": r["views"], **{f"{m}_psnr_interior": h["psnr_interior"]
                                                        for m, h in r["held_out"].items()}},
                     size=r["size"], depth_views=r["depth_views"], reference_passes=r["reference_passes"],
                     stages_s=r["stages_s"]) for r in raw["rows"]]
@@ -299,7 +299,7 @@ def _pareto(records: list[dict], stage: str, error: str, larger_is_better: bool,
     times = np.array([r["wall_s"] for r in rows], float)
     errors = np.array([r["errors"][error] for r in rows], float)
     # an SfM row that left images out is not comparable by the error of those it kept: off the front
-    whole = np.array([r["errors"].get("registered", 1) == r["errors"].get("of", 1) for r in rows])
+    whole = np.array([r["errors"].get("registered") == r["errors"].get("of") for r in rows])
     front = np.flatnonzero(whole)[pareto_front(times[whole], errors[whole], larger_is_better)]
     fig, ax = plt.subplots(figsize=(7, 4.5))
     ax.scatter(times[whole], errors[whole], s=25, c="tab:blue")
@@ -310,7 +310,7 @@ def _pareto(records: list[dict], stage: str, error: str, larger_is_better: bool,
         p, e = r["parameters"], r["errors"]
         detail = " ".join(fmt.format(p[k]) for k, fmt in (("proxy_faces", "{}f"), ("K", "K{}"), ("target", "{} tris"))
                           if p.get(k) is not None)
-        if "registered" in e:
+        if "registered" in e and "of" in e:
             detail += f" {e['registered']}/{e['of']}"
         ax.annotate(f"{r['method']} {detail}"[:48], (x, y), fontsize=6, xytext=(3, 2), textcoords="offset points")
     ax.set_xscale("log")

@@ -246,6 +246,19 @@ def test_end_to_end_ratios_pair_each_variant_with_its_baseline():
     assert ratios[f"{label}, frame time"] == pytest.approx(0.25) and ratios[f"{label}, union dB"] == pytest.approx(-0.2)
 
 
+def test_pareto_plots_take_records_with_and_without_registration_counts(tmp_path):
+    from photoimpostor.bench import _end_to_end_records, _pareto
+
+    rows = [{"variant": f"depth_views_{n}", "layout": "octa:2", "size": [320, 240], "wall_s": 10.0 * n,
+             "peak_rss_mb": 100.0, "registered": 66, "views": 66, "depth_views": n, "reference_passes": 3,
+             "stages_s": {}, "held_out": {"perpixel": {"psnr_interior": 20.0 + n}}} for n in (6, 18)]
+    records = _end_to_end_records({"rows": rows}, 100.0)
+    assert all(r["errors"]["of"] == 66 for r in records)
+    assert _pareto(records, "end_to_end", "perpixel_psnr_interior", True, tmp_path) == "pareto_end_to_end.png"
+    records[0]["errors"].pop("of")  # a record that counts registrations without their total still plots
+    assert _pareto(records, "end_to_end", "perpixel_psnr_interior", True, tmp_path) == "pareto_end_to_end.png"
+
+
 def test_the_pareto_front_keeps_what_nothing_beats_in_both_time_and_error():
     from photoimpostor.bench import pareto_front
 
