@@ -149,10 +149,8 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     lines = [f"# photoimpostor run: {Path(summary['source']).name}", "",
              f"- source: `{summary['source']}`",
              f"- registered: {summary['registered']}/{summary['images']} images"]
-    unregistered = summary.get("unregistered") or {}
-    for name in unregistered:  # a name -> reason mapping (reconstruct's report), or names
-        why = unregistered[name] if isinstance(unregistered, dict) else None
-        lines.append(f"  - not registered: {name}" + (f" ({why})" if why else ""))
+    for name, why in (summary.get("unregistered") or {}).items():
+        lines.append(f"  - not registered: {name} ({why})")
     closure = recon["stages"].get("closure", {}).get("statistics", {})
     lines.append(f"- masks: {closure.get('masks')}; closed surface {closure.get('triangles')} triangles, "
                  f"watertight {closure.get('watertight')}")

@@ -94,7 +94,7 @@ def initial_state(scene: Scene, size, method: str | None = None) -> ViewState:
     methods = methods_of(scene)
     if method is not None and method not in methods:
         raise ValueError(f"method must be one of {', '.join(methods)} for {scene.source}, got {method!r}")
-    tuned = getattr(scene.bundle, "method", None)  # the renderer tuning chose for this bundle
+    tuned = scene.bundle.method  # the renderer tuning chose for this bundle
     return ViewState(home_orbit(scene, size), method or (tuned if tuned in methods else "perpixel"))
 
 
