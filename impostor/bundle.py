@@ -330,7 +330,7 @@ def read_bundle(root) -> Bundle:
         raise CaptureError(f"{mpath}: view_sphere level {level} does not match {len(views)} views")
     sphere = m.entry("bounding_sphere")
     return Bundle(views, proxies, level, sphere.vector("center", 3), sphere.positive("radius"), provenance, root,
-                  *read_tuned(root))
+                  *read_tuned(root, [p.faces for p in proxies]))
 
 
 def manifest_digest(root) -> str:
@@ -339,11 +339,12 @@ def manifest_digest(root) -> str:
     return hashlib.sha256((Path(root) / MANIFEST).read_bytes()).hexdigest()
 
 
-def read_tuned(root) -> tuple[dict[str, dict], str | None]:
+def read_tuned(root, lods: list[int] | None = None) -> tuple[dict[str, dict], str | None]:
     """The render options of root/TUNED, per method, and the method chosen, if that file was measured
     on this very manifest (a bundle baked again since has other views or proxies: the file no longer
-    applies); ({}, None) otherwise."""
-    from .methods import METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions
+    applies); ({}, None) otherwise. `lods`: the bundle's proxy LODs (faces), which a tuned proxy_faces
+    must name (None: not checked, for a caller that reads only the method)."""
+    from .methods import METHODS, TUNABLE, RenderOptions
 
     path = Path(root) / TUNED
     if not path.is_file():
@@ -359,14 +360,17 @@ def read_tuned(root) -> tuple[dict[str, dict], str | None]:
         where = f"{path}: render_options.{method}"
         if method not in METHODS or not isinstance(values, dict):
             raise CaptureError(f"{where}: expected an object of options for one of {', '.join(METHODS)}")
-        unknown = sorted(set(values) - set(RECONSTRUCTION_DEFAULTS))
+        unknown = sorted(set(values) - set(TUNABLE))
         if unknown:
-            raise CaptureError(f"{where}: {', '.join(unknown)} cannot be tuned (only {', '.join(RECONSTRUCTION_DEFAULTS)})")
+            raise CaptureError(f"{where}: {', '.join(unknown)} cannot be tuned (only {', '.join(TUNABLE)})")
         for key, value in values.items():
-            want = type(RECONSTRUCTION_DEFAULTS[key])
+            want = TUNABLE[key]
             if isinstance(value, bool) != (want is bool) or not isinstance(value, (int, float)) or (
                     want is int and not isinstance(value, int)):
                 raise CaptureError(f"{where}.{key}: must be {want.__name__}, got {value!r}")
+        if lods is not None and "proxy_faces" in values and values["proxy_faces"] not in lods:
+            raise CaptureError(f"{where}.proxy_faces: the bundle has no {values['proxy_faces']}-face proxy "
+                               f"(it has {', '.join(map(str, lods))})")
         try:
             RenderOptions(**values)
         except ValueError as err:

@@ -18,7 +18,7 @@ from capture.geometry import BilinearTaps, PixelRays, bilinear_taps, gather_bili
 from .bundle import Bundle
 from .frame import source_mesh
 from .lighting import mesh_shading
-from .methods import MAX_BAND_CROSSINGS, RenderOptions, RenderResult, cubic_support, march_step, ulr_weights
+from .methods import EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, RenderOptions, RenderResult, cubic_support, march_step, ulr_weights
 from .views import uses_ulr
 
 _MAX_LAYERS = 6  # shell layers a refine ray may enter
@@ -171,32 +171,35 @@ def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weigh
     fraction of the radius of the chosen one's adds its color by ULR weight (the shader's twin)."""
     out = _empty(camera, len(ids), ids)
     rays = PixelRays(camera, pose)
-    t, _, _ = rays.cast(bundle.proxy(options.proxy_faces).mesh)
+    mesh = bundle.proxy(options.proxy_faces).mesh
+    t, prim, _ = rays.cast(mesh)
     hit = np.isfinite(t)
     P = rays.origin + t[hit, None] * rays.dirs[hit]
     pix = camera.pixel_centers().reshape(-1, 2)[hit]
     refs = _refs(bundle, ids)
-    W, points, uvs, found = closest(P, pix, refs, camera, pose, options)
+    blend = options.perpixel_blend * bundle.radius
+    W, points, uvs, found = closest(P, pix, refs, camera, pose, options, proxy_normals(mesh, prim[hit], P, pose),
+                                    blend > 0)
     best = np.argmax(W, axis=1)
     rows = np.arange(len(P))
     Pbest, uv, covered = points[best, rows], uvs[best, rows], found[best, rows]
     dirs = rays.dirs[hit]
     for j, ref in enumerate(refs):
         sel = np.flatnonzero(covered & (best == j))
-        Pbest[sel], uv[sel] = slide(ref, rays.origin, dirs[sel], pose, Pbest[sel], uv[sel], options.perpixel_iterations)
+        Pbest[sel], uv[sel] = slide(ref, rays.origin, dirs[sel], pose, Pbest[sel], uv[sel], options.perpixel_iterations,
+                                    options.early_out)
     color = np.zeros((len(P), 6))
     for j, ref in enumerate(refs):  # color and normal once, where the lookups ended
         sel = np.flatnonzero(covered & (best == j))
         color[sel] = ref.attributes(ref.taps(uv[sel]), options.bicubic)
     z = (Pbest @ pose.R.T + pose.t)[:, 2]
-    blend = options.perpixel_blend * bundle.radius
     if blend > 0:
         W = ulr_weights(np.stack([view_angle(P, r.C, pose.center) for r in refs], 1))
         color *= W[np.arange(len(P)), best][:, None]
         for j, ref in enumerate(refs):
             Pj, q = points[j].copy(), uvs[j].copy()
             Pj[found[j]], q[found[j]] = slide(ref, rays.origin, dirs[found[j]], pose, Pj[found[j]], q[found[j]],
-                                               options.perpixel_iterations)
+                                               options.perpixel_iterations, options.early_out)
             agrees = found[j] & (np.abs((Pj @ pose.R.T + pose.t)[:, 2] - z) < blend) & (best != j)
             W[~agrees & (best != j), j] = 0
             color[agrees] += W[agrees, j, None] * ref.attributes(ref.taps(q[agrees]), options.bicubic)
@@ -207,14 +210,18 @@ def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weigh
     return out
 
 
-def slide(ref, origin, dirs, pose, point, uv, iterations):
+def slide(ref, origin, dirs, pose, point, uv, iterations, early_out=False):
     """Slide each point along its view ray (dirs, camera z = 1) to its depth, and look again in `ref`,
-    `iterations` times; off valid depth a point keeps its previous estimate (the shader stops there)."""
+    `iterations` times; off valid depth a point keeps its previous estimate (the shader stops there).
+    With `early_out`, a point stops once its next lookup would land within EARLY_OUT_PIXELS texels of
+    its last."""
     point, uv = point.copy(), uv.copy()
     active = np.arange(len(point))
     for _ in range(iterations):
-        P = origin + ((point[active] @ pose.R.T + pose.t)[:, 2])[:, None] * dirs[active]
-        q, _ = ref.project(P)
+        q, _ = ref.project(origin + ((point[active] @ pose.R.T + pose.t)[:, 2])[:, None] * dirs[active])
+        if early_out:
+            moves = np.linalg.norm(q - uv[active], axis=1) >= EARLY_OUT_PIXELS
+            active, q = active[moves], q[moves]
         d = ref.depth_at(ref.taps(q))
         ok = np.isfinite(d)
         active = active[ok]
@@ -222,14 +229,32 @@ def slide(ref, origin, dirs, pose, point, uv, iterations):
     return point, uv
 
 
-def closest(P, pix, refs, camera, pose, options):
-    """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P.
+def proxy_normals(mesh, faces, P, pose):
+    """(N, 3) normals (unnormalized) of the proxy faces hit at P, turned towards the viewer: the
+    shader's cross(dFdx, dFdy) of the interpolated position."""
+    v = mesh.vertices[mesh.faces[faces]]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    return n * np.sign(np.einsum("nd,nd->n", n, pose.center - P))[:, None]
+
+
+def facing_away(C_ref, P, n):
+    """(N,) bool: the reference centre sees the proxy face (normal n at P) from behind."""
+    a = C_ref - P
+    return np.einsum("nd,nd->n", n, a) < FACING_AWAY_COS * np.linalg.norm(n, axis=1) * np.linalg.norm(a, axis=1)
+
+
+def closest(P, pix, refs, camera, pose, options, normals, blending):
+    """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P, among
+    those not facing away (options.skip_facing_away: the proxy face's `normals` (N, 3) decide). With
+    options.early_out and no `blending`, the first candidate within EARLY_OUT_PIXELS of the ideal wins.
     Returns one-hot weights (N, K), and every candidate's P_i (K, N, 3), its pixel (K, N, 2) and
-    whether its depth was valid (K, N)."""
+    whether it was looked up with valid depth (K, N) (the candidates after an early out's are not used)."""
     dist, points, uvs = [], [], []
     for ref in refs:
         uv, _ = ref.project(P)
         d = ref.depth_at(ref.taps(uv))
+        if options.skip_facing_away:
+            d[facing_away(ref.C, P, normals)] = np.nan
         Pi = ref.unproject(uv, np.nan_to_num(d, nan=1.0))
         if options.selection == "3d":
             e = np.linalg.norm(Pi - P, axis=1)
@@ -243,8 +268,13 @@ def closest(P, pix, refs, camera, pose, options):
         points.append(Pi)
         uvs.append(uv)
     D = np.stack(dist, 1)
+    best = np.argmin(D, axis=1)
+    if options.early_out and not blending:  # the shader returns at the first such candidate
+        scale = 1.0 if options.selection == "screen" else (P @ pose.R.T + pose.t)[:, 2:] / camera.K[0, 0]
+        near = D < EARLY_OUT_PIXELS * scale
+        best = np.where(near.any(axis=1), np.argmax(near, axis=1), best)
     W = np.zeros((len(P), len(refs)))
-    W[np.arange(len(P)), np.argmin(D, axis=1)] = 1.0
+    W[np.arange(len(P)), best] = 1.0
     return W, np.stack(points), np.stack(uvs), np.isfinite(D).T
 
 

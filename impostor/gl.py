@@ -229,6 +229,8 @@ class GLRenderer:
                     _set(prog, "u_screen_selection", options.selection == "screen")
                     _set(prog, "u_iterations", options.perpixel_iterations)
                     _set(prog, "u_blend", options.perpixel_blend * radius)
+                    _set(prog, "u_early_out", options.early_out)
+                    _set(prog, "u_skip_facing_away", options.skip_facing_away)
                 ctx.disable(moderngl.CULL_FACE)
                 self._depth_prepass(fbo, camera, pose, near, far, proxy)
                 self._vao(("lod", proxy.faces), proxy.mesh, method).render()

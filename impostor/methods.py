@@ -12,19 +12,30 @@ MAX_CANDIDATES = 8      # reference views a frame may interpolate (the shaders' 
 MAX_BAND_CROSSINGS = 8  # refine: an oblique ray may march this many band thicknesses before giving up
 ULR_THRESHOLD = 1.2     # per pixel, the ULR threshold angle is this times the largest candidate's
 _ANGLE_FLOOR = 1e-6     # radians: below it a candidate's ULR weight stops growing (it sits on the ray)
+# perpixel: a candidate faces away from the proxy face when the cosine between the face's normal and
+# the direction to it is under this (30 deg past grazing: a coarse proxy's facets tilt; at 0 the demo
+# torus lost 0.17 dB, at -0.5 nothing; `bench skips`)
+FACING_AWAY_COS = -0.5
+# perpixel's early outs: the selection stops at a candidate this close (pixels) to the ideal; a slide
+# stops when its next lookup would land this close (reference texels) to its last. 0.25 cost the
+# demo's exact-depth bundle 0.5 dB, 0.05 nothing measurable (`bench skips`)
+EARLY_OUT_PIXELS = 0.05
 # What RenderOptions left None takes: reconstructed reference depth disagrees between views by a pixel
 # or two, exact depth does not (measured on the 66-view torus and templeSparseRing leave-one-out, README)
 RECONSTRUCTION_DEFAULTS = {"perpixel_blend": 0.02, "visibility_eps": 0.02, "refine_candidates": 3,
                            "refine_fallback": True}
 EXACT_DEPTH_DEFAULTS = {"perpixel_blend": 0.0, "visibility_eps": 0.01, "refine_candidates": 4,
                         "refine_fallback": False}
+# the options photoimpostor.tune may measure per bundle (tuned.json), and their types
+TUNABLE = {**{k: type(v) for k, v in RECONSTRUCTION_DEFAULTS.items()}, "proxy_faces": int}
 
 
 @dataclass(frozen=True)
 class RenderOptions:
     """How to render a bundle.
 
-    proxy_faces: which proxy LOD (default: the largest).
+    proxy_faces: which proxy LOD; None: the one tuned for the bundle (the fewest faces its
+      leave-one-out measured within photoimpostor.tune.LOD_TOLERANCE_DB of the best), else the largest.
     candidates: K reference views considered per frame (vdtm barycentric uses 3).
     vdtm_weights: 'auto' (barycentric on an octahedral view sphere, else angle/ULR), 'barycentric', 'ulr'.
     selection: perpixel's closest-point rule: 'screen' (distance of P_i's projection to the pixel, in
@@ -37,6 +48,12 @@ class RenderOptions:
       choice flips between views in a speckle of seams (66-view torus: 60 % of the error); blending the
       views that agree removes them (+1.0 dB there). Exact depth: 0, as blending only adds resampling
       blur (-1.4 dB).
+    early_out: perpixel stops looking up once a lookup cannot move the result by more than
+      methods.EARLY_OUT_PIXELS: a slide stops when its next lookup would land that close to its last
+      (reference texels), and without blending the search over candidates stops at the first that
+      close to the ideal (its point's distance to the pixel, or to P in 3D, in pixels).
+    skip_facing_away: perpixel does not look up the candidates that see the proxy face from behind
+      (methods.FACING_AWAY_COS); their depth there is another side of the object.
     visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
       reference depth (vdtm, refine); reconstructions: 0.02 (refine +0.8 dB on the 66-view torus).
     surface_eps: refine's inside/outside slack (fraction of the bounding radius); the surface is found
@@ -47,8 +64,8 @@ class RenderOptions:
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
       Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR
       on the bench torus).
-    Options left None (perpixel_blend, visibility_eps, refine_candidates, refine_fallback) take
-    RECONSTRUCTION_DEFAULTS for bundles baked from a reconstruction, EXACT_DEPTH_DEFAULTS otherwise
+    Options left None (proxy_faces, perpixel_blend, visibility_eps, refine_candidates, refine_fallback)
+    take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a reconstruction, EXACT_DEPTH_DEFAULTS otherwise
     (impostor.render.resolved).
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
       like the references); depth, source and weights come from one sample per pixel.
@@ -68,6 +85,8 @@ class RenderOptions:
     selection: str = "screen"
     perpixel_iterations: int = 2
     perpixel_blend: float | None = None
+    early_out: bool = True
+    skip_facing_away: bool = True
     visibility_eps: float | None = None
     surface_eps: float = 0.001
     march_steps: int = 8
@@ -117,6 +136,7 @@ class RenderResult:
     timings_ms: dict = field(default_factory=dict)
     normals: np.ndarray | None = None  # (H, W, 3) blended world normals (not unit), when computed
     shadow: np.ndarray | None = None   # (H, W) bool, in the light's shadow, when lit with shadows
+    proxy_faces: int | None = None     # the proxy LOD drawn (None: the mesh baseline)
 
     @property
     def mask(self) -> np.ndarray:
@@ -126,7 +146,8 @@ class RenderResult:
 def glsl_defines() -> str:
     """The constants above as GLSL #defines, prepended to every impostor shader."""
     return (f"#define MAX_CANDIDATES {MAX_CANDIDATES}\n#define MAX_BAND_CROSSINGS {MAX_BAND_CROSSINGS}\n"
-            f"#define ULR_THRESHOLD {ULR_THRESHOLD:.6f}\n#define ANGLE_FLOOR {_ANGLE_FLOOR:.1e}\n")
+            f"#define ULR_THRESHOLD {ULR_THRESHOLD:.6f}\n#define ANGLE_FLOOR {_ANGLE_FLOOR:.1e}\n"
+            f"#define FACING_AWAY_COS {FACING_AWAY_COS:.6f}\n#define EARLY_OUT_PIXELS {EARLY_OUT_PIXELS:.6f}\n")
 
 
 def ulr_weights(angles: np.ndarray, threshold: np.ndarray | float | None = None) -> np.ndarray:

@@ -36,15 +36,18 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
     if backend not in BACKENDS:
         raise ValueError(f"backend must be 'gl' or 'cpu', got {backend!r}")
     options = resolved(bundle, options, method)
+    options = replace(options, proxy_faces=bundle.proxy(options.proxy_faces).faces)
     if not is_centred(bundle):
         pose, bundle = shifted(pose, np.asarray(bundle.center, dtype=np.float64)), centred(bundle)
-    if options.supersample > 1:
-        return _supersampled(bundle, camera, pose, method, options, backend)
-    if options.light is not None:
-        return _relit(bundle, camera, pose, method, options, backend)
     t0 = time.perf_counter()
-    result = _draw(bundle, camera, pose, method, options, backend)
-    result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
+    if options.supersample > 1:
+        result = _supersampled(bundle, camera, pose, method, options, backend)
+    elif options.light is not None:
+        result = _relit(bundle, camera, pose, method, options, backend)
+    else:
+        result = _draw(bundle, camera, pose, method, options, backend)
+        result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
+    result.proxy_faces = None if method == "mesh" else options.proxy_faces
     return result
 
 

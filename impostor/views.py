@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from capture import Pose
+from capture import Camera, Pose
 
 from .bundle import Bundle
 from .methods import RenderOptions, ulr_weights
@@ -53,13 +53,29 @@ def _without_retakes(bundle: Bundle, order: np.ndarray) -> np.ndarray:
 
 
 def candidate_views(bundle: Bundle, pose: Pose, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """(view ids, per-frame weights). With a view sphere and k = 3, the sphere triangle's vertices."""
+    """(view ids, per-frame weights), heaviest first (perpixel's early out takes the first candidate
+    good enough). With a view sphere and k = 3, the sphere triangle's vertices."""
     sphere = bundle.view_sphere()
     if sphere is not None and k == 3:
         ids, w, _ = sphere.locate(pose.center - bundle.center)
         w = np.clip(w, 0, None)
-        return np.asarray(ids), w / w.sum()
+        order = np.argsort(-w, kind="stable")
+        return np.asarray(ids)[order], (w / w.sum())[order]
     return nearest_by_angle(bundle, pose, k)
+
+
+def coarsest_lod(bundle: Bundle, camera: Camera, pose: Pose, pixels: float) -> int:
+    """The proxy LOD (faces) to draw at (camera, pose): the coarsest whose measured mean error (its
+    Chamfer distance to the source surface) projects under `pixels` at the object's nearest point;
+    the finest where none does."""
+    faces = sorted(p.faces for p in bundle.proxies)
+    distance = max(float(np.linalg.norm(pose.center - np.asarray(bundle.center))) - bundle.radius,
+                   1e-9 * bundle.radius)
+    for f in faces:
+        error = bundle.proxy(f).error.get("chamfer", np.inf) * 2 * bundle.radius  # fractions of the diagonal
+        if camera.focal[0] * error / distance <= pixels:
+            return f
+    return faces[-1]
 
 
 def frame_views(bundle: Bundle, pose: Pose, method: str, options: RenderOptions) -> tuple[np.ndarray, np.ndarray]:

@@ -192,7 +192,11 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
                     {"registered": r["registered"], "of": r["of"], "rotation_median_deg": r["rotation_median_deg"],
                      "screened": r["screened"], "screening_s": r.get("screening_s")},
                     photos=r["photos"], matcher=r["matcher"], size=raw["size"])
-            for r in raw["rows"]]
+            for r in raw["rows"]] + [
+        _record("skip", f"{r['decision']} ({r['method']}): {r['setting']}", f"torus octa:1, {r['bundle']}",
+                r["frame_ms"] / 1e3, peak, {k: r[k] for k in ("psnr_interior", "psnr_union", "iou")},
+                proxy_faces=r["proxy_faces"], size=raw["size"])
+        for r in raw.get("render_rows", [])]
 
 
 def _skips_ratios(raw: dict) -> dict:
@@ -205,6 +209,11 @@ def _skips_ratios(raw: dict) -> dict:
         if with_skip["rotation_median_deg"] is not None and without["rotation_median_deg"] is not None:
             ratios[f"{label}, median rotation error change (deg)"] = \
                 with_skip["rotation_median_deg"] - without["rotation_median_deg"]
+    for with_skip, without in skip_pairs(raw.get("render_rows", [])):
+        label = (f"skip {with_skip['decision']}, {with_skip['method']} on {with_skip['bundle']} "
+                 f"({with_skip['setting']} / {without['setting']})")
+        ratios[f"{label}, frame time"] = with_skip["frame_ms"] / without["frame_ms"]
+        ratios[f"{label}, interior dB change"] = with_skip["psnr_interior"] - without["psnr_interior"]
     return ratios
 
 

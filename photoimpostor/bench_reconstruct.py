@@ -315,11 +315,12 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
     for variant, lods in meshes.items():
         if not lods or (quick and variant not in judged_quick):
             continue
-        # the two largest levels are all the held-out renders read (perpixel, refine: run.render_rows)
+        # the two largest levels, what the held-out renders read: perpixel the largest, refine the coarsest of
+        # them within a pixel (run.render_rows)
         judged = sorted(lods, key=lambda m: len(m.faces))[-2:]
         bundle = bake(work, out / "proxy_bundles" / _slug(variant), proxies=judged, progress=False)
         results, _ = score(bundle, cases, render_rows(bundle, ("perpixel", "refine")))
-        held = {x["method"]: {k: x[k] for k in ("proxy_faces", "psnr_interior", "psnr_union", "iou")} for x in results}
+        held = {x["method"]: {k: x[k] for k in ("proxy_faces", "lods", "psnr_interior", "psnr_union", "iou")} for x in results}
         for r in rows:
             if r["variant"] == variant:
                 r["held_out"] = held

@@ -7,6 +7,12 @@
 - Matching restricted by order (sfm.choose_matcher picks sequential for an ordered capture of at
   least sfm.SEQUENTIAL_MIN_IMAGES frames): the walk with sequential matching (10 neighbours) against
   exhaustive; 40 frames, below that size, where it is measured to cost accuracy.
+- The renderers' skips, on the torus octa:1 at 320x240 baked twice, from its exact depth and from its
+  reconstruction (given poses), judged at 4 held-out cameras midway between the references, frame
+  times interleaved side by side (bench_impostor.interleaved_ms): perpixel's early outs
+  (RenderOptions.early_out), its candidates facing away skipped (skip_facing_away), and, on the
+  reconstruction tuned by its own leave-one-out (photoimpostor.tune), the proxy LOD tuned for
+  perpixel and refine against the largest: held-out cameras the tuning never saw.
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
 passes by the end-to-end benchmark, the wide-baseline retry by the reconstruct one.
 """
@@ -26,6 +32,18 @@ from sample_synthetic.synth import SynthSettings, synthesize
 
 WALK_PHOTOS = 40
 SIZE = (320, 240)
+HELD_OUT = 4
+TIMING_ROUNDS = 20  # per held-out camera: the same options timed twice differed by 10 % over 10 rounds of one
+# (decision, method, (setting, options changed) with the skip, the same without it), changed from
+# the options `run` judges the method with (run.render_rows); LARGEST: the bundle's largest LOD
+LARGEST = "largest"
+RENDER_SKIPS = (
+    ("perpixel early out", "perpixel", ("on (default)", {}), ("off", {"early_out": False})),
+    ("perpixel facing-away candidates", "perpixel", ("skipped (default)", {}), ("looked up", {"skip_facing_away": False})),
+)
+# on the reconstruction, tuned (photoimpostor.tune): the LOD its folds chose against the largest
+LOD_SKIPS = tuple(("proxy LOD tuned", m, ("tuned (default)", {}), ("largest", {"proxy_faces": LARGEST}))
+                  for m in ("perpixel", "refine"))
 
 
 def _bad_photos(images: Path, names: list[str], out: Path, rng) -> list[str]:
@@ -98,9 +116,52 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
         _row("sequential matching", "exhaustive (auto, under 120 frames)", walk.root / "images", names, truth,
              out / "exhaustive", SfmOptions(matcher="exhaustive")),
     ]
-    results = {"rows": rows, "size": list(SIZE), "wall_s": time.perf_counter() - t0}
+    render_rows = _render_skips(out / "render", progress)
+    results = {"rows": rows, "render_rows": render_rows, "size": list(SIZE), "wall_s": time.perf_counter() - t0}
     write_json(out / "bench_skips.json", results)
     return results
+
+
+def _render_skips(out: Path, progress: bool) -> list[dict]:
+    """RENDER_SKIPS on an exact-depth and a reconstructed bundle of one capture: rows in (with, without)
+    pairs, each with its held-out figures and its frame time measured interleaved with its pair's."""
+    from impostor.bake import bake
+    from reconstruct.pipeline import ReconstructOptions, reconstruct
+
+    from .bench_impostor import interleaved_ms
+    from .heldout import score, synthetic_cases
+    from .run import render_rows
+    from .tune import tune
+
+    capture = synthesize(out / "capture", SynthSettings(scene="torus", layout="octa:1", size=SIZE), progress=progress)
+    reconstruct(capture.root, out / "work", ReconstructOptions(poses="given"), progress=progress)
+    reconstructed = bake(out / "work", out / "work" / "bundle", progress=False)
+    tune(out / "work", reconstructed, progress=False)
+    bundles = {"reconstructed": (reconstructed, out / "work", RENDER_SKIPS + LOD_SKIPS),
+               "exact depth": (bake(capture.root, out / "exact_bundle", progress=False), None, RENDER_SKIPS)}
+    rows = []
+    for kind, (bundle, work, skips) in bundles.items():
+        cases = synthetic_cases(capture.root, work, out / f"held_out_{kind.replace(' ', '_')}", HELD_OUT,
+                                [v.name for v in bundle.views])
+        usual = dict(render_rows(bundle, ("perpixel", "refine")))  # the options run judges each with
+        for decision, method, *settings in skips:
+            largest = bundle.proxy().faces
+            pair = [(name, replace(usual[method], **{k: largest if v == LARGEST else v for k, v in changed.items()}))
+                    for name, changed in settings]
+            figures = score(bundle, cases, [(method, options) for _, options in pair])[0]
+            per_case = interleaved_ms({(name, c.name): (bundle, c.camera, c.pose, method, options)
+                                       for name, options in pair for c in cases}, rounds=TIMING_ROUNDS)
+            ms = {name: float(np.mean([per_case[(name, c.name)] for c in cases])) for name, _ in pair}
+            for (name, options), f in zip(pair, figures):
+                rows.append({"decision": decision, "method": method, "setting": name, "bundle": kind,
+                             "frame_ms": ms[name], "proxy_faces": f["lods"], "psnr_interior": f["psnr_interior"],
+                             "psnr_union": f["psnr_union"], "iou": f["iou"]})
+            a, b = rows[-2:]
+            print(f"  {kind:<13} {decision} ({method}): {a['setting']} {a['psnr_interior']:.2f} dB, "
+                  f"{a['frame_ms']:.1f} ms; {b['setting']} {b['psnr_interior']:.2f} dB, {b['frame_ms']:.1f} ms: "
+                  f"{a['frame_ms'] / b['frame_ms']:.3f}x the time, {a['psnr_interior'] - b['psnr_interior']:+.3f} dB",
+                  flush=True)
+    return rows
 
 
 def skip_pairs(rows: list[dict]) -> list[tuple[dict, dict]]:

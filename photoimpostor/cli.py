@@ -494,8 +494,10 @@ def cmd_evaluate(args) -> int:
 
 
 def _print_held_out(label: str, results: list[dict]) -> None:
+    from .heldout import proxy_label
+
     for r in results:
-        print(f"{label}: {r['method']:>8} ({r['proxy_faces']}-face proxy): interior PSNR {r['psnr_interior']:.2f} dB, "
+        print(f"{label}: {r['method']:>8} ({proxy_label(r)}): interior PSNR {r['psnr_interior']:.2f} dB, "
               f"union {r['psnr_union']:.2f} dB, SSIM {r['ssim_interior']:.3f}, IoU {r['iou']:.3f}, "
               f"{r['ms_per_frame']:.0f} ms/frame")
 

@@ -143,18 +143,27 @@ def score(bundle, cases: list[Case], rows: list[tuple[str, object]], backend: st
 
     results, images = [], {}
     for method, options in rows:
-        figures, t0 = [], time.perf_counter()
+        figures, lods, t0 = [], set(), time.perf_counter()
         for case in cases:
             r = render(bundle, case.camera, case.pose, method, options, backend)
+            lods.add(r.proxy_faces)
             truth_depth = np.where(case.mask, 1.0, 0.0)  # masks only: the truth's depth units do not matter here
             f = compare(case.image, truth_depth, r.color, np.where(r.depth > 0, 1.0, 0.0))
             figures.append({k: f[k] for k in ("psnr_interior", "ssim_interior", "psnr_union", "ssim_union", "iou")})
             images[(method, options.proxy_faces, case.name)] = (np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8)
         ms = (time.perf_counter() - t0) * 1e3 / max(len(cases), 1)
         mean = {k: float(np.mean([f[k] for f in figures])) for k in figures[0]}
-        results.append({"method": method, "proxy_faces": options.proxy_faces, **mean, "ms_per_frame": ms,
+        results.append({"method": method, "proxy_faces": options.proxy_faces, "lods": sorted(lods - {None}),
+                        **mean, "ms_per_frame": ms,
                         "per_view": {c.name: f for c, f in zip(cases, figures)}})
     return results, images
+
+
+def proxy_label(row: dict) -> str:
+    """The proxy a scored row drew: its LOD, or those chosen by screen error (impostor.views.coarsest_lod)."""
+    if row["proxy_faces"] is not None:
+        return f"{row['proxy_faces']}-face proxy"
+    return "no proxy" if not row["lods"] else f"{'/'.join(map(str, row['lods']))}-face proxy by screen error"
 
 
 def farthest_cameras(centres: np.ndarray, count: int) -> list[int]:
@@ -285,8 +294,9 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
     results = []
     for i, (method, options) in enumerate(rows):
         fold_rows = [fold[0][i] for fold in per_fold]
-        keys = [k for k in fold_rows[0] if k not in ("method", "proxy_faces", "per_view")]
+        keys = [k for k in fold_rows[0] if k not in ("method", "proxy_faces", "lods", "per_view")]
         results.append({"method": method, "proxy_faces": options.proxy_faces,
+                        "lods": sorted({f for r in fold_rows for f in r["lods"]}),
                         **{k: float(np.mean([r[k] for r in fold_rows])) for k in keys},
                         "ceiling_psnr_interior": float(np.mean([ceilings[c.name]["psnr_interior"] for c in cases])),
                         "per_view": {c.name: {**r["per_view"][c.name], "near_duplicates_left_out": also_left_out[c.name],

@@ -20,7 +20,7 @@ import numpy as np
 from capture import read_capture
 from capture.files import read_json, write_image, write_json, write_text
 
-from .heldout import Case, leave_one_out_cases, score, synthetic_cases, write_cases
+from .heldout import Case, leave_one_out_cases, proxy_label, score, synthetic_cases, write_cases
 
 DEFAULT_HELD_OUT = 8
 DEFAULT_FOLDS = 2
@@ -36,15 +36,12 @@ class RunOptions:
 
 
 def render_rows(bundle, methods) -> list[tuple[str, object]]:
-    """(method, RenderOptions) to judge a bundle by: perpixel, vdtm and mesh on the largest proxy, refine
-    on the next one (its march makes up for the proxy: `bench impostor` measured it best at 2k), with
-    the options tuned for the bundle stated (so that leave-one-out bundles, baked without them, use them)."""
+    """(method, RenderOptions) to judge a bundle by: each method's default LOD (perpixel, vdtm and mesh:
+    the largest; refine: the coarsest within a pixel, impostor.methods.LOD_PIXELS), with the options
+    tuned for the bundle stated (so that leave-one-out bundles, baked without them, use them)."""
     from impostor.methods import RenderOptions
 
-    faces = sorted(p.faces for p in bundle.proxies)
-    largest, second = faces[-1], faces[-2] if len(faces) > 1 else faces[-1]
-    return [(m, RenderOptions(proxy_faces=second if m == "refine" else largest, **bundle.tuned.get(m, {})))
-            for m in methods]
+    return [(m, RenderOptions(**bundle.tuned.get(m, {}))) for m in methods]
 
 
 def _bake_if_stale(out: Path, progress: bool):
@@ -195,7 +192,7 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
                   "| method | proxy | interior PSNR | union PSNR | interior SSIM | IoU | ms/frame |",
                   "|---|---|---|---|---|---|---|"]
         for r in results:
-            lines.append(f"| {r['method']} | {r['proxy_faces']} | {r['psnr_interior']:.2f} dB | {r['psnr_union']:.2f} dB "
+            lines.append(f"| {r['method']} | {proxy_label(r)} | {r['psnr_interior']:.2f} dB | {r['psnr_union']:.2f} dB "
                          f"| {r['ssim_interior']:.3f} | {r['iou']:.3f} | {r['ms_per_frame']:.0f} |")
         if results and "ceiling_psnr_interior" in results[0]:
             lines += ["", f"Selection ceiling: {results[0]['ceiling_psnr_interior']:.2f} dB interior, what the best "

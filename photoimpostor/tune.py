@@ -1,6 +1,6 @@
 """Render options measured per bundle: leave-one-out on the capture's own photos picks, for each method
-in GRID, the setting with the best mean union PSNR and writes it to the bundle (bundle.TUNED), where
-`impostor.render` takes it for the options a caller leaves None.
+(its settings in GRID, on each proxy LOD), the setting with the best mean union PSNR and writes it to
+the bundle (bundle.TUNED), where `impostor.render` takes it for the options a caller leaves None.
 
 Union, not interior PSNR: the interior is where both masks agree, so a setting that leaves holes
 drops its worst pixels from it (refine without its fallback gains interior dB that way on the torus).
@@ -11,6 +11,12 @@ templeSparseRing's first four leave-one-out folds no fallback gave 25.70 / 19.38
 19.17. The folds tuned on are photos other than those that `run` and `evaluate --leave-one-out 4`
 score (the 5th and 6th in their spread order), so the figures reported are not the ones the choice
 was made on.
+
+The same folds choose each method's proxy LOD (the skip of faces a scene does not need): the coarsest
+whose union PSNR is within LOD_TOLERANCE_DB of the method's best row, at that row's other settings.
+Measured, not predicted from the proxy's geometric error: on the 320x240 torus the coarsest LOD whose
+mean error projects under a pixel (impostor.views.coarsest_lod, the viewer's automatic LOD) cost
+perpixel 1.1-2.4 dB (`bench skips`).
 
 The same folds choose the renderer the bundle is drawn with by default (render, view, turntable): of
 vdtm, perpixel and refine (at its tuned setting), the fastest whose union PSNR is within
@@ -28,6 +34,7 @@ from capture.files import write_json
 GRID = {"refine": [{"refine_candidates": c, "refine_fallback": f} for c in (3, 4) for f in (True, False)]}
 METHOD_CHOICES = ("vdtm", "perpixel", "refine")  # mesh needs a source mesh and is no impostor
 METHOD_TOLERANCE_DB = 0.3  # union PSNR a faster renderer may lose and still be chosen
+LOD_TOLERANCE_DB = 0.1     # union PSNR a coarser proxy may lose against the method's best and be chosen
 FOLDS = 2
 FIRST_FOLD = 4   # the spread order's first four photos are the scored ones
 
@@ -43,7 +50,9 @@ def tune(work, bundle, progress: bool = True, executor=None) -> dict:
 
     work, root = Path(work), Path(bundle.root)
     base = dict(render_rows(replace(bundle, tuned={}), METHOD_CHOICES))
-    trials = [(method, setting) for method in METHOD_CHOICES for setting in GRID.get(method, [{}])]
+    lods = sorted(p.faces for p in bundle.proxies)
+    trials = [(method, {**setting, "proxy_faces": faces}) for method in METHOD_CHOICES
+              for setting in GRID.get(method, [{}]) for faces in lods]
     try:
         cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, replace(base[m], **s)) for m, s in trials],
                                                 progress, first=FIRST_FOLD, executor=executor)
@@ -53,14 +62,23 @@ def tune(work, bundle, progress: bool = True, executor=None) -> dict:
                 for (method, setting), r in zip(trials, results)]
     for m, r in zip(measured, results):
         m["ms_per_frame"] = r["ms_per_frame"]
-    best = {method: max((m for m in measured if m["method"] == method), key=lambda m: m["psnr_union"])
-            for method in METHOD_CHOICES}
-    chosen = {method: best[method]["setting"] for method in GRID}
+    best = {method: fewest_faces([m for m in measured if m["method"] == method]) for method in METHOD_CHOICES}
+    chosen = {method: best[method]["setting"] for method in METHOD_CHOICES}
     method = choose_method(best)
     write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), "render_options": chosen, "method": method,
                               "folds": [c.name for c in cases], "measured": measured})
     bundle.tuned, bundle.method = chosen, method
     return {"folds": [c.name for c in cases], "chosen": chosen, "method": method, "measured": measured}
+
+
+def fewest_faces(rows: list[dict]) -> dict:
+    """Of one method's measured rows ({"setting": {..., "proxy_faces"}, "psnr_union"}), the one with the
+    best union PSNR, or the row of its setting on the coarsest proxy within LOD_TOLERANCE_DB of it."""
+    top = max(rows, key=lambda r: r["psnr_union"])
+    same = {k: v for k, v in top["setting"].items() if k != "proxy_faces"}
+    return min((r for r in rows if {k: v for k, v in r["setting"].items() if k != "proxy_faces"} == same
+                and r["psnr_union"] >= top["psnr_union"] - LOD_TOLERANCE_DB),
+               key=lambda r: r["setting"]["proxy_faces"])
 
 
 def choose_method(best: dict[str, dict]) -> str:

@@ -126,7 +126,8 @@ PARITY_GRID = [("mesh", {}),
                ("vdtm", {"candidates": 8, "bicubic": False}),
                ("perpixel", {}), ("perpixel", {"perpixel_blend": 0.02}), ("perpixel", {"selection": "3d"}),
                ("perpixel", {"candidates": 6, "bicubic": False}), ("perpixel", {"candidates": 8, "perpixel_blend": 0.02}),
-               ("perpixel", {"supersample": 2}),
+               ("perpixel", {"supersample": 2}), ("perpixel", {"early_out": False, "skip_facing_away": False}),
+               ("perpixel", {"perpixel_blend": 0.02, "early_out": False}),
                ("refine", {}), ("refine", {"refine_candidates": 3, "bicubic": False}), ("refine", {"refine_candidates": 8}),
                ("refine", {"supersample": 2, "refine_fallback": True})]
 
@@ -221,6 +222,44 @@ def test_one_perpixel_iteration_corrects_depth(bundle, truth):
           f"depth {thesis['depth_median_rel_error']:.2e} -> {iterated['depth_median_rel_error']:.2e}")
     assert iterated["depth_median_rel_error"] < 0.7 * thesis["depth_median_rel_error"]
     assert iterated["psnr_interior"] > thesis["psnr_interior"]
+
+
+def test_perpixel_early_outs_change_the_result_by_less_than_their_tolerance(bundle, truth):
+    """A slide stops when its next lookup would land within EARLY_OUT_PIXELS texels of its last, and the
+    selection at the first candidate that close to the ideal: the renders barely move."""
+    for v in truth:
+        on, off = (render(bundle, v.camera, v.pose, "perpixel", RenderOptions(proxy_faces=300, early_out=e))
+                   for e in (True, False))
+        assert np.array_equal(on.mask, off.mask)
+        moved = np.abs(on.color - off.color).max(-1)[on.mask]
+        print(f"early out: mean |on - off| {255 * moved.mean():.3f}/255, {100 * np.mean(moved > 0):.1f}% of pixels moved")
+        assert moved.mean() < 0.5 / 255 and np.mean(moved > 0) > 0  # it does stop somewhere
+
+
+def test_candidates_facing_away_are_not_looked_up(bundle):
+    """The reference opposite the virtual camera sees the proxy faces the camera sees from behind, all
+    but those within 30 deg of grazing (FACING_AWAY_COS)."""
+    from impostor import cpu
+    from capture.geometry import PixelRays
+
+    camera, poses = held_out(bundle, 1)
+    pose = poses[0]
+    behind = int(np.argmin([v.pose.center @ pose.center for v in bundle.views]))
+    front = int(np.argmax([v.pose.center @ pose.center for v in bundle.views]))
+    rays = PixelRays(camera, pose)
+    mesh = bundle.proxy(300).mesh
+    t, prim, _ = rays.cast(mesh)
+    hit = np.isfinite(t)
+    P = rays.origin + t[hit, None] * rays.dirs[hit]
+    normals = cpu.proxy_normals(mesh, prim[hit], P, pose)
+    refs = cpu._refs(bundle, [front, behind])
+    pix = camera.pixel_centers().reshape(-1, 2)[hit]
+    found = {skip: cpu.closest(P, pix, refs, camera, pose, RenderOptions(skip_facing_away=skip), normals, False)[3]
+             for skip in (True, False)}
+    print(f"opposite view looked up on {found[False][1].mean():.2f} of the pixels, skipped on "
+          f"{1 - found[True][1].mean():.2f}")
+    assert found[False][1].mean() > 0.3 and found[True][1].mean() < 0.15
+    assert np.array_equal(found[True][0], found[False][0])  # the view in front is never skipped
 
 
 def test_visibility_test_stops_hidden_surfaces_bleeding_in(bundle, truth):
@@ -400,11 +439,18 @@ def test_options_tuned_for_a_bundle_fill_what_the_caller_leaves_unset(work, tmp_
     assert picked.visibility_eps == resolved(bundle, RenderOptions()).visibility_eps  # not tuned: the default
     assert resolved(bundle, RenderOptions(refine_candidates=2), "refine").refine_candidates == 2  # the caller wins
     assert resolved(bundle, RenderOptions(), "perpixel") == resolved(bundle, RenderOptions())
+    tuned_file({"perpixel": {"proxy_faces": 300}})  # the LOD tuned is the one drawn unless asked otherwise
+    bundle = read_bundle(root)
+    camera, poses = held_out(bundle, 1)
+    assert render(bundle, camera, poses[0], "perpixel").proxy_faces == 300
+    assert render(bundle, camera, poses[0], "perpixel", RenderOptions(proxy_faces=1500)).proxy_faces == 1500
+    assert render(bundle, camera, poses[0], "vdtm").proxy_faces == 1500  # untuned: the largest
     tuned_file({"refine": {"refine_candidates": 5}}, digest="0" * 64)  # measured on another bake
     assert read_bundle(root).tuned == {}
     for options, message in (({"refine": {"march_steps": 3}}, "march_steps cannot be tuned"),
                              ({"refine": {"refine_candidates": 4.5}}, "refine_candidates: must be int"),
                              ({"refine": {"refine_candidates": 99}}, "refine_candidates must be in"),
+                             ({"refine": {"proxy_faces": 123}}, "proxy_faces: the bundle has no 123-face proxy"),
                              ({"warp": {}}, "warp: expected an object")):
         tuned_file(options)
         with pytest.raises(CaptureError, match=f"tuned.json: render_options.*{message}"):
@@ -426,6 +472,19 @@ def test_the_renderer_chosen_is_the_fastest_within_the_tolerance_of_the_best():
     assert choose_method(best) == "perpixel"
     best["refine"]["psnr_union"] = 22.0
     assert choose_method(best) == "refine"  # what parallax costs the others is more than its frame time
+
+
+def test_the_coarsest_proxy_within_the_tolerance_of_the_best_is_tuned():
+    from photoimpostor.tune import LOD_TOLERANCE_DB, fewest_faces
+
+    def row(faces, union, **setting):
+        return {"setting": {**setting, "proxy_faces": faces}, "psnr_union": union}
+
+    rows = [row(500, 20.0, refine_candidates=3), row(2000, 21.0 - LOD_TOLERANCE_DB / 2, refine_candidates=3),
+            row(8000, 21.0, refine_candidates=3), row(500, 20.95, refine_candidates=4)]
+    assert fewest_faces(rows)["setting"] == {"refine_candidates": 3, "proxy_faces": 2000}  # the best row's setting
+    rows[1]["psnr_union"] = 21.0 - 2 * LOD_TOLERANCE_DB
+    assert fewest_faces(rows)["setting"] == {"refine_candidates": 3, "proxy_faces": 8000}
 
 
 @pytest.mark.slow

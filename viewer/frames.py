@@ -11,6 +11,7 @@ import numpy as np
 from capture import Camera, Pose
 from impostor.methods import MAX_CANDIDATES, RenderOptions
 from impostor.render import render
+from impostor.views import coarsest_lod
 
 from .camera import CameraPath, Keyframe, Orbit, world_up
 from .scene import Scene, Shot
@@ -112,13 +113,7 @@ def proxy_faces(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> i
     faces = sorted(p.faces for p in scene.bundle.proxies)
     if not state.auto_lod:
         return state.proxy_faces if state.proxy_faces in faces else faces[-1]
-    b = scene.bundle
-    distance = max(float(np.linalg.norm(pose.center - b.center)) - b.radius, 1e-9 * b.radius)
-    for f in faces:
-        error = b.proxy(f).error.get("chamfer", np.inf) * 2 * b.radius  # fractions of the diagonal
-        if camera.focal[0] * error / distance <= AUTO_LOD_PIXELS:
-            return f
-    return faces[-1]
+    return coarsest_lod(scene.bundle, camera, pose, AUTO_LOD_PIXELS)
 
 
 def render_options(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> RenderOptions:

@@ -3,15 +3,27 @@ uniform bool u_screen_selection;  // compare in the rendered image plane (§4.2.
 uniform int u_iterations;         // beyond the thesis: slide P to the chosen P_i's depth, look again
 uniform float u_blend;            // beyond the thesis: blend the candidates whose surface on this ray lies
                                   // within this (world units) of the chosen one's; 0 = the chosen alone
+uniform bool u_early_out;         // stop looking once a lookup cannot move the result (impostor.methods)
+uniform bool u_skip_facing_away;  // candidates that see the proxy face from behind are not looked up
 in vec3 v_world;
 in float v_z;
 
+// A candidate's view of the proxy face (normal n, any length, facing the viewer) is from behind it.
+bool facing_away(int i, vec3 P, vec3 n) {
+    vec3 a = u_ref_C[i] - P;
+    return dot(n, a) < FACING_AWAY_COS * length(n) * length(a);
+}
+
 // The candidate whose back-projected point is closest to P; every candidate's point and pixel are
-// kept (found[i] false where its depth is invalid) for the blend.
-int closest(vec3 P, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CANDIDATES], out bool found[MAX_CANDIDATES]) {
+// kept (found[i] false where its depth is invalid or the candidate is skipped) for the blend. With
+// u_early_out and no blend, the first candidate within EARLY_OUT_PIXELS of the ideal ends the search.
+int closest(vec3 P, vec3 n, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CANDIDATES], out bool found[MAX_CANDIDATES]) {
     float best_e = 1e30;
     int best = -1;
+    float early_out_e = EARLY_OUT_PIXELS * (u_screen_selection ? 1.0 : v_z / u_K.x);  // pixels, or world
+    for (int i = 0; i < u_count; ++i) found[i] = false;
     for (int i = 0; i < u_count; ++i) {
+        if (u_skip_facing_away && facing_away(i, P, n)) continue;
         vec3 q = ref_project(i, P);
         float d = ref_depth(i, ref_taps(q.xy));
         found[i] = d > 0.0;
@@ -27,14 +39,18 @@ int closest(vec3 P, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CANDIDATES
             e = length(Pi - P);
         }
         if (e < best_e) { best_e = e; best = i; }
+        // no candidate can do better than this one by more than EARLY_OUT_PIXELS
+        if (u_early_out && u_blend == 0.0 && e < early_out_e) return i;
     }
     return best;
 }
 
-// Slide P along the view ray `dir` to the depth of view i's point, and look again in view i.
+// Slide P along the view ray `dir` to the depth of view i's point, and look again in view i; with
+// u_early_out, stop once the next lookup would land within EARLY_OUT_PIXELS texels of the last.
 void slide(int i, vec3 dir, inout vec3 point, inout vec2 uv) {
     for (int k = 0; k < u_iterations; ++k) {
         vec3 q = ref_project(i, u_camera_center + virtual_z(point) * dir);
+        if (u_early_out && length(q.xy - uv) < EARLY_OUT_PIXELS) break;
         float d = ref_depth(i, ref_taps(q.xy));
         if (d <= 0.0) break;
         point = ref_unproject(i, q.xy, d);
@@ -46,7 +62,9 @@ void main() {
     vec3 points[MAX_CANDIDATES];
     vec2 uvs[MAX_CANDIDATES];
     bool found[MAX_CANDIDATES];
-    int best = closest(v_world, points, uvs, found);
+    vec3 n = cross(dFdx(v_world), dFdy(v_world));  // the proxy face's plane (derivatives in uniform flow)
+    n *= sign(dot(n, u_camera_center - v_world));
+    int best = closest(v_world, n, points, uvs, found);
     if (best < 0) { write_empty(); return; }
     vec3 point = points[best];
     vec2 uv = uvs[best];
