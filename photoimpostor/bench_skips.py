@@ -33,6 +33,7 @@ from sample_synthetic.synth import SynthSettings, synthesize
 WALK_PHOTOS = 40
 SIZE = (320, 240)
 HELD_OUT = 4
+LODS = (2000, 8000, 32000)
 TIMING_ROUNDS = 20  # per held-out camera: the same options timed twice differed by 10 % over 10 rounds of one
 # (decision, method, (setting, options changed) with the skip, the same without it), changed from
 # the options `run` judges the method with (run.render_rows); LARGEST: the bundle's largest LOD
@@ -116,13 +117,13 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
         _row("sequential matching", "exhaustive (auto, under 120 frames)", walk.root / "images", names, truth,
              out / "exhaustive", SfmOptions(matcher="exhaustive")),
     ]
-    render_rows = _render_skips(out / "render", progress)
+    render_rows = _render_skips(out / "render", quick, progress)
     results = {"rows": rows, "render_rows": render_rows, "size": list(SIZE), "wall_s": time.perf_counter() - t0}
     write_json(out / "bench_skips.json", results)
     return results
 
 
-def _render_skips(out: Path, progress: bool) -> list[dict]:
+def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
     """RENDER_SKIPS on an exact-depth and a reconstructed bundle of one capture: rows in (with, without)
     pairs, each with its held-out figures and its frame time measured interleaved with its pair's."""
     from impostor.bake import bake
@@ -134,7 +135,8 @@ def _render_skips(out: Path, progress: bool) -> list[dict]:
     from .tune import tune
 
     capture = synthesize(out / "capture", SynthSettings(scene="torus", layout="octa:1", size=SIZE), progress=progress)
-    reconstruct(capture.root, out / "work", ReconstructOptions(poses="given"), progress=progress)
+    # LODs past the default 8000 faces: where the views cannot tell a finer proxy, tuning should keep a coarser one
+    reconstruct(capture.root, out / "work", ReconstructOptions(poses="given", proxy_faces=LODS), progress=progress)
     reconstructed = bake(out / "work", out / "work" / "bundle", progress=False)
     tune(out / "work", reconstructed, progress=False)
     bundles = {"reconstructed": (reconstructed, out / "work", RENDER_SKIPS + LOD_SKIPS),
@@ -150,7 +152,8 @@ def _render_skips(out: Path, progress: bool) -> list[dict]:
                     for name, changed in settings]
             figures = score(bundle, cases, [(method, options) for _, options in pair])[0]
             per_case = interleaved_ms({(name, c.name): (bundle, c.camera, c.pose, method, options)
-                                       for name, options in pair for c in cases}, rounds=TIMING_ROUNDS)
+                                       for name, options in pair for c in cases},
+                                      rounds=TIMING_ROUNDS // 4 if quick else TIMING_ROUNDS)
             ms = {name: float(np.mean([per_case[(name, c.name)] for c in cases])) for name, _ in pair}
             for (name, options), f in zip(pair, figures):
                 rows.append({"decision": decision, "method": method, "setting": name, "bundle": kind,
