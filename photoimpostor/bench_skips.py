@@ -1,4 +1,5 @@
-"""`photoimpostor bench skips`: the skip decisions of the reconstruction, each with and without in one run.
+"""`photoimpostor bench skips`: the skip decisions of the reconstruction and the renderers, each with and
+without in one run.
 
 - Photos screened before SfM (reconstruct.screen): a hand-held walk of 40 photos around the torus
   (320x240), once as it is and once with 12 bad photos added (4 blurred, 2 too dark, 2 washed out,
@@ -11,8 +12,9 @@
   reconstruction (given poses), judged at 4 held-out cameras midway between the references, frame
   times interleaved side by side (bench_impostor.interleaved_ms): perpixel's early outs
   (RenderOptions.early_out), its candidates facing away skipped (skip_facing_away), and, on the
-  reconstruction tuned by its own leave-one-out (photoimpostor.tune), the proxy LOD tuned for
-  perpixel and refine against the largest: held-out cameras the tuning never saw.
+  reconstruction (LODS) tuned by its own leave-one-out (photoimpostor.tune), the proxy LOD tuned for
+  perpixel and refine against the largest: held-out cameras the tuning never saw (--quick: the
+  exact-depth bundle alone).
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
 passes by the end-to-end benchmark, the wide-baseline retry by the reconstruct one.
 """
@@ -124,8 +126,9 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
 
 
 def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
-    """RENDER_SKIPS on an exact-depth and a reconstructed bundle of one capture: rows in (with, without)
-    pairs, each with its held-out figures and its frame time measured interleaved with its pair's."""
+    """RENDER_SKIPS on an exact-depth and a reconstructed bundle of one capture, LOD_SKIPS on the latter
+    (`quick`: the exact-depth bundle alone, timed over fewer rounds): rows in (with, without) pairs,
+    each with its held-out figures and its frame time measured interleaved with its pair's."""
     from impostor.bake import bake
     from reconstruct.pipeline import ReconstructOptions, reconstruct
 
@@ -135,12 +138,14 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
     from .tune import tune
 
     capture = synthesize(out / "capture", SynthSettings(scene="torus", layout="octa:1", size=SIZE), progress=progress)
-    # LODs past the default 8000 faces: where the views cannot tell a finer proxy, tuning should keep a coarser one
-    reconstruct(capture.root, out / "work", ReconstructOptions(poses="given", proxy_faces=LODS), progress=progress)
-    reconstructed = bake(out / "work", out / "work" / "bundle", progress=False)
-    tune(out / "work", reconstructed, progress=False)
-    bundles = {"reconstructed": (reconstructed, out / "work", RENDER_SKIPS + LOD_SKIPS),
-               "exact depth": (bake(capture.root, out / "exact_bundle", progress=False), None, RENDER_SKIPS)}
+    bundles = {}
+    if not quick:
+        # LODs past the default 8000 faces: where the views cannot tell a finer proxy, tuning keeps a coarser one
+        reconstruct(capture.root, out / "work", ReconstructOptions(poses="given", proxy_faces=LODS), progress=progress)
+        reconstructed = bake(out / "work", out / "work" / "bundle", progress=False)
+        tune(out / "work", reconstructed, progress=False)
+        bundles["reconstructed"] = (reconstructed, out / "work", RENDER_SKIPS + LOD_SKIPS)
+    bundles["exact depth"] = (bake(capture.root, out / "exact_bundle", progress=False), None, RENDER_SKIPS)
     rows = []
     for kind, (bundle, work, skips) in bundles.items():
         cases = synthetic_cases(capture.root, work, out / f"held_out_{kind.replace(' ', '_')}", HELD_OUT,
@@ -153,7 +158,7 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
             figures = score(bundle, cases, [(method, options) for _, options in pair])[0]
             per_case = interleaved_ms({(name, c.name): (bundle, c.camera, c.pose, method, options)
                                        for name, options in pair for c in cases},
-                                      rounds=TIMING_ROUNDS // 4 if quick else TIMING_ROUNDS)
+                                      rounds=TIMING_ROUNDS // 2 if quick else TIMING_ROUNDS)
             ms = {name: float(np.mean([per_case[(name, c.name)] for c in cases])) for name, _ in pair}
             for (name, options), f in zip(pair, figures):
                 rows.append({"decision": decision, "method": method, "setting": name, "bundle": kind,
