@@ -153,6 +153,17 @@ def test_auto_lod_takes_finer_proxies_closer_in(scene):
     assert far == 300 and near == 1200
 
 
+def test_without_a_chosen_lod_the_viewer_draws_the_one_tuned_for_the_method(scene):
+    from dataclasses import replace as swap
+
+    s = F.initial_state(scene, SIZE)
+    camera, pose = F.view_camera((160, 120)), s.orbit.pose
+    assert F.proxy_faces(scene, s, camera, pose) == 1200  # untuned: the largest
+    tuned = swap(scene, bundle=swap(scene.bundle, tuned={s.method: {"proxy_faces": 300}}))
+    assert F.proxy_faces(tuned, s, camera, pose) == 300
+    assert F.proxy_faces(tuned, F.handle_key(tuned, s, ".", SIZE), camera, pose) == 1200  # keys step from it
+
+
 def test_wireframe_frusta_and_source_colours_draw_over_the_frame(scene):
     base = replace(F.initial_state(scene, SIZE), overlay=False)
     plain = F.draw(scene, base, SIZE).image

@@ -69,7 +69,7 @@ def fitted(camera: Camera, size) -> tuple[Camera, tuple[int, int]]:
 class ViewState:
     orbit: Orbit
     method: str = "perpixel"
-    proxy_faces: int | None = None      # None = the largest
+    proxy_faces: int | None = None      # None = the one tuned for the method, else the largest
     auto_lod: bool = False
     k: int = 3
     lit: bool = False
@@ -108,12 +108,19 @@ def light_direction(state: ViewState) -> tuple[float, float, float]:
 
 
 def proxy_faces(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> int:
-    """The LOD to draw: the chosen one, or (auto) the coarsest whose mean error is under
-    AUTO_LOD_PIXELS on screen at this distance."""
-    faces = sorted(p.faces for p in scene.bundle.proxies)
+    """The LOD to draw: the chosen one (none chosen: the one tuned for the method, else the largest), or
+    (auto) the coarsest whose mean error is under AUTO_LOD_PIXELS on screen at this distance."""
     if not state.auto_lod:
-        return state.proxy_faces if state.proxy_faces in faces else faces[-1]
+        return chosen_lod(scene, state)
     return coarsest_lod(scene.bundle, camera, pose, AUTO_LOD_PIXELS)
+
+
+def chosen_lod(scene: Scene, state: ViewState) -> int:
+    """The LOD chosen by the keys, or, none chosen, the one tuned for the method, else the largest."""
+    faces = sorted(p.faces for p in scene.bundle.proxies)
+    if state.proxy_faces in faces:
+        return state.proxy_faces
+    return scene.bundle.tuned.get(state.method, {}).get("proxy_faces", faces[-1])
 
 
 def render_options(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> RenderOptions:
@@ -248,7 +255,7 @@ def handle_key(scene: Scene, state: ViewState, key: str, size) -> ViewState:
     """The state after `key` (a name: letters, digits, 'left', 'space', ...); unknown keys do nothing."""
     s = state
     faces = sorted(p.faces for p in scene.bundle.proxies)
-    current = s.proxy_faces if s.proxy_faces in faces else faces[-1]
+    current = chosen_lod(scene, s)
     if key == "m":
         methods = methods_of(scene)
         s = replace(s, method=methods[(methods.index(s.method) + 1) % len(methods)])
