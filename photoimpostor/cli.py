@@ -361,7 +361,8 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                    help="images per piece of --mapper hierarchical (default: %(default)s)")
     p.add_argument("--wide-baseline", choices=WIDE_BASELINE, default=defaults.sfm.wide_baseline,
                    help="SfM again with affine-adapted SIFT for views far apart: auto = when the first try "
-                        "leaves photos unregistered, kept if it registers more (default: %(default)s)")
+                        "leaves photos unregistered (twice if the first registers no more), kept if it registers "
+                        "more (default: %(default)s)")
     p.add_argument("--camera-model", default=defaults.sfm.camera_model,
                    help="camera model to estimate (default: %(default)s, one camera per image size)")
     p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")

@@ -40,6 +40,11 @@ EXHAUSTIVE_MAX_IMAGES = 300   # beyond this, exhaustive matching's n^2 pairs cos
 # 0.83x / 0.81x / 0.56x the time at 40 / 80 / 160 frames, at a median rotation error 0.10 deg / 0.15 deg
 # worse, then 0.02 deg better (without loop closure, a short walk's ends drift apart)
 SEQUENTIAL_MIN_IMAGES = 120
+# the wide-baseline retry is tried again when it registers no more than plain SIFT: COLMAP's two-view
+# verification draws a new random seed per run (the octa:1 torus's verified inliers varied from 5741 to
+# 5791 over eight runs of the same features, a fixed seed included), and one bench run of it registered
+# 5/18 where eight others registered 18/18
+WIDE_BASELINE_TRIES = 2
 _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
 # SIFT on the 2x-upsampled image helps small images (templeSparseRing and the torus at 640x480);
@@ -476,9 +481,15 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         steps.reset(total=7)
         steps.update(3)
         steps.set_description("sfm, wide baseline")
-        retry = _calibrate(out_dir / "database.wide.db", working, plans, prior, poses, matcher, guided, options,
-                           True, out_dir, steps)
-        wide_baseline = {"tried": True, "kept": retry.registered > attempt.registered,
+        for tries in range(1, WIDE_BASELINE_TRIES + 1):
+            if tries > 1:
+                steps.total += 3  # features, matches, mapping once more
+                steps.refresh()
+            retry = _calibrate(out_dir / "database.wide.db", working, plans, prior, poses, matcher, guided, options,
+                               True, out_dir, steps)
+            if retry.registered > attempt.registered:
+                break
+        wide_baseline = {"tried": True, "kept": retry.registered > attempt.registered, "tries": tries,
                          "registered_plain": attempt.registered, "registered_wide": retry.registered}
         if wide_baseline["kept"]:
             os.replace(out_dir / "database.wide.db", database)
