@@ -36,9 +36,8 @@ class RunOptions:
 
 
 def render_rows(bundle, methods) -> list[tuple[str, object]]:
-    """(method, RenderOptions) to judge a bundle by: each method's default LOD (perpixel, vdtm and mesh:
-    the largest; refine: the coarsest within a pixel, impostor.methods.LOD_PIXELS), with the options
-    tuned for the bundle stated (so that leave-one-out bundles, baked without them, use them)."""
+    """(method, RenderOptions) to judge a bundle by: the options tuned for the bundle, its LOD among them
+    (the largest where untuned), stated (so that leave-one-out bundles, baked without them, use them)."""
     from impostor.methods import RenderOptions
 
     return [(m, RenderOptions(**bundle.tuned.get(m, {}))) for m in methods]
