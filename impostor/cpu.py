@@ -18,7 +18,8 @@ from capture.geometry import BilinearTaps, PixelRays, bilinear_taps, gather_bili
 from .bundle import Bundle
 from .frame import source_mesh
 from .lighting import mesh_shading
-from .methods import EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, RenderOptions, RenderResult, cubic_support, march_step, ulr_weights
+from .methods import (EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, RenderOptions, RenderResult, cubic_support,
+                      march_step, ulr_weights)
 from .views import uses_ulr
 
 _MAX_LAYERS = 6  # shell layers a refine ray may enter

@@ -160,10 +160,11 @@ def score(bundle, cases: list[Case], rows: list[tuple[str, object]], backend: st
 
 
 def proxy_label(row: dict) -> str:
-    """The proxy a scored row drew: its LOD, or those chosen by screen error (impostor.views.coarsest_lod)."""
+    """The proxy a scored row drew: the LOD it asked for, else the ones drawn (tuned for the bundle, or
+    the largest)."""
     if row["proxy_faces"] is not None:
         return f"{row['proxy_faces']}-face proxy"
-    return "no proxy" if not row["lods"] else f"{'/'.join(map(str, row['lods']))}-face proxy by screen error"
+    return f"{'/'.join(map(str, row['lods']))}-face proxy" if row["lods"] else "no proxy"
 
 
 def farthest_cameras(centres: np.ndarray, count: int) -> list[int]:

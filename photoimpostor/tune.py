@@ -16,7 +16,7 @@ The same folds choose each method's proxy LOD (the skip of faces a scene does no
 whose union PSNR is within LOD_TOLERANCE_DB of the method's best row, at that row's other settings.
 Measured, not predicted from the proxy's geometric error: on the 320x240 torus the coarsest LOD whose
 mean error projects under a pixel (impostor.views.coarsest_lod, the viewer's automatic LOD) cost
-perpixel 1.1-2.4 dB (`bench skips`).
+perpixel 1.1-2.4 dB (a first version of `bench skips`).
 
 The same folds choose the renderer the bundle is drawn with by default (render, view, turntable): of
 vdtm, perpixel and refine (at its tuned setting), the fastest whose union PSNR is within
