@@ -65,8 +65,9 @@ class RenderOptions:
       Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR
       on the bench torus).
     Options left None (proxy_faces, perpixel_blend, visibility_eps, refine_candidates, refine_fallback)
-    take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a reconstruction, EXACT_DEPTH_DEFAULTS otherwise
-    (impostor.render.resolved).
+    take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
+    reconstruction, EXACT_DEPTH_DEFAULTS otherwise (proxy_faces: the largest LOD;
+    impostor.render.resolved).
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
       like the references); depth, source and weights come from one sample per pixel.
     bicubic: resample reference colors (and normals) with Catmull-Rom over 4x4 texels where all of

@@ -42,7 +42,8 @@ TIMING_ROUNDS = 20  # per held-out camera: the same options timed twice differed
 LARGEST = "largest"
 RENDER_SKIPS = (
     ("perpixel early out", "perpixel", ("on (default)", {}), ("off", {"early_out": False})),
-    ("perpixel facing-away candidates", "perpixel", ("skipped (default)", {}), ("looked up", {"skip_facing_away": False})),
+    ("perpixel facing-away candidates", "perpixel", ("skipped (default)", {}),
+     ("looked up", {"skip_facing_away": False})),
 )
 # on the reconstruction, tuned (photoimpostor.tune): the LOD its folds chose against the largest
 LOD_SKIPS = tuple(("proxy LOD tuned", m, ("tuned (default)", {}), ("largest", {"proxy_faces": LARGEST}))
