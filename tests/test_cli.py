@@ -88,8 +88,11 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     from photoimpostor.tune import GRID, METHOD_CHOICES
 
     tuning = report["tuning"]
-    assert tuning["chosen"]["refine"] in GRID["refine"] and len(tuning["measured"]) == len(GRID["refine"]) + 2
     bundle = read_bundle(tmp_path / "run" / "bundle")
+    lods = sorted(p.faces for p in bundle.proxies)
+    assert {k: v for k, v in tuning["chosen"]["refine"].items() if k != "proxy_faces"} in GRID["refine"]
+    assert all(tuning["chosen"][m]["proxy_faces"] in lods for m in METHOD_CHOICES)  # each method's LOD, tuned
+    assert len(tuning["measured"]) == (len(GRID["refine"]) + 2) * len(lods)
     assert bundle.tuned == tuning["chosen"] and "render options tuned" in md
     # and the renderer drawn by default: measured in the same folds, stated in the report
     assert tuning["method"] in METHOD_CHOICES and bundle.method == tuning["method"] and "renderer chosen" in md
@@ -171,8 +174,15 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     assert screened["screened"] == 12 and kept["screened"] == 0 and screened["photos"] == kept["photos"] == 52
     assert screened["registered"] == screened["of"] == 40 and screened["rotation_median_deg"] < 0.5
     assert {r["matcher"] for r in raw["rows"] if r["decision"] == "sequential matching"} == {"sequential", "exhaustive"}
+    # the renderers' skips (--quick: on the exact-depth bundle), each losing nothing measurable
+    from photoimpostor.bench_skips import skip_pairs
+
+    renders = raw["render_rows"]
+    assert {r["decision"] for r in renders} == {"perpixel early out", "perpixel facing-away candidates"}
+    assert all(r["frame_ms"] > 0 and abs(a["psnr_interior"] - b["psnr_interior"]) < 0.1
+               for a, b in skip_pairs(renders) for r in (a, b))
     ratios = json.loads((tmp_path / "bench.json").read_text())["ratios"]
-    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 2  # one per decision measured
+    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 4  # one per decision measured
 
 
 def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
