@@ -182,7 +182,8 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     assert all(r["frame_ms"] > 0 and abs(a["psnr_interior"] - b["psnr_interior"]) < 0.1
                for a, b in skip_pairs(renders) for r in (a, b))
     ratios = json.loads((tmp_path / "bench.json").read_text())["ratios"]
-    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 4  # one per decision measured
+    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 2  # one per decision measured
+    assert sum(k.startswith("skip ") and k.endswith(", frame time") for k in ratios) == 2
 
 
 def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
