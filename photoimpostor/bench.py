@@ -168,11 +168,11 @@ def _end_to_end_ratios(raw: dict) -> dict:
             a["held_out"]["perpixel"]["psnr_interior"] - b["held_out"]["perpixel"]["psnr_interior"]
     tuning = (at_default[-1] if at_default else rows[-1]).get("tuning") or {}
     if tuning.get("method"):  # the renderer tuning chose against the most accurate one, in its folds
-        best = {}
-        for m in tuning["measured"]:
-            if m["method"] not in best or m["psnr_union"] > best[m["method"]]["psnr_union"]:
-                best[m["method"]] = m
-        chosen, top = best[tuning["method"]], max(best.values(), key=lambda m: m["psnr_union"])
+        from .tune import fewest_faces
+
+        measured = tuning["measured"]
+        chosen = fewest_faces([m for m in measured if m["method"] == tuning["method"]])  # the row it draws
+        top = max(measured, key=lambda m: m["psnr_union"])
         label = f"end to end: renderer chosen ({chosen['method']}) / most accurate ({top['method']})"
         ratios[f"{label}, frame time"] = chosen["ms_per_frame"] / top["ms_per_frame"]
         ratios[f"{label}, union dB"] = chosen["psnr_union"] - top["psnr_union"]

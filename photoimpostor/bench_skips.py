@@ -152,8 +152,8 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
         cases = synthetic_cases(capture.root, work, out / f"held_out_{kind.replace(' ', '_')}", HELD_OUT,
                                 [v.name for v in bundle.views])
         usual = dict(render_rows(bundle, ("perpixel", "refine")))  # the options run judges each with
+        largest = bundle.proxy().faces
         for decision, method, *settings in skips:
-            largest = bundle.proxy().faces
             pair = [(name, replace(usual[method], **{k: largest if v == LARGEST else v for k, v in changed.items()}))
                     for name, changed in settings]
             figures = score(bundle, cases, [(method, options) for _, options in pair])[0]

@@ -248,9 +248,9 @@ def test_end_to_end_ratios_pair_each_variant_with_its_baseline():
         "end to end: depth_views_18_passes_1 / depth_views_18, time": 60 / 90,
         "end to end: depth_views_18_passes_1 - depth_views_18, perpixel dB": -1.5})
     # and the renderer tuning chose for the default run, against the most accurate one in its folds
-    measured = [{"method": "vdtm", "psnr_union": 20.0, "ms_per_frame": 10.0},
-                {"method": "refine", "psnr_union": 19.0, "ms_per_frame": 30.0},
-                {"method": "refine", "psnr_union": 20.2, "ms_per_frame": 40.0}]
+    measured = [{"method": "vdtm", "setting": {"proxy_faces": 8000}, "psnr_union": 20.0, "ms_per_frame": 10.0},
+                {"method": "refine", "setting": {"proxy_faces": 2000}, "psnr_union": 19.0, "ms_per_frame": 30.0},
+                {"method": "refine", "setting": {"proxy_faces": 8000}, "psnr_union": 20.2, "ms_per_frame": 40.0}]
     rows = [row(6, 3, 70, 20.0), {**row(18, 3, 90, 27.5), "tuning": {"method": "vdtm", "measured": measured}}]
     ratios = _end_to_end_ratios({"rows": rows})
     label = "end to end: renderer chosen (vdtm) / most accurate (refine)"
