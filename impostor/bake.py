@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -208,6 +209,23 @@ def exposure_gains(views: list[ReferenceView], points: np.ndarray, visibility: n
     return np.exp(gains)
 
 
+_decimated_cache: dict = {}  # (mesh digest, faces) -> LODs: leave-one-out folds bake one source many times
+
+
+def _decimated(dense: Mesh, faces: tuple[int, ...]) -> list[Mesh]:
+    """simplify_lods(dense, faces), decimated once per process for each mesh (copies of the LODs: the
+    bundle's proxies are its own)."""
+    import hashlib
+
+    key = (hashlib.sha256(dense.vertices.tobytes() + dense.faces.tobytes()).hexdigest(), tuple(sorted(int(n) for n in faces)))
+    if key not in _decimated_cache:
+        if len(_decimated_cache) >= 4:  # a few sources at a time: a bench's, a test module's
+            _decimated_cache.pop(next(iter(_decimated_cache)))
+        _decimated_cache[key] = simplify_lods(dense, key[1])
+    return [replace(m, vertices=m.vertices.copy(), faces=m.faces.copy(),
+                    normals=None if m.normals is None else m.normals.copy()) for m in _decimated_cache[key]]
+
+
 def _given_proxies(source: Path) -> list[Mesh]:
     folder = source / "proxy"
     meshes = [outward(read_mesh(p).with_normals()) for p in folder.glob("*.ply")] if folder.is_dir() else []
@@ -279,7 +297,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     timings["choose_views"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    lods = given or simplify_lods(dense, tuple(proxy_faces))
+    lods = given or _decimated(dense, tuple(proxy_faces))
     keys = [len(m.faces) for m in given] if given else sorted(int(n) for n in proxy_faces)
     proxies = [Proxy(n, lod, f"proxy/lod_{n}.ply", surface_error(lod, points, dense, dense.diagonal),
                      conservative_shell(lod, dense, points, radius, n))

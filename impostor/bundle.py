@@ -160,7 +160,8 @@ def _camera_json(c: Camera) -> dict:
 
 
 def write_bundle(bundle: Bundle, root) -> Path:
-    """Write every file atomically, the manifest last (a bundle without one is unfinished)."""
+    """Write every file atomically, the manifest last (a bundle without one is unfinished), then remove
+    the files under views/ and proxy/ that it does not name."""
     root = Path(root)
     views = []
     for v in bundle.views:
@@ -194,6 +195,14 @@ def write_bundle(bundle: Bundle, root) -> Path:
         "bounding_sphere": {"center": np.asarray(bundle.center).tolist(), "radius": bundle.radius},
         "provenance": bundle.provenance,
     })
+    # a bundle baked again in place (fewer views, other LODs) keeps no file its manifest no longer names
+    named = {root / f for v in views for f in v["files"].values()} | {
+        root / f for p in proxies for f in (p["file"], *((p["shell"]["file"], p["shell"]["field_file"])
+                                                         if "shell" in p else ()))}
+    for d in ("views", "proxy"):
+        for path in (root / d).rglob("*"):
+            if path.is_file() and path not in named:
+                path.unlink()
     return root
 
 

@@ -514,8 +514,10 @@ def _leave_one_out(args) -> int:
     bundle_dir = work / "bundle"
     if not (bundle_dir / "manifest.json").is_file():
         raise FileNotFoundError(f"{bundle_dir}: no bundle; run `photoimpostor run` first (or bake WORK --out WORK/bundle)")
-    rows = render_rows(read_bundle(bundle_dir), ("vdtm", "perpixel", "refine", "mesh"))
-    cases, results, _ = leave_one_out_cases(work, args.leave_one_out, rows, progress=not args.quiet)
+    bundle = read_bundle(bundle_dir)
+    rows = render_rows(bundle, ("vdtm", "perpixel", "refine", "mesh"))
+    cases, results, _ = leave_one_out_cases(work, args.leave_one_out, rows, progress=not args.quiet,
+                                            views=[v.name for v in bundle.views])  # the bundle's, when tuning cut them
     _print_held_out(f"leave-one-out ({', '.join(c.name for c in cases)})", results)
     print(f"selection ceiling (the best reference colour per pixel through each photo's own reference depth, an "
           f"oracle): interior PSNR {results[0]['ceiling_psnr_interior']:.2f} dB")
@@ -547,6 +549,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="leave-one-out photos rendered for a real capture (default: %(default)s; 0: none)")
     p.add_argument("--no-tune", dest="tune", action="store_false",
                    help="keep the default render options (no leave-one-out tuning of the bundle)")
+    p.add_argument("--all-views", dest="fewest_views", action="store_false",
+                   help="keep every reference view in the bundle (tuning otherwise keeps the fewest that lose "
+                        "no measured dB)")
     _add_reconstruct_options(p)
     _add_executor_option(p)
 
@@ -554,7 +559,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 def _run_options(args):
     from .run import RunOptions
 
-    return RunOptions(_reconstruct_options(args), args.held_out, args.folds, tune=args.tune)
+    return RunOptions(_reconstruct_options(args), args.held_out, args.folds, tune=args.tune,
+                      fewest_views=args.fewest_views)
 
 
 def cmd_run(args) -> int:

@@ -254,14 +254,29 @@ def _photo_case(view) -> Case:
     return Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
 
 
-def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: int = 0,
-                        executor=None) -> tuple[list[Case], list[dict], dict]:
+def _reference_photos(capture) -> list:
+    # by name: the model's image ids follow the order SfM ingested the photos in, which varies from run to run
+    return sorted((v for v in capture if v.has("depth")), key=lambda v: v.name)
+
+
+def spread_order(work) -> list[str]:
+    """The names of `work`'s reference photos (those with depth) in farthest-point order of their camera
+    centres from the first by name: the order leave-one-out picks its folds in. Among a prefix of it
+    (leave_one_out_cases' `views`) the order is that prefix, so the same photos are picked."""
+    references = _reference_photos(read_capture(work))
+    order = farthest_cameras(np.array([v.pose.center for v in references]), len(references))
+    return [references[i].name for i in order]
+
+
+def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: int = 0, executor=None,
+                        views: list[str] | None = None) -> tuple[list[Case], list[dict], dict]:
     """Virtual rephotography: for each of `folds` reference photos spread over the capture (from the
-    `first`-th on in the spread order), a bundle
-    baked from `work` without it and without its near-duplicates (no depth map, no colour of them) is
-    rendered at its calibrated pose and
-    compared with the undistorted photo inside its mask. The closed surface, the proxies and the other
-    views' depth were made with every photo, so geometry still owes it a little; colour does not.
+    `first`-th on in the spread order), a bundle baked from `work` without it and without its
+    near-duplicates (no depth map, no colour of them) is rendered at its calibrated pose and compared
+    with the undistorted photo inside its mask. `views`: the reference photos the bundles are made of
+    (a bundle's own views; None: every photo with depth), the folds picked among them. The closed
+    surface, the proxies and the other views' depth were made with every photo, so geometry still owes
+    it a little; colour does not.
     Returns the cases and score()'s (results, images) pooled over the folds; each result's per-view
     figures carry that view's selection_ceiling. One task per fold on `executor` (capture.executor;
     in process by default)."""
@@ -269,9 +284,12 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
 
     executor = executor or InProcess()
     work = Path(work)
-    capture = read_capture(work)
-    # by name: the model's image ids follow the order SfM ingested the photos in, which varies from run to run
-    references = sorted((v for v in capture if v.has("depth")), key=lambda v: v.name)
+    references = _reference_photos(read_capture(work))
+    unknown = sorted(set(views or ()) - {v.name for v in references})
+    if unknown:
+        raise ValueError(f"leave-one-out: not reference photos of {work}: {', '.join(unknown)}")
+    left_out = tuple(v.name for v in references if views is not None and v.name not in set(views))
+    references = [v for v in references if v.name not in set(left_out)]
     if len(references) < 3:
         raise ValueError(f"--leave-one-out needs at least 3 reference views in {work}, found {len(references)}")
     if not 1 <= folds < len(references) - first:
@@ -287,7 +305,7 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
             raise ValueError(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
         cases.append(_photo_case(view))
         also_left_out[view.name] = list(exclude[1:])
-        tasks.append(_FoldTask(str(work.resolve()), view.name, exclude, tuple(rows)))
+        tasks.append(_FoldTask(str(work.resolve()), view.name, exclude + left_out, tuple(rows)))
     done = executor.map(_fold, tasks, Resources(cpus=1), "leave-one-out", progress)
     ceilings = {c.name: ceiling for c, (ceiling, _) in zip(cases, done)}
     per_fold = [scored for _, scored in done]

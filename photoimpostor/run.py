@@ -33,6 +33,7 @@ class RunOptions:
     folds: int = DEFAULT_FOLDS          # leave-one-out folds for photographs (0: none)
     methods: tuple[str, ...] = ("vdtm", "perpixel", "refine", "mesh")
     tune: bool = True                   # measure the render options for the bundle (photoimpostor.tune)
+    fewest_views: bool = True           # and keep the fewest reference views that cost no measured dB
 
 
 def render_rows(bundle, methods) -> list[tuple[str, object]]:
@@ -58,15 +59,18 @@ def _bake_if_stale(out: Path, progress: bool):
     return bundle, False
 
 
-def _tune_if_stale(out: Path, bundle, progress: bool, executor) -> dict:
-    """The render options measured for OUT/bundle (photoimpostor.tune), unless measured on it already."""
-    from impostor.bundle import TUNED
+def _tune_if_stale(out: Path, bundle, progress: bool, executor, fewest_views: bool):
+    """OUT/bundle with the render options measured for it (photoimpostor.tune), unless measured on it
+    already, and what was measured."""
+    from impostor.bundle import TUNED, read_bundle
 
     from .tune import tune
 
     if bundle.tuned:  # read_bundle keeps a TUNED file only if it was measured on this manifest
-        return {"reused": True, **{k: v for k, v in read_json(out / "bundle" / TUNED).items() if k != "manifest_sha256"}}
-    return tune(out, bundle, progress, executor)
+        return bundle, {"reused": True, **{k: v for k, v in read_json(out / "bundle" / TUNED).items()
+                                           if k != "manifest_sha256"}}
+    tuning = tune(out, bundle, progress, executor, fewest_views)
+    return read_bundle(out / "bundle"), tuning
 
 
 def run(source, out, options: RunOptions | None = None, progress: bool = True, executor=None) -> dict:
@@ -83,7 +87,10 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
     bundle, reused = _bake_if_stale(out, progress)
     bake_s = time.perf_counter() - t_bake
     t_tune = time.perf_counter()
-    tuning = _tune_if_stale(out, bundle, progress, executor) if options.tune else {"skipped": "not asked for (--no-tune)"}
+    if options.tune:
+        bundle, tuning = _tune_if_stale(out, bundle, progress, executor, options.fewest_views)
+    else:
+        tuning = {"skipped": "not asked for (--no-tune)"}
     tune_s = time.perf_counter() - t_tune
     t_held = time.perf_counter()
     synthetic = (source / "gt" / "mesh.ply").is_file()
@@ -100,7 +107,8 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
         gt_results, gt_images = score(truth_bundle, truth_cases, render_rows(truth_bundle, options.methods))
         sections.append(("exact depth (the synthetic capture's own)", gt_results, gt_images, truth_cases))
     elif options.folds > 0:
-        cases, results, images = leave_one_out_cases(out, options.folds, rows, progress, executor=executor)
+        cases, results, images = leave_one_out_cases(out, options.folds, rows, progress, executor=executor,
+                                                     views=[v.name for v in bundle.views])
         sections.append(("leave-one-out", results, images, cases))
     if sections:
         write_cases(sections[0][3], out / "held_out" / "in_bundle_frame")  # `photoimpostor view OUT` steps through these
@@ -166,7 +174,7 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     if gains:
         g = np.array(list(gains.values()))
         lines.append(f"- exposure gains (per view, per channel): {g.min():.3f} .. {g.max():.3f}")
-    from .tune import METHOD_TOLERANCE_DB
+    from .tune import METHOD_TOLERANCE_DB, VIEWS_TOLERANCE_DB
 
     tuning = summary.get("tuning") or {}
     if "skipped" in tuning:
@@ -176,7 +184,14 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
                      + "; ".join(f"{m['method']}{' ' + str(m['setting']) if m['setting'] else ''}: union "
                                  f"{m['psnr_union']:.2f} dB" + (f", {m['ms_per_frame']:.0f} ms" if "ms_per_frame" in m else "")
                                  for m in tuning["measured"])
-                     + "; kept " + "; ".join(f"{method} {setting}" for method, setting in tuning["chosen"].items()))
+                     + "; kept " + "; ".join(f"{method} {setting}" for method, setting in tuning["render_options"].items()))
+        views = tuning.get("reference_views")
+        if views:
+            tried = "; ".join(f"{r['views']} views {r['method']} {r['union_change_db']:+.2f} dB"
+                              for r in views["measured"]) or "none (too few views to try fewer)"
+            lines.append(f"- reference views kept: {views['kept']} of {views['offered']}, the fewest whose union PSNR "
+                         f"in those folds is within {VIEWS_TOLERANCE_DB} dB of all views for every renderer "
+                         f"(tried: {tried}; `photoimpostor run --all-views` keeps every one)")
         if tuning.get("method"):
             lines.append(f"- renderer chosen for this bundle (render, view and turntable draw with it unless told "
                          f"otherwise): {tuning['method']}, the fastest within {METHOD_TOLERANCE_DB} dB of the best "

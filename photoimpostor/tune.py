@@ -35,17 +35,23 @@ GRID = {"refine": [{"refine_candidates": c, "refine_fallback": f} for c in (3, 4
 METHOD_CHOICES = ("vdtm", "perpixel", "refine")  # mesh needs a source mesh and is no impostor
 METHOD_TOLERANCE_DB = 0.3  # union PSNR a faster renderer may lose and still be chosen
 LOD_TOLERANCE_DB = 0.1     # union PSNR a coarser proxy may lose against the method's best and be chosen
+VIEWS_TOLERANCE_DB = 0.1   # union PSNR fewer reference views may cost each method and be kept
+VIEW_FRACTIONS = (2 / 3, 1 / 2, 1 / 3)  # of the bundle's views: the counts tried, in turn, until one costs more
 FOLDS = 2
 FIRST_FOLD = 4   # the spread order's first four photos are the scored ones
+MIN_REFERENCE_VIEWS = FIRST_FOLD + FOLDS + 2  # the folds, the photos before them, and two left in a fold's bundle
 
 
-def tune(work, bundle, progress: bool = True, executor=None) -> dict:
-    """Leave-one-out over GRID on `work`'s photos for `bundle` (read from work/bundle); writes
-    bundle.TUNED next to its manifest and sets bundle.tuned. Returns what was measured and chosen;
+def tune(work, bundle, progress: bool = True, executor=None, fewest_views: bool = True) -> dict:
+    """Leave-one-out over GRID on `work`'s photos for `bundle` (baked from `work` with bake's defaults);
+    with `fewest_views`, then the fewest reference views (fewest_reference_views), and the bundle baked
+    again with them where that changes its views. Writes bundle.TUNED next to its manifest (read the
+    bundle again for its options) and returns the same record: what was measured and chosen, or
     {"skipped": reason} when the capture has too few reference views for folds unseen by the scoring."""
+    from impostor.bake import bake
     from impostor.bundle import TUNED, manifest_digest
 
-    from .heldout import leave_one_out_cases
+    from .heldout import leave_one_out_cases, spread_order
     from .run import render_rows
 
     work, root = Path(work), Path(bundle.root)
@@ -65,10 +71,26 @@ def tune(work, bundle, progress: bool = True, executor=None) -> dict:
     best = {method: fewest_faces([m for m in measured if m["method"] == method]) for method in METHOD_CHOICES}
     chosen = {method: best[method]["setting"] for method in METHOD_CHOICES}
     method = choose_method(best)
-    write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), "render_options": chosen, "method": method,
-                              "folds": [c.name for c in cases], "measured": measured})
-    bundle.tuned, bundle.method = chosen, method
-    return {"folds": [c.name for c in cases], "chosen": chosen, "method": method, "measured": measured}
+    record = {"render_options": chosen, "method": method, "folds": [c.name for c in cases], "measured": measured}
+    if fewest_views:
+        order = spread_order(work)
+        tuned_rows = [(m, replace(base[m], **chosen[m])) for m in METHOD_CHOICES]
+
+        def measure(count):
+            try:
+                return leave_one_out_cases(work, FOLDS, tuned_rows, progress, first=FIRST_FOLD, executor=executor,
+                                           views=order[:count])[1]
+            except ValueError:  # near-duplicates leave a fold too few views: not measurable, so not taken
+                return None
+
+        kept, trials = fewest_reference_views(len(order), best, measure)
+        record["reference_views"] = {"kept": kept, "offered": len(order), "left_out": order[kept:],
+                                     "measured": trials}
+        size_left_out = len(bundle.provenance.get("left_out_for_image_size", []))
+        if kept < len(order) or len(bundle.views) + size_left_out < len(order):  # fewer, or all again
+            bake(work, root, exclude=tuple(order[kept:]), progress=progress)
+    write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), **record})
+    return record
 
 
 def fewest_faces(rows: list[dict]) -> dict:
@@ -79,6 +101,32 @@ def fewest_faces(rows: list[dict]) -> dict:
     return min((r for r in rows if {k: v for k, v in r["setting"].items() if k != "proxy_faces"} == same
                 and r["psnr_union"] >= top["psnr_union"] - LOD_TOLERANCE_DB),
                key=lambda r: r["setting"]["proxy_faces"])
+
+
+def view_counts(views: int) -> list[int]:
+    """The reference view counts fewest_reference_views tries for a bundle of `views`, most first."""
+    counts = {max(MIN_REFERENCE_VIEWS, round(views * f)) for f in VIEW_FRACTIONS}
+    return sorted((c for c in counts if c < views), reverse=True)
+
+
+def fewest_reference_views(views: int, best: dict[str, dict], measure) -> tuple[int, list[dict]]:
+    """The fewest of view_counts(views) at which every method's union PSNR stays within
+    VIEWS_TOLERANCE_DB of its row in `best` (measured with every view), trying counts from the most and
+    stopping at the first that costs more or cannot be measured; `views` where none does.
+    `measure(count)` returns one result per method of METHOD_CHOICES, in that order, or None. Returns
+    (count kept, the rows measured)."""
+    kept, trials = views, []
+    for count in view_counts(views):
+        results = measure(count)
+        if results is None:
+            break
+        rows = [{"views": count, "method": m, **{k: r[k] for k in ("psnr_interior", "psnr_union", "iou")},
+                 "union_change_db": r["psnr_union"] - best[m]["psnr_union"]} for m, r in zip(METHOD_CHOICES, results)]
+        trials += rows
+        if any(r["union_change_db"] < -VIEWS_TOLERANCE_DB for r in rows):
+            break
+        kept = count
+    return kept, trials
 
 
 def choose_method(best: dict[str, dict]) -> str:

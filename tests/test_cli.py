@@ -85,15 +85,21 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     assert "| perpixel |" in md and "comparison_0.png" in md and (tmp_path / "run" / "report" / "comparison_0.png").is_file()
     # render options measured on the bundle by leave-one-out, kept in it, and stated in the report
     from impostor.bundle import read_bundle
-    from photoimpostor.tune import GRID, METHOD_CHOICES
+    from photoimpostor.heldout import spread_order
+    from photoimpostor.tune import GRID, METHOD_CHOICES, view_counts
 
     tuning = report["tuning"]
     bundle = read_bundle(tmp_path / "run" / "bundle")
     lods = sorted(p.faces for p in bundle.proxies)
-    assert {k: v for k, v in tuning["chosen"]["refine"].items() if k != "proxy_faces"} in GRID["refine"]
-    assert all(tuning["chosen"][m]["proxy_faces"] in lods for m in METHOD_CHOICES)  # each method's LOD, tuned
+    assert {k: v for k, v in tuning["render_options"]["refine"].items() if k != "proxy_faces"} in GRID["refine"]
+    assert all(tuning["render_options"][m]["proxy_faces"] in lods for m in METHOD_CHOICES)  # each method's LOD, tuned
     assert len(tuning["measured"]) == (len(GRID["refine"]) + 2) * len(lods)
-    assert bundle.tuned == tuning["chosen"] and "render options tuned" in md
+    assert bundle.tuned == tuning["render_options"] and "render options tuned" in md
+    # and the fewest reference views: counts tried in the same way, the bundle baked with those kept
+    views = tuning["reference_views"]
+    assert views["offered"] == 18 and len(bundle.views) == views["kept"] and "reference views kept" in md
+    assert views["measured"] and {r["views"] for r in views["measured"]} <= set(view_counts(18))
+    assert sorted(v.name for v in bundle.views) == sorted(set(spread_order(tmp_path / "run")) - set(views["left_out"]))
     # and the renderer drawn by default: measured in the same folds, stated in the report
     assert tuning["method"] in METHOD_CHOICES and bundle.method == tuning["method"] and "renderer chosen" in md
     # leave-one-out on the run's output: bundles without each photo, judged against it

@@ -75,6 +75,32 @@ def test_a_bundle_baked_without_its_source_mesh_renders_and_refuses_only_the_mes
         render(lean, camera, poses[0], "mesh")
 
 
+def test_a_bundle_baked_again_with_fewer_views_keeps_no_file_it_no_longer_names(work, tmp_path):
+    root = tmp_path / "b"
+    shutil.copytree(work / "bundle", root)  # 18 views, LODs 300 and 1500
+    fewer = bake(work / "capture", root, (300,), reference_views=6, progress=False)
+    assert len(fewer.views) == 6
+    manifest = json.loads((root / "manifest.json").read_text())
+    named = {f for v in manifest["views"] for f in v["files"].values()} | {
+        f for p in manifest["proxies"] for f in (p["file"], p["shell"]["file"], p["shell"]["field_file"])}
+    on_disk = {p.relative_to(root).as_posix() for d in ("views", "proxy") for p in (root / d).rglob("*") if p.is_file()}
+    assert on_disk == named and len(manifest["views"]) == 6 and len(manifest["proxies"]) == 1
+    assert bundle_bytes(root) < bundle_bytes(work / "bundle") / 2
+
+
+def test_a_source_is_decimated_once_and_each_bake_gets_its_own_copy(work):
+    from capture.mesh import simplify_lods
+    from impostor.bake import _decimated
+
+    source = read_mesh(work / "capture" / "gt" / "mesh.ply")
+    first = _decimated(source, (1500, 300))
+    for a, b in zip(first, simplify_lods(source, (300, 1500))):  # what decimating again gives
+        np.testing.assert_array_equal(a.faces, b.faces)
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+    first[0].vertices[:] = 0
+    assert np.abs(_decimated(source, (300, 1500))[0].vertices).max() > 0
+
+
 def test_shells_enclose_the_source_surface(bundle, work):
     points, _ = surface_samples(read_mesh(work / "capture" / "gt" / "mesh.ply"), 5000, seed=7)
     for p in bundle.proxies:
@@ -485,6 +511,53 @@ def test_the_coarsest_proxy_within_the_tolerance_of_the_best_is_tuned():
     assert fewest_faces(rows)["setting"] == {"refine_candidates": 3, "proxy_faces": 2000}  # the best row's setting
     rows[1]["psnr_union"] = 21.0 - 2 * LOD_TOLERANCE_DB
     assert fewest_faces(rows)["setting"] == {"refine_candidates": 3, "proxy_faces": 8000}
+
+
+def test_the_fewest_reference_views_within_the_tolerance_for_every_renderer_are_kept():
+    from photoimpostor.tune import METHOD_CHOICES, MIN_REFERENCE_VIEWS, VIEWS_TOLERANCE_DB, fewest_reference_views, view_counts
+
+    assert view_counts(66) == [44, 33, 22] and view_counts(18) == [12, 9, 8] and view_counts(9) == [8]
+    assert view_counts(MIN_REFERENCE_VIEWS) == []  # nothing fewer to try
+    best = {m: {"psnr_union": 30.0} for m in METHOD_CHOICES}
+    loss = {44: 0.0, 33: VIEWS_TOLERANCE_DB / 2, 22: 0.5}  # what each count costs; refine alone pays it
+    asked = []
+
+    def measure(count):
+        asked.append(count)
+        return [{"psnr_interior": 31.0, "psnr_union": 30.0 - (loss[count] if m == "refine" else 0), "iou": 0.9}
+                for m in METHOD_CHOICES]
+
+    kept, rows = fewest_reference_views(66, best, measure)
+    assert kept == 33 and asked == [44, 33, 22] and len(rows) == 3 * len(METHOD_CHOICES)
+    loss[44] = 2 * VIEWS_TOLERANCE_DB  # the first cut already costs too much: every view stays, nothing more is tried
+    asked.clear()
+    assert fewest_reference_views(66, best, measure)[0] == 66 and asked == [44]
+    assert fewest_reference_views(66, best, lambda count: None) == (66, [])  # not measurable: not taken
+
+
+@pytest.mark.slow
+def test_tuning_that_keeps_fewer_views_bakes_the_bundle_with_them_and_its_options_still_apply(work, tmp_path,
+                                                                                              monkeypatch):
+    import photoimpostor.tune as T
+    from photoimpostor.heldout import leave_one_out_cases, spread_order
+
+    capture = work / "capture"
+    bundle = bake(capture, tmp_path / "b", progress=False)
+    monkeypatch.setattr(T, "GRID", {})  # refine at its defaults alone: what is tested here is the views' cut
+    monkeypatch.setattr(T, "VIEWS_TOLERANCE_DB", 100.0)  # any loss is within it: the fewest count tried is kept
+    tuning = T.tune(capture, bundle, progress=False)
+    views = tuning["reference_views"]
+    assert views["kept"] == T.MIN_REFERENCE_VIEWS and {r["views"] for r in views["measured"]} == set(T.view_counts(18))
+    again = read_bundle(tmp_path / "b")
+    assert [v.name for v in again.views] == sorted(spread_order(capture)[:views["kept"]])
+    assert again.tuned == tuning["render_options"] and again.method == tuning["method"]  # measured on this manifest
+    assert len(list((tmp_path / "b" / "views").iterdir())) == 2 * views["kept"]  # colour and depth, nothing stale
+    # leave-one-out of the cut bundle is over its own views, the photos it left out not among the scored
+    cases, _, _ = leave_one_out_cases(capture, 2, [("perpixel", RenderOptions())], views=[v.name for v in again.views])
+    assert {c.name for c in cases} <= {v.name for v in again.views}
+    monkeypatch.setattr(T, "VIEWS_TOLERANCE_DB", -100.0)  # no cut is within it: every view comes back
+    assert T.tune(capture, again, progress=False)["reference_views"]["kept"] == 18
+    assert len(read_bundle(tmp_path / "b").views) == 18
 
 
 @pytest.mark.slow
