@@ -542,6 +542,7 @@ def add_run(p: argparse.ArgumentParser) -> None:
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     """The options of run and batch: what is judged after baking, and how the reconstruction runs."""
     from .run import DEFAULT_FOLDS, DEFAULT_HELD_OUT
+    from .tune import VIEWS_TOLERANCE_DB
 
     p.add_argument("--held-out", type=int, default=DEFAULT_HELD_OUT,
                    help="new cameras rendered for a synthetic capture (default: %(default)s)")
@@ -549,9 +550,12 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="leave-one-out photos rendered for a real capture (default: %(default)s; 0: none)")
     p.add_argument("--no-tune", dest="tune", action="store_false",
                    help="keep the default render options (no leave-one-out tuning of the bundle)")
-    p.add_argument("--all-views", dest="fewest_views", action="store_false",
-                   help="keep every reference view in the bundle (tuning otherwise keeps the fewest that lose "
-                        "no measured dB)")
+    p.add_argument("--views-tolerance", type=float, default=VIEWS_TOLERANCE_DB, metavar="DB",
+                   help="tuning keeps the fewest reference views whose leave-one-out union PSNR is within this of "
+                        "all views', for every renderer (default: %(default)s, no measured loss; more: a smaller "
+                        "bundle)")
+    p.add_argument("--all-views", dest="views_tolerance", action="store_const", const=None,
+                   help="keep every reference view in the bundle")
     _add_reconstruct_options(p)
     _add_executor_option(p)
 
@@ -560,7 +564,7 @@ def _run_options(args):
     from .run import RunOptions
 
     return RunOptions(_reconstruct_options(args), args.held_out, args.folds, tune=args.tune,
-                      fewest_views=args.fewest_views)
+                      views_tolerance_db=args.views_tolerance)
 
 
 def cmd_run(args) -> int:

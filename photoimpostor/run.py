@@ -21,6 +21,7 @@ from capture import read_capture
 from capture.files import read_json, write_image, write_json, write_text
 
 from .heldout import Case, leave_one_out_cases, proxy_label, score, synthetic_cases, write_cases
+from .tune import VIEWS_TOLERANCE_DB
 
 DEFAULT_HELD_OUT = 8
 DEFAULT_FOLDS = 2
@@ -33,7 +34,12 @@ class RunOptions:
     folds: int = DEFAULT_FOLDS          # leave-one-out folds for photographs (0: none)
     methods: tuple[str, ...] = ("vdtm", "perpixel", "refine", "mesh")
     tune: bool = True                   # measure the render options for the bundle (photoimpostor.tune)
-    fewest_views: bool = True           # and keep the fewest reference views that cost no measured dB
+    views_tolerance_db: float | None = VIEWS_TOLERANCE_DB  # and keep the fewest reference views within it
+                                                           # (photoimpostor.tune; None: every view)
+
+    def __post_init__(self):
+        if self.views_tolerance_db is not None and not self.views_tolerance_db >= 0:
+            raise ValueError(f"--views-tolerance must be a non-negative dB figure, got {self.views_tolerance_db}")
 
 
 def render_rows(bundle, methods) -> list[tuple[str, object]]:
@@ -59,7 +65,7 @@ def _bake_if_stale(out: Path, progress: bool):
     return bundle, False
 
 
-def _tune_if_stale(out: Path, bundle, progress: bool, executor, fewest_views: bool):
+def _tune_if_stale(out: Path, bundle, progress: bool, executor, views_tolerance_db: float | None):
     """OUT/bundle with the render options measured for it (photoimpostor.tune), unless measured on it
     already, and what was measured."""
     from impostor.bundle import TUNED, read_bundle
@@ -69,7 +75,7 @@ def _tune_if_stale(out: Path, bundle, progress: bool, executor, fewest_views: bo
     if bundle.tuned:  # read_bundle keeps a TUNED file only if it was measured on this manifest
         return bundle, {"reused": True, **{k: v for k, v in read_json(out / "bundle" / TUNED).items()
                                            if k != "manifest_sha256"}}
-    tuning = tune(out, bundle, progress, executor, fewest_views)
+    tuning = tune(out, bundle, progress, executor, views_tolerance_db)
     return read_bundle(out / "bundle"), tuning
 
 
@@ -88,7 +94,7 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
     bake_s = time.perf_counter() - t_bake
     t_tune = time.perf_counter()
     if options.tune:
-        bundle, tuning = _tune_if_stale(out, bundle, progress, executor, options.fewest_views)
+        bundle, tuning = _tune_if_stale(out, bundle, progress, executor, options.views_tolerance_db)
     else:
         tuning = {"skipped": "not asked for (--no-tune)"}
     tune_s = time.perf_counter() - t_tune
@@ -174,7 +180,7 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     if gains:
         g = np.array(list(gains.values()))
         lines.append(f"- exposure gains (per view, per channel): {g.min():.3f} .. {g.max():.3f}")
-    from .tune import METHOD_TOLERANCE_DB, VIEWS_TOLERANCE_DB
+    from .tune import METHOD_TOLERANCE_DB
 
     tuning = summary.get("tuning") or {}
     if "skipped" in tuning:
@@ -190,8 +196,9 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
             tried = "; ".join(f"{r['views']} views {r['method']} {r['union_change_db']:+.2f} dB"
                               for r in views["measured"]) or "none (too few views to try fewer)"
             lines.append(f"- reference views kept: {views['kept']} of {views['offered']}, the fewest whose union PSNR "
-                         f"in those folds is within {VIEWS_TOLERANCE_DB} dB of all views for every renderer "
-                         f"(tried: {tried}; `photoimpostor run --all-views` keeps every one)")
+                         f"in those folds is within {views['tolerance_db']} dB of all views for every renderer "
+                         f"(tried: {tried}; `photoimpostor run --views-tolerance DB` sets the target, "
+                         f"`--all-views` keeps every one)")
         if tuning.get("method"):
             lines.append(f"- renderer chosen for this bundle (render, view and turntable draw with it unless told "
                          f"otherwise): {tuning['method']}, the fastest within {METHOD_TOLERANCE_DB} dB of the best "

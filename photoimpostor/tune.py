@@ -35,17 +35,19 @@ GRID = {"refine": [{"refine_candidates": c, "refine_fallback": f} for c in (3, 4
 METHOD_CHOICES = ("vdtm", "perpixel", "refine")  # mesh needs a source mesh and is no impostor
 METHOD_TOLERANCE_DB = 0.3  # union PSNR a faster renderer may lose and still be chosen
 LOD_TOLERANCE_DB = 0.1     # union PSNR a coarser proxy may lose against the method's best and be chosen
-VIEWS_TOLERANCE_DB = 0.1   # union PSNR fewer reference views may cost each method and be kept
+VIEWS_TOLERANCE_DB = 0.1   # union PSNR fewer reference views may cost each method and be kept (the default
+                           # target: no measured loss; a larger one trades dB for a smaller bundle)
 VIEW_FRACTIONS = (2 / 3, 1 / 2, 1 / 3)  # of the bundle's views: the counts tried, in turn, until one costs more
 FOLDS = 2
 FIRST_FOLD = 4   # the spread order's first four photos are the scored ones
 MIN_REFERENCE_VIEWS = FIRST_FOLD + FOLDS + 2  # the folds, the photos before them, and two left in a fold's bundle
 
 
-def tune(work, bundle, progress: bool = True, executor=None, fewest_views: bool = True) -> dict:
+def tune(work, bundle, progress: bool = True, executor=None,
+         views_tolerance_db: float | None = VIEWS_TOLERANCE_DB) -> dict:
     """Leave-one-out over GRID on `work`'s photos for `bundle` (baked from `work` with bake's defaults);
-    with `fewest_views`, then the fewest reference views (fewest_reference_views), and the bundle baked
-    again with them where that changes its views. Writes bundle.TUNED next to its manifest (read the
+    then the fewest reference views within `views_tolerance_db` (fewest_reference_views; None: every
+    view), and the bundle baked again with them where that changes its views. Writes bundle.TUNED next to its manifest (read the
     bundle again for its options) and returns the same record: what was measured and chosen, or
     {"skipped": reason} when the capture has too few reference views for folds unseen by the scoring."""
     from impostor.bake import bake
@@ -72,7 +74,7 @@ def tune(work, bundle, progress: bool = True, executor=None, fewest_views: bool 
     chosen = {method: best[method]["setting"] for method in METHOD_CHOICES}
     method = choose_method(best)
     record = {"render_options": chosen, "method": method, "folds": [c.name for c in cases], "measured": measured}
-    if fewest_views:
+    if views_tolerance_db is not None:
         order = spread_order(work)
         tuned_rows = [(m, replace(base[m], **chosen[m])) for m in METHOD_CHOICES]
 
@@ -83,9 +85,9 @@ def tune(work, bundle, progress: bool = True, executor=None, fewest_views: bool 
             except ValueError:  # near-duplicates leave a fold too few views: not measurable, so not taken
                 return None
 
-        kept, trials = fewest_reference_views(len(order), best, measure)
+        kept, trials = fewest_reference_views(len(order), best, measure, views_tolerance_db)
         record["reference_views"] = {"kept": kept, "offered": len(order), "left_out": order[kept:],
-                                     "measured": trials}
+                                     "tolerance_db": views_tolerance_db, "measured": trials}
         size_left_out = len(bundle.provenance.get("left_out_for_image_size", []))
         if kept < len(order) or len(bundle.views) + size_left_out < len(order):  # fewer, or all again
             bake(work, root, exclude=tuple(order[kept:]), progress=progress)
@@ -109,9 +111,10 @@ def view_counts(views: int) -> list[int]:
     return sorted((c for c in counts if c < views), reverse=True)
 
 
-def fewest_reference_views(views: int, best: dict[str, dict], measure) -> tuple[int, list[dict]]:
+def fewest_reference_views(views: int, best: dict[str, dict], measure,
+                           tolerance_db: float = VIEWS_TOLERANCE_DB) -> tuple[int, list[dict]]:
     """The fewest of view_counts(views) at which every method's union PSNR stays within
-    VIEWS_TOLERANCE_DB of its row in `best` (measured with every view), trying counts from the most and
+    `tolerance_db` of its row in `best` (measured with every view), trying counts from the most and
     stopping at the first that costs more or cannot be measured; `views` where none does.
     `measure(count)` returns one result per method of METHOD_CHOICES, in that order, or None. Returns
     (count kept, the rows measured)."""
@@ -123,7 +126,7 @@ def fewest_reference_views(views: int, best: dict[str, dict], measure) -> tuple[
         rows = [{"views": count, "method": m, **{k: r[k] for k in ("psnr_interior", "psnr_union", "iou")},
                  "union_change_db": r["psnr_union"] - best[m]["psnr_union"]} for m, r in zip(METHOD_CHOICES, results)]
         trials += rows
-        if any(r["union_change_db"] < -VIEWS_TOLERANCE_DB for r in rows):
+        if any(r["union_change_db"] < -tolerance_db for r in rows):
             break
         kept = count
     return kept, trials

@@ -125,6 +125,8 @@ def test_bad_arguments_name_the_parameter(tmp_path):
     assert p.returncode == 2 and "WIDTHxHEIGHT" in p.stderr
     p = run_here("synth", "--scene", str(tmp_path / "nope.obj"), "--out", str(tmp_path / "w"), check=False)
     assert p.returncode == 2 and "nope.obj: mesh file not found" in p.stderr
+    p = run_here("run", str(tmp_path), "--out", str(tmp_path / "v"), "--views-tolerance", "-1", check=False)
+    assert p.returncode == 2 and "--views-tolerance must be a non-negative" in p.stderr
 
 
 @pytest.mark.slow

@@ -544,8 +544,7 @@ def test_tuning_that_keeps_fewer_views_bakes_the_bundle_with_them_and_its_option
     capture = work / "capture"
     bundle = bake(capture, tmp_path / "b", progress=False)
     monkeypatch.setattr(T, "GRID", {})  # refine at its defaults alone: what is tested here is the views' cut
-    monkeypatch.setattr(T, "VIEWS_TOLERANCE_DB", 100.0)  # any loss is within it: the fewest count tried is kept
-    tuning = T.tune(capture, bundle, progress=False)
+    tuning = T.tune(capture, bundle, progress=False, views_tolerance_db=100.0)  # any loss: the fewest tried kept
     views = tuning["reference_views"]
     assert views["kept"] == T.MIN_REFERENCE_VIEWS and {r["views"] for r in views["measured"]} == set(T.view_counts(18))
     again = read_bundle(tmp_path / "b")
@@ -555,8 +554,7 @@ def test_tuning_that_keeps_fewer_views_bakes_the_bundle_with_them_and_its_option
     # leave-one-out of the cut bundle is over its own views, the photos it left out not among the scored
     cases, _, _ = leave_one_out_cases(capture, 2, [("perpixel", RenderOptions())], views=[v.name for v in again.views])
     assert {c.name for c in cases} <= {v.name for v in again.views}
-    monkeypatch.setattr(T, "VIEWS_TOLERANCE_DB", -100.0)  # no cut is within it: every view comes back
-    assert T.tune(capture, again, progress=False)["reference_views"]["kept"] == 18
+    assert T.tune(capture, again, progress=False, views_tolerance_db=-100.0)["reference_views"]["kept"] == 18  # none
     assert len(read_bundle(tmp_path / "b").views) == 18
 
 
