@@ -196,7 +196,12 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
         _record("skip", f"{r['decision']} ({r['method']}): {r['setting']}", f"torus octa:1, {r['bundle']}",
                 r["frame_ms"] / 1e3, peak, {k: r[k] for k in ("psnr_interior", "psnr_union", "iou")},
                 proxy_faces=r["proxy_faces"], size=raw["size"])
-        for r in raw.get("render_rows", [])]
+        for r in raw.get("render_rows", [])] + [
+        _record("skip", f"fewest reference views: {r['setting']}", f"torus hand-held walk of {raw['views']['frames']} "
+                "frames, exact depth", r["load_s"], peak,
+                {f"{m}_{k}": f[k] for m, f in r["methods"].items() for k in ("psnr_interior", "psnr_union")},
+                views=r["views"], disk_bytes=r["disk_bytes"], gpu_bytes=r["gpu_bytes"], size=raw["size"])
+        for r in (raw.get("views") or {}).get("rows", [])]
 
 
 def _skips_ratios(raw: dict) -> dict:
@@ -214,6 +219,14 @@ def _skips_ratios(raw: dict) -> dict:
                  f"({with_skip['setting']} / {without['setting']})")
         ratios[f"{label}, frame time"] = with_skip["frame_ms"] / without["frame_ms"]
         ratios[f"{label}, interior dB change"] = with_skip["psnr_interior"] - without["psnr_interior"]
+    if raw.get("views"):
+        every, cut = raw["views"]["rows"]
+        label = f"skip fewest reference views ({cut['views']} / {every['views']}, target {raw['views']['target_db']} dB)"
+        for key in ("disk_bytes", "gpu_bytes", "load_s"):
+            ratios[f"{label}, {key.replace('_', ' ').replace('load s', 'load time')}"] = cut[key] / every[key]
+        for method, f in cut["methods"].items():
+            ratios[f"{label}, {method} held-out interior dB change"] = \
+                f["psnr_interior"] - every["methods"][method]["psnr_interior"]
     return ratios
 
 

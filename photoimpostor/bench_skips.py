@@ -15,6 +15,11 @@ without in one run.
   reconstruction (LODS) tuned by its own leave-one-out (photoimpostor.tune), the proxy LOD tuned for
   perpixel and refine against the largest: held-out cameras the tuning never saw (--quick: the
   exact-depth bundle alone).
+- The fewest reference views (photoimpostor.tune), on a video-like hand-held walk of VIDEO_FRAMES
+  frames around the torus (320x240, exact depth): the bundle with every view against the one tuning
+  cuts at VIEWS_TARGET_DB, and what the default target keeps from the same measurements; bytes on
+  disk and on the GPU, the time to load and upload the bundle, and the error at held-out cameras
+  midway between the cut bundle's neighbouring views (the hardest places for it; --full only).
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
 passes by the end-to-end benchmark, the wide-baseline retry by the reconstruct one.
 """
@@ -36,6 +41,8 @@ WALK_PHOTOS = 40
 SIZE = (320, 240)
 HELD_OUT = 4
 LODS = (2000, 8000, 32000)
+VIDEO_FRAMES = 120
+VIEWS_TARGET_DB = 0.5  # a looser target than tune's default, for the smaller bundle it buys
 TIMING_ROUNDS = 20  # per held-out camera: the same options timed twice differed by 10 % over 10 rounds of one
 # (decision, method, (setting, options changed) with the skip, the same without it), changed from
 # the options `run` judges the method with (run.render_rows); LARGEST: the bundle's largest LOD
@@ -121,7 +128,10 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
              out / "exhaustive", SfmOptions(matcher="exhaustive")),
     ]
     render_rows = _render_skips(out / "render", quick, progress)
-    results = {"rows": rows, "render_rows": render_rows, "size": list(SIZE), "wall_s": time.perf_counter() - t0}
+    results = {"rows": rows, "render_rows": render_rows, "size": list(SIZE)}
+    if not quick:
+        results["views"] = _views_skip(out / "views", progress)
+    results["wall_s"] = time.perf_counter() - t0
     write_json(out / "bench_skips.json", results)
     return results
 
@@ -171,6 +181,54 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
                   f"{a['frame_ms'] / b['frame_ms']:.3f}x the time, {a['psnr_interior'] - b['psnr_interior']:+.3f} dB",
                   flush=True)
     return rows
+
+
+def _views_skip(out: Path, progress: bool) -> dict:
+    """Every reference view against the fewest within VIEWS_TARGET_DB (see the module docstring)."""
+    from impostor.bake import bake
+    from impostor.bundle import bundle_bytes, read_bundle
+    from impostor.frame import centred
+    from impostor.gl import gl_renderer
+
+    from .heldout import score, synthetic_cases
+    from .run import render_rows
+    from .tune import METHOD_CHOICES, VIEWS_TOLERANCE_DB, fewest_reference_views, tune
+
+    capture = synthesize(out / "capture", SynthSettings(scene="torus", layout=f"handheld:{VIDEO_FRAMES}", size=SIZE),
+                         progress=progress)
+    tunings = {}
+    for name, target in (("every view", None), (f"target {VIEWS_TARGET_DB} dB", VIEWS_TARGET_DB)):
+        folder = out / name.replace(" ", "_")
+        tunings[name] = tune(capture.root, bake(capture.root, folder, progress=False), progress, views_tolerance_db=target)
+    cut = tunings[f"target {VIEWS_TARGET_DB} dB"]["reference_views"]
+    bundles = {name: read_bundle(out / name.replace(" ", "_")) for name in tunings}
+    # the default target's choice, replayed on the same measurements (rows per count, in METHOD_CHOICES order)
+    replay = {}
+    for r in cut["measured"]:
+        replay.setdefault(r["views"], []).append(r)
+    every_view = {r["method"]: {"psnr_union": r["psnr_union"] - r["union_change_db"]} for r in cut["measured"]}
+    default_kept, _ = fewest_reference_views(cut["offered"], every_view, replay.get, VIEWS_TOLERANCE_DB)
+    cases = synthetic_cases(capture.root, None, out / "held_out", HELD_OUT,
+                            [v.name for v in bundles[f"target {VIEWS_TARGET_DB} dB"].views])
+    load_s, gpu = {name: [] for name in bundles}, {}
+    for _ in range(2):  # read and upload, in turn: the faster of two each
+        for name, bundle in bundles.items():
+            t = time.perf_counter()
+            gpu[name] = gl_renderer(centred(read_bundle(bundle.root))).resident_bytes()
+            load_s[name].append(time.perf_counter() - t)
+    rows = []
+    for name, bundle in bundles.items():
+        figures = score(bundle, cases, render_rows(bundle, METHOD_CHOICES))[0]
+        rows.append({"setting": name, "views": len(bundle.views), "disk_bytes": bundle_bytes(bundle.root),
+                     "gpu_bytes": gpu[name], "load_s": min(load_s[name]),
+                     "methods": {f["method"]: {k: f[k] for k in ("psnr_interior", "psnr_union", "iou", "ms_per_frame")}
+                                 for f in figures}})
+        print(f"  fewest reference views, {name}: {len(bundle.views)} views, {rows[-1]['disk_bytes'] / 1e6:.1f} MB on "
+              f"disk, {gpu[name] / 1e6:.1f} MB on the GPU, loaded in {rows[-1]['load_s']:.2f} s; held out: "
+              + ", ".join(f"{f['method']} {f['psnr_interior']:.2f} / {f['psnr_union']:.2f} dB" for f in figures),
+              flush=True)
+    return {"frames": VIDEO_FRAMES, "target_db": VIEWS_TARGET_DB, "default_target_db": VIEWS_TOLERANCE_DB,
+            "default_target_keeps": default_kept, "measured": cut["measured"], "rows": rows}
 
 
 def skip_pairs(rows: list[dict]) -> list[tuple[dict, dict]]:

@@ -18,6 +18,18 @@ Measured, not predicted from the proxy's geometric error: on the 320x240 torus t
 mean error projects under a pixel (impostor.views.coarsest_lod, the viewer's automatic LOD) cost
 perpixel 1.1-2.4 dB (a first version of `bench skips`).
 
+Then the fewest reference views (the skip of views a scene does not need; the bundle's bytes on disk
+and on the GPU go with them): bundles of the first 2/3, 1/2 and 1/3 of the photos in leave-one-out's
+spread order (heldout.spread_order, down to MIN_REFERENCE_VIEWS), each judged by the same folds
+among its own views at every method's tuned setting, against every view; the fewest whose union PSNR
+stays within the target (VIEWS_TOLERANCE_DB, `run --views-tolerance`) for every method is kept and the
+bundle baked again with it. A fold's photo must be in the view set it is left out of: picking the set
+without it (greedy coverage of the rest) fills the hole it leaves with its neighbours, which made
+9 of the demo's 18 views look free (+0.00 dB in the folds) while its held-out cameras lost 3-4 dB.
+Measured with exact depth at 320x240 (one-off): 2/3 of the views cost 0.2 dB union on the torus
+octa:2 (66 views), 0.6 dB on a hand-held walk of 40 and up to 0.4 dB on one of 120: views are
+seldom free, and the default target keeps all of them on every capture we have.
+
 The same folds choose the renderer the bundle is drawn with by default (render, view, turntable): of
 vdtm, perpixel and refine (at its tuned setting), the fastest whose union PSNR is within
 METHOD_TOLERANCE_DB of the best: refine where its march pays for its frame time, a cheaper renderer

@@ -265,6 +265,25 @@ def test_end_to_end_ratios_pair_each_variant_with_its_baseline():
     assert ratios[f"{label}, frame time"] == pytest.approx(0.25) and ratios[f"{label}, union dB"] == pytest.approx(-0.2)
 
 
+def test_the_fewest_views_ratios_put_the_cut_bundle_against_every_view():
+    from photoimpostor.bench import _skips_ratios, _skips_records
+
+    def row(setting, views, disk, gpu, load, perpixel):
+        return {"setting": setting, "views": views, "disk_bytes": disk, "gpu_bytes": gpu, "load_s": load,
+                "methods": {"perpixel": {"psnr_interior": perpixel, "psnr_union": perpixel - 5}}}
+
+    raw = {"rows": [], "render_rows": [], "size": [320, 240],
+           "views": {"frames": 120, "target_db": 0.5, "rows": [row("every view", 120, 8e6, 7e7, 0.6, 34.0),
+                                                               row("target 0.5 dB", 60, 4e6, 3.5e7, 0.2, 33.9)]}}
+    label = "skip fewest reference views (60 / 120, target 0.5 dB)"
+    assert _skips_ratios(raw) == pytest.approx({f"{label}, disk bytes": 0.5, f"{label}, gpu bytes": 0.5,
+                                                f"{label}, load time": 0.2 / 0.6,
+                                                f"{label}, perpixel held-out interior dB change": -0.1})
+    records = _skips_records(raw, 100.0)
+    assert [r["parameters"]["views"] for r in records] == [120, 60]
+    assert records[1]["errors"] == pytest.approx({"perpixel_psnr_interior": 33.9, "perpixel_psnr_union": 28.9})
+
+
 def test_pareto_plots_take_records_with_and_without_registration_counts(tmp_path):
     from photoimpostor.bench import _end_to_end_records, _pareto
 
