@@ -141,6 +141,7 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
     (`quick`: the exact-depth bundle alone, timed over fewer rounds): rows in (with, without) pairs,
     each with its held-out figures and its frame time measured interleaved with its pair's."""
     from impostor.bake import bake
+    from impostor.bundle import read_bundle
     from reconstruct.pipeline import ReconstructOptions, reconstruct
 
     from .bench_impostor import interleaved_ms
@@ -153,8 +154,8 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
     if not quick:
         # LODs past the default 8000 faces: where the views cannot tell a finer proxy, tuning keeps a coarser one
         reconstruct(capture.root, out / "work", ReconstructOptions(poses="given", proxy_faces=LODS), progress=progress)
-        reconstructed = bake(out / "work", out / "work" / "bundle", progress=False)
-        tune(out / "work", reconstructed, progress=False)
+        tune(out / "work", bake(out / "work", out / "work" / "bundle", progress=False), progress=False)
+        reconstructed = read_bundle(out / "work" / "bundle")  # with its tuned options (and views)
         bundles["reconstructed"] = (reconstructed, out / "work", RENDER_SKIPS + LOD_SKIPS)
     bundles["exact depth"] = (bake(capture.root, out / "exact_bundle", progress=False), None, RENDER_SKIPS)
     rows = []

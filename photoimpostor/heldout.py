@@ -254,6 +254,10 @@ def _photo_case(view) -> Case:
     return Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
 
 
+class TooFewViews(ValueError):
+    """Leave-one-out cannot have the folds asked for among these reference views."""
+
+
 def _reference_photos(capture) -> list:
     # by name: the model's image ids follow the order SfM ingested the photos in, which varies from run to run
     return sorted((v for v in capture if v.has("depth")), key=lambda v: v.name)
@@ -291,9 +295,9 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
     left_out = tuple(v.name for v in references if views is not None and v.name not in set(views))
     references = [v for v in references if v.name not in set(left_out)]
     if len(references) < 3:
-        raise ValueError(f"--leave-one-out needs at least 3 reference views in {work}, found {len(references)}")
+        raise TooFewViews(f"--leave-one-out needs at least 3 reference views in {work}, found {len(references)}")
     if not 1 <= folds < len(references) - first:
-        raise ValueError(f"--leave-one-out must be between 1 and {len(references) - 1 - first} here, got {folds}"
+        raise TooFewViews(f"--leave-one-out must be between 1 and {len(references) - 1 - first} here, got {folds}"
                          + (f" (folds from the {first + 1}th photo of the spread order on)" if first else ""))
     picked = farthest_cameras(np.array([v.pose.center for v in references]), first + folds)[first:]
     poses = [v.pose for v in references]
@@ -302,7 +306,7 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
         view = references[i]
         exclude = (view.name,) + tuple(references[j].name for j in near_duplicates(poses, i))
         if len(exclude) >= len(references) - 1:
-            raise ValueError(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
+            raise TooFewViews(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
         cases.append(_photo_case(view))
         also_left_out[view.name] = list(exclude[1:])
         tasks.append(_FoldTask(str(work.resolve()), view.name, exclude + left_out, tuple(rows)))

@@ -25,7 +25,8 @@ among its own views at every method's tuned setting, against every view; the few
 stays within the target (VIEWS_TOLERANCE_DB, `run --views-tolerance`) for every method is kept and the
 bundle baked again with it. A fold's photo must be in the view set it is left out of: picking the set
 without it (greedy coverage of the rest) fills the hole it leaves with its neighbours, which made
-9 of the demo's 18 views look free (+0.00 dB in the folds) while its held-out cameras lost 3-4 dB.
+9 of the demo's 18 views look free (+0.00 dB in the folds) while the run's held-out cameras (midway
+between the 9) scored 3.3-3.9 dB under the 18-view bundle's.
 Measured with exact depth at 320x240 (one-off): 2/3 of the views cost 0.2 dB union on the torus
 octa:2 (66 views), 0.6 dB on a hand-held walk of 40 and up to 0.4 dB on one of 120: views are
 seldom free, and the default target keeps all of them on every capture we have.
@@ -59,13 +60,14 @@ def tune(work, bundle, progress: bool = True, executor=None,
          views_tolerance_db: float | None = VIEWS_TOLERANCE_DB) -> dict:
     """Leave-one-out over GRID on `work`'s photos for `bundle` (baked from `work` with bake's defaults);
     then the fewest reference views within `views_tolerance_db` (fewest_reference_views; None: every
-    view), and the bundle baked again with them where that changes its views. Writes bundle.TUNED next to its manifest (read the
-    bundle again for its options) and returns the same record: what was measured and chosen, or
-    {"skipped": reason} when the capture has too few reference views for folds unseen by the scoring."""
+    view), and the bundle baked again with them where that changes its views. Writes bundle.TUNED next
+    to its manifest (read the bundle again for its options) and returns the same record: what was
+    measured and chosen, or {"skipped": reason} when the capture has too few reference views for folds
+    unseen by the scoring."""
     from impostor.bake import bake
     from impostor.bundle import TUNED, manifest_digest
 
-    from .heldout import leave_one_out_cases, spread_order
+    from .heldout import TooFewViews, leave_one_out_cases, spread_order
     from .run import render_rows
 
     work, root = Path(work), Path(bundle.root)
@@ -76,7 +78,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
     try:
         cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, replace(base[m], **s)) for m, s in trials],
                                                 progress, first=FIRST_FOLD, executor=executor)
-    except ValueError as e:  # too few reference views: the defaults stay
+    except TooFewViews as e:  # the defaults stay
         return {"skipped": str(e)}
     measured = [{"method": method, "setting": setting, **{k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}}
                 for (method, setting), r in zip(trials, results)]
@@ -94,7 +96,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
             try:
                 return leave_one_out_cases(work, FOLDS, tuned_rows, progress, first=FIRST_FOLD, executor=executor,
                                            views=order[:count])[1]
-            except ValueError:  # near-duplicates leave a fold too few views: not measurable, so not taken
+            except TooFewViews:  # near-duplicates leave a fold too few views: not measurable, so not taken
                 return None
 
         kept, trials = fewest_reference_views(len(order), best, measure, views_tolerance_db)
