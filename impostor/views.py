@@ -41,15 +41,27 @@ def nearest_by_angle(bundle: Bundle, pose: Pose, k: int) -> tuple[np.ndarray, np
 def _without_retakes(bundle: Bundle, order: np.ndarray) -> np.ndarray:
     """`order` without the views shot again from (almost) the place and direction of one before them
     (an exact duplicate, templeSparseRing's 0001 and 0011): they would add a candidate and no view."""
-    centres = bundle.view_centers()
-    axes = np.array([v.pose.axis for v in bundle.views])
-    scale = np.linalg.norm(centres - bundle.center, axis=1)
+    retake = _retakes(bundle)
+    if not retake.any():
+        return order
     kept = []
     for i in order:
-        if not any(np.linalg.norm(centres[i] - centres[j]) < _SAME_PLACE * scale[j]
-                   and axes[i] @ axes[j] > np.cos(np.radians(_SAME_AXIS_DEG)) for j in kept):
+        if not retake[i, kept].any():
             kept.append(i)
     return np.array(kept, dtype=np.int64)
+
+
+def _retakes(bundle: Bundle) -> np.ndarray:
+    """(n, n) bool, built once per bundle: view i is a retake of view j (per frame, a loop over pairs
+    cost 14 ms at 120 views)."""
+    if "_retakes" not in bundle.__dict__:
+        centres = bundle.view_centers()
+        axes = np.array([v.pose.axis for v in bundle.views])
+        scale = np.linalg.norm(centres - bundle.center, axis=1)
+        near = np.linalg.norm(centres[:, None] - centres[None], axis=-1) < _SAME_PLACE * scale[None]
+        same_way = axes @ axes.T > np.cos(np.radians(_SAME_AXIS_DEG))
+        bundle.__dict__["_retakes"] = near & same_way & ~np.eye(len(centres), dtype=bool)
+    return bundle.__dict__["_retakes"]
 
 
 def candidate_views(bundle: Bundle, pose: Pose, k: int = 3) -> tuple[np.ndarray, np.ndarray]:
