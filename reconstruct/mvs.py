@@ -1,5 +1,6 @@
-"""Dense depth per view: a plane-sweep multi-view stereo in torch (CPU, or torch's CUDA device), or
-COLMAP's PatchMatch when pycolmap has CUDA (see `colmap_patch_match`).
+"""Dense depth per view: a plane-sweep multi-view stereo in torch (CPU, or torch's CUDA device).
+COLMAP's PatchMatch (pycolmap.patch_match_stereo, CUDA only) is not wired in: no machine here has had
+CUDA to run and compare it on.
 
 Plane sweep (Collins 1996; Gallup et al. 2007): fronto-parallel planes uniform in inverse depth
 between the sparse points' depth range; each neighbour view warped onto each plane by its
