@@ -114,6 +114,11 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
         assert view not in [v["name"] for v in manifest["views"]]  # the photo judged is not in its bundle
     p = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "40", check=False)
     assert p.returncode == 2 and "--leave-one-out must be between 1 and" in p.stderr
+    # run again: every stage, the bundle and its tuning reused, and reported as such
+    run("run", str(tmp_path / "capture"), "--out", str(tmp_path / "run"))
+    again = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
+    assert again["tuning"]["reused"] and again["tuning"]["render_options"] == tuning["render_options"]
+    assert "reference views kept" in (tmp_path / "run" / "report" / "report.md").read_text()
 
 
 def test_bad_arguments_name_the_parameter(tmp_path):
