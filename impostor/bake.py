@@ -217,7 +217,8 @@ def _decimated(dense: Mesh, faces: tuple[int, ...]) -> list[Mesh]:
     bundle's proxies are its own)."""
     import hashlib
 
-    key = (hashlib.sha256(dense.vertices.tobytes() + dense.faces.tobytes()).hexdigest(), tuple(sorted(int(n) for n in faces)))
+    digest = hashlib.sha256(dense.vertices.tobytes() + dense.faces.tobytes()).hexdigest()
+    key = (digest, tuple(sorted(int(n) for n in faces)))
     if key not in _decimated_cache:
         if len(_decimated_cache) >= 4:  # a few sources at a time: a bench's, a test module's
             _decimated_cache.pop(next(iter(_decimated_cache)))

@@ -221,7 +221,8 @@ def _skips_ratios(raw: dict) -> dict:
         ratios[f"{label}, interior dB change"] = with_skip["psnr_interior"] - without["psnr_interior"]
     if raw.get("views"):
         every, cut = raw["views"]["rows"]
-        label = f"skip fewest reference views ({cut['views']} / {every['views']}, target {raw['views']['target_db']} dB)"
+        label = (f"skip fewest reference views ({cut['views']} / {every['views']}, "
+                 f"target {raw['views']['target_db']} dB)")
         for key in ("disk_bytes", "gpu_bytes", "load_s"):
             ratios[f"{label}, {key.replace('_', ' ').replace('load s', 'load time')}"] = cut[key] / every[key]
         for method, f in cut["methods"].items():
