@@ -514,7 +514,8 @@ def test_the_coarsest_proxy_within_the_tolerance_of_the_best_is_tuned():
 
 
 def test_the_fewest_reference_views_within_the_tolerance_for_every_renderer_are_kept():
-    from photoimpostor.tune import METHOD_CHOICES, MIN_REFERENCE_VIEWS, VIEWS_TOLERANCE_DB, fewest_reference_views, view_counts
+    from photoimpostor.tune import (METHOD_CHOICES, MIN_REFERENCE_VIEWS, VIEWS_TOLERANCE_DB, fewest_reference_views,
+                                    view_counts)
 
     assert view_counts(66) == [44, 33, 22] and view_counts(18) == [12, 9, 8] and view_counts(9) == [8]
     assert view_counts(MIN_REFERENCE_VIEWS) == []  # nothing fewer to try
