@@ -292,8 +292,9 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
     unknown = sorted(set(views or ()) - {v.name for v in references})
     if unknown:
         raise ValueError(f"leave-one-out: not reference photos of {work}: {', '.join(unknown)}")
-    left_out = tuple(v.name for v in references if views is not None and v.name not in set(views))
-    references = [v for v in references if v.name not in set(left_out)]
+    kept = {v.name for v in references} if views is None else set(views)
+    left_out = tuple(v.name for v in references if v.name not in kept)
+    references = [v for v in references if v.name in kept]
     if len(references) < 3:
         raise TooFewViews(f"--leave-one-out needs at least 3 reference views in {work}, found {len(references)}")
     if not 1 <= folds < len(references) - first:

@@ -10,7 +10,7 @@ import numpy as np
 
 from capture import Camera, Pose
 from impostor.methods import MAX_CANDIDATES, RenderOptions
-from impostor.render import render
+from impostor.render import render, resolved
 from impostor.views import coarsest_lod
 
 from .camera import CameraPath, Keyframe, Orbit, world_up
@@ -117,10 +117,9 @@ def proxy_faces(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> i
 
 def chosen_lod(scene: Scene, state: ViewState) -> int:
     """The LOD chosen by the keys, or, none chosen, the one tuned for the method, else the largest."""
-    faces = sorted(p.faces for p in scene.bundle.proxies)
-    if state.proxy_faces in faces:
+    if state.proxy_faces in {p.faces for p in scene.bundle.proxies}:
         return state.proxy_faces
-    return scene.bundle.tuned.get(state.method, {}).get("proxy_faces", faces[-1])
+    return scene.bundle.proxy(resolved(scene.bundle, RenderOptions(), state.method).proxy_faces).faces  # as render()
 
 
 def render_options(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> RenderOptions:
