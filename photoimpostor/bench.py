@@ -63,13 +63,21 @@ def _reconstruct_records(raw: dict, peak: float) -> list[dict]:
 
 
 def _reconstruct_ratios(raw: dict) -> dict:
+    from .bench_reconstruct import ALL_PLANES
+
     ratios = {}
     for r in raw["sfm"]:
         if r.get("time_ratio_to_colmap_defaults") is not None and r["setting"] == "ours":
             ratios[f"sfm {r['dataset']}: ours / COLMAP defaults, time"] = r["time_ratio_to_colmap_defaults"]
-    for r in raw["mvs"]:
-        if r["setting"] == "ours" and "vga_ratio_to_yardstick" in r:
-            ratios["mvs: ours per VGA view / naive torch sweep (yardstick)"] = r["vga_ratio_to_yardstick"]
+    mvs = {r["setting"]: r for r in raw["mvs"]}
+    if "vga_ratio_to_yardstick" in mvs["ours"]:
+        ratios["mvs: ours per VGA view / naive torch sweep (yardstick)"] = mvs["ours"]["vga_ratio_to_yardstick"]
+    if ALL_PLANES in mvs:
+        ours, every = mvs["ours"], mvs[ALL_PLANES]
+        label = f"skip fewer MVS planes where the depth range is tight (ours / {ALL_PLANES})"
+        ratios[f"{label}, time"] = ours["seconds_per_view"] / every["seconds_per_view"]
+        for figure in ("median_abs_relative", "valid", "within_1_percent"):
+            ratios[f"{label}, {figure} change"] = ours[figure] - every[figure]
     return ratios
 
 

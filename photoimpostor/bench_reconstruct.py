@@ -6,7 +6,9 @@
   image size); the monstree phone photos (23 x 12 Mpx, no calibration: registered count and the
   time ratio to COLMAP's defaults).
 - MVS: depth for coverage-chosen views of the torus octa:2 at the true poses (so that only the
-  stereo is judged), over planes, refinement steps, neighbours, window and colour.
+  stereo is judged), over planes, refinement steps, neighbours, window and colour; fewer planes where
+  the sparse points bound the depth (mvs.sweep_planes) against the most planes in every view, timed
+  in alternation.
 - Fusion and proxy: from the default depth of 18 views, TSDF voxel counts; then proxy method x LOD
   (the closed surface with given or, in the full run, estimated masks, screened Poisson on the fused points, and the
   fused mesh decimated as before): watertight, Chamfer against the GT mesh, conservative fraction (GT
@@ -140,6 +142,10 @@ def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
     return rows
 
 
+ALL_PLANES = f"{MvsOptions.planes} planes in every view"  # the sweep without mvs.sweep_planes' skip
+PAIR_ROUNDS = 2  # alternations of the skip pair before the rows' own runs: the fastest of three each
+
+
 def _true_pose_work(capture: Path, work: Path) -> Path:
     """A WORK folder with the capture's own poses (triangulated tracks), for judging the stereo alone."""
     if not (work / "sparse" / "images.txt").is_file():
@@ -183,10 +189,11 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
     names = spread_views(read_model(work / "sparse"), views)  # not the run-to-run sparse points
     truth = read_capture(capture)
     base = MvsOptions()
-    settings = {"ours": base, "gray": replace(base, color=False)}
+    # the skip pair first, timed in alternation (its views' time differs by less than the machine drifts)
+    settings = {"ours": base, ALL_PLANES: replace(base, plane_pixels=None), "gray": replace(base, color=False)}
     if not quick:
         settings.update({
-            "96 planes": replace(base, planes=96), "5 refine steps": replace(base, refine_steps=5),
+            "at most 96 planes": replace(base, planes=96), "5 refine steps": replace(base, refine_steps=5),
             "13 refine steps": replace(base, refine_steps=13),
             "2 neighbours": replace(base, neighbours=2, best_of=2), "6 neighbours": replace(base, neighbours=6, best_of=4),
             "window 7": replace(base, window=7), "window 11": replace(base, window=11),
@@ -198,14 +205,24 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
     # arithmetic is linear in them), which compares like with like and saves a quarter minute
     yardstick_size = size if quick else (640, 480)
     yardstick = yardstick_plane_sweep(yardstick_size) * 640 * 480 / (yardstick_size[0] * yardstick_size[1])
-    for setting, options in settings.items():
+    def depth_of(options) -> tuple[float, dict]:
         shutil.rmtree(work / "mvs", ignore_errors=True)
         shutil.rmtree(work / "depth", ignore_errors=True)
         t = time.perf_counter()
-        dense_depth(work, names, options, progress=False)
-        seconds = (time.perf_counter() - t) / len(names)
+        result = dense_depth(work, names, options, progress=False)
+        return (time.perf_counter() - t) / len(names), result
+
+    paired = {}
+    for _ in range(PAIR_ROUNDS):
+        for setting in ("ours", ALL_PLANES):
+            seconds, _ = depth_of(settings[setting])
+            paired[setting] = min(paired.get(setting, np.inf), seconds)
+    for setting, options in settings.items():
+        seconds, result = depth_of(options)
+        seconds = min(seconds, paired.get(setting, np.inf))
         e = depth_errors(work, truth, 1.0, stereo_only=True)
         row = {"setting": setting, "seconds_per_view": seconds, "views": len(names), "size": list(size),
+               "planes": [v.get("planes") for v in result["views"].values()],
                "yardstick_s": yardstick, "vga_ratio_to_yardstick": seconds * 640 * 480 / (size[0] * size[1]) / yardstick,
                "median_abs_relative": e["median_abs_relative"], "valid": e["valid"],
                "within_1_percent": e["within_tolerance"], "worst_view_valid": e["worst_view_valid"]}
@@ -388,7 +405,7 @@ def bench_reconstruct(out: Path, quick: bool = False, progress: bool = True) -> 
         sfm_rows.append(_sfm_row("torus octa:2", "ours, 320x240", src.images_dir, src.names,
                                  read_model(folder / "sparse"), out / "sfm" / "torus_octa2_320", SfmOptions()))
     print("MVS at the true poses:", flush=True)
-    mvs_rows = _mvs_axis(out, dense_capture, 4 if quick else 6, quick)
+    mvs_rows = _mvs_axis(out, dense_capture, 6, quick)  # 6 spread views: the torus seen from above among them
     print("Fusion and proxies:", flush=True)
     fusion_rows, proxy_rows = _fusion_axis(out, dense_capture, 6 if quick else 18, quick)
     results = {"quick": quick, "size": list(size), "sfm": sfm_rows, "mvs": mvs_rows, "fusion": fusion_rows,

@@ -335,7 +335,8 @@ def _reconstruct_options(args):
                        fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
                        vocab_tree=args.vocab_tree, max_image_size=args.max_image_size, strict=args.strict,
                        screen_photos=not args.keep_all_photos),
-        mvs=MvsOptions(neighbours=args.neighbours, planes=args.planes, best_of=min(3, args.neighbours)),
+        mvs=MvsOptions(neighbours=args.neighbours, planes=args.planes, best_of=min(3, args.neighbours),
+                       plane_pixels=None if args.all_planes else MvsOptions.plane_pixels),
         closure=ClosureOptions(voxels=args.closure_voxels), reference=ReferenceOptions(passes=args.reference_passes),
         fusion=FusionOptions(voxels=args.voxels))
 
@@ -379,7 +380,12 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                         "each named in the report with its reason)")
     p.add_argument("--vocab-tree", help="vocabulary tree file for --matcher vocabtree")
     p.add_argument("--neighbours", type=int, default=defaults.mvs.neighbours, help="views compared per depth map (default: %(default)s)")
-    p.add_argument("--planes", type=int, default=defaults.mvs.planes, help="depth planes of the half-resolution sweep (default: %(default)s)")
+    p.add_argument("--planes", type=int, default=defaults.mvs.planes,
+                   help="depth planes of the half-resolution sweep, at most (default: %(default)s)")
+    p.add_argument("--all-planes", action="store_true",
+                   help="sweep --planes planes in every view (default: fewer where the sparse points bound the "
+                        f"depth tightly, one plane per {defaults.mvs.plane_pixels:g} half-resolution pixels "
+                        "along the epipolar lines, each view's count in the report)")
     p.add_argument("--voxels", type=int, default=defaults.fusion.voxels, help="TSDF voxels along the scene diagonal (default: %(default)s)")
     p.add_argument("--proxy-faces", type=int, nargs="+", default=list(defaults.proxy_faces),
                    help="proxy LOD triangle counts (default: %(default)s)")

@@ -161,6 +161,15 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
              f"- registered: {summary['registered']}/{summary['images']} images"]
     for name, why in (summary.get("unregistered") or {}).items():
         lines.append(f"  - not registered: {name} ({why})")
+    depth = recon["stages"].get("depth", {}).get("statistics", {})
+    planes = [v["planes"] for v in depth.get("views", {}).values() if "planes" in v]
+    if planes:
+        most = depth["options"]["planes"]
+        fewer = sorted(p for p in planes if p < most)
+        lines.append(f"- depth: {len(planes)} views swept; " + (
+            f"{len(fewer)} with fewer than {most} planes ({fewer[0]}-{fewer[-1]}), their sparse points' depth "
+            f"range spanning under {2 * most * depth['options']['plane_pixels']:g} px along the epipolar lines"
+            if fewer else f"every one with {most} planes") + " (`--all-planes` sweeps every view with `--planes`)")
     closure = recon["stages"].get("closure", {}).get("statistics", {})
     lines.append(f"- masks: {closure.get('masks')}; closed surface {closure.get('triangles')} triangles, "
                  f"watertight {closure.get('watertight')}")

@@ -3,7 +3,8 @@ COLMAP's PatchMatch (pycolmap.patch_match_stereo, CUDA only) is not wired in: no
 CUDA to run and compare it on.
 
 Plane sweep (Collins 1996; Gallup et al. 2007): fronto-parallel planes uniform in inverse depth
-between the sparse points' depth range; each neighbour view warped onto each plane by its
+between the sparse points' depth range, as many as that range needs along the epipolar lines
+(sweep_planes: fewer where the sparse points bound the depth tightly); each neighbour view warped onto each plane by its
 homography; ZNCC over a square window computed with box filters (cost independent of the window
 size); per plane the mean of the best `best_of` neighbour scores (robust to occlusion in the
 others); winner-take-all with a parabola through the three best planes (sub-plane refinement);
@@ -31,12 +32,17 @@ _DENOMINATOR_EPS = 1e-6   # ZNCC: variance products below this are untextured
 _RANGE_MARGIN = 0.1       # widen the sparse depth range by this fraction each side
 OBJECT_FRAMED_SHARE = 0.8 # a point is the object's if at least this share of the views frame it
 _MIN_OBJECT_POINTS = 50   # fewer than this framed by most views: no common field, keep every point
+MIN_PLANES = 16           # the fewest planes sweep_planes gives a view (torus 640x480: 16 planes, 3 px
+                          # apart, raised the median error of a 50 px range by half; 25 planes, 2 px, did not)
+_SPAN_SAMPLES = 5         # image points per side whose epipolar span is measured
 
 
 @dataclass
 class MvsOptions:
     neighbours: int = 4        # views compared with each reference view
-    planes: int = 48           # depth planes of the half-resolution sweep
+    planes: int = 48           # depth planes of the half-resolution sweep, at most (see sweep_planes)
+    plane_pixels: float | None = 2.0  # fewer planes where a plane this many half-resolution pixels apart
+                                      # along the epipolar lines spans the depth range; None: always `planes`
     refine_steps: int = 9      # per-pixel hypotheses of the full-resolution pass (odd)
     window: int = 9            # ZNCC window side at full resolution (pixels, odd)
     coarse_window: int = 7     # ... at half resolution (covers 14 full-resolution pixels)
@@ -57,6 +63,8 @@ class MvsOptions:
             raise ValueError(f"best_of must be in 1..neighbours ({self.neighbours}), got {self.best_of}")
         if self.planes < 3:
             raise ValueError(f"planes must be at least 3, got {self.planes}")
+        if self.plane_pixels is not None and not self.plane_pixels > 0:
+            raise ValueError(f"plane_pixels must be positive (or None: always `planes`), got {self.plane_pixels}")
 
 
 def default_device() -> torch.device:
@@ -173,6 +181,36 @@ def _tensor(image: np.ndarray, device) -> torch.Tensor:
 def _half(image: np.ndarray) -> np.ndarray:
     h, w = image.shape[0] // 2 * 2, image.shape[1] // 2 * 2
     return image[:h, :w].reshape(h // 2, 2, w // 2, 2, *image.shape[2:]).mean((1, 3))
+
+
+def epipolar_span(K: np.ndarray, R: np.ndarray, t: np.ndarray, size: tuple[int, int],
+                   neighbours: list[tuple[np.ndarray, np.ndarray, np.ndarray]], near: float, far: float) -> float:
+    """The longest path, in the neighbours' pixels, that a reference pixel's point sweeps between depths
+    `near` and `far`: over a grid of image points (size (W, H)) and the neighbours (K, R, t), float64.
+    Infinite when a point at `near` or `far` lies behind a neighbour (its epipolar line is unbounded)."""
+    w, h = size
+    grid = (np.arange(_SPAN_SAMPLES) + 0.5) / _SPAN_SAMPLES
+    u, v = np.meshgrid(grid * w, grid * h)
+    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    world = [R.T @ (rays * depth - t[:, None]) for depth in (near, far)]
+    longest = 0.0
+    for Kn, Rn, tn in neighbours:
+        ends = [Kn @ (Rn @ x + tn[:, None]) for x in world]
+        if min(end[2].min() for end in ends) <= _DENOMINATOR_EPS:
+            return float("inf")
+        a, b = (end[:2] / end[2] for end in ends)
+        longest = max(longest, float(np.linalg.norm(a - b, axis=0).max()))
+    return longest
+
+
+def sweep_planes(span: float, options: MvsOptions) -> int:
+    """Planes of the half-resolution sweep for a view whose depth range spans `span` full-resolution
+    pixels (epipolar_span): one every options.plane_pixels half-resolution pixels, between MIN_PLANES
+    and options.planes; options.planes when plane_pixels is None. A view the sparse points bound tightly
+    (a flat object seen from above, a short baseline) needs fewer planes for the same step."""
+    if options.plane_pixels is None or not np.isfinite(span):
+        return options.planes
+    return int(np.clip(np.ceil(span / 2 / options.plane_pixels), min(MIN_PLANES, options.planes), options.planes))
 
 
 def plane_sweep(reference: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -513,18 +551,22 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
         camera = cameras[name]
         raw, conf = photometric_paths(work, name)
         neighbours = select_neighbours(model, name, options.neighbours)
-        span = depth_range(model, name)
-        per_view[name] = {"neighbours": neighbours, "depth_range": list(span) if span else None}
-        if raw.is_file() and conf.is_file():
-            continue
-        if len(neighbours) < 2 or span is None:
-            write_npy(raw, np.zeros((camera.height, camera.width), np.float32))
-            write_npy(conf, np.zeros((camera.height, camera.width), np.float32))
+        depths = depth_range(model, name)
+        per_view[name] = {"neighbours": neighbours, "depth_range": list(depths) if depths else None}
+        if len(neighbours) < 2 or depths is None:
+            if not (raw.is_file() and conf.is_file()):
+                write_npy(raw, np.zeros((camera.height, camera.width), np.float32))
+                write_npy(conf, np.zeros((camera.height, camera.width), np.float32))
             per_view[name]["skipped"] = "too few neighbour views or sparse points"
+            continue
+        span = epipolar_span(*geometry[name], camera.size, [view_geometry(model, o) for o in neighbours], *depths)
+        planes = sweep_planes(span, options)
+        per_view[name].update({"epipolar_span_px": span if np.isfinite(span) else None, "planes": planes})
+        if raw.is_file() and conf.is_file():
             continue
         tasks.append(_ViewTask(str(work.resolve()), name, geometry[name],
                                tuple((other,) + view_geometry(model, other) for other in neighbours),
-                               span, options, None if device is None else str(device)))
+                               depths, replace(options, planes=planes), None if device is None else str(device)))
     memory = max((depth_task_memory_mb(cameras[t.name], options) for t in tasks), default=None)
     done = executor.map(_photometric_depth, tasks, Resources(cpus=1, memory_mb=memory, gpu=True), "depth", progress)
     for task, result in zip(tasks, done):

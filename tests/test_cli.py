@@ -220,6 +220,14 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     assert ours["registered"] >= 16 > plain["registered"] and ours["rotation_median_deg"] < 0.15
     assert all(r["median_abs_relative"] < 0.02 for r in results["mvs"])
     assert all(r["vga_ratio_to_yardstick"] > 0 for r in results["mvs"])
+    # fewer planes where the sparse points bound the depth (the torus seen from above), at no loss
+    from photoimpostor.bench_reconstruct import ALL_PLANES
+
+    mvs = {r["setting"]: r for r in results["mvs"]}
+    ours, every = mvs["ours"], mvs[ALL_PLANES]
+    assert min(ours["planes"]) < max(ours["planes"]) == 48 and set(every["planes"]) == {48}
+    assert abs(ours["median_abs_relative"] - every["median_abs_relative"]) < 2e-4
+    assert ours["within_1_percent"] > every["within_1_percent"] - 0.01
     assert any(r["variant"].startswith("GT mesh") for r in results["proxy"])
     closed = [r for r in results["proxy"] if r["variant"].startswith("closed") and r["triangles"] > 0]
     before = [r for r in results["proxy"] if r["variant"].startswith("fused TSDF mesh")]

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from capture import Pose
-from reconstruct.mvs import MvsOptions, _box, consistency_votes, plane_sweep
+from reconstruct.mvs import MIN_PLANES, MvsOptions, _box, consistency_votes, epipolar_span, plane_sweep, sweep_planes
 
 W, H = 160, 120
 K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
@@ -86,6 +86,26 @@ def test_plane_sweep_rejects_bad_ranges_and_options():
         MvsOptions(window=4)
     with pytest.raises(ValueError, match="best_of"):
         MvsOptions(neighbours=2, best_of=3)
+    with pytest.raises(ValueError, match="plane_pixels"):
+        MvsOptions(plane_pixels=0)
+
+
+def test_the_epipolar_span_of_a_sideways_baseline_is_its_disparity_range():
+    """A neighbour shifted by b along x: every pixel's point moves f b (1/near - 1/far) pixels."""
+    near, far, b = 2.0, 5.0, 0.3
+    beside = [(K, np.eye(3), np.array([-b, 0, 0]))]
+    span = epipolar_span(K, np.eye(3), np.zeros(3), (W, H), beside, near, far)
+    assert span == pytest.approx(150 * b * (1 / near - 1 / far), rel=1e-12)
+    behind = [(K, np.diag([1.0, -1, -1]), np.array([0, 0, 3.0]))]  # faces us from z = 3: `far` is behind it
+    assert epipolar_span(K, np.eye(3), np.zeros(3), (W, H), beside + behind, near, far) == np.inf
+
+
+@pytest.mark.parametrize("span,expected", [(1e4, 48), (4 * 30, 30), (4 * 30 + 1, 31), (10.0, MIN_PLANES),
+                                           (np.inf, 48)])
+def test_planes_follow_the_span_between_the_fewest_and_the_most(span, expected):
+    assert sweep_planes(span, MvsOptions()) == expected  # one plane per 2 half-resolution pixels
+    assert sweep_planes(span, MvsOptions(plane_pixels=None)) == 48
+    assert sweep_planes(span, MvsOptions(planes=8)) == min(expected, 8)
 
 
 def test_consistency_votes_count_agreement_and_free_space_violations(rng):
