@@ -63,7 +63,7 @@ def _reconstruct_records(raw: dict, peak: float) -> list[dict]:
 
 
 def _reconstruct_ratios(raw: dict) -> dict:
-    from .bench_reconstruct import ALL_PLANES
+    from .bench_reconstruct import ALL_PLANES, PATCH_MATCH
 
     ratios = {}
     for r in raw["sfm"]:
@@ -72,6 +72,11 @@ def _reconstruct_ratios(raw: dict) -> dict:
     mvs = {r["setting"]: r for r in raw["mvs"]}
     if "vga_ratio_to_yardstick" in mvs["ours"]:
         ratios["mvs: ours per VGA view / naive torch sweep (yardstick)"] = mvs["ours"]["vga_ratio_to_yardstick"]
+    if PATCH_MATCH in mvs:  # where pycolmap has CUDA
+        ours, colmap = mvs["ours"], mvs[PATCH_MATCH]
+        ratios[f"mvs: ours (torch on {raw.get('mvs_device', 'cpu')}) / {PATCH_MATCH}, time per view"] = \
+            ours["seconds_per_view"] / colmap["seconds_per_view"]
+        ratios[f"mvs: ours / {PATCH_MATCH}, median error"] = ours["median_abs_relative"] / colmap["median_abs_relative"]
     if ALL_PLANES in mvs:
         ours, every = mvs["ours"], mvs[ALL_PLANES]
         label = f"skip fewer MVS planes where the depth range is tight (ours / {ALL_PLANES})"

@@ -8,7 +8,8 @@
 - MVS: depth for coverage-chosen views of the torus octa:2 at the true poses (so that only the
   stereo is judged), over planes, refinement steps, neighbours, window and colour; fewer planes where
   the sparse points bound the depth (mvs.sweep_planes) against the most planes in every view, timed
-  in alternation.
+  in alternation; COLMAP's PatchMatch on the same views where pycolmap has CUDA (its time per image
+  of the whole capture, which it computes depth for).
 - Fusion and proxy: from the default depth of 18 views, TSDF voxel counts; then proxy method x LOD
   (the closed surface with given or, in the full run, estimated masks, screened Poisson on the fused points, and the
   fused mesh decimated as before): watertight, Chamfer against the GT mesh, conservative fraction (GT
@@ -32,7 +33,8 @@ from capture.files import read_npy, write_json
 from capture.mesh import Mesh, read_mesh, simplify_lods
 from reconstruct.evaluate import depth_errors, mesh_errors, pose_errors, read_middlebury, similarity_to_truth
 from reconstruct.fusion import FusionOptions, fuse
-from reconstruct.mvs import MvsOptions, dense_depth, spread_views
+from reconstruct.mvs import MvsOptions, default_device, dense_depth, spread_views
+from reconstruct.patch_match import patch_match_depth
 from reconstruct.pipeline import read_source
 from reconstruct.closure import close, manifold_check
 from reconstruct.mvs import filtered_depth_path
@@ -142,6 +144,7 @@ def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
     return rows
 
 
+PATCH_MATCH = "COLMAP PatchMatch (CUDA)"  # the baseline, where pycolmap has CUDA (reconstruct.patch_match)
 ALL_PLANES = f"{MvsOptions.planes} planes in every view"  # the sweep without mvs.sweep_planes' skip
 PAIR_ROUNDS = 2  # alternations of the skip pair before the rows' own runs: the fastest of three each
 
@@ -199,7 +202,6 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
             "window 7": replace(base, window=7), "window 11": replace(base, window=11),
             "no consistency filter": replace(base, consistency=1.0),
         })
-    rows = []
     size = read_capture(work)[names[0]].camera.size
     # the yardstick per VGA view; --quick times it at the bench's own size and scales by pixels (its
     # arithmetic is linear in them), which compares like with like and saves a quarter minute
@@ -217,20 +219,37 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
         for setting in ("ours", ALL_PLANES):
             seconds, _ = depth_of(settings[setting])
             paired[setting] = min(paired.get(setting, np.inf), seconds)
-    for setting, options in settings.items():
-        seconds, result = depth_of(options)
-        seconds = min(seconds, paired.get(setting, np.inf))
+    def judged(setting: str, seconds: float, planes) -> dict:
         e = depth_errors(work, truth, 1.0, stereo_only=True)
         row = {"setting": setting, "seconds_per_view": seconds, "views": len(names), "size": list(size),
-               "planes": [v.get("planes") for v in result["views"].values()],
-               "yardstick_s": yardstick, "vga_ratio_to_yardstick": seconds * 640 * 480 / (size[0] * size[1]) / yardstick,
+               "planes": planes, "yardstick_s": yardstick,
+               "vga_ratio_to_yardstick": seconds * 640 * 480 / (size[0] * size[1]) / yardstick,
                "median_abs_relative": e["median_abs_relative"], "valid": e["valid"],
                "within_1_percent": e["within_tolerance"], "worst_view_valid": e["worst_view_valid"]}
-        rows.append(row)
         print(f"  mvs {setting:<22} median {100 * row['median_abs_relative']:.3f} %, valid {row['valid']:.3f}, "
               f"within 1 % {row['within_1_percent']:.3f}, {seconds:.2f} s/view "
               f"({row['vga_ratio_to_yardstick']:.2f}x the yardstick per VGA view)", flush=True)
+        return row
+
+    rows = []
+    for setting, options in settings.items():
+        seconds, result = depth_of(options)
+        rows.append(judged(setting, min(seconds, paired.get(setting, np.inf)),
+                           [v.get("planes") for v in result["views"].values()]))
+    if patch_match_not_run() is None:
+        shutil.rmtree(work / "mvs", ignore_errors=True)
+        result = patch_match_depth(work, names)
+        rows.append(judged(PATCH_MATCH, result["seconds_per_image"], None))
+    else:
+        print(f"  mvs {PATCH_MATCH}: not run ({patch_match_not_run()})", flush=True)
     return rows
+
+
+def patch_match_not_run() -> str | None:
+    """Why the PatchMatch baseline cannot run here, or None."""
+    import pycolmap
+
+    return None if pycolmap.has_cuda else "pycolmap was built without CUDA"
 
 
 def _fusion_axis(out: Path, capture: Path, views: int, quick: bool) -> tuple[list[dict], list[dict]]:
@@ -408,7 +427,8 @@ def bench_reconstruct(out: Path, quick: bool = False, progress: bool = True) -> 
     mvs_rows = _mvs_axis(out, dense_capture, 6, quick)  # 6 spread views: the torus seen from above among them
     print("Fusion and proxies:", flush=True)
     fusion_rows, proxy_rows = _fusion_axis(out, dense_capture, 6 if quick else 18, quick)
-    results = {"quick": quick, "size": list(size), "sfm": sfm_rows, "mvs": mvs_rows, "fusion": fusion_rows,
+    results = {"quick": quick, "size": list(size), "sfm": sfm_rows, "mvs": mvs_rows, "mvs_device": str(default_device()),
+               "patch_match_not_run": patch_match_not_run(), "fusion": fusion_rows,
                "proxy": proxy_rows, "wall_s": time.perf_counter() - t0}
     write_json(out / "bench_reconstruct.json", results)
     _plot(results, out)

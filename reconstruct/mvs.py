@@ -1,6 +1,5 @@
 """Dense depth per view: a plane-sweep multi-view stereo in torch (CPU, or torch's CUDA device).
-COLMAP's PatchMatch (pycolmap.patch_match_stereo, CUDA only) is not wired in: no machine here has had
-CUDA to run and compare it on.
+COLMAP's PatchMatch (CUDA only) is its baseline in the benchmark (reconstruct.patch_match).
 
 Plane sweep (Collins 1996; Gallup et al. 2007): fronto-parallel planes uniform in inverse depth
 between the sparse points' depth range, as many as that range needs along the epipolar lines
@@ -35,6 +34,8 @@ _MIN_OBJECT_POINTS = 50   # fewer than this framed by most views: no common fiel
 MIN_PLANES = 16           # the fewest planes sweep_planes gives a view (torus 640x480: 16 planes, 3 px
                           # apart, raised the median error of a 50 px range by half; 25 planes, 2 px, did not)
 _SPAN_SAMPLES = 5         # image points per side whose epipolar span is measured
+_BAND_PIXELS = 32768      # CPU sweep bands of rows x width (51 rows of 640): with chunks of 4 planes, a
+                          # VGA sweep took 1.03 s against 1.34 s in whole images and chunks of 8
 
 
 @dataclass
@@ -51,7 +52,7 @@ class MvsOptions:
     min_ncc: float = 0.3       # below: no confident match
     min_texture: float = 1e-4  # window variance of the reference (summed over channels, [0, 1]^2): below, untextured
     consistency: float = 0.01  # relative depth agreement between views
-    chunk: int = 8             # planes warped at once (memory ~ chunk x neighbours x H x W floats)
+    chunk: int = 4             # planes warped at once (memory ~ chunk x neighbours x H x W floats)
 
     def __post_init__(self):
         for name in ("window", "coarse_window"):
@@ -122,35 +123,53 @@ class _Stereo:
         for image, Kn, Rn, tn in neighbours:
             R_rel = Rn @ R.T
             t_rel = tn - R_rel @ t
-            # x_n ~ K_n R_rel K^-1 p + K_n t_rel / z: the plane-induced homography, per pixel
-            M = torch.from_numpy((Kn @ R_rel @ rays).astype(np.float32)).to(device)
-            e = torch.from_numpy((Kn @ t_rel).astype(np.float32)).to(device)
-            self.views.append((M, e, _tensor(image, device), image.shape[:2]))
+            # x_n ~ K_n R_rel K^-1 p + K_n t_rel / z: the plane-induced homography, per pixel; scaled
+            # so that x / z - 1 is grid_sample's coordinate (pixel edges at -1 and 1)
+            hn, wn = image.shape[:2]
+            to_grid = np.diag([2 / wn, 2 / hn, 1.0]) @ Kn
+            M = torch.from_numpy((to_grid @ R_rel @ rays).astype(np.float32)).to(device)
+            e = torch.from_numpy((to_grid @ t_rel).astype(np.float32)).to(device)
+            self.views.append((M, e, _tensor(image, device)))
 
     def scores(self, inverse: torch.Tensor, best_of: int) -> torch.Tensor:
         """ZNCC, mean of the best `best_of` neighbours, for inverse depths (c, 1) (planes) or
-        (c, H*W) (per-pixel hypotheses) -> (c, H, W)."""
+        (c, H*W) (per-pixel hypotheses) -> (c, H, W). On the CPU in bands of _BAND_PIXELS (each with
+        the window's margin), whose warps and sums stay in cache."""
         c, h, w = len(inverse), self.h, self.w
+        rows = max(1, _BAND_PIXELS // w) if self.device.type == "cpu" else h
+        margin = self.window // 2
+        out = torch.empty(c, h, w, device=self.device)
+        for top in range(0, h, rows):
+            bottom = min(top + rows, h)
+            a, b = max(0, top - margin), min(h, bottom + margin)  # the band's windows lie within a:b
+            out[:, top:bottom] = self._band_scores(inverse, best_of, a, b)[:, top - a:bottom - a]
+        return out
+
+    def _band_scores(self, inverse: torch.Tensor, best_of: int, a: int, b: int) -> torch.Tensor:
+        """scores() of rows a:b, each window clipped to those rows: (c, b - a, W)."""
+        c, w = len(inverse), self.w
+        pixels = slice(a * w, b * w)
+        inverse = inverse[:, pixels] if inverse.shape[1] > 1 else inverse
+        ref, mu, var = self.ref[:, :, a:b], self.mu[:, :, a:b], self.var[:, 0, a:b]
         per_view = []
-        for M, e, img, (hn, wn) in self.views:
-            q = M[None] + e[None, :, None] * inverse[:, None, :]              # (c, 3, HW)
-            z = q[:, 2]
-            x = q[:, 0] / z.clamp_min(1e-12)
-            y = q[:, 1] / z.clamp_min(1e-12)
-            grid = torch.stack([2 * x / wn - 1, 2 * y / hn - 1], -1).reshape(c, h, w, 2)
-            warped = F.grid_sample(img.expand(c, -1, -1, -1), grid, mode="bilinear",
-                                   padding_mode="zeros", align_corners=False)     # (c, channels, h, w)
+        for M, e, img in self.views:
+            q = M[None, :, pixels] + e[None, :, None] * inverse[:, None, :]   # (c, 3, pixels)
+            inverse_z = 1 / q[:, 2].clamp_min(1e-12)
+            # M and e carry the grid's scale: x / z is already in grid_sample's [-1, 1] (+1)
+            gx, gy = q[:, 0] * inverse_z - 1, q[:, 1] * inverse_z - 1
+            warped = F.grid_sample(img.expand(c, -1, -1, -1), torch.stack([gx, gy], -1).reshape(c, b - a, w, 2),
+                                   mode="bilinear", padding_mode="zeros", align_corners=False)  # (c, C, b - a, w)
             # channels pooled: the window is one vector of its per-channel-centred values, so the
             # squares and products are summed over channels before the box (C + 2 maps, not 3 C)
             channels = warped.shape[1]
             sums = _box(torch.cat([warped, (warped * warped).sum(1, keepdim=True),
-                                   (warped * self.ref).sum(1, keepdim=True)], 1), self.window)
+                                   (warped * ref).sum(1, keepdim=True)], 1), self.window)
             mu_w = sums[:, :channels]
             var_w = (sums[:, channels] - (mu_w * mu_w).sum(1)).clamp_min(0)
-            cov = sums[:, channels + 1] - (mu_w * self.mu).sum(1)
-            ncc = cov / torch.sqrt(var_w * self.var[:, 0] + _DENOMINATOR_EPS)
-            inside = ((z > 0) & (x >= 0) & (x <= wn) & (y >= 0) & (y <= hn)).reshape(c, h, w)
-            per_view.append(ncc.masked_fill_(~inside, -1.0))
+            cov = sums[:, channels + 1] - (mu_w * mu).sum(1)
+            ncc = cov / torch.sqrt(var_w * var + _DENOMINATOR_EPS)
+            outside = (q[:, 2] <= 0) | (gx.abs() > 1) | (gy.abs() > 1)
+            per_view.append(ncc.masked_fill_(outside.reshape(c, b - a, w), -1.0))
         per_view = torch.stack(per_view)
         if best_of == len(per_view) - 1:  # the usual case: all but the worst, without a sort
             return (per_view.sum(0) - per_view.min(0).values) / best_of

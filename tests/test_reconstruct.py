@@ -64,6 +64,34 @@ def test_given_poses_reconstruction_against_ground_truth(given, capture_dir):
     assert e["snapped_surface"]["chamfer"] < 0.9 * e["closed_surface"]["chamfer"]
 
 
+def test_colmap_patch_match_where_cuda_exists_else_a_clear_refusal(given, capture_dir, tmp_path):
+    """The baseline of the MVS benchmark: COLMAP's workspace from our WORK layout (on every machine),
+    PatchMatch's depth judged like ours where pycolmap has CUDA, a refusal naming CUDA where not."""
+    import pycolmap
+
+    from reconstruct.evaluate import depth_errors
+    from reconstruct.patch_match import patch_match_depth, prepare_workspace
+
+    work = tmp_path / "work"
+    for part in ("images", "sparse"):
+        shutil.copytree(given[0] / part, work / part)
+    ours = pycolmap.Reconstruction(work / "sparse")
+    theirs = pycolmap.Reconstruction(prepare_workspace(work) / "sparse")
+    assert {i.name: i.camera.params.tolist() for i in theirs.images.values()} == \
+        {i.name: i.camera.params.tolist() for i in ours.images.values()}  # pinhole pictures kept as they are
+    problems = (work / "colmap_mvs" / "stereo" / "patch-match.cfg").read_text().split()
+    assert sorted(problems[::3]) == sorted(i.name for i in ours.images.values())  # "name", "__auto__,", "20"
+    names = sorted(i.name for i in ours.images.values())[:3]
+    if not pycolmap.has_cuda:
+        with pytest.raises(CaptureError, match="CUDA"):
+            patch_match_depth(work, names)
+        return
+    result = patch_match_depth(work, names)
+    e = depth_errors(work, read_capture(capture_dir), 1.0, stereo_only=True)
+    print(result["seconds_per_image"], {k: v for k, v in e.items() if k != "per_view"})
+    assert len(e["per_view"]) == 3 and e["median_abs_relative"] < 0.01 and e["valid"] > 0.5
+
+
 def test_a_reconstruction_bakes_into_an_impostor(given, tmp_path):
     work, _ = given
     bundle = bake(work, tmp_path / "bundle", progress=False)
