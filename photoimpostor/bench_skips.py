@@ -21,7 +21,8 @@ without in one run.
   disk and on the GPU, the time to load and upload the bundle, and the error at held-out cameras
   midway between the cut bundle's neighbouring views (the hardest places for it; --full only).
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
-passes by the end-to-end benchmark, the wide-baseline retry by the reconstruct one.
+passes by the end-to-end benchmark, the wide-baseline retry and fewer MVS planes where the sparse points
+bound the depth by the reconstruct one.
 """
 from __future__ import annotations
 

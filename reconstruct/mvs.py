@@ -52,7 +52,8 @@ class MvsOptions:
     min_ncc: float = 0.3       # below: no confident match
     min_texture: float = 1e-4  # window variance of the reference (summed over channels, [0, 1]^2): below, untextured
     consistency: float = 0.01  # relative depth agreement between views
-    chunk: int = 4             # planes warped at once (memory ~ chunk x neighbours x H x W floats)
+    chunk: int = 4             # planes warped at once (memory ~ chunk x neighbours x band floats; a band is
+                               # _BAND_PIXELS on the CPU, the whole image on a GPU)
 
     def __post_init__(self):
         for name in ("window", "coarse_window"):
@@ -215,7 +216,7 @@ def epipolar_span(K: np.ndarray, R: np.ndarray, t: np.ndarray, size: tuple[int, 
     longest = 0.0
     for Kn, Rn, tn in neighbours:
         ends = [Kn @ (Rn @ x + tn[:, None]) for x in world]
-        if min(end[2].min() for end in ends) <= _DENOMINATOR_EPS:
+        if min(end[2].min() for end in ends) <= 0:
             return float("inf")
         a, b = (end[:2] / end[2] for end in ends)
         longest = max(longest, float(np.linalg.norm(a - b, axis=0).max()))

@@ -70,6 +70,26 @@ def test_plane_sweep_recovers_fronto_parallel_and_slanted_planes(rng, normal):
     assert np.all(confidence[depth > 0] >= MvsOptions().min_ncc) and np.all(confidence[depth == 0] == 0)
 
 
+@pytest.mark.parametrize("band_rows", [1, 7, 40])
+def test_scores_in_bands_of_rows_equal_those_of_the_whole_image(rng, monkeypatch, band_rows):
+    """Each band carries its windows' margin: bands thinner than the window (1, 7 rows against 9) and
+    a last band shorter than the rest (120 = 2 x 40 + 40, 7 x 17 + 1) give the same ZNCC."""
+    from reconstruct import mvs
+
+    views = _plane_views(rng, (0.5, 0.0, -1.0), -0.2, [(0, 0), (0.6, 0), (-0.6, 0)])
+    (ref, pose, truth), others = views[0], views[1:]
+    stereo = mvs._Stereo(ref, K, pose.R, pose.t, [(im, K, p.R, p.t) for im, p, _ in others], 9, torch.device("cpu"))
+    planes = torch.linspace(1 / 4.0, 1 / 2.0, 5)[:, None]
+    per_pixel = torch.from_numpy(1 / truth.reshape(1, -1).astype(np.float32)) * torch.linspace(0.98, 1.02, 3)[:, None]
+    monkeypatch.setattr(mvs, "_BAND_PIXELS", 10 ** 9)
+    whole = [stereo.scores(inverse, 2) for inverse in (planes, per_pixel)]
+    monkeypatch.setattr(mvs, "_BAND_PIXELS", band_rows * W)
+    banded = [stereo.scores(inverse, 2) for inverse in (planes, per_pixel)]
+    for a, b in zip(whole, banded):  # to float32 rounding of the running sums, longer over the whole image
+        assert a.shape == b.shape and torch.allclose(a, b, atol=2e-4)
+        assert torch.equal(a[:, :band_rows], b[:, :band_rows])  # the first band's sums are the same numbers
+
+
 def test_untextured_views_give_no_depth(rng):
     flat = np.full((H, W), 0.5, np.float32)
     pose = Pose.look_at(np.array([0, 0, -3.0]), np.zeros(3), up=np.array([0, -1.0, 0]))

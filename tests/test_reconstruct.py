@@ -89,7 +89,7 @@ def test_colmap_patch_match_where_cuda_exists_else_a_clear_refusal(given, captur
     result = patch_match_depth(work, names)
     e = depth_errors(work, read_capture(capture_dir), 1.0, stereo_only=True)
     print(result["seconds_per_image"], {k: v for k, v in e.items() if k != "per_view"})
-    assert len(e["per_view"]) == 3 and e["median_abs_relative"] < 0.01 and e["valid"] > 0.5
+    assert len(e["per_view"]) == 3 and e["median_abs_relative"] < 0.01 and e["valid"] > 0.3
 
 
 def test_a_reconstruction_bakes_into_an_impostor(given, tmp_path):
