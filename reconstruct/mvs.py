@@ -35,7 +35,7 @@ MIN_PLANES = 16           # the fewest planes sweep_planes gives a view (torus 6
                           # apart, raised the median error of a 50 px range by half; 25 planes, 2 px, did not)
 _SPAN_SAMPLES = 5         # image points per side whose epipolar span is measured
 _BAND_PIXELS = 32768      # CPU sweep bands of rows x width (51 rows of 640): with chunks of 4 planes, a
-                          # VGA sweep took 1.03 s against 1.34 s in whole images and chunks of 8
+                          # VGA sweep took 0.98 s against 1.42 s in whole images and chunks of 8
 
 
 @dataclass

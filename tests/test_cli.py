@@ -58,6 +58,8 @@ def test_option_defaults_are_the_modules_own():
     parser = build_parser()
     for command in ("run", "reconstruct"):
         assert _reconstruct_options(parser.parse_args([command, "photos", "--out", "o"])) == ReconstructOptions()
+    every_plane = _reconstruct_options(parser.parse_args(["run", "photos", "--out", "o", "--all-planes"])).mvs
+    assert every_plane.plane_pixels is None and every_plane.planes == ReconstructOptions().mvs.planes
     assert _render_options(parser.parse_args(["render", "b", "--cameras", "c", "--out", "o"])) == RenderOptions()
 
 
