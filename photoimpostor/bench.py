@@ -349,7 +349,8 @@ def _pareto(records: list[dict], stage: str, error: str, larger_is_better: bool,
         if "registered" in e and "of" in e:
             detail += f" {e['registered']}/{e['of']}"
         ax.annotate(f"{r['method']} {detail}"[:48], (x, y), fontsize=6, xytext=(3, 2), textcoords="offset points")
-    ax.set_xscale("log")
+    if times.max() > 10 * times.min():  # a log axis within one decade labels its minor ticks on top of each other
+        ax.set_xscale("log")
     ax.set_xlabel({"mvs": "seconds per view", "render": "seconds per frame"}.get(stage, "seconds"))
     ax.set_ylabel(error + (" (higher is better)" if larger_is_better else " (lower is better)"))
     ax.set_title(f"{stage}: time against error")
