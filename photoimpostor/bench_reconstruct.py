@@ -5,8 +5,8 @@
   baseline row in the same run, then our settings and variations (mapper, features, refinement,
   image size); the monstree phone photos (23 x 12 Mpx, no calibration: registered count and the
   time ratio to COLMAP's defaults).
-- MVS: depth for coverage-chosen views of the torus octa:2 at the true poses (so that only the
-  stereo is judged), over planes, refinement steps, neighbours, window and colour; fewer planes where
+- MVS: depth for 6 views of the torus (octa:2, --quick octa:1) spread by direction, at the true poses
+  (so that only the stereo is judged), over planes, refinement steps, neighbours, window and colour; fewer planes where
   the sparse points bound the depth (mvs.sweep_planes) against the most planes in every view, timed
   in alternation; COLMAP's PatchMatch on the same views where pycolmap has CUDA (its time per image
   of the whole capture, which it computes depth for).
@@ -207,6 +207,7 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
     # arithmetic is linear in them), which compares like with like and saves a quarter minute
     yardstick_size = size if quick else (640, 480)
     yardstick = yardstick_plane_sweep(yardstick_size) * 640 * 480 / (yardstick_size[0] * yardstick_size[1])
+
     def depth_of(options) -> tuple[float, dict]:
         shutil.rmtree(work / "mvs", ignore_errors=True)
         shutil.rmtree(work / "depth", ignore_errors=True)
@@ -219,6 +220,7 @@ def _mvs_axis(out: Path, capture: Path, views: int, quick: bool) -> list[dict]:
         for setting in ("ours", ALL_PLANES):
             seconds, _ = depth_of(settings[setting])
             paired[setting] = min(paired.get(setting, np.inf), seconds)
+
     def judged(setting: str, seconds: float, planes) -> dict:
         e = depth_errors(work, truth, 1.0, stereo_only=True)
         row = {"setting": setting, "seconds_per_view": seconds, "views": len(names), "size": list(size),
