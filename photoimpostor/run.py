@@ -166,10 +166,12 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     if planes:
         most = depth["options"]["planes"]
         fewer = sorted(p for p in planes if p < most)
-        lines.append(f"- depth: {len(planes)} views swept; " + (
-            f"{len(fewer)} with fewer than {most} planes ({fewer[0]}-{fewer[-1]}), their sparse points' depth "
-            f"range spanning under {2 * most * depth['options']['plane_pixels']:g} px along the epipolar lines"
-            if fewer else f"every one with {most} planes") + " (`--all-planes` sweeps every view with `--planes`)")
+        swept = f"every one with {most} planes"
+        if fewer:
+            counts = f"{fewer[0]}" if fewer[0] == fewer[-1] else f"{fewer[0]}-{fewer[-1]}"
+            swept = (f"{len(fewer)} with fewer than {most} planes ({counts}), their sparse points' depth range "
+                     f"spanning under {2 * most * depth['options']['plane_pixels']:g} px along the epipolar lines")
+        lines.append(f"- depth: {len(planes)} views swept; {swept} (`--all-planes` sweeps every view with `--planes`)")
     closure = recon["stages"].get("closure", {}).get("statistics", {})
     lines.append(f"- masks: {closure.get('masks')}; closed surface {closure.get('triangles')} triangles, "
                  f"watertight {closure.get('watertight')}")

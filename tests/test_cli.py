@@ -85,6 +85,9 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
                                                                       "exact depth (the synthetic capture's own)"}
     md = (tmp_path / "run" / "report" / "report.md").read_text()
     assert "| perpixel |" in md and "comparison_0.png" in md and (tmp_path / "run" / "report" / "comparison_0.png").is_file()
+    # each depth view's plane count, in the stage report and stated in the run's
+    depth = report["reconstruct"]["stages"]["depth"]["statistics"]["views"]
+    assert all(16 <= v["planes"] <= 48 for v in depth.values()) and "- depth: 18 views swept; " in md
     # render options measured on the bundle by leave-one-out, kept in it, and stated in the report
     from impostor.bundle import read_bundle
     from photoimpostor.heldout import spread_order
