@@ -579,14 +579,14 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
                 write_npy(conf, np.zeros((camera.height, camera.width), np.float32))
             per_view[name]["skipped"] = "too few neighbour views or sparse points"
             continue
-        span = epipolar_span(*geometry[name], camera.size, [view_geometry(model, o) for o in neighbours], *depths)
+        others = tuple((other,) + view_geometry(model, other) for other in neighbours)
+        span = epipolar_span(*geometry[name], camera.size, [o[1:] for o in others], *depths)
         planes = sweep_planes(span, options)
         per_view[name].update({"epipolar_span_px": span if np.isfinite(span) else None, "planes": planes})
         if raw.is_file() and conf.is_file():
             continue
-        tasks.append(_ViewTask(str(work.resolve()), name, geometry[name],
-                               tuple((other,) + view_geometry(model, other) for other in neighbours),
-                               depths, replace(options, planes=planes), None if device is None else str(device)))
+        tasks.append(_ViewTask(str(work.resolve()), name, geometry[name], others, depths,
+                               replace(options, planes=planes), None if device is None else str(device)))
     memory = max((depth_task_memory_mb(cameras[t.name], options) for t in tasks), default=None)
     done = executor.map(_photometric_depth, tasks, Resources(cpus=1, memory_mb=memory, gpu=True), "depth", progress)
     for task, result in zip(tasks, done):
