@@ -19,6 +19,8 @@ CAMERA_MODELS: dict[str, tuple[str, ...]] = {
     "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
     "RADIAL": ("f", "cx", "cy", "k1", "k2"),
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+    # OpenCV's rational model (calibrateCamera's k3, and k4..k6 with CALIB_RATIONAL_MODEL)
+    "FULL_OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
 }
 
 _UNDISTORT_ITERATIONS = 50
@@ -126,7 +128,9 @@ class Camera:
             return xy.copy()
         x, y = xy[..., 0], xy[..., 1]
         r2 = x * x + y * y
-        radial = 1.0 + d.get("k", 0.0) * r2 + d.get("k1", 0.0) * r2 + d.get("k2", 0.0) * r2 * r2
+        k = lambda name: d.get(name, 0.0)
+        radial = ((1.0 + (k("k") + k("k1")) * r2 + k("k2") * r2 * r2 + k("k3") * r2 ** 3)
+                  / (1.0 + k("k4") * r2 + k("k5") * r2 * r2 + k("k6") * r2 ** 3))
         p1, p2 = d.get("p1", 0.0), d.get("p2", 0.0)
         xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
         yd = y * radial + 2 * p2 * x * y + p1 * (r2 + 2 * y * y)

@@ -125,6 +125,16 @@ def rotation_to_quaternion(R) -> np.ndarray:
     return -q if q[0] < 0 else q
 
 
+def nearest_rotation(M) -> tuple[np.ndarray, float]:
+    """The proper rotation nearest to the 3x3 matrix M in the Frobenius norm (U V^T of its SVD, the
+    last axis flipped if that is a reflection) and how far M was from orthonormal (max |M M^T - I|):
+    calibration files print rotations to a few digits (Middlebury's dino: 1.5e-6)."""
+    M = np.asarray(M, dtype=np.float64).reshape(3, 3)
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt, float(np.abs(M @ M.T - np.eye(3)).max())
+
+
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """Angle of R_a^T R_b in degrees, accurate for tiny angles (uses the quaternion)."""
     q = rotation_to_quaternion(np.asarray(R_a).T @ np.asarray(R_b))

@@ -29,9 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from capture import read_capture, read_model
+from capture.calibration import read_calibration
 from capture.files import read_npy, write_json
 from capture.mesh import Mesh, read_mesh, simplify_lods
-from reconstruct.evaluate import depth_errors, mesh_errors, pose_errors, read_middlebury, similarity_to_truth
+from reconstruct.evaluate import depth_errors, mesh_errors, pose_errors, similarity_to_truth
 from reconstruct.fusion import FusionOptions, fuse
 from reconstruct.mvs import MvsOptions, default_device, dense_depth, spread_views
 from reconstruct.patch_match import patch_match_depth
@@ -125,7 +126,7 @@ def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
         print(f"  temple: skipped, {TEMPLE} not found")
     elif not quick:
         names = sorted(p.name for p in TEMPLE.glob("*.png"))
-        truth = read_middlebury(TEMPLE / "templeSR_par.txt")
+        truth = read_calibration(TEMPLE / "templeSR_par.txt").model()
         for setting, options in (("COLMAP defaults", None), ("ours", ours),
                                  ("ours, principal point fixed", replace(ours, refine_principal_point="no")),
                                  ("ours, wide baseline from the start", replace(ours, wide_baseline="always"))):

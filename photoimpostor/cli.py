@@ -327,7 +327,7 @@ def _reconstruct_options(args):
     from reconstruct.sfm import SfmOptions
 
     return ReconstructOptions(
-        poses=args.poses, depth_views=args.depth_views, proxy_faces=tuple(args.proxy_faces),
+        poses=args.poses, calibration=args.calibration, depth_views=args.depth_views, proxy_faces=tuple(args.proxy_faces),
         proxy_error=args.proxy_error, masks=args.masks, dense_max_size=args.dense_max_size,
         sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, hierarchical_piece_images=args.piece_images,
                        wide_baseline=args.wide_baseline,
@@ -348,9 +348,14 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
     from reconstruct.sfm import MAPPERS, MATCHERS, WIDE_BASELINE
 
     defaults = ReconstructOptions()
+    p.add_argument("--calibration", metavar="FILE|DIR",
+                   help="the photos' calibration: a COLMAP model (text or binary; cameras.txt/.bin alone: "
+                        "intrinsics only), a Middlebury *_par.txt, a nerfstudio / instant-ngp transforms.json, an "
+                        "OpenCV .yml/.xml (intrinsics only); its intrinsics are held fixed, its poses used with "
+                        "--poses given")
     p.add_argument("--poses", choices=POSES, default=defaults.poses,
-                   help="given: the capture's calibration, triangulate only; estimate: SfM; auto: given when the "
-                        "capture has poses (default: %(default)s)")
+                   help="given: the capture's or --calibration's poses, triangulate only; estimate: SfM; auto: "
+                        "given when there are poses (default: %(default)s)")
     p.add_argument("--depth-views", type=int, help="depth maps only for this many views, chosen by coverage of "
                                                    "the sparse points (default: all registered)")
     p.add_argument("--matcher", choices=MATCHERS, default=defaults.sfm.matcher,
@@ -447,6 +452,10 @@ def cmd_reconstruct(args) -> int:
                       for name, s in stages.items())
     print(f"reconstruct: {report['registered']}/{report['images']} images registered ({report['poses']} poses); "
           f"depth for {len(report['depth_views'])} views; {times}")
+    if report.get("calibration"):
+        from capture.calibration import summarize
+
+        print(f"reconstruct: calibration {summarize(report['calibration'])}")
     for name, why in (report["unregistered"] or {}).items():
         print(f"reconstruct: not registered: {name}: {why}")
     levels = stages["proxy"]["statistics"]["levels"]
@@ -469,7 +478,8 @@ def add_evaluate(p: argparse.ArgumentParser) -> None:
     """
     p.add_argument("estimate", help="WORK folder from `photoimpostor reconstruct`, or a COLMAP text model folder")
     truth = p.add_mutually_exclusive_group(required=True)
-    truth.add_argument("--truth", help="capture folder, COLMAP text model folder, or a Middlebury *_par.txt")
+    truth.add_argument("--truth", help="capture folder, or a calibration with poses: COLMAP model folder (text or "
+                                       "binary), Middlebury *_par.txt, transforms.json")
     truth.add_argument("--leave-one-out", type=int, metavar="K",
                        help="virtual rephotography: bake without each of K photos spread over the capture, render "
                             "at its pose, compare with it inside its mask (PSNR, SSIM, IoU per method)")
@@ -490,7 +500,8 @@ def cmd_evaluate(args) -> int:
     if (estimate / "sparse").is_dir():
         report = evaluate_reconstruction(estimate, args.truth)
     else:
-        report = {"poses": pose_errors(read_model(estimate), read_truth(args.truth)[0])}
+        model = read_model(estimate)
+        report = {"poses": pose_errors(model, read_truth(args.truth, [name for _, name, _, _ in model.images])[0])}
     brief = json.loads(json.dumps(report))
     for section in ("depth", "masks"):
         brief.get(section, {}).pop("per_view", None)

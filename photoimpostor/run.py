@@ -159,6 +159,10 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     lines = [f"# photoimpostor run: {Path(summary['source']).name}", "",
              f"- source: `{summary['source']}`",
              f"- registered: {summary['registered']}/{summary['images']} images"]
+    if recon.get("calibration"):
+        from capture.calibration import summarize
+
+        lines.insert(-1, f"- calibration: {summarize(recon['calibration'])}")
     for name, why in (summary.get("unregistered") or {}).items():
         lines.append(f"  - not registered: {name} ({why})")
     depth = recon["stages"].get("depth", {}).get("statistics", {})

@@ -1,7 +1,8 @@
 """Pose accuracy against ground truth: registered count, relative rotation and translation-direction
 errors over all image pairs, and ATE after a similarity alignment. Images are matched by name.
 
-Ground truth comes from a capture's COLMAP model (synthetic captures) or a Middlebury `*_par.txt`.
+Ground truth comes from a capture's COLMAP model (synthetic captures) or any calibration file
+capture.calibration reads (a Middlebury `*_par.txt`, a COLMAP text or binary model, a transforms.json).
 """
 from __future__ import annotations
 
@@ -10,48 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import Camera, CaptureError, Pose, SparseModel, rotation_angle_deg
-from capture.colmap import Points3D
-from capture.files import image_size
+from capture import CaptureError, Pose, SparseModel, rotation_angle_deg
 
 _DIRECTION_EPS = 1e-12  # a relative translation shorter than this has no direction
-
-
-def read_middlebury(par_file, images_dir=None) -> SparseModel:
-    """A Middlebury `*_par.txt` (`name k11..k33 r11..r33 t1 t2 t3`, P = K[R|t]) as a SparseModel.
-
-    K is taken as given (their origin is the top-left; a half-pixel convention difference would only
-    shift cx, cy by 0.5 and does not affect pose metrics). Image sizes come from the PNG headers in
-    `images_dir` (default: the file's folder).
-    """
-    par_file = Path(par_file)
-    folder = Path(images_dir) if images_dir else par_file.parent
-    try:
-        lines = par_file.read_text().split("\n")
-    except FileNotFoundError:
-        raise CaptureError(f"{par_file}: file not found") from None
-    cameras, images = {}, []
-    for number, line in enumerate(lines[1:], start=2):
-        tokens = line.split()
-        if not tokens:
-            continue
-        if len(tokens) != 22:
-            raise CaptureError(f"{par_file}:{number}: expected name + 21 numbers (K, R, t), got {len(tokens)} fields")
-        try:
-            values = np.array([float(x) for x in tokens[1:]])
-        except ValueError:
-            raise CaptureError(f"{par_file}:{number}: a K/R/t field is not a number") from None
-        K, R, t = values[:9].reshape(3, 3), values[9:18].reshape(3, 3), values[18:]
-        w, h = image_size(folder / tokens[0])
-        cameras[len(cameras) + 1] = Camera.pinhole(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h)
-        try:
-            pose = Pose(R, t)
-        except ValueError as e:
-            raise CaptureError(f"{par_file}:{number}: R of {tokens[0]}: {e}") from None
-        images.append((len(images) + 1, tokens[0], len(cameras), pose))
-    if not images:
-        raise CaptureError(f"{par_file}: no cameras")
-    return SparseModel(cameras, images, Points3D())
 
 
 def _poses(model: SparseModel) -> dict[str, Pose]:
@@ -172,19 +134,20 @@ def mesh_errors(mesh, truth_mesh, samples: int = 100_000, thresholds=(0.005, 0.0
             **{f"recall_{t}": float((to_estimate <= t).mean()) for t in thresholds}}
 
 
-def read_truth(path) -> tuple[SparseModel, object | None]:
-    """Ground truth: a Middlebury *_par.txt (poses only) or a capture folder (poses, and a Capture with
-    depth and gt/mesh.ply when it is synthetic)."""
+def read_truth(path, names: list[str]) -> tuple[SparseModel, object | None]:
+    """Ground truth for the images `names` of an estimate: a capture folder (poses, and a Capture with
+    depth and gt/mesh.ply when it is synthetic) or a calibration with poses (capture.calibration: a
+    Middlebury *_par.txt, a COLMAP model, a transforms.json), its entries matched to `names`."""
     from capture import read_capture, read_model
+    from capture.calibration import read_calibration
 
     path = Path(path)
-    if path.is_file() and path.name.endswith("_par.txt"):
-        return read_middlebury(path), None
     if (path / "sparse").is_dir() and (path / "images").is_dir():
         return read_model(path / "sparse"), read_capture(path)
-    if (path / "cameras.txt").is_file():
-        return read_model(path), None
-    raise CaptureError(f"{path}: not a Middlebury *_par.txt, a capture folder or a COLMAP text model")
+    calibration = read_calibration(path)
+    if not calibration.has_poses:
+        raise CaptureError(f"{path}: intrinsics only; ground truth needs poses")
+    return calibration.prior(names)[0], None
 
 
 def mask_errors(work, truth_capture) -> dict:
@@ -215,8 +178,8 @@ def evaluate_reconstruction(work, truth) -> dict:
     from capture.mesh import Mesh, read_mesh
 
     work = Path(work)
-    truth_model, truth_capture = read_truth(truth)
     estimate = read_model(work / "sparse")
+    truth_model, truth_capture = read_truth(truth, [name for _, name, _, _ in estimate.images])
     out = {"poses": pose_errors(estimate, truth_model)}
     if truth_capture is None:
         return out

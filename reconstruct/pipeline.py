@@ -40,7 +40,9 @@ REPORT = "report.json"
 
 @dataclass
 class ReconstructOptions:
-    poses: str = "auto"
+    poses: str = "auto"               # auto: given when the source or calibration has poses
+    calibration: str | None = None    # a calibration file or folder (capture.calibration): its cameras, and
+                                      # its poses with poses='given'; its intrinsics are held fixed in SfM
     depth_views: int | None = None   # None: every registered image
     proxy_faces: tuple[int, ...] = DEFAULT_PROXY_FACES
     proxy_error: float | None = None  # also the smallest proxy within this Chamfer (fraction of the diagonal)
@@ -63,32 +65,52 @@ class ReconstructOptions:
 
 @dataclass
 class Source:
-    """What to reconstruct: images (by name in `images_dir`) and, for a capture, its calibration."""
+    """What to reconstruct: images (by name in `images_dir`) and their calibration, a capture's or a
+    calibration file's (`prior`: cameras, and poses where `has_poses`); `capture_root`, the capture
+    folder whose masks/ may be given; `calibration`, what the report says of a calibration file;
+    `uncalibrated`, photos that file does not cover (left out, each with the reason)."""
 
     images_dir: Path
     names: list[str]
     prior: SparseModel | None
     ordered: bool
+    has_poses: bool = False
+    capture_root: Path | None = None
+    calibration: dict | None = None
+    uncalibrated: dict[str, str] = field(default_factory=dict)
 
 
-def read_source(path) -> Source:
-    """A capture folder (images/ + sparse/) or a plain folder of images (by extension). The SfM stage
-    decodes them (reconstruct.ingest): an unreadable one is skipped with its reason in the report, or
-    is an error naming it with SfmOptions(strict=True)."""
+def read_source(path, calibration=None) -> Source:
+    """A capture folder (images/ + sparse/) or a plain folder of images (by extension), calibrated by
+    `calibration` (a file or folder capture.calibration reads) when given, which wins over a capture's
+    sparse/. The SfM stage decodes the images (reconstruct.ingest): an unreadable one is skipped with its
+    reason in the report, or is an error naming it with SfmOptions(strict=True)."""
+    from capture.calibration import read_calibration
+
     path = Path(path)
     if not path.is_dir():
         raise CaptureError(f"{path}: folder not found")
+    capture_root, ordered, has_poses = None, False, False
     if (path / "sparse").is_dir() and (path / "images").is_dir():
         capture = read_capture(path)
         images_dir, names, prior = path / "images", capture.names, read_model(path / "sparse")
         ordered = str(capture.metadata.get("settings", {}).get("layout", "")).startswith("handheld")
+        capture_root, has_poses = path, True
     else:
-        images_dir, prior, ordered = path, None, False
+        images_dir, prior = path, None
         names = sorted(p.name for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    described, uncalibrated = None, {}
+    if calibration is not None:
+        known = read_calibration(calibration, images_dir)
+        prior, missing = known.prior(names)
+        has_poses, described = known.has_poses, known.describe()
+        uncalibrated = {name: f"not in the calibration {Path(calibration).name}" for name in missing}
+        names = [n for n in names if n not in uncalibrated]
     if len(names) < 2:
         raise CaptureError(f"{images_dir}: need at least two images, found {len(names)}"
-                           + (f" ({', '.join(names)})" if names else ""))
-    return Source(images_dir, names, prior, ordered)
+                           + (f" ({', '.join(names)})" if names else "")
+                           + (f"; {len(uncalibrated)} more not in the calibration" if uncalibrated else ""))
+    return Source(images_dir, names, prior, ordered, has_poses, capture_root, described, uncalibrated)
 
 
 class _Report:
@@ -132,20 +154,28 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     report. The per-view depth runs on `executor` (capture.executor; in process by default)."""
     options = options or ReconstructOptions()
     work = Path(work)
-    src = read_source(source)
+    src = read_source(source, options.calibration)
     poses = options.poses
     if poses == "auto":
-        poses = "given" if src.prior is not None else "estimate"
-    if poses == "given" and src.prior is None:
-        raise CaptureError(f"{source}: --poses given needs a capture folder with sparse/ (cameras and poses)")
+        poses = "given" if src.has_poses else "estimate"
+    if poses == "given" and not src.has_poses:
+        raise CaptureError(f"{options.calibration or source}: --poses given needs poses: a capture folder with "
+                           "sparse/, or a --calibration with them (this one has intrinsics only)"
+                           if options.calibration or src.prior is None else
+                           f"{source}: --poses given needs a capture folder with sparse/ (cameras and poses)")
     work.mkdir(parents=True, exist_ok=True)
     report = _Report(work)
     t0 = time.perf_counter()
-    report.data.update({"source": str(Path(source).resolve()), "poses": poses, "images": len(src.names)})
+    report.data.update({"source": str(Path(source).resolve()), "poses": poses,
+                        "images": len(src.names) + len(src.uncalibrated), "calibration": src.calibration})
 
     if options.masks == "estimate":  # judged without the capture's masks: SfM must not see them either
         options = replace(options, sfm=replace(options.sfm, feature_masks=False))
-    prior = src.prior if poses == "given" else _intrinsics_prior(src.prior, options.sfm.camera_model)
+    if src.calibration is not None:  # a measured calibration beats SfM's self-calibration: kept as it is
+        prior = src.prior
+        options = replace(options, sfm=replace(options.sfm, fix_intrinsics=True))
+    else:
+        prior = src.prior if poses == "given" else _intrinsics_prior(src.prior, options.sfm.camera_model)
     sfm_settings = {"poses": poses, "names": src.names, "prior": _model_digest(prior), **asdict(options.sfm)}
     if options.sfm.mapper != "hierarchical":  # its piece size changes nothing else: no reason to map again
         del sfm_settings["hierarchical_piece_images"]
@@ -160,7 +190,7 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     key, _ = report.run("depth", depth_settings(names, options.mvs), key, depth_outputs,
                         lambda: depth_stage(work, names, options.mvs, key, progress, executor))
 
-    capture_root = Path(source) if src.prior is not None else None
+    capture_root = src.capture_root
     key, _ = report.run("closure", {"masks": options.masks, **asdict(options.closure)}, key,
                         [work / "mesh" / "closed.ply", work / "masks"],
                         lambda: close(work, names, capture_root, options.masks, options.closure, progress))
@@ -173,7 +203,7 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
                [work / "proxy"], lambda: proxy_stage(work, SURFACE, options.proxy_faces, options.proxy_error))
     stages = report.data["stages"]
     report.data["registered"] = sfm_stats.get("registered")
-    report.data["unregistered"] = sfm_stats.get("unregistered")
+    report.data["unregistered"] = {**src.uncalibrated, **(sfm_stats.get("unregistered") or {})}
     report.data["depth_views"] = names
     report.data["wall_s"] = {"this_run": round(time.perf_counter() - t0, 3),
                              "stages_sum": round(sum(s.get("wall_s", 0) for s in stages.values()), 3)}

@@ -152,12 +152,14 @@ def test_bake_render_and_bench_commands(tmp_path):
     assert p.returncode == 2 and "nothing: capture folder not found" in p.stderr
 
 
-def test_evaluate_poses_against_middlebury(shared_data, tmp_path):
+@pytest.mark.parametrize("par", ["templeSparseRing/templeSR_par.txt", "dinoSparseRing/dinoSR_par.txt"])
+def test_evaluate_poses_against_middlebury(shared_data, tmp_path, par):
+    """Both Middlebury files as distributed (the dino's rotations are orthonormal to 1.5e-6 only)."""
     from capture import write_model
-    from reconstruct.evaluate import read_middlebury
+    from capture.calibration import read_calibration
 
-    par = shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt"
-    write_model(tmp_path / "est", read_middlebury(par))  # the calibration judged against itself
+    par = shared_data / "middlebury" / par
+    write_model(tmp_path / "est", read_calibration(par).model())  # the calibration judged against itself
     out = run_here("evaluate", str(tmp_path / "est"), "--truth", str(par), "--json",
               str(tmp_path / "e.json")).stdout
     report = json.loads((tmp_path / "e.json").read_text())

@@ -6,7 +6,8 @@ from capture import Camera, Pose, SparseModel
 from capture.colmap import Points3D
 from capture.layouts import layout_poses
 from capture.pose import quaternion_to_rotation
-from reconstruct.evaluate import pose_errors, read_middlebury, umeyama
+from capture.calibration import read_calibration
+from reconstruct.evaluate import pose_errors, umeyama
 
 
 def model(poses, names=None):
@@ -55,7 +56,7 @@ def test_umeyama_recovers_a_similarity(rng):
 
 
 def test_middlebury_calibration_reads(shared_data):
-    m = read_middlebury(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt")
+    m = read_calibration(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt").model()
     assert len(m.images) == 16
     cam = m.cameras[1]
     assert cam.size == (640, 480) and cam.focal == pytest.approx((1520.4, 1525.9))
@@ -106,7 +107,7 @@ def test_depth_errors_scale_and_count_invalid_pixels(tmp_path):
 def test_leave_one_out_leaves_out_the_photos_retaken_at_the_same_viewpoint(shared_data):
     from photoimpostor.heldout import near_duplicates
 
-    temple = read_middlebury(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt")
+    temple = read_calibration(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt").model()
     names = [name for _, name, _, _ in temple.images]
     poses = [pose for _, _, _, pose in temple.images]
     first = names.index("templeSR0001.png")

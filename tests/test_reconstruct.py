@@ -11,7 +11,8 @@ from capture import CaptureError, read_capture
 from capture.mesh import read_mesh
 from impostor.bake import bake
 from reconstruct.closure import manifold_check
-from reconstruct.evaluate import evaluate_reconstruction, pose_errors, read_middlebury
+from capture.calibration import read_calibration
+from reconstruct.evaluate import evaluate_reconstruction, pose_errors
 from reconstruct.pipeline import ReconstructOptions, reconstruct
 from reconstruct.sfm import SfmOptions, run_sfm
 
@@ -135,7 +136,7 @@ def test_sfm_on_the_temple_photographs_against_their_calibration(shared_data, te
 
     work, report = temple_work
     stats = report["stages"]["sfm"]["statistics"]
-    truth = read_middlebury(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt")
+    truth = read_calibration(shared_data / "middlebury" / "templeSparseRing" / "templeSR_par.txt").model()
     e = pose_errors(read_model(work / "sfm" / "model"), truth)
     print(e["relative_rotation_deg"], stats["cameras"], stats["principal_point_refined"])
     # templeSR0011 is templeSR0001's viewpoint shot again, but not the same picture: screening keeps it
