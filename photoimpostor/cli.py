@@ -709,9 +709,18 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from capture import CaptureError
 
+    from reconstruct.failure import CaptureFailure
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except CaptureFailure as e:  # the capture, not the tool: what to try, and the report last
+        print(f"photoimpostor {args.command}: no impostor from this capture: stopped at {e}", file=sys.stderr)
+        for step in e.next_steps:
+            print(f"  - try: {step}", file=sys.stderr)
+        if e.report is not None:
+            print(f"photoimpostor {args.command}: report in {e.report}", file=sys.stderr)
+        return 2
     except (CaptureError, ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"photoimpostor {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import read_capture
+from capture import CaptureError, read_capture
 from capture.files import read_json, write_image, write_json, write_text
+from reconstruct.failure import CaptureFailure
 
 from .heldout import Case, leave_one_out_cases, proxy_label, score, synthetic_cases, write_cases
 from .tune import VIEWS_TOLERANCE_DB
@@ -88,9 +89,19 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
     options = options or RunOptions()
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
-    recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor)
-    t_bake = time.perf_counter()
-    bundle, reused = _bake_if_stale(out, progress)
+    try:
+        recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor)
+        t_bake = time.perf_counter()
+        try:
+            bundle, reused = _bake_if_stale(out, progress)
+        except CaptureError as e:
+            if isinstance(e, CaptureFailure):
+                raise
+            raise CaptureFailure("bake", str(e), next_steps=["add photos that see the object from every side "
+                                                             "you want to show"]) from e
+    except CaptureFailure as failure:
+        failure.report = write_failure_report(out / "report", source, failure, time.perf_counter() - t0)
+        raise
     bake_s = time.perf_counter() - t_bake
     t_tune = time.perf_counter()
     if options.tune:
@@ -131,6 +142,39 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
                "held_out": {name: results for name, results, _, _ in sections}}
     write_report(out / "report", summary, recon, sections)
     return summary
+
+
+def write_failure_report(folder: Path, source: Path, failure: CaptureFailure, wall_s: float) -> Path:
+    """OUT/report/ for a capture that did not become an impostor: the stage that stopped and why, each
+    photo concerned, what to try, and what was finished (from OUT/report.json). Returns report.md."""
+    import shutil
+
+    recon_path = folder.parent / "report.json"
+    recon = read_json(recon_path) if recon_path.is_file() else {}
+    shutil.rmtree(folder, ignore_errors=True)  # a report of an earlier, successful run no longer holds
+    folder.mkdir(parents=True)
+    summary = {"source": str(source.resolve()), "failure": failure.to_dict(), "registered": recon.get("registered"),
+               "images": recon.get("images"), "unregistered": recon.get("unregistered"),
+               "wall_s": round(wall_s, 3)}
+    write_json(folder / "report.json", {**summary, "reconstruct": recon})
+    lines = [f"# photoimpostor run: {source.name}: no impostor", "",
+             f"- source: `{summary['source']}`",
+             f"- stopped at the **{failure.stage}** stage: {failure.reason}"]
+    if recon.get("calibration"):
+        from capture.calibration import summarize
+
+        lines.append(f"- calibration: {summarize(recon['calibration'])}")
+    if summary["registered"] is not None:
+        lines.append(f"- registered: {summary['registered']}/{summary['images']} photos")
+    done = [f"{name} {entry.get('wall_s', 0):.1f} s" for name, entry in recon.get("stages", {}).items()
+            if entry.get("status") == "done"]
+    lines.append(f"- finished (kept; a re-run resumes after them): {', '.join(done) or 'nothing'}")
+    if failure.photos:
+        lines += ["", "## The photos", ""] + [f"- {name}: {why}" for name, why in sorted(failure.photos.items())]
+    if failure.next_steps:
+        lines += ["", "## What to try", ""] + [f"{i}. {step}" for i, step in enumerate(failure.next_steps, start=1)]
+    write_text(folder / "report.md", "\n".join(lines) + "\n")
+    return folder / "report.md"
 
 
 def _sheet(cases: list[Case], images: dict, rows: list[tuple[str, int]], width: int = 240) -> np.ndarray:

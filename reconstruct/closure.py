@@ -28,6 +28,8 @@ import numpy as np
 from capture import Camera, CaptureError, Pose
 from capture.mesh import Mesh, outward
 
+from .failure import CaptureFailure
+
 _FRUSTUM_FRACTION = 0.8   # a depth point belongs to the object's region if this fraction of the views frame it
 _REGION_PERCENTILE = 0.5  # per axis, of those points (outliers do not set the region)
 _REGION_MARGIN = 0.08     # of the region's extent, added each side
@@ -144,7 +146,8 @@ def _depth_points(views: list[DepthView], samples_per_view: int = 20_000) -> tup
         if view.image is not None:
             colours.append(view.image[v[pick], u[pick], :3] / 255.0)
     if not chunks:
-        raise CaptureError("every depth map is empty: no object to close")
+        raise CaptureFailure("closure", "no depth is left inside the masks: no object to close",
+                             next_steps=["masks", "backdrop"])
     return np.concatenate(chunks), np.concatenate(colours) if len(colours) == len(chunks) else None
 
 
@@ -421,8 +424,8 @@ def close_surface(views: list[DepthView], options: ClosureOptions | None = None)
         field = gaussian_filter(field, options.smoothing, mode="nearest")
     padded = _solid(np.pad(field, 1, constant_values=1.0))  # free all around: the level set cannot leave the grid open
     if not (padded < 0).any():
-        raise CaptureError("the views carved the whole region: no surface left to close "
-                           "(masks or depth maps all background?)")
+        raise CaptureFailure("closure", "the views carved the whole region: no surface left to close (masks "
+                             "or depth maps all background)", next_steps=["masks", "backdrop"])
     verts, faces, _, _ = marching_cubes(padded, level=0.0, spacing=(spacing,) * 3, allow_degenerate=False,
                                      method="lorensen")  # lewiner left non-manifold edges here
     verts = verts[:, ::-1] + (origin - spacing)  # (z, y, x) -> (x, y, z), undo the padding
@@ -483,6 +486,7 @@ def manifold_check(mesh: Mesh, self_intersection: bool = False) -> dict:
 
 
 MASK_MODES = ("auto", "given", "estimate")
+MIN_OBJECT_FRACTION = 1e-3  # a mask with less object than this is empty
 
 
 def close(work, names: list[str], capture_root=None, masks: str = "auto", options: ClosureOptions | None = None,
@@ -527,7 +531,18 @@ def close(work, names: list[str], capture_root=None, masks: str = "auto", option
             views.append(estimated_view(view, depth))
         background = views[-1].background
         per_view[view.name] = {"background": None if background is None else float(background.mean())}
-    mesh, stats = close_surface(views, options)
+    empty = {name: f"its {mode} mask is {100 * v['background']:.2f} % background" for name, v in per_view.items()
+             if v["background"] is not None and v["background"] > 1 - MIN_OBJECT_FRACTION}
+    if len(empty) == len(views):
+        raise CaptureFailure("closure", f"every {mode} mask is empty: no object in any view", empty,
+                             ["masks", "backdrop"] if mode == "estimate" else
+                             ["check that the masks are white (255) on the object and black elsewhere", "backdrop"])
+    try:
+        mesh, stats = close_surface(views, options)
+    except CaptureFailure as failure:
+        failure.photos = {name: (f"mask {100 * (1 - v['background']):.1f} % object" if v["background"] is not None
+                                 else "no backdrop found: depth only") for name, v in per_view.items()}
+        raise
     mesh.write_ply(work / "mesh" / "closed.ply")
     for view in tqdm(list(capture), desc="closure: silhouettes", unit="view", disable=not progress):
         mask = given(view) if mode == "given" else snap_to_image(view.image, silhouette(mesh, view.camera, view.pose))

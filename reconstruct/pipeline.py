@@ -24,6 +24,7 @@ from capture import CaptureError, SparseModel, artifact_path, read_capture, read
 from capture.files import read_json, write_json
 from capture.measure import PeakMemory
 
+from .failure import CaptureFailure
 from .closure import MASK_MODES, ClosureOptions, close
 from .fusion import FusionOptions, fusion_stage
 from .mvs import MvsOptions, coverage_views, depth_settings, depth_stage, filtered_depth_path, object_points
@@ -167,8 +168,20 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     report = _Report(work)
     t0 = time.perf_counter()
     report.data.update({"source": str(Path(source).resolve()), "poses": poses,
-                        "images": len(src.names) + len(src.uncalibrated), "calibration": src.calibration})
+                        "images": len(src.names) + len(src.uncalibrated), "calibration": src.calibration,
+                        "failure": None, "registered": None, "unregistered": dict(src.uncalibrated)})
+    try:
+        return _stages(src, work, options, poses, report, t0, progress, executor)
+    except CaptureFailure as failure:  # said in the report, with what was finished
+        report.data["failure"] = failure.to_dict()
+        report.save()
+        failure.report = report.path
+        raise
 
+
+def _stages(src: Source, work: Path, options: ReconstructOptions, poses: str, report: _Report, t0: float,
+            progress: bool, executor) -> dict:
+    """Every stage in order, each resumed where it is up to date (reconstruct)."""
     if options.masks == "estimate":  # judged without the capture's masks: SfM must not see them either
         options = replace(options, sfm=replace(options.sfm, feature_masks=False))
     if src.calibration is not None:  # a measured calibration beats SfM's self-calibration: kept as it is
@@ -181,14 +194,17 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
         del sfm_settings["hierarchical_piece_images"]
     key, sfm_stats = report.run("sfm", sfm_settings, "", [work / "sfm" / "model"], lambda: run_sfm(
         src.images_dir, src.names, work / "sfm", prior, poses, src.ordered, options.sfm, progress))
+    report.data["registered"] = sfm_stats.get("registered")
+    report.data["unregistered"] = {**src.uncalibrated, **(sfm_stats.get("unregistered") or {})}
     key, _ = report.run("undistort", {"max_size": options.dense_max_size}, key, [work / "sparse", work / "images"],
                         lambda: undistort(work / "sfm" / "images", work / "sfm" / "model", work, progress,
                                           options.dense_max_size))
 
     names = coverage_views(object_points(read_model(work / "sparse")), options.depth_views)
     depth_outputs = [filtered_depth_path(work, n) for n in names]
-    key, _ = report.run("depth", depth_settings(names, options.mvs), key, depth_outputs,
-                        lambda: depth_stage(work, names, options.mvs, key, progress, executor))
+    key, depth_stats = report.run("depth", depth_settings(names, options.mvs), key, depth_outputs,
+                                  lambda: depth_stage(work, names, options.mvs, key, progress, executor))
+    _check_depth_found(depth_stats, sfm_stats, report)
 
     capture_root = src.capture_root
     key, _ = report.run("closure", {"masks": options.masks, **asdict(options.closure)}, key,
@@ -202,13 +218,27 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error}, key,
                [work / "proxy"], lambda: proxy_stage(work, SURFACE, options.proxy_faces, options.proxy_error))
     stages = report.data["stages"]
-    report.data["registered"] = sfm_stats.get("registered")
-    report.data["unregistered"] = {**src.uncalibrated, **(sfm_stats.get("unregistered") or {})}
     report.data["depth_views"] = names
     report.data["wall_s"] = {"this_run": round(time.perf_counter() - t0, 3),
                              "stages_sum": round(sum(s.get("wall_s", 0) for s in stages.values()), 3)}
     report.save()
     return report.data
+
+
+def _check_depth_found(depth_stats: dict, sfm_stats: dict, report: _Report) -> None:
+    """A CaptureFailure at the depth stage when no view has any depth left: each view with what became of
+    it, and what to try (more registered photos first, where SfM left many out)."""
+    views = depth_stats.get("views", {})
+    if any(v.get("valid", 0) > 0 for v in views.values()):
+        return
+    photos = {name: v.get("skipped") or (f"no depth survived: {100 * v.get('photometric_valid', 0):.1f} % from "
+                                         "plane sweeping, none of it consistent with the other views")
+              for name, v in views.items()}
+    registered, images = sfm_stats.get("registered") or 0, report.data["images"]
+    steps = (["registered_few", "overlap", "calibration"] if registered * 2 < images
+             else ["texture", "overlap", "depth_planes"])
+    raise CaptureFailure("depth", f"every depth map is empty ({registered} of {images} photos registered, "
+                         f"{len(views)} swept)", photos, steps)
 
 
 def _intrinsics_prior(prior: SparseModel | None, camera_model: str) -> SparseModel | None:

@@ -28,6 +28,7 @@ from tqdm import tqdm
 from capture import Camera, CaptureError, SparseModel
 from capture.camera import CAMERA_MODELS
 
+from .failure import CaptureFailure
 from .ingest import DEFAULT_MAX_SIZE, WorkingImages, ingest
 
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial", "vocabtree")
@@ -497,8 +498,8 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         else:
             (out_dir / "database.wide.db").unlink()
     if attempt.model is None:
-        raise CaptureError(attempt.problem or f"SfM registered no images (mapper {options.mapper}); images: "
-                                              f"{', '.join(working.names)}")
+        raise _registration_failure(attempt.problem or f"SfM registered no images (mapper {options.mapper})",
+                                    working, set(), attempt.features, attempt.links, prior)
     model, mapper_used, features, links = attempt.model, attempt.mapper, attempt.features, attempt.links
 
     steps.set_postfix_str("refinement")
@@ -511,8 +512,8 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
 
     registered = {im.name for im in model.images.values() if im.has_pose}
     if len(registered) < 2:
-        raise CaptureError(f"SfM registered {len(registered)} image(s); a model needs two. Images: "
-                           f"{', '.join(working.names)}")
+        raise _registration_failure(f"SfM registered {len(registered)} image(s); a model needs two", working,
+                                    registered, features, links, prior)
     unregistered = {s["name"]: f"skipped: {s['reason']}" for s in working.skipped}
     unregistered.update({s["name"]: f"screened out: {s['reason']}" for s in working.screened})
     unregistered.update(unregistered_reasons(working.names, registered, features, links))
@@ -533,6 +534,18 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         "cameras": {int(cid): {"model": c.model.name, "params": [float(p) for p in c.params]}
                     for cid, c in model.cameras.items()},
     }
+
+
+def _registration_failure(reason: str, working: WorkingImages, registered: set[str], features: dict[str, int],
+                          links: dict[str, dict[str, int]], prior: SparseModel | None) -> CaptureFailure:
+    """Why SfM made no model, each photo's part in it, and what to try (texture first where features
+    are few, overlap where photos found no partner; a calibration where there is none)."""
+    photos = unregistered_reasons(working.names, registered, features, links)
+    photos.update({s["name"]: f"skipped: {s['reason']}" for s in working.skipped})
+    featureless = sum(features.get(n, 0) < _MIN_FEATURES for n in working.names)
+    steps = ["texture", "overlap"] if featureless * 2 >= len(working.names) else ["overlap", "texture"]
+    steps += ["backdrop"] + ([] if prior is not None else ["calibration"])
+    return CaptureFailure("sfm", reason, photos, steps)
 
 
 @dataclass

@@ -4,6 +4,7 @@ import shutil
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -137,6 +138,50 @@ def test_bad_arguments_name_the_parameter(tmp_path):
     assert p.returncode == 2 and "nope.obj: mesh file not found" in p.stderr
     p = run_here("run", str(tmp_path), "--out", str(tmp_path / "v"), "--views-tolerance", "-1", check=False)
     assert p.returncode == 2 and "--views-tolerance must be a non-negative" in p.stderr
+
+
+def failed_run(out, *args):
+    """`run` that cannot make an impostor: exit 2, the report written, its path on the last line; the
+    report's failure section."""
+    p = run_here("run", *args, "--out", str(out), check=False)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines()[-1] == f"photoimpostor run: report in {out / 'report' / 'report.md'}"
+    assert "try:" in p.stderr
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["failure"]["next_steps"] and "What to try" in (out / "report" / "report.md").read_text()
+    return p.stderr, report["failure"]
+
+
+def test_photos_that_do_not_overlap_stop_at_sfm_with_a_report(tmp_path):
+    rng = np.random.default_rng(0)
+    (tmp_path / "photos").mkdir()
+    for i in range(3):  # unrelated noise: features, and no pair that verifies
+        cv2.imwrite(str(tmp_path / "photos" / f"p{i}.png"), rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
+    stderr, failure = failed_run(tmp_path / "out", str(tmp_path / "photos"))
+    assert failure["stage"] == "sfm" and "stopped at sfm:" in stderr
+    assert set(failure["photos"]) == {"p0.png", "p1.png", "p2.png"}
+
+
+def test_views_without_neighbours_stop_at_depth_with_a_report(tmp_path):
+    run_here("synth", "--scene", "torus", "--layout", "ring:2@20", "--size", "128x96", "--out", str(tmp_path / "c"))
+    stderr, failure = failed_run(tmp_path / "out", str(tmp_path / "c"))
+    assert failure["stage"] == "depth" and "stopped at depth: every depth map is empty" in stderr
+    assert all("too few neighbour views" in why for why in failure["photos"].values())
+
+
+@pytest.mark.slow
+def test_empty_masks_stop_at_closure_with_a_report(torus_work, tmp_path):
+    capture, work, _ = torus_work
+    shutil.copytree(capture, tmp_path / "capture")
+    shutil.copytree(work, tmp_path / "out")
+    for folder in (tmp_path / "capture" / "masks", tmp_path / "out" / "sfm" / "masks"):
+        for mask in folder.glob("*.png"):  # masks given with the object left out of them
+            cv2.imwrite(str(mask), np.zeros_like(cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE)))
+    (tmp_path / "out" / "mesh" / "closed.ply").unlink()  # the closure runs again, on these masks
+    stderr, failure = failed_run(tmp_path / "out", str(tmp_path / "capture"), "--proxy-faces", "300", "1200")
+    assert failure["stage"] == "closure" and "every given mask is empty" in stderr
+    report = json.loads((tmp_path / "out" / "report" / "report.json").read_text())
+    assert report["reconstruct"]["stages"]["depth"]["status"] == "done"  # what was finished is kept
 
 
 @pytest.mark.slow
