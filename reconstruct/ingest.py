@@ -23,6 +23,9 @@ from capture import CaptureError
 from capture.files import MAX_IMAGE_PIXELS, contained, pil_image, write_bytes, write_image
 
 DEFAULT_MAX_SIZE = 1600          # longest side of a working image, in pixels
+# features kept this far beyond the object's edge on a backdrop: the outline's corners are features too
+# (dinoSparseRing at DoG threshold 0.001 with these masks: every pair of ring neighbours verified >= 49 inliers)
+BACKDROP_FEATURE_MARGIN_PX = 7
 FALLBACK_FOCAL_FACTOR = 1.2      # focal = 1.2 x longest side without EXIF: COLMAP's default_focal_length_factor
 FILM_WIDTH_MM = 36.0             # a 35 mm film frame is 36 mm wide: FocalLengthIn35mmFilm's reference
 _UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}   # EXIF FocalPlaneResolutionUnit: inch, cm, mm, um
@@ -62,25 +65,28 @@ class WorkingImages:
     skipped: list[dict[str, str]]
     screened: list[dict[str, str]] = field(default_factory=list)
     screening_s: float = 0.0     # what screening cost (figures of every photo, then the decisions)
+    backdrop_masks_dir: Path | None = None  # feature masks off each photo's uniform backdrop, for photos
+    backdrop_masked: list[str] = field(default_factory=list)  # without masks of their own: those that have one
 
 
 def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SIZE, strict: bool = False,
-           masks_dir=None, screen_photos: bool = True) -> WorkingImages:
+           masks_dir=None, screen_photos: bool = True, backdrop_masks: bool = False) -> WorkingImages:
     """Prepare `names` of `source_dir` for SfM into `out_dir`/images (and `out_dir`/masks from the
-    capture masks `masks_dir`/<stem>.png, white = object, when that folder exists). An unreadable
-    image is skipped with its reason, or raises CaptureError naming it when `strict`; with
+    capture masks `masks_dir`/<stem>.png, white = object, when that folder exists; without them and
+    with `backdrop_masks`, `out_dir`/backdrop_masks from each photo's uniform backdrop where one has it). An
+    unreadable image is skipped with its reason, or raises CaptureError naming it when `strict`; with
     `screen_photos`, blurry, badly exposed and near-duplicate photos are set aside with theirs."""
     from .screen import photo_figures, screen
 
     source_dir, out_dir = Path(source_dir), Path(out_dir)
     if max_size < 64:
         raise ValueError(f"max_size (longest side of the working images) must be at least 64 px, got {max_size}")
-    images_out, masks_out = out_dir / "images", out_dir / "masks"
+    images_out, masks_out, backdrop_out = out_dir / "images", out_dir / "masks", out_dir / "backdrop_masks"
     if images_out.resolve() == source_dir.resolve():
         raise ValueError(f"{source_dir}: the working images cannot overwrite the originals")
-    _clear(images_out, masks_out)  # files of an earlier run (other names, other masks) must not linger
+    _clear(images_out, masks_out, backdrop_out)  # files of an earlier run (other names, other masks) must not linger
     masks_dir = Path(masks_dir) if masks_dir is not None and Path(masks_dir).is_dir() else None
-    kept, scale, skipped, groups, figures, screening_s = [], {}, [], {}, {}, 0.0
+    kept, scale, skipped, groups, figures, screening_s, backdrops, working_size_of = [], {}, [], {}, {}, 0.0, {}, {}
     for name in names:  # names from a model file: none may read or write outside the folders
         contained(source_dir, name, "image name")
         contained(images_out, name, "image name")
@@ -101,6 +107,9 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
             screening_s += time.perf_counter() - t
         if masks_dir is not None:
             _write_working_mask(masks_dir, name, image.size, orientation, size, masks_out)
+        elif backdrop_masks:
+            backdrops[name] = _backdrop_feature_mask(working)
+        working_size_of[name] = size
         _group(groups, exif, image.size, size, scale[name]).names.append(name)
         kept.append(name)
     t = time.perf_counter()
@@ -111,9 +120,28 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
     out = {s["name"] for s in screened}
     for group in groups.values():
         group.names = [n for n in group.names if n not in out]
+    backdrop_masked = sorted(n for n, mask in backdrops.items() if mask is not None)
+    for name, mask in backdrops.items() if backdrop_masked else ():  # COLMAP needs a mask per image, or none
+        width, height = working_size_of[name]
+        write_image(backdrop_out / (name + ".png"), np.full((height, width), 255, np.uint8) if mask is None else mask)
     return WorkingImages(images_out, masks_out if masks_dir is not None else None,
                          [n for n in kept if n not in out], scale, [g for g in groups.values() if g.names],
-                         skipped, screened, screening_s)
+                         skipped, screened, screening_s, backdrop_out if backdrop_masked else None, backdrop_masked)
+
+
+def _backdrop_feature_mask(working) -> np.ndarray | None:
+    """COLMAP's feature mask of a working image (PIL) with a uniform backdrop: 0 on the backdrop, 255 on
+    the object and BACKDROP_FEATURE_MARGIN_PX around it (its outline's features); None without one."""
+    import cv2
+
+    from .masks import backdrop
+
+    rgb = np.asarray(working.convert("RGB"))
+    found = backdrop(rgb)
+    if found is None:
+        return None
+    kernel = np.ones((2 * BACKDROP_FEATURE_MARGIN_PX + 1,) * 2, np.uint8)
+    return cv2.dilate((~found).astype(np.uint8) * 255, kernel)
 
 
 def working_size(size: tuple[int, int], max_size: int) -> tuple[tuple[int, int], float]:

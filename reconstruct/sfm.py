@@ -19,7 +19,7 @@ import contextlib
 import os
 import shutil
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,11 @@ SEQUENTIAL_MIN_IMAGES = 120
 # 5/18 where eight others registered 18/18
 WIDE_BASELINE_TRIES = 2
 _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
+# a global model whose relative rotations differ by more from the incremental model's, on the photos
+# both registered, found another minimum (dinoSparseRing: 0.4-0.6 deg for runs 0.3 deg from the truth,
+# 9.5 deg for one 2.3 deg from it; with a narrow field of view the reprojection error is the same)
+GLOBAL_AGREEMENT_DEG = 1.0
+SEED = 0                      # COLMAP's RANSAC and mappers, for runs that repeat
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
 # SIFT on the 2x-upsampled image helps small images (templeSparseRing and the torus at 640x480);
 # beyond this longest side it runs on the image itself, with fewer features
@@ -78,6 +83,18 @@ class SfmOptions:
     screen_photos: bool = True        # blurry, badly exposed and near-duplicate photos set aside (reconstruct.screen)
     feature_masks: bool = True        # a capture's masks/ (white = object): no SIFT features elsewhere
     peak_threshold: float = 0.004
+    # photos with a uniform backdrop (reconstruct.masks.backdrop) and no masks of their own: SIFT keeps
+    # off the backdrop (the image noise of black velvet gives thousands of features at low thresholds)
+    backdrop_masks: bool = True
+    # when plain SIFT leaves photos out and features are masked (a capture's masks or a backdrop), SfM
+    # again at this DoG threshold: weak texture has little contrast (dinoSparseRing, known intrinsics:
+    # 0.004 gives 412 features per photo and 10/16 registered; 0.002, 730 and 16/16 with the global
+    # fallback below, median rotation error 0.26-0.36 deg over four seeds; 0.001, 1530 and worse poses)
+    weak_texture_peak_threshold: float = 0.002
+    # when incremental mapping leaves photos out: global mapping (rotation averaging needs no 3-view
+    # tracks) with the intrinsics fixed, the capture's or the incremental model's, kept if it registers
+    # more and its relative rotations agree with the incremental model's within GLOBAL_AGREEMENT_DEG
+    global_fallback: bool = True
     # views too far apart for plain SIFT (torus octa:1, 45 degrees apart: 5/18 registered): when
     # mapping leaves images out ('auto'), SfM again with affine-adapted SIFT (CPU only in COLMAP) and
     # fewer 2D-3D inliers to register an image, kept if it registers more. Not from the start: on
@@ -198,16 +215,17 @@ def _scaled_camera(camera: Camera, size: tuple[int, int], name: str) -> Camera:
 
 
 def extract_features(database: Path, working: WorkingImages, plans: list[CameraPlan], options: SfmOptions,
-                     affine: bool = False) -> None:
-    """SIFT per camera (its settings follow its image size; affine-adapted if `affine`), then each
-    database camera set to its plan."""
+                     affine: bool = False, masks_dir: Path | None = None) -> None:
+    """SIFT per camera (its settings follow its image size; affine-adapted if `affine`; DoG threshold
+    options.peak_threshold; none where `masks_dir`/<name>.png is 0), then each database camera set to
+    its plan."""
     import pycolmap
 
     for plan in plans:
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = plan.camera.model
-        if working.masks_dir is not None:
-            reader.mask_path = str(working.masks_dir)
+        if masks_dir is not None:
+            reader.mask_path = str(masks_dir)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.first_octave, extraction.sift.max_num_features = sift_settings(plan.camera.size, options)
         extraction.sift.peak_threshold = options.peak_threshold
@@ -252,21 +270,24 @@ def match_features(database: Path, matcher: str, guided: bool, options: SfmOptio
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.guided_matching = guided
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = SEED
+    common = {"matching_options": matching, "verification_options": verification}
     if matcher == "exhaustive":
-        pycolmap.match_exhaustive(database, matching_options=matching)
+        pycolmap.match_exhaustive(database, **common)
     elif matcher == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = options.sequential_overlap
-        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing)
+        pycolmap.match_sequential(database, pairing_options=pairing, **common)
     elif matcher == "spatial":
         pairing = pycolmap.SpatialPairingOptions()
         pairing.ignore_z, pairing.max_distance = False, 1e30  # object captures: 3D positions, nearest by count
         pairing.max_num_neighbors = options.spatial_neighbours
-        pycolmap.match_spatial(database, matching_options=matching, pairing_options=pairing)
+        pycolmap.match_spatial(database, pairing_options=pairing, **common)
     else:
         pairing = pycolmap.VocabTreePairingOptions()
         pairing.vocab_tree_path = options.vocab_tree
-        pycolmap.match_vocabtree(database, matching_options=matching, pairing_options=pairing)
+        pycolmap.match_vocabtree(database, pairing_options=pairing, **common)
 
 
 def database_statistics(database: Path) -> tuple[dict[str, int], dict[str, dict[str, int]]]:
@@ -423,18 +444,20 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
             triangulation.triangulation.ignore_two_view_tracks = False  # poses are known: two views suffice
             return pycolmap.triangulate_points(_model_from_database(database, prior), database, working.images_dir,
                                                scratch, options=triangulation), "triangulation (given poses)"
+        fixed = prior is not None and options.fix_intrinsics
         if options.mapper == "global":
-            models = pycolmap.global_mapping(database, working.images_dir, scratch)
+            models = pycolmap.global_mapping(database, working.images_dir, scratch, _global_options(fixed))
         else:
             hierarchy = pycolmap.HierarchicalPipelineOptions() if options.mapper == "hierarchical" else None
             mapping = hierarchy.incremental_options if hierarchy else pycolmap.IncrementalPipelineOptions()
+            mapping.random_seed = mapping.mapper.random_seed = mapping.triangulation.random_seed = SEED
             if wide:
                 mapping.mapper.abs_pose_min_num_inliers = options.wide_baseline_pose_inliers
                 # most correspondences between views 45 degrees apart are in two views only, and they
                 # constrain the relative poses (octa:1: median / max rotation error 0.08 / 0.25 deg
                 # against 0.10 / 0.55 without them)
                 mapping.triangulation.ignore_two_view_tracks = False
-            if prior is not None and options.fix_intrinsics:
+            if fixed:
                 mapping.ba_refine_focal_length = mapping.ba_refine_extra_params = False
             if hierarchy:
                 clusters = hierarchy.clustering_options
@@ -446,9 +469,75 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
             else:
                 models = pycolmap.incremental_mapping(database, working.images_dir, scratch, mapping)
         best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D())) if models else None
+        if (options.global_fallback and options.mapper == "incremental" and best is not None
+                and best.num_reg_images() < len(working.names)):
+            rescued = _global_fallback(database, working, best, fixed, scratch / "global")
+            if rescued is not None:
+                return rescued, "incremental, then global (agreeing)"
         return best, options.mapper
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _global_options(fixed_intrinsics: bool):
+    import pycolmap
+
+    options = pycolmap.GlobalPipelineOptions()
+    options.random_seed = options.mapper.random_seed = SEED
+    options.mapper.rotation_averaging.random_seed = options.mapper.global_positioning.random_seed = SEED
+    if fixed_intrinsics:
+        options.mapper.bundle_adjustment.refine_focal_length = False
+        options.mapper.bundle_adjustment.refine_extra_params = False
+    return options
+
+
+def _global_fallback(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path):
+    """The global model of `database` with the cameras held at `incremental`'s intrinsics (or the
+    given ones, `fixed`), if it registers more photos than `incremental` and agrees with it: on the
+    photos both registered (at least 3), relative rotations within GLOBAL_AGREEMENT_DEG. Else None."""
+    import pycolmap
+
+    from capture.colmap import from_pycolmap
+
+    from .evaluate import pose_errors
+
+    scratch.mkdir(parents=True)
+    copy = scratch / "database.db"
+    shutil.copy(database, copy)
+    if not fixed:  # the incremental model's self-calibration, held: a narrow view cannot also fit focal lengths
+        db = pycolmap.Database.open(copy)
+        by_image = {im.name: im.camera_id for im in incremental.images.values() if im.has_pose}
+        for image in db.read_all_images():
+            if image.name in by_image:
+                camera = incremental.cameras[by_image[image.name]]
+                stored = db.read_camera(image.camera_id)
+                if stored.model == camera.model:
+                    stored.params, stored.has_prior_focal_length = camera.params, True
+                    db.update_camera(stored)
+        db.close()
+    models = pycolmap.global_mapping(copy, working.images_dir, scratch / "models", _global_options(True))
+    if not models:
+        return None
+    model = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))
+    if model.num_reg_images() <= incremental.num_reg_images():
+        return None
+    agreement = pose_errors(from_pycolmap(model), from_pycolmap(incremental))
+    if agreement["registered"] < 3 or agreement["relative_rotation_deg"]["max"] > GLOBAL_AGREEMENT_DEG:
+        return None
+    # incremental mapping continued from it: every match triangulated again, two-view tracks included
+    # (they are what links the photos incremental mapping could not chain), then global bundle
+    # adjustment (dinoSparseRing, known intrinsics: median rotation error 2.9 -> 2.0 deg, 0.84 after refine)
+    (scratch / "global_model").mkdir()
+    model.write(str(scratch / "global_model"))
+    continued = pycolmap.IncrementalPipelineOptions()
+    continued.random_seed = continued.mapper.random_seed = continued.triangulation.random_seed = SEED
+    continued.ba_refine_focal_length = continued.ba_refine_extra_params = False
+    continued.triangulation.ignore_two_view_tracks = False
+    (scratch / "continued").mkdir()
+    models = pycolmap.incremental_mapping(copy, working.images_dir, scratch / "continued", continued,
+                                          input_path=str(scratch / "global_model"))
+    best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D())) if models else None
+    return best if best is not None and best.num_reg_images() >= model.num_reg_images() else model
 
 
 def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = None, poses: str = "estimate",
@@ -463,7 +552,8 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     if poses == "given" and prior is None:
         raise ValueError("poses='given' needs a prior model with the poses")
     working = ingest(images_dir, names, out_dir, options.max_image_size, options.strict,
-                     capture_masks_dir(images_dir) if options.feature_masks else None, options.screen_photos)
+                     capture_masks_dir(images_dir) if options.feature_masks else None, options.screen_photos,
+                     backdrop_masks=options.feature_masks and options.backdrop_masks)
     _check_readable(images_dir, working)
     plans = camera_plans(working, prior, options.camera_model)
     quiet_colmap()
@@ -475,7 +565,29 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     steps = tqdm(total=4, desc="sfm", unit="step", disable=not progress)
     database = out_dir / "database.db"
     wide = options.wide_baseline == "always"
-    attempt = _calibrate(database, working, plans, prior, poses, matcher, guided, options, wide, out_dir, steps)
+    masks = working.masks_dir
+    attempt = _calibrate(database, working, plans, prior, poses, matcher, guided, options, wide, out_dir, steps,
+                         masks)
+    # weak texture: a lower DoG threshold, only where features can be kept off the background (on a
+    # backdrop's image noise it finds thousands); the backdrop's own features help the plain attempt
+    # where the backdrop stands still in the world (dinoSparseRing: 7/16 with them, 3/16 without)
+    weak_masks = working.masks_dir or working.backdrop_masks_dir
+    weak_texture = {"tried": False}
+    if (poses != "given" and weak_masks is not None and attempt.registered < len(working.names)
+            and options.weak_texture_peak_threshold < options.peak_threshold):
+        steps.reset(total=7)
+        steps.update(3)
+        steps.set_description("sfm, weak texture")
+        weak = replace(options, peak_threshold=options.weak_texture_peak_threshold)
+        retry = _calibrate(out_dir / "database.weak.db", working, plans, prior, poses, matcher, guided, weak, wide,
+                           out_dir, steps, weak_masks)
+        weak_texture = {"tried": True, "kept": retry.registered > attempt.registered,
+                        "registered_plain": attempt.registered, "registered_weak_texture": retry.registered}
+        if weak_texture["kept"]:
+            os.replace(out_dir / "database.weak.db", database)
+            attempt, options, masks = retry, weak, weak_masks
+        else:
+            (out_dir / "database.weak.db").unlink()
     wide_baseline = {"tried": wide, "kept": wide}
     if (options.wide_baseline == "auto" and poses != "given"
             and attempt.registered < len(working.names)):
@@ -487,7 +599,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
                 steps.total += 3  # features, matches, mapping once more
                 steps.refresh()
             retry = _calibrate(out_dir / "database.wide.db", working, plans, prior, poses, matcher, guided, options,
-                               True, out_dir, steps)
+                               True, out_dir, steps, masks)
             if retry.registered > attempt.registered:
                 break
         wide_baseline = {"tried": True, "kept": retry.registered > attempt.registered, "tries": tries,
@@ -518,11 +630,13 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     unregistered.update({s["name"]: f"screened out: {s['reason']}" for s in working.screened})
     unregistered.update(unregistered_reasons(working.names, registered, features, links))
     return {
-        "matcher": matcher, "guided_matching": guided, "mapper": mapper_used, "wide_baseline": wide_baseline,
+        "matcher": matcher, "guided_matching": guided, "mapper": mapper_used, "weak_texture": weak_texture,
+        "wide_baseline": wide_baseline, "backdrop_masked": working.backdrop_masked,
         "options": asdict(options), "images": len(names), "registered": len(registered),
         "unregistered": unregistered, "skipped": working.skipped, "screened": working.screened,
         "screening_s": round(working.screening_s, 3),
         "working_images": str(working.images_dir), "masks": working.masks_dir is not None,
+        "feature_masks": None if masks is None else masks.name,
         "camera_groups": _group_statistics(plans, working, options),
         "features_median": int(np.median(list(features.values()))),
         "verified_pairs": sum(len(v) for v in links.values()) // 2,
@@ -563,12 +677,12 @@ class _Attempt:
 
 def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], prior: SparseModel | None,
                poses: str, matcher: str, guided: bool, options: SfmOptions, wide: bool, out_dir: Path,
-               steps) -> _Attempt:
-    """Features, matches and the mapped (or triangulated) model in a fresh `database`; `wide`:
-    affine-adapted SIFT and options.wide_baseline_pose_inliers."""
+               steps, masks_dir: Path | None) -> _Attempt:
+    """Features (off `masks_dir`'s 0s), matches and the mapped (or triangulated) model in a fresh
+    `database`; `wide`: affine-adapted SIFT and options.wide_baseline_pose_inliers."""
     database.unlink(missing_ok=True)
     steps.set_postfix_str("affine SIFT" if wide else "SIFT")
-    extract_features(database, working, plans, options, affine=wide)
+    extract_features(database, working, plans, options, affine=wide, masks_dir=masks_dir)
     if matcher == "spatial":
         _write_pose_priors(database, prior)
     steps.update()

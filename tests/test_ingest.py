@@ -171,6 +171,24 @@ def test_capture_masks_turn_and_shrink_with_their_photo(tmp_path):
 
 
 @pytest.mark.slow
+def test_photos_on_a_uniform_backdrop_get_feature_masks_off_it(tmp_path, rng):
+    """A textured object on black: its feature mask is 0 on the backdrop and 255 on the object and a
+    margin around it; a photo without a backdrop (texture to its border) keeps every feature."""
+    from reconstruct.ingest import BACKDROP_FEATURE_MARGIN_PX
+
+    on_black = np.zeros((120, 160, 3), np.uint8)
+    on_black[40:80, 50:110] = rng.integers(60, 255, (40, 60, 3))
+    (tmp_path / "src").mkdir()
+    Image.fromarray(on_black).save(tmp_path / "src" / "object.png")
+    Image.fromarray(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)).save(tmp_path / "src" / "busy.png")
+    working = ingest(tmp_path / "src", ["busy.png", "object.png"], tmp_path / "sfm", backdrop_masks=True)
+    assert working.backdrop_masked == ["object.png"] and working.masks_dir is None
+    mask = read_image(working.backdrop_masks_dir / "object.png.png")
+    assert mask[40:80, 50:110].min() == 255 and mask[:20].max() == 0 and mask[:, :30].max() == 0
+    assert mask[40 - BACKDROP_FEATURE_MARGIN_PX + 1, 80] == 255  # the outline keeps its features
+    assert read_image(working.backdrop_masks_dir / "busy.png.png").min() == 255
+
+
 def test_sfm_registers_sideways_phone_photos_upright(shared_data, tmp_path):
     """6 of the monstree photos (4032x3024 stored landscape, EXIF orientation 6): about 20 s on 2 cores."""
     from reconstruct.sfm import run_sfm

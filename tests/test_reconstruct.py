@@ -144,6 +144,27 @@ def test_sfm_on_the_temple_photographs_against_their_calibration(shared_data, te
     assert e["relative_rotation_deg"]["median"] < 0.3
 
 
+@pytest.mark.slow
+def test_sfm_registers_the_weakly_textured_dino_with_its_intrinsics(shared_data, tmp_path):
+    """dinoSparseRing: white plaster on black velvet, 16 views 22 degrees apart with an 11 degree field
+    of view. Plain SIFT registers about half of it; the weak-texture attempt (lower DoG threshold, features
+    kept off the backdrop) and the global fallback (agreeing with the incremental pieces) register all."""
+    from capture import read_model
+    from capture.calibration import read_calibration
+    from reconstruct.sfm import SfmOptions, run_sfm
+
+    folder = shared_data / "middlebury" / "dinoSparseRing"
+    calibration = read_calibration(folder / "dinoSR_par.txt")
+    names = sorted(p.name for p in folder.glob("*.png"))
+    prior, _ = calibration.prior(names)
+    stats = run_sfm(folder, names, tmp_path / "sfm", prior, "estimate", options=SfmOptions(fix_intrinsics=True),
+                    progress=False)
+    e = pose_errors(read_model(tmp_path / "sfm" / "model"), calibration.model())
+    print(stats["weak_texture"], stats["mapper"], e["relative_rotation_deg"])
+    assert stats["backdrop_masked"] == names and stats["weak_texture"]["kept"]
+    assert e["registered"] >= 14 and e["relative_rotation_deg"]["median"] < 1.5
+
+
 def _images(folder, pictures):
     folder.mkdir(parents=True, exist_ok=True)
     for i, picture in enumerate(pictures):
