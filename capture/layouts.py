@@ -129,6 +129,29 @@ def poses_from_directions(directions: np.ndarray, distance: float, target=(0.0, 
     return [Pose.look_at(target + distance * d, target, _UP) for d in directions]
 
 
+CLOSE_FACTOR = 0.6      # of the framing distance: the object's bounding sphere overflows the frame
+CLOSE_AIM_OFFSET = 0.25  # of the distance, the aim of a close view wanders off the centre by up to this
+
+
+def close_poses(count: int, distance: float, target=(0.0, 0.0, 0.0), seed: int = 0) -> list[Pose]:
+    """`count` views evenly around the object, elevation alternating between 20-35 and 45-60 degrees;
+    the odd ones at CLOSE_FACTOR of `distance`, aimed up to CLOSE_AIM_OFFSET of it off `target`."""
+    if count < 2:
+        raise ValueError("close:N needs at least 2 views")
+    rng = np.random.default_rng(seed)
+    target = np.asarray(target, dtype=np.float64)
+    poses = []
+    for i in range(count):
+        azimuth = 2 * np.pi * i / count
+        elevation = np.radians(rng.uniform(20, 35) if i % 2 == 0 else rng.uniform(45, 60))
+        r = distance * (CLOSE_FACTOR if i % 2 else 1.0)
+        center = target + r * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                                        np.sin(elevation)])
+        aim = target + (rng.uniform(-CLOSE_AIM_OFFSET, CLOSE_AIM_OFFSET, 3) * distance if i % 2 else 0.0)
+        poses.append(Pose.look_at(center, aim, _UP))
+    return poses
+
+
 def handheld_poses(count: int, distance: float, target=(0.0, 0.0, 0.0), seed: int = 0,
                    jitter: float = 0.05, roll_deg: float = 4.0) -> list[Pose]:
     """A photographer walking once around the object: smooth azimuth with uneven steps,
@@ -159,6 +182,9 @@ def layout_poses(spec: str, distance: float, target=(0.0, 0.0, 0.0), seed: int =
     hemi:N                 N views spread over the upper hemisphere
     sphere:N               N views spread over the whole sphere (Fibonacci spiral)
     handheld:N             N jittered hand-held views around the object
+    close:N                N views around and above the object (elevations 20-60 degrees), every other
+                           one at CLOSE_FACTOR of the distance, aimed off centre: the object leaves
+                           their frame, as in close-ups taken by hand
     """
     kind, _, arg = spec.partition(":")
     try:
@@ -174,6 +200,9 @@ def layout_poses(spec: str, distance: float, target=(0.0, 0.0, 0.0), seed: int =
             return poses_from_directions(sphere_directions(int(arg)), distance, target)
         if kind == "handheld":
             return handheld_poses(int(arg), distance, target, seed)
+        if kind == "close":
+            return close_poses(int(arg), distance, target, seed)
     except ValueError as e:
         raise ValueError(f"layout {spec!r}: {e} (see photoimpostor synth --help)") from None
-    raise ValueError(f"layout {spec!r}: unknown kind {kind!r}; use octa:K, ring:N@E1,E2, hemi:N, sphere:N or handheld:N")
+    raise ValueError(f"layout {spec!r}: unknown kind {kind!r}; use octa:K, ring:N@E1,E2, hemi:N, sphere:N, handheld:N "
+                     "or close:N")

@@ -1,7 +1,9 @@
 """`photoimpostor bench reconstruct`: run time against error for each reconstruction stage.
 
 - SfM (poses estimated): synthetic torus octa:2 (66 views), octa:1 (18), and the real
-  templeSparseRing photographs (16, against their measured calibration); COLMAP's defaults as a
+  templeSparseRing and weakly textured dinoSparseRing photographs (16 each, against their measured
+  calibration; the dino also with its intrinsics given, and without the weak-texture retry and the
+  global fallback); COLMAP's defaults as a
   baseline row in the same run, then our settings and variations (mapper, features, refinement,
   image size); the monstree phone photos (23 x 12 Mpx, no calibration: registered count and the
   time ratio to COLMAP's defaults).
@@ -47,6 +49,7 @@ from sample_synthetic.synth import SynthSettings, synthesize
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 TEMPLE = SHARED_DATA / "middlebury" / "templeSparseRing"
+DINO = SHARED_DATA / "middlebury" / "dinoSparseRing"
 MONSTREE = SHARED_DATA / "monstree"
 
 
@@ -75,8 +78,7 @@ def _sfm_row(dataset: str, setting: str, images_dir: Path, names, truth, out: Pa
         model = colmap_defaults(images_dir, names, out)
     else:
         try:
-            wide_baseline = run_sfm(images_dir, names, out, prior, "estimate", options=options,
-                                    progress=False)["wide_baseline"]
+            stats = run_sfm(images_dir, names, out, prior, "estimate", options=options, progress=False)
             model = read_model(out / "model")
         except Exception as e:  # a failed setting is a result too
             print(f"  {dataset} {setting}: failed: {e}")
@@ -84,7 +86,7 @@ def _sfm_row(dataset: str, setting: str, images_dir: Path, names, truth, out: Pa
     seconds = time.perf_counter() - t
     row = {"dataset": dataset, "setting": setting, "seconds": seconds, "images": len(names)}
     if options is not None and model is not None:
-        row["wide_baseline"] = wide_baseline
+        row.update({key: stats[key] for key in ("wide_baseline", "weak_texture", "mapper")})
     if model is not None and truth is None:  # photos without calibration: registration alone
         row["registered"] = len(model.images)
     elif model is not None:
@@ -132,6 +134,20 @@ def _sfm_axis(out: Path, captures: dict, quick: bool) -> list[dict]:
                                  ("ours, wide baseline from the start", replace(ours, wide_baseline="always"))):
             rows.append(_sfm_row("temple", setting, TEMPLE, names, truth, out / "sfm" / "temple" /
                                  setting.replace(" ", "_").replace(",", ""), options))
+    if not DINO.is_dir():
+        print(f"  dino: skipped, {DINO} not found")
+    elif not quick:  # weak texture on black: registration by plain SIFT is the question here
+        names = sorted(p.name for p in DINO.glob("*.png"))
+        calibration = read_calibration(DINO / "dinoSR_par.txt")
+        intrinsics = calibration.prior(names)[0]  # its cameras; the poses are SfM's
+        given = replace(ours, fix_intrinsics=True)
+        for setting, options, prior in (
+                ("COLMAP defaults", None, None), ("ours", ours, None), ("ours, its intrinsics", given, intrinsics),
+                ("ours, its intrinsics, no weak-texture retry",
+                 replace(given, weak_texture_peak_threshold=ours.peak_threshold), intrinsics),
+                ("ours, its intrinsics, no global fallback", replace(given, global_fallback=False), intrinsics)):
+            rows.append(_sfm_row("dino", setting, DINO, names, calibration.model(), out / "sfm" / "dino" /
+                                 _slug(setting), options, prior))
     if not MONSTREE.is_dir():
         print(f"  monstree: skipped, {MONSTREE} not found")
     elif not quick:  # 23 hand-held 12 Mpx phone photos: the time ratio to COLMAP's defaults is the figure

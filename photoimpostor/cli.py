@@ -54,7 +54,8 @@ def _add_synth_options(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group()
     where.add_argument("--layout", default="octa:1",
                        help="camera layout: octa:K (subdivided octahedron: 6, 18, 66, 258 views for K=0..3), "
-                            "ring:N@E1,E2 (N views per ring at elevations in degrees), hemi:N, sphere:N, handheld:N "
+                            "ring:N@E1,E2 (N views per ring at elevations in degrees), hemi:N, sphere:N, handheld:N, "
+                            "close:N (around and above, every other view close up: the object leaves its frame) "
                             "(default: %(default)s)")
     where.add_argument("--cameras", metavar="SPARSE_DIR",
                        help="render at the cameras of a COLMAP text model instead (ground truth for novel views)")
@@ -75,7 +76,8 @@ def _add_synth_options(p: argparse.ArgumentParser) -> None:
                    help="what images/ show behind the object (ground truth stays the object's): none = black; "
                         "room = a textured sphere around the object, static in the world (SfM can use it, MVS "
                         "must mask it); turntable = a textured backdrop fixed to the camera, the same in every "
-                        "view (it matches across views with the wrong geometry: SfM needs it masked) "
+                        "view (it matches across views with the wrong geometry: SfM needs it masked); table = "
+                        "the room with a textured table top the object rests on (cameras must be above it) "
                         "(default: %(default)s)")
 
 

@@ -2,7 +2,10 @@
 and composited under the object per supersample, so only images/ show them.
 
 room: a static world-frame sphere around the object, a real scene SfM can use and MVS must mask;
-turntable: a backdrop fixed to the camera, the same pixels in every view (wrong geometry for SfM).
+turntable: a backdrop fixed to the camera, the same pixels in every view (wrong geometry for SfM);
+table: the room with a textured table top the object rests on (the horizontal plane through its lowest
+point, world up +z, TABLE_RADIUS object radii across), as textured as the object: what a photo of an
+object on a table at home looks like, which masks and the closed surface must tell from the object.
 """
 from __future__ import annotations
 
@@ -16,7 +19,8 @@ from capture import gl
 
 from .render import Shading
 
-BACKGROUNDS = ("none", "room", "turntable")
+BACKGROUNDS = ("none", "room", "turntable", "table")
+TABLE_RADIUS = 4.0  # object radii: wide enough that close views see only table behind the object
 _MIN_EXTENT = 5.0  # object radii: far enough behind the object to read as scenery
 _CAMERA_CLEARANCE = 1.5  # the room encloses the farthest camera with this margin
 _TEXTURE_DENSITY = 2.0  # albedo units across one extent: features a few pixels wide at usual sizes
@@ -25,20 +29,28 @@ _SEED_OFFSET = 1009  # the background's pattern differs from the object's
 
 @dataclass(frozen=True)
 class Background:
-    """A textured background: `kind` ("room" or "turntable"), the room's `center` and `extent`
-    (room: sphere radius; turntable: distance of the backdrop plane fixed to the camera)."""
+    """A textured background: `kind` ("room", "turntable" or "table"), the room's `center` and `extent`
+    (room, table: sphere radius; turntable: distance of the backdrop plane fixed to the camera); a
+    table's top: the plane z = `table_z` (world), a disc of `table_radius` about the centre's axis."""
 
     kind: str
     center: tuple[float, float, float]
     extent: float
+    table_z: float | None = None
+    table_radius: float | None = None
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "center": list(self.center), "extent": self.extent,
-                "texture": f"procedural albedo (albedo.glsl) with seed + {_SEED_OFFSET}, unlit"}
+        d = {"kind": self.kind, "center": list(self.center), "extent": self.extent,
+             "texture": f"procedural albedo (albedo.glsl) with seed + {_SEED_OFFSET}, unlit"}
+        if self.kind == "table":
+            d.update(table_z=self.table_z, table_radius=self.table_radius)
+        return d
 
 
-def fit_background(kind: str, center: np.ndarray, radius: float, camera_centers: np.ndarray) -> Background | None:
-    """The background of `kind` sized from the object and the cameras (None for "none").
+def fit_background(kind: str, center: np.ndarray, radius: float, camera_centers: np.ndarray,
+                   lowest_z: float | None = None) -> Background | None:
+    """The background of `kind` sized from the object and the cameras (None for "none"); a table's
+    top at the object's `lowest_z` (every camera must be above it).
 
     The extent depends only on the object unless a camera is far, so captures and renders at
     other cameras at similar distances share the same room.
@@ -49,7 +61,15 @@ def fit_background(kind: str, center: np.ndarray, radius: float, camera_centers:
         return None
     farthest = float(np.max(np.linalg.norm(np.asarray(camera_centers) - center, axis=-1)))
     extent = max(_MIN_EXTENT * radius, _CAMERA_CLEARANCE * farthest)
-    return Background(kind, tuple(float(c) for c in center), extent)
+    if kind != "table":
+        return Background(kind, tuple(float(c) for c in center), extent)
+    if lowest_z is None:
+        raise ValueError("a table background needs the object's lowest point (lowest_z)")
+    below = int(np.sum(np.asarray(camera_centers)[:, 2] <= lowest_z))
+    if below:
+        raise ValueError(f"background 'table': {below} camera(s) at or below the table top (z = {lowest_z:.3g}); "
+                         "use a layout above the object's base (ring:N@E with E > 0, hemi:N, close:N)")
+    return Background(kind, tuple(float(c) for c in center), extent, float(lowest_z), TABLE_RADIUS * radius)
 
 
 class BackgroundRenderer:
@@ -64,7 +84,11 @@ class BackgroundRenderer:
         self.program["u_texture_scale"].value = shading.texture_scale * _TEXTURE_DENSITY / background.extent
         self.program["u_texture_seed"].value = shading.texture_seed + _SEED_OFFSET
         self.program["u_extent"].value = background.extent
-        self.program["u_room"].value = background.kind == "room"
+        self.program["u_room"].value = background.kind in ("room", "table")
+        self.program["u_table"].value = background.kind == "table"
+        if background.kind == "table":
+            self.program["u_table_z"].value = background.table_z - background.center[2]
+            self.program["u_table_radius"].value = background.table_radius
         self.vao = ctx.vertex_array(self.program, [])
         self._targets: dict[tuple[int, int], tuple] = {}
 

@@ -136,7 +136,7 @@ def synthesize(out, settings: SynthSettings = SynthSettings(), progress: bool = 
     renderer = SceneRenderer(mesh, settings.shading)
     todo = _views_to_render(settings, renderer.radius, renderer.center)
     background = fit_background(settings.background, renderer.center, renderer.radius,
-                                np.array([pose.center for _, _, pose in todo]))
+                                np.array([pose.center for _, _, pose in todo]), float(mesh.bounds[0][2]))
     write_json(meta_path, {**config, "complete": False})
     timings = {"scene": time.perf_counter() - t0}
 

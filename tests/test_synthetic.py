@@ -1,8 +1,10 @@
 """The synthetic ground truth is exact: depth against independent ray casting, depth maps
 against each other, normals against depth, and renders reproducible at given cameras."""
 
+import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -229,7 +231,7 @@ def backgrounds(tmp_path_factory):
     root = tmp_path_factory.mktemp("backgrounds")
     return {kind: synthesize(root / kind, SynthSettings(layout="octa:0", size=BACKGROUND_SIZE, background=kind),
                              progress=False)
-            for kind in BACKGROUNDS}
+            for kind in BACKGROUNDS if kind != "table"}  # octa:0 looks up from below: no table there
 
 
 def _grown(mask, pixels):
@@ -324,6 +326,45 @@ def test_room_encloses_every_camera():
     assert far.extent >= 1.5 * 10.0
     with pytest.raises(ValueError, match="background 'forest'"):
         fit_background("forest", center, 1.0, np.ones((1, 3)))
+
+
+def test_a_table_top_under_the_object_and_close_views_that_cut_it(tmp_path):
+    """background 'table' with layout close:N: the ground truth stays the object's; the table top is a
+    static plane at the object's lowest point (its pixels reproject between views); every other view
+    is close enough that the object leaves its frame."""
+    settings = SynthSettings(layout="close:6", size=BACKGROUND_SIZE)
+    plain = synthesize(tmp_path / "plain", settings, progress=False)
+    table = synthesize(tmp_path / "table", replace(settings, background="table"), progress=False)
+    scene = json.loads((table.root / "gt" / "scene.json").read_text())["background"]
+    assert scene["kind"] == "table" and scene["table_z"] == pytest.approx(read_mesh(table.root / "gt" / "mesh.ply")
+                                                                           .vertices[:, 2].min())
+    cut = []
+    for a, b in zip(plain, table):
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_array_equal(a.mask, b.mask)
+        border = np.concatenate([a.mask[0], a.mask[-1], a.mask[:, 0], a.mask[:, -1]])
+        cut.append(bool(border.any()))
+    assert cut == [False, True] * 3
+
+    a, b = table[0], table[2]  # two framed views: table points of a, looked up in b where b sees them too
+
+    def median_error(height):  # view a's pixels on the plane z = height, looked up in view b
+        d = a.camera.pixel_rays(a.camera.pixel_centers()) @ a.pose.R
+        points = a.pose.center + ((height - a.pose.center[2]) / d[..., 2])[..., None] * d
+        on_table = (d[..., 2] < 0) & (np.linalg.norm(points[..., :2] - np.array(scene["center"][:2]), axis=-1)
+                                      < scene["table_radius"]) & ~_grown(a.mask, 2)
+        uv, z = b.camera.project(b.pose.apply(points))
+        seen = sample_bilinear(b.image.astype(np.float32) / 255, uv)
+        ok = on_table & np.isfinite(seen).all(axis=-1) & (z > 0)
+        ok[ok] &= ~_grown(b.mask, 2)[np.clip(uv[ok][:, 1].astype(int), 0, 95), np.clip(uv[ok][:, 0].astype(int), 0, 127)]
+        assert ok.sum() > 500
+        return np.median(np.abs(seen[ok] - a.image[ok] / 255))
+
+    error, wrong = median_error(scene["table_z"]), median_error(scene["table_z"] - 0.1)
+    print(f"table reprojected between views: median colour error {error:.4f} (0.1 lower: {wrong:.4f})")
+    assert error < 0.03 and error < 0.3 * wrong
+    with pytest.raises(ValueError, match="camera\\(s\\) at or below the table top"):
+        fit_background("table", np.zeros(3), 1.0, np.array([[0, 0, 3.0], [0, 0, -3.0]]), lowest_z=-0.5)
 
 
 def test_distorted_images_show_the_background_to_their_borders(tmp_path):
