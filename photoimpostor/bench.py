@@ -272,14 +272,44 @@ def _scale_ratios(raw: dict) -> dict:
             "scale: run of one small capture, Ray / in process, time (cluster start aside)": runs["ray"] / runs["in-process"]}
 
 
+# --- captures: every shared real capture through `run` ---
+
+def _run_captures(out: Path, quick: bool, progress: bool) -> dict:
+    from .bench_captures import bench_captures
+
+    return bench_captures(out, quick=quick, progress=progress)
+
+
+def _captures_records(raw: dict, peak: float) -> list[dict]:
+    return [_record("captures", method, row["capture"], row["seconds"], peak,
+                    {"psnr_interior": v["psnr_interior"], "psnr_union": v["psnr_union"], "iou": v["iou"],
+                     "registered": row["registered"], "of": row["images"]}, folds=raw["folds"])
+            for row in raw["rows"] if "methods" in row for method, v in row["methods"].items()]
+
+
+def _captures_ratios(raw: dict) -> dict:
+    ratios = {}
+    for row in raw["rows"]:
+        methods, best = row.get("methods", {}), row.get("best_impostor")
+        if best and "mesh" in methods:
+            for kind in ("interior", "union"):
+                ratios[f"captures: {row['capture']}, {best} - mesh, {kind} PSNR (dB)"] = (
+                    methods[best][f"psnr_{kind}"] - methods["mesh"][f"psnr_{kind}"])
+            if row.get("ceiling_psnr_interior") is not None:
+                ratios[f"captures: {row['capture']}, selection ceiling - {best}, interior PSNR (dB)"] = (
+                    row["ceiling_psnr_interior"] - methods[best]["psnr_interior"])
+    return ratios
+
+
 BENCHMARKS = {
     "reconstruct": Benchmark(_run_reconstruct, _reconstruct_records, _reconstruct_ratios),
     "impostor": Benchmark(_run_impostor, _impostor_records, _impostor_ratios),
     "end-to-end": Benchmark(_run_end_to_end, _end_to_end_records, _end_to_end_ratios),
     "skips": Benchmark(_run_skips, _skips_records, _skips_ratios),
     "scale": Benchmark(_run_scale, _scale_records, _scale_ratios),
+    "captures": Benchmark(_run_captures, _captures_records, _captures_ratios),
 }
-QUICK_SKIPS = ("scale",)  # what --quick leaves out unless named, to keep within its 10 minutes
+QUICK_SKIPS = ("scale", "captures")  # what --quick leaves out unless named, to keep within its 10 minutes
 
 # the error each stage's Pareto plot puts against time, and whether larger is better
 PARETO = {"sfm": ("rotation_median_deg", False), "mvs": ("median_abs_relative", False),

@@ -635,8 +635,10 @@ def add_bench(p: argparse.ArgumentParser) -> None:
     LODs, K and views; bundle storage), end-to-end (photos -> impostor PSNR over the number
     of depth views), skips (each skip decision of the reconstruction with and without: photos
     screened before SfM, sequential matching) and scale (a local Ray cluster against in
-    process: depth of 18 views, a small capture's run). Writes OUT/bench.json, OUT/bench.md, OUT/pareto_<stage>.png and
-    OUT/<name>/.
+    process: depth of 18 views, a small capture's run) and captures (every shared real capture
+    through `run`, leave-one-out of 4 per method, one row each: temple, dino, the dino with its
+    intrinsics, monstree; OUT/captures/captures.md). Writes OUT/bench.json, OUT/bench.md,
+    OUT/pareto_<stage>.png and OUT/<name>/.
     """
     from .bench import BENCHMARKS, QUICK_SKIPS
 

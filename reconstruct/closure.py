@@ -55,6 +55,9 @@ _PLANE_KEY_FACTOR = 2.0   # a pixel in the band is the support's within this man
 _PLANE_KEY_MIN = 0.08     # ... and at least this distance (RGB in [0, 1]);
 _PLANE_KEY_MAX = 0.5      # a wider key tells nothing apart (a forest floor, as varied as the trunk on it):
                           # such a plane is not used (on monstree it sliced through the trunk's foot)
+_FOOTPRINT_HEIGHT = 0.1   # of the extent: the object's points this far above the band mark its footprint ...
+_FOOTPRINT_CELL = 0.25    # ... on a grid of cells this fraction of the band wide, grown by one cell ...
+_FOOTPRINT_MIN_POINTS = 3 # ... each holding this many of them (a stray depth point above the table is no object)
 _PLANE_MIN_SHARE = 0.08   # a support holds at least this share of the depth points ...
 _PLANE_MAX_BEYOND = 0.05  # ... and at most this share lies beyond it (a floor hides what is under it)
 _PLANE_MIN_ABOVE = 0.05   # ... and at least this share on the cameras' side (the object)
@@ -162,6 +165,7 @@ class SupportPlane:
     band: float
     colour: np.ndarray | None = None
     key: float = 0.0
+    footprint: Footprint | None = None  # where no colour tells them apart: the object's, in the plane
 
     def distance(self, X: np.ndarray) -> np.ndarray:
         return X @ self.normal + self.offset
@@ -175,11 +179,59 @@ class SupportPlane:
         on = np.abs(d) <= self.band
         if self.colour is not None and rgb is not None:
             on &= np.linalg.norm(rgb - self.colour, axis=1) < self.key
+        if self.footprint is not None:
+            on &= ~self.footprint.contains(X)
         return on | (d < -self.band)
 
     def to_dict(self) -> dict:
         return {"normal": self.normal.tolist(), "offset": self.offset, "band": self.band,
-                "colour": None if self.colour is None else self.colour.tolist(), "colour_key": self.key}
+                "colour": None if self.colour is None else self.colour.tolist(), "colour_key": self.key,
+                "footprint_area": None if self.footprint is None else self.footprint.area}
+
+
+@dataclass
+class Footprint:
+    """Where the object meets its support: cells of a grid in the plane (axes `axes` (2, 3), cell
+    `cell` wide from `origin` (2,)) under the object's points just above the plane's band."""
+
+    axes: np.ndarray
+    origin: np.ndarray
+    cell: float
+    cells: np.ndarray  # (rows, cols) bool
+
+    @classmethod
+    def of(cls, points: np.ndarray, normal: np.ndarray, cell: float, grow: float) -> "Footprint":
+        """The footprint of points (N, 3): cells with _FOOTPRINT_MIN_POINTS of them, closed over the
+        gaps of the sampling, grown by `grow` (world units)."""
+        import cv2
+
+        helper = np.eye(3)[np.argmin(np.abs(normal))]
+        e1 = np.cross(normal, helper)
+        e1 /= np.linalg.norm(e1)
+        axes = np.stack([e1, np.cross(normal, e1)])
+        uv = points @ axes.T
+        pad = grow + 2 * cell
+        origin = uv.min(0) - pad
+        shape = np.ceil((uv.max(0) + pad - origin) / cell).astype(int) + 1
+        ij = ((uv - origin) / cell).astype(int)
+        counts = np.zeros(shape, np.int32)
+        np.add.at(counts, (ij[:, 0], ij[:, 1]), 1)
+        cells = (counts >= _FOOTPRINT_MIN_POINTS).astype(np.uint8)
+        cells = cv2.morphologyEx(cells, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        r = max(1, int(np.ceil(grow / cell)))
+        cells = cv2.dilate(cells, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        return cls(axes, origin, cell, cells > 0)
+
+    @property
+    def area(self) -> float:
+        return float(self.cells.sum() * self.cell ** 2)
+
+    def contains(self, X: np.ndarray) -> np.ndarray:
+        ij = np.floor((X @ self.axes.T - self.origin) / self.cell).astype(np.int64)
+        ok = (ij >= 0).all(1) & (ij[:, 0] < self.cells.shape[0]) & (ij[:, 1] < self.cells.shape[1])
+        out = np.zeros(len(X), bool)
+        out[ok] = self.cells[ij[ok, 0], ij[ok, 1]]
+        return out
 
 
 def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray | None = None
@@ -242,20 +294,28 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
         colour = np.median(colours[core], axis=0)
         spread = np.percentile(np.linalg.norm(colours[core] - colour, axis=1), 100 * _PLANE_COLOUR_SHARE)
         key = max(_PLANE_KEY_FACTOR * float(spread), _PLANE_KEY_MIN)
-        if key > _PLANE_KEY_MAX:
-            return None, {"found": False, "reason": f"its colours (key {key:.2f}) do not tell it from the object",
-                          **figures}
-    plane = SupportPlane(normal, offset, band, colour, 0.0 if key is None else key)
+    footprint = None
+    if colours is None or key > _PLANE_KEY_MAX:  # a table as textured as the object: geometry alone tells
+        lifted = (d >= band) & (d < _FOOTPRINT_HEIGHT * extent)
+        if not lifted.any():
+            return None, {"found": False, "reason": "nothing stands on it", **figures}
+        footprint = Footprint.of(points[lifted], normal, _FOOTPRINT_CELL * band, _FOOTPRINT_CELL * band)
+        figures["bounded_by_footprint"] = (f"its colours (key {key:.2f}) do not tell it from the object"
+                                           if colours is not None else "no colours")
+        colour = key = None
+    plane = SupportPlane(normal, offset, band, colour, 0.0 if key is None else key, footprint)
     return plane, {"found": True, **plane.to_dict(), **figures}
 
 
 def object_region(points: np.ndarray, views: list[DepthView]) -> tuple[np.ndarray, np.ndarray]:
     """Box (lo, hi) around the object: depth points (N, 3) framed by most views (a background behind
-    the object, seen by the views facing it, lies outside the others' frusta), trimmed and padded."""
+    the object, seen by the views facing it, lies outside the others' frusta), trimmed and padded.
+    "Most" is of the views the best-framed points have: close-ups frame only part of the object each,
+    so no point of it is framed by every view."""
     framed = np.zeros(len(points))
     for view in views:
         framed += _project(view, points)[3]
-    kept = points[framed >= _FRUSTUM_FRACTION * len(views)]
+    kept = points[framed >= _FRUSTUM_FRACTION * framed.max()]
     if len(kept) < 100:
         kept = points  # views that do not share a common field: fall back to every depth point
     lo = np.percentile(kept, _REGION_PERCENTILE, axis=0)

@@ -70,9 +70,9 @@ def _render(mesh, camera, pose):
     return depth, depth <= 0
 
 
-def _box_on_a_floor(rng):
-    """A bright unit cube standing on a large dark floor (z = 0), seen from a ring of cameras above:
-    the views' depth and images, and the cube."""
+def _box_on_a_floor(rng, floor_like_the_box=False):
+    """A bright unit cube standing on a large dark floor (z = 0; as bright and varied as the cube with
+    `floor_like_the_box`), seen from a ring of cameras above: the views' depth and images, and the cube."""
     corners = np.array([[x, y, z] for z in (0, 1) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], float)
     cube_faces = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
                            [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
@@ -88,7 +88,9 @@ def _box_on_a_floor(rng):
         v, u = np.nonzero(depth > 0)
         X = pose.inverse().apply(camera.unproject(np.stack([u + 0.5, v + 0.5], -1), depth[v, u].astype(np.float64)))
         image = np.zeros((90, 120, 3), np.uint8)
-        image[v, u] = np.where((X[:, 2] > 1e-4)[:, None], rng.integers(150, 255, (len(v), 3)), rng.integers(20, 50, (len(v), 3)))
+        floor_colours = rng.integers(0, 255, (len(v), 3)) if floor_like_the_box else rng.integers(20, 50, (len(v), 3))
+        box_colours = rng.integers(0, 255, (len(v), 3)) if floor_like_the_box else rng.integers(150, 255, (len(v), 3))
+        image[v, u] = np.where((X[:, 2] > 1e-4)[:, None], box_colours, floor_colours)
         views.append(DepthView(f"v{k}", camera, pose, depth, None, image))
     return views, Mesh(corners, cube_faces)
 
@@ -171,10 +173,26 @@ def test_proxy_levels_are_watertight_and_a_broken_decimation_is_rejected(torus):
     assert lods == {} and all("not closed (boundary or non-manifold edges)" in r[0] for r in failures.values())
 
 
+def test_a_support_as_textured_as_the_object_is_told_apart_by_the_object_s_footprint(rng):
+    """A table as varied as the object on it: colour cannot tell them apart, so the plane's points
+    outside where the object meets it are the support, and the object's bottom (inside) stays."""
+    views, cube = _box_on_a_floor(rng, floor_like_the_box=True)
+    mesh, stats = close_surface(views, ClosureOptions(voxels=64))
+    plane = stats["support_plane"]
+    print(f"support plane: {plane}")
+    assert plane["found"] and plane["colour"] is None and "bounded_by_footprint" in plane
+    assert 1.0 <= plane["footprint_area"] < 1.6  # the unit cube's base, grown by a cell
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    assert np.all(np.abs(lo[:2] + 0.5) < 0.12) and np.all(np.abs(hi - (0.5, 0.5, 1)) < 0.12)
+    assert lo[2] < 0.05
+
+
 def test_closing_nothing_is_a_clear_error():
+    from reconstruct.failure import CaptureFailure
+
     camera = Camera.from_fov(32, 32, 40.0)
     empty = [DepthView("a", camera, Pose.look_at((0, 0, 3), (0, 0, 0)), np.zeros((32, 32), np.float32))]
-    with pytest.raises(CaptureError, match="every depth map is empty"):
+    with pytest.raises(CaptureFailure, match="closure: no depth is left inside the masks: no object to close"):
         close_surface(empty)
 
 
