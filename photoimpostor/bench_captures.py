@@ -11,6 +11,7 @@ captures_union_psnr.png (union PSNR per method and capture).
 """
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +41,7 @@ def shared_captures() -> list[SharedCapture]:
 
 
 def bench_captures(out: Path, quick: bool = False, progress: bool = True) -> dict:
-    """Run each shared capture into out/<name>/ (resumable) and tabulate the leave-one-out figures."""
+    """Run each shared capture into out/<name>/ (from scratch) and tabulate the leave-one-out figures."""
     from reconstruct.failure import CaptureFailure
     from reconstruct.pipeline import ReconstructOptions
 
@@ -54,6 +55,7 @@ def bench_captures(out: Path, quick: bool = False, progress: bool = True) -> dic
             print(f"  {capture.name}: skipped, {capture.folder} not found")
             continue
         options = RunOptions(reconstruct=ReconstructOptions(**capture.reconstruct), folds=FOLDS)
+        shutil.rmtree(out / _slug(capture.name), ignore_errors=True)  # timed from scratch, not resumed
         t = time.perf_counter()
         row = {"capture": capture.name, "folder": str(capture.folder), "options": capture.reconstruct}
         try:

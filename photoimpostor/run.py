@@ -21,7 +21,7 @@ from capture import CaptureError, read_capture
 from capture.files import read_json, write_image, write_json, write_text
 from reconstruct.failure import CaptureFailure
 
-from .heldout import Case, leave_one_out_cases, proxy_label, score, synthetic_cases, write_cases
+from .heldout import Case, TooFewViews, leave_one_out_cases, proxy_label, score, synthetic_cases, write_cases
 from .tune import VIEWS_TOLERANCE_DB
 
 DEFAULT_HELD_OUT = 8
@@ -124,8 +124,15 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
         gt_results, gt_images = score(truth_bundle, truth_cases, render_rows(truth_bundle, options.methods))
         sections.append(("exact depth (the synthetic capture's own)", gt_results, gt_images, truth_cases))
     elif options.folds > 0:
-        cases, results, images = leave_one_out_cases(out, options.folds, rows, progress, executor=executor,
-                                                     views=[v.name for v in bundle.views])
+        try:
+            cases, results, images = leave_one_out_cases(out, options.folds, rows, progress, executor=executor,
+                                                         views=[v.name for v in bundle.views])
+        except TooFewViews as e:  # an impostor of a few photos is no impostor of the capture
+            failure = CaptureFailure("held-out", f"{e} ({recon.get('registered')} of {recon.get('images')} photos "
+                                     "registered)", recon.get("unregistered"),
+                                     ["registered_few", "overlap", "calibration"])
+            failure.report = write_failure_report(out / "report", source, failure, time.perf_counter() - t0)
+            raise failure from e
         sections.append(("leave-one-out", results, images, cases))
     if sections:
         write_cases(sections[0][3], out / "held_out" / "in_bundle_frame")  # `photoimpostor view OUT` steps through these

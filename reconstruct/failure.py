@@ -17,7 +17,7 @@ NEXT_STEPS = {
                 "brightness, so that its outline can be found",
     "masks": "give the object's masks: a capture folder with masks/<stem>.png (white: object) and "
              "`--masks given`",
-    "registered_few": "too few photos registered for depth; see the SfM advice above first",
+    "registered_few": "too few photos registered; the advice below is for SfM, which left the others out",
     "depth_planes": "if the object is far from the cameras relative to its size, try more depth planes "
                     "(`--planes`, `--all-planes`)",
 }

@@ -88,8 +88,9 @@ class SfmOptions:
     backdrop_masks: bool = True
     # when plain SIFT leaves photos out and features are masked (a capture's masks or a backdrop), SfM
     # again at this DoG threshold: weak texture has little contrast (dinoSparseRing, known intrinsics:
-    # 0.004 gives 412 features per photo and 10/16 registered; 0.002, 730 and 16/16 with the global
-    # fallback below, median rotation error 0.26-0.36 deg over four seeds; 0.001, 1530 and worse poses)
+    # 0.004 gives 412 features per photo and 7-10/16 registered; 0.002, 730 and 16/16 with the global
+    # fallback below, median rotation error 0.84 deg, 0.26-0.67 deg in four runs with other RANSAC
+    # seeds; 0.001, 1530 features and worse poses)
     weak_texture_peak_threshold: float = 0.002
     # when incremental mapping leaves photos out: global mapping (rotation averaging needs no 3-view
     # tracks) with the intrinsics fixed, the capture's or the incremental model's, kept if it registers
@@ -515,7 +516,12 @@ def _global_fallback(database: Path, working: WorkingImages, incremental, fixed:
                     stored.params, stored.has_prior_focal_length = camera.params, True
                     db.update_camera(stored)
         db.close()
-    models = pycolmap.global_mapping(copy, working.images_dir, scratch / "models", _global_options(True))
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 3  # a fallback that finds no model is an answer, not an error to print
+    try:
+        models = pycolmap.global_mapping(copy, working.images_dir, scratch / "models", _global_options(True))
+    finally:
+        pycolmap.logging.minloglevel = level
     if not models:
         return None
     model = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))

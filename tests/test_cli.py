@@ -185,6 +185,17 @@ def test_empty_masks_stop_at_closure_with_a_report(torus_work, tmp_path):
 
 
 @pytest.mark.slow
+def test_too_few_reference_views_to_judge_stop_at_held_out_with_a_report(torus_work, tmp_path):
+    capture, work, _ = torus_work
+    shutil.copytree(capture, tmp_path / "photos", ignore=shutil.ignore_patterns("gt"))  # judged as photographs
+    shutil.copytree(work, tmp_path / "out")
+    stderr, failure = failed_run(tmp_path / "out", str(tmp_path / "photos"), "--proxy-faces", "300", "1200",
+                                 "--no-tune", "--folds", "30")
+    assert failure["stage"] == "held-out" and "stopped at held-out:" in stderr
+    assert (tmp_path / "out" / "bundle" / "manifest.json").is_file()  # the impostor made is kept
+
+
+@pytest.mark.slow
 def test_bake_render_and_bench_commands(tmp_path):
     run("synth", "--layout", "octa:1", "--size", "64x64", "--out", str(tmp_path / "cap"))
     out = run("bake", str(tmp_path / "cap"), "--out", str(tmp_path / "bundle"), "--proxy-faces", "300").stdout
@@ -370,3 +381,21 @@ def test_the_pareto_front_keeps_what_nothing_beats_in_both_time_and_error():
     assert pareto_front(times, errors, larger_is_better=False).tolist() == [3, 0, 1, 4]
     assert pareto_front(times, -errors, larger_is_better=True).tolist() == [3, 0, 1, 4]
     assert pareto_front(np.ones(3), np.array([2.0, 1.0, 3.0]), False).tolist() == [1]  # ties in time: the best
+
+
+def test_the_captures_table_has_a_row_per_capture_failures_included():
+    from photoimpostor.bench import _captures_ratios
+    from photoimpostor.bench_captures import table
+
+    figures = {"vdtm": (25.0, 18.0, 0.90), "perpixel": (25.5, 18.5, 0.91), "refine": (25.2, 19.0, 0.92),
+               "mesh": (23.0, 17.0, 0.88)}
+    done = {"capture": "temple", "registered": 16, "images": 16, "seconds": 198.0, "ceiling_psnr_interior": 26.0,
+            "best_impostor": "refine",
+            "methods": {m: {"psnr_interior": i, "psnr_union": u, "iou": iou} for m, (i, u, iou) in figures.items()}}
+    failed = {"capture": "dino", "seconds": 30.0, "failed": {"stage": "sfm", "reason": "no two images overlap"}}
+    text = table({"folds": 4, "rows": [done, failed]})
+    assert "| temple | 16/16 | 198 s | 25.00 / 18.00, 0.900 |" in text and "**25.20 / 19.00, 0.920**" in text
+    assert "| dino | stopped at sfm: no two images overlap |" in text
+    ratios = _captures_ratios({"rows": [done, failed]})
+    assert ratios["captures: temple, refine - mesh, union PSNR (dB)"] == pytest.approx(2.0)
+    assert ratios["captures: temple, selection ceiling - refine, interior PSNR (dB)"] == pytest.approx(0.8)
