@@ -19,7 +19,7 @@ import contextlib
 import os
 import shutil
 import sys
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +51,10 @@ _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be regi
 # both registered, found another minimum (dinoSparseRing: 0.4-0.6 deg for runs 0.3 deg from the truth,
 # 9.5 deg for one 2.3 deg from it; with a narrow field of view the reprojection error is the same)
 GLOBAL_AGREEMENT_DEG = 1.0
+# ... and it is only tried where the incremental model holds this share of the photos: agreeing with a
+# few says nothing of the rest (torus octa:1, 5/18 registered incrementally:
+# a global model agreeing with those 5 had the others 8 deg median, 72 deg max off)
+GLOBAL_MIN_SHARE = 0.5
 SEED = 0                      # COLMAP's RANSAC and mappers, for runs that repeat
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
 # SIFT on the 2x-upsampled image helps small images (templeSparseRing and the torus at 640x480);
@@ -92,9 +96,10 @@ class SfmOptions:
     # fallback below, median rotation error 0.84 deg, 0.26-0.67 deg in four runs with other RANSAC
     # seeds; 0.001, 1530 features and worse poses)
     weak_texture_peak_threshold: float = 0.002
-    # when incremental mapping leaves photos out: global mapping (rotation averaging needs no 3-view
-    # tracks) with the intrinsics fixed, the capture's or the incremental model's, kept if it registers
-    # more and its relative rotations agree with the incremental model's within GLOBAL_AGREEMENT_DEG
+    # when incremental mapping leaves photos out (at least GLOBAL_MIN_SHARE of them registered), in
+    # each attempt: global mapping (rotation averaging needs no 3-view tracks) with the intrinsics
+    # fixed, the capture's or the incremental model's, kept if it registers more and its relative
+    # rotations agree with the incremental model's within GLOBAL_AGREEMENT_DEG
     global_fallback: bool = True
     # views too far apart for plain SIFT (torus octa:1, 45 degrees apart: 5/18 registered): when
     # mapping leaves images out ('auto'), SfM again with affine-adapted SIFT (CPU only in COLMAP) and
@@ -470,11 +475,6 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
             else:
                 models = pycolmap.incremental_mapping(database, working.images_dir, scratch, mapping)
         best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D())) if models else None
-        if (options.global_fallback and options.mapper == "incremental" and best is not None
-                and best.num_reg_images() < len(working.names)):
-            rescued = _global_fallback(database, working, best, fixed, scratch / "global")
-            if rescued is not None:
-                return rescued, "incremental, then global (agreeing)"
         return best, options.mapper
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -495,14 +495,23 @@ def _global_options(fixed_intrinsics: bool):
 def _global_fallback(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path):
     """The global model of `database` with the cameras held at `incremental`'s intrinsics (or the
     given ones, `fixed`), if it registers more photos than `incremental` and agrees with it: on the
-    photos both registered (at least 3), relative rotations within GLOBAL_AGREEMENT_DEG. Else None."""
+    photos both registered (at least 3), relative rotations within GLOBAL_AGREEMENT_DEG. Else None.
+    `scratch` is emptied and removed."""
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir(parents=True)
+    try:
+        return _agreeing_global_model(database, working, incremental, fixed, scratch)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _agreeing_global_model(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path):
     import pycolmap
 
     from capture.colmap import from_pycolmap
 
     from .evaluate import pose_errors
 
-    scratch.mkdir(parents=True)
     copy = scratch / "database.db"
     shutil.copy(database, copy)
     if not fixed:  # the incremental model's self-calibration, held: a narrow view cannot also fit focal lengths
@@ -637,7 +646,8 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     unregistered.update(unregistered_reasons(working.names, registered, features, links))
     return {
         "matcher": matcher, "guided_matching": guided, "mapper": mapper_used, "weak_texture": weak_texture,
-        "wide_baseline": wide_baseline, "backdrop_masked": working.backdrop_masked,
+        "wide_baseline": wide_baseline, "global_fallback": attempt.global_fallback,
+        "backdrop_masked": working.backdrop_masked,
         "options": asdict(options), "images": len(names), "registered": len(registered),
         "unregistered": unregistered, "skipped": working.skipped, "screened": working.screened,
         "screening_s": round(working.screening_s, 3),
@@ -675,6 +685,7 @@ class _Attempt:
     features: dict[str, int]
     links: dict[str, dict[str, int]]
     problem: str | None = None
+    global_fallback: dict = field(default_factory=lambda: {"tried": False})
 
     @property
     def registered(self) -> int:
@@ -701,8 +712,20 @@ def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], 
     steps.set_postfix_str("triangulation" if poses == "given" else f"{options.mapper} mapping")
     model, mapper = (None, options.mapper) if problem else map_images(
         database, working, prior, poses, options, out_dir / "mapping", wide)
+    mapper += ", wide baseline" if wide else ""
+    global_fallback = {"tried": False}
+    registered = model.num_reg_images() if model is not None else 0
+    if (options.global_fallback and options.mapper == "incremental" and poses != "given"
+            and len(working.names) > registered >= GLOBAL_MIN_SHARE * len(working.names)):
+        steps.set_postfix_str("global mapping")
+        rescued = _global_fallback(database, working, model, prior is not None and options.fix_intrinsics,
+                                   out_dir / "mapping_global")
+        global_fallback = {"tried": True, "kept": rescued is not None, "registered_incremental": registered,
+                           "registered_global": None if rescued is None else rescued.num_reg_images()}
+        if rescued is not None:
+            model, mapper = rescued, mapper + ", then global (agreeing)"
     steps.update()
-    return _Attempt(model, mapper + (", wide baseline" if wide else ""), features, links, problem)
+    return _Attempt(model, mapper, features, links, problem, global_fallback)
 
 
 def _check_readable(images_dir: Path, working: WorkingImages) -> None:
