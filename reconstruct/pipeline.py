@@ -160,10 +160,10 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
     if poses == "auto":
         poses = "given" if src.has_poses else "estimate"
     if poses == "given" and not src.has_poses:
-        raise CaptureError(f"{options.calibration or source}: --poses given needs poses: a capture folder with "
-                           "sparse/, or a --calibration with them (this one has intrinsics only)"
-                           if options.calibration or src.prior is None else
-                           f"{source}: --poses given needs a capture folder with sparse/ (cameras and poses)")
+        raise CaptureError(f"{options.calibration}: --poses given needs poses, and this calibration has intrinsics "
+                           "only" if options.calibration else
+                           f"{source}: --poses given needs a capture folder with sparse/ (cameras and poses), "
+                           "or a --calibration with poses")
     work.mkdir(parents=True, exist_ok=True)
     report = _Report(work)
     t0 = time.perf_counter()

@@ -178,6 +178,6 @@ def test_a_calibration_file_calibrates_a_folder_of_photos(tmp_path):
     assert [pose.center.round(9).tolist() for _, _, _, pose in source.prior.images] == \
         [pose.center.round(9).tolist() for _, _, _, pose in model.images]
     write_model(tmp_path / "one", SparseModel({1: model.cameras[2]}, [], Points3D()))
-    with pytest.raises(CaptureError, match="--poses given needs poses.*intrinsics only"):
+    with pytest.raises(CaptureError, match="cameras.txt: --poses given needs poses, and this calibration has intrinsics"):
         reconstruct(tmp_path, tmp_path / "work", ReconstructOptions(poses="given",
                                                                      calibration=str(tmp_path / "one" / "cameras.txt")))

@@ -119,8 +119,9 @@ def test_a_failing_stage_keeps_what_came_before_and_the_rerun_resumes(capture_di
     impossible.mvs.min_ncc = 1.5  # no match can pass: every depth map is empty
     with pytest.raises(CaptureError, match="depth map is empty"):
         reconstruct(capture_dir, work, impossible, progress=False)
-    report = json.loads((work / "report.json").read_text())
-    assert report["stages"]["depth"]["status"] == "done" and report["stages"]["closure"]["status"] == "failed"
+    report = json.loads((work / "report.json").read_text())  # the depth stage finished and found nothing
+    assert report["stages"]["depth"]["status"] == "done" and "closure" not in report["stages"]
+    assert report["failure"]["stage"] == "depth" and report["failure"]["next_steps"]
     assert (work / "sparse" / "images.txt").is_file() and len(list((work / "images").iterdir())) == 18
     finish = ReconstructOptions(depth_views=4, proxy_faces=(300,))
     finish.reference.passes = 1  # what is tested is the resume; one sweep finishes the run soonest

@@ -380,6 +380,6 @@ def test_distorted_images_show_the_background_to_their_borders(tmp_path):
 def test_synth_cli_documents_and_passes_the_background():
     help_text = subprocess.run([sys.executable, "-m", "photoimpostor", "synth", "--help"], capture_output=True,
                                text=True, check=True).stdout
-    assert "--background {none,room,turntable}" in help_text
+    assert "--background {none,room,turntable,table}" in help_text
     args = build_parser().parse_args(["synth", "--background", "turntable", "--out", "unused"])
     assert _synth_settings(args).background == "turntable"
