@@ -253,3 +253,26 @@ def test_undistortion_maps_invert_the_camera_distortion(rng):
     restored, distorted = np.abs(back[inner] - sharp[inner]).mean(), np.abs(photo[inner] - sharp[inner]).mean()
     print(f"mean error: distorted {distorted:.4f}, undistorted {restored:.4f}")
     assert restored < 0.01 * np.ptp(sharp) and restored < distorted / 4
+
+
+@pytest.mark.slow
+def test_an_object_on_a_table_as_textured_as_it_leaves_the_table_out_of_the_closed_surface(tmp_path):
+    """synth --background table, layout close:12 (every other view cut by the frame), masks estimated:
+    the support plane is found at the table top although colour cannot tell it from the torus, and the
+    table (4 object radii across) stays out of the closed surface. (The issue's masks IoU >= 0.95 and
+    Chamfer <= 1 % are not reached yet: the far views' MVS depth covers 25-43 % of the object.)"""
+    from capture.mesh import read_mesh
+    from sample_synthetic.synth import SynthSettings, synthesize
+
+    capture = synthesize(tmp_path / "capture", SynthSettings(layout="close:12", size=(192, 144), background="table"),
+                         progress=False)
+    report = reconstruct(capture.root, tmp_path / "work", ReconstructOptions(masks="estimate", proxy_faces=(500,)),
+                         progress=False)
+    plane = report["stages"]["closure"]["statistics"]["support_plane"]
+    table_z = json.loads((capture.root / "gt" / "scene.json").read_text())["background"]["table_z"]
+    assert plane["found"] and "bounded_by_footprint" in plane and plane["normal"][2] > 0.999
+    assert abs(-plane["offset"] / plane["normal"][2] - table_z) < plane["band"]
+    truth = read_mesh(capture.root / "gt" / "mesh.ply").vertices
+    closed = read_mesh(tmp_path / "work" / "mesh" / "closed.ply").vertices
+    assert np.ptp(closed[:, :2], axis=0).max() < 1.5 * np.ptp(truth[:, :2], axis=0).max()
+    assert closed[:, 2].min() > table_z - 2 * plane["band"]
