@@ -11,7 +11,8 @@ the formats calibration tools write.
   z backwards), converted here to COLMAP's (x right, y down, z forwards) by negating its y and z
   columns. A JSON file with intrinsics and no frames is intrinsics only;
 - an OpenCV FileStorage file (`.yml`, `.yaml`, `.xml`, as `calibrateCamera` users save it:
-  `camera_matrix`, `distortion_coefficients`, `image_width`, `image_height`): intrinsics only.
+  `camera_matrix`, `distortion_coefficients`, `image_width`, `image_height`): intrinsics only, the
+  principal point moved by half a pixel (OpenCV's first pixel centre is (0, 0), COLMAP's (0.5, 0.5)).
 
 Intrinsics only means one camera for every photo. Rotations within ORTHONORMAL_TOLERANCE of
 orthonormal (files print them to 6 or 7 digits: Middlebury's dino to 1.5e-6) are projected onto the
@@ -104,11 +105,15 @@ class Calibration:
         used = {cid for _, _, cid, _ in images}
         return SparseModel({cid: c for cid, c in self.cameras.items() if cid in used}, images, Points3D()), missing
 
-    def model(self) -> SparseModel:
-        """Every image of the file under its own name, with its pose (a calibration with poses)."""
+    def model(self, photos: list[str] = ()) -> SparseModel:
+        """Every image of the file with its pose (a calibration with poses), under the name of the photo
+        among `photos` it matches (see match), else its own: the truth for an estimate of `photos`,
+        the images it left out included."""
         if not self.has_poses:
             raise CaptureError(f"{self.path}: intrinsics only, no poses")
-        images = [(i, name, cid, pose) for i, (name, (cid, pose)) in enumerate(sorted(self.images.items()), start=1)]
+        renamed = {entry: photo for photo, entry in self.match(list(photos))[0].items()}
+        images = [(i, renamed.get(name, name), cid, pose)
+                  for i, (name, (cid, pose)) in enumerate(sorted(self.images.items()), start=1)]
         return SparseModel(dict(self.cameras), images, Points3D())
 
     def describe(self) -> dict:
@@ -382,9 +387,14 @@ def _transforms_camera(data: dict, frame: dict, path: Path, where: str, name: st
         raise CaptureError(f"{where}: camera_model {model!r} is not supported (OPENCV, PINHOLE, SIMPLE_PINHOLE; "
                            "fisheye and equirectangular photos must be undistorted first)")
     for key, value in values.items():
-        if key != "camera_model" and value is not None and not (isinstance(value, (int, float))
-                                                                 and math.isfinite(value)):
+        if key != "camera_model" and value is not None and (isinstance(value, bool) or not (
+                isinstance(value, (int, float)) and math.isfinite(value))):
             raise CaptureError(f"{where}: field {key!r} = {value!r} is not a finite number")
+    for key in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "w", "h"):
+        if values[key] is not None and not (0 < values[key] < (math.pi if key.startswith("camera_angle") else math.inf)):
+            raise CaptureError(f"{where}: field {key!r} = {values[key]!r} is out of range"
+                               + (" (an angle in radians, between 0 and pi)" if key.startswith("camera_angle") else
+                                  " (must be positive)"))
     if values["w"] is not None and values["h"] is not None:
         width, height = int(values["w"]), int(values["h"])
     elif name is not None:
@@ -428,8 +438,10 @@ def _read_opencv(path: Path) -> Calibration:
 
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise CaptureError(f"{path}: not an OpenCV FileStorage file ({e.err})") from None
+    except (cv2.error, SystemError) as e:  # a malformed file: SystemError from the binding, not cv2.error
+        raise CaptureError(f"{path}: not an OpenCV FileStorage file ({getattr(e, 'err', e)})") from None
+    if not storage.isOpened():
+        raise CaptureError(f"{path}: not an OpenCV FileStorage file")
     try:
         def node(*names):
             for n in names:
@@ -456,7 +468,8 @@ def _read_opencv(path: Path) -> Calibration:
         raise CaptureError(f"{path}: distortion_coefficients must be 4, 5 or 8 numbers (k1 k2 p1 p2 [k3 [k4 k5 k6]]); "
                            "thin-prism and tilt terms are not supported")
     d = np.concatenate([d, np.zeros(8 - min(len(d), 8))])[:8]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    # OpenCV puts the first pixel's centre at (0, 0); this project (COLMAP) at (0.5, 0.5)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5
     try:
         if np.any(d[4:]):
             camera = Camera("FULL_OPENCV", *size, np.array([fx, fy, cx, cy, d[0], d[1], d[2], d[3], *d[4:8]]))

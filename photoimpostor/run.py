@@ -127,7 +127,11 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
         try:
             cases, results, images = leave_one_out_cases(out, options.folds, rows, progress, executor=executor,
                                                          views=[v.name for v in bundle.views])
-        except TooFewViews as e:  # an impostor of a few photos is no impostor of the capture
+        except TooFewViews as e:
+            registered, images = recon.get("registered") or 0, recon.get("images") or 0
+            if len(bundle.views) >= 3 and registered * 2 >= images:
+                raise  # the folds asked for do not fit a capture that did register: an option error
+            # an impostor of a few of the photos is no impostor of the capture
             failure = CaptureFailure("held-out", f"{e} ({recon.get('registered')} of {recon.get('images')} photos "
                                      "registered)", recon.get("unregistered"),
                                      ["registered_few", "overlap", "calibration"])

@@ -137,7 +137,8 @@ def mesh_errors(mesh, truth_mesh, samples: int = 100_000, thresholds=(0.005, 0.0
 def read_truth(path, names: list[str]) -> tuple[SparseModel, object | None]:
     """Ground truth for the images `names` of an estimate: a capture folder (poses, and a Capture with
     depth and gt/mesh.ply when it is synthetic) or a calibration with poses (capture.calibration: a
-    Middlebury *_par.txt, a COLMAP model, a transforms.json), its entries matched to `names`."""
+    Middlebury *_par.txt, a COLMAP model, a transforms.json), its entries named after the `names` they
+    match, and every other entry kept (the estimate's unregistered images)."""
     from capture import read_capture, read_model
     from capture.calibration import read_calibration
 
@@ -147,7 +148,7 @@ def read_truth(path, names: list[str]) -> tuple[SparseModel, object | None]:
     calibration = read_calibration(path)
     if not calibration.has_poses:
         raise CaptureError(f"{path}: intrinsics only; ground truth needs poses")
-    return calibration.prior(names)[0], None
+    return calibration.model(names), None
 
 
 def mask_errors(work, truth_capture) -> dict:

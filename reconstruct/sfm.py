@@ -516,15 +516,17 @@ def _agreeing_global_model(database: Path, working: WorkingImages, incremental, 
     shutil.copy(database, copy)
     if not fixed:  # the incremental model's self-calibration, held: a narrow view cannot also fit focal lengths
         db = pycolmap.Database.open(copy)
-        by_image = {im.name: im.camera_id for im in incremental.images.values() if im.has_pose}
-        for image in db.read_all_images():
-            if image.name in by_image:
-                camera = incremental.cameras[by_image[image.name]]
-                stored = db.read_camera(image.camera_id)
-                if stored.model == camera.model:
-                    stored.params, stored.has_prior_focal_length = camera.params, True
-                    db.update_camera(stored)
-        db.close()
+        try:
+            by_image = {im.name: im.camera_id for im in incremental.images.values() if im.has_pose}
+            for image in db.read_all_images():
+                if image.name in by_image:
+                    camera = incremental.cameras[by_image[image.name]]
+                    stored = db.read_camera(image.camera_id)
+                    if stored.model == camera.model:
+                        stored.params, stored.has_prior_focal_length = camera.params, True
+                        db.update_camera(stored)
+        finally:
+            db.close()
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # a fallback that finds no model is an answer, not an error to print
     try:

@@ -92,6 +92,23 @@ def test_transforms_json_intrinsics_from_the_field_of_view_and_the_image_headers
     assert camera.size == (40, 30) and np.allclose(camera.focal, 35.0) and camera.principal_point == (20, 15)
     (tmp_path / "intrinsics.json").write_text(json.dumps({"fl_x": 35.0, "w": 40, "h": 30}))
     assert read_calibration(tmp_path / "intrinsics.json").shared_camera == 1
+    for bad, field in (({"camera_angle_x": 0.0, "w": 40, "h": 30}, "camera_angle_x"),
+                       ({"fl_x": 35.0, "w": True, "h": 30}, "'w'")):
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        with pytest.raises(CaptureError, match=field):
+            read_calibration(tmp_path / "bad.json")
+
+
+def test_the_truth_keeps_the_images_an_estimate_left_out(shared_data):
+    """evaluate --truth: photos the estimate did not register count against it."""
+    from reconstruct.evaluate import pose_errors, read_truth
+
+    par = shared_data / "middlebury" / "dinoSparseRing" / "dinoSR_par.txt"
+    full = read_calibration(par).model()
+    estimate = SparseModel(full.cameras, full.images[:10], Points3D())
+    truth, _ = read_truth(par, [name for _, name, _, _ in estimate.images])
+    e = pose_errors(estimate, truth)
+    assert e["images"] == 16 and e["registered"] == 10 and len(e["unregistered"]) == 6
 
 
 @pytest.mark.parametrize("capture, rotations", [("templeSparseRing/templeSR_par.txt", 0),
@@ -144,13 +161,16 @@ def test_an_opencv_calibration_file_is_one_camera(tmp_path):
     storage.release()
     calibration = read_calibration(path)
     camera = calibration.cameras[calibration.shared_camera]
-    assert camera.model == "FULL_OPENCV" and camera.size == (640, 480)
-    assert np.allclose(camera.params[:9], [500, 502, 320, 240, -0.2, 0.05, 0.001, 0.0, 0.01])
+    assert camera.model == "FULL_OPENCV" and camera.size == (640, 480)  # OpenCV's (0, 0) pixel centre is our (0.5, 0.5)
+    assert np.allclose(camera.params[:9], [500, 502, 320.5, 240.5, -0.2, 0.05, 0.001, 0.0, 0.01])
     storage = cv2.FileStorage(str(tmp_path / "nosize.xml"), cv2.FILE_STORAGE_WRITE)
     storage.write("camera_matrix", np.eye(3))
     storage.release()
     with pytest.raises(CaptureError, match="nosize.xml: no 'image_width'"):
         read_calibration(tmp_path / "nosize.xml")
+    (tmp_path / "broken.xml").write_text("<?xml version='1.0'?><opencv_storage><camera_matrix>")
+    with pytest.raises(CaptureError, match="broken.xml: not an OpenCV FileStorage file"):
+        read_calibration(tmp_path / "broken.xml")
 
 
 def test_ambiguous_names_are_an_error_naming_both(tmp_path):
