@@ -59,6 +59,9 @@ _PLANE_KEY_MAX = 0.5      # a wider key tells nothing apart (a forest floor, as 
 _FOOTPRINT_HEIGHT = 0.1   # of the extent: the object's points this far above the band mark its footprint ...
 _FOOTPRINT_CELL = 0.25    # ... on a grid of cells this fraction of the band wide, grown by one cell ...
 _FOOTPRINT_MIN_POINTS = 3 # ... each holding this many of them (a stray depth point above the table is no object)
+_FOOTPRINT_MAX_SHARE = 0.5  # a footprint holding more of the plane's points is the object's own face
+_FOOTPRINT_MAX_TILT_DEG = 30.0  # ... and so is a plane farther than this from the cameras' up: a floor or a
+                                # table is level, a facade (all cameras on one side too) upright
 _PLANE_MIN_SHARE = 0.08   # a support holds at least this share of the depth points ...
 _PLANE_MAX_BEYOND = 0.05  # ... and at most this share lies beyond it (a floor hides what is under it)
 _PLANE_MIN_ABOVE = 0.05   # ... and at least this share on the cameras' side (the object)
@@ -235,13 +238,15 @@ class Footprint:
         return out
 
 
-def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray | None = None
-                  ) -> tuple[SupportPlane | None, dict]:
+def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray | None = None,
+                  up: np.ndarray | None = None) -> tuple[SupportPlane | None, dict]:
     """The support the object stands on, or None: among planes through 3 depth points with every camera
     centre (M, 3) at least _PLANE_CLEARANCE of the extent on one side, the one holding the most points
     (N, 3) within the band, less _BEYOND_PENALTY times those beyond it; kept if it holds at least
     _PLANE_MIN_SHARE of them, hides at most _PLANE_MAX_BEYOND and leaves _PLANE_MIN_ABOVE for the
-    object, and, with colours, if they tell the support from the object (a key within _PLANE_KEY_MAX).
+    object, and, with colours, if they tell the support from the object (a key within _PLANE_KEY_MAX);
+    where they do not, a level plane (within _FOOTPRINT_MAX_TILT_DEG of the cameras' `up`) is bounded
+    by the object's footprint instead.
     A sphere of cameras around the object (no support) leaves no one-sided plane through it.
     The support's colour is modelled on the colours (N, 3) of the points nearest the plane outside
     the object's footprint (the object's bottom lies in the band too, often as much of it)."""
@@ -297,10 +302,22 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
         key = max(_PLANE_KEY_FACTOR * float(spread), _PLANE_KEY_MIN)
     footprint = None
     if colours is None or key > _PLANE_KEY_MAX:  # a table as textured as the object: geometry alone tells
+        tilt = None if up is None else float(np.degrees(np.arccos(np.clip(normal @ up / np.linalg.norm(up), -1, 1))))
+        figures["tilt_from_up_deg"] = tilt
+        if tilt is None or tilt > _FOOTPRINT_MAX_TILT_DEG:
+            return None, {"found": False, "reason": ("no colours tell it from the object" if key is None else
+                                                     f"its colours (key {key:.2f}) do not tell it from the object")
+                          + ", and it is no floor under it (" + ("no up known" if tilt is None else
+                                                            f"{tilt:.0f} deg from the cameras' up") +
+                          "): a face of the object, e.g. a facade", **figures}
         lifted = (d >= band) & (d < _FOOTPRINT_HEIGHT * extent)
         if not lifted.any():
             return None, {"found": False, "reason": "nothing stands on it", **figures}
         footprint = Footprint.of(points[lifted], normal, _FOOTPRINT_CELL * band, _FOOTPRINT_CELL * band)
+        figures["footprint_share"] = float(footprint.contains(points[np.abs(d) < band]).mean())
+        if figures["footprint_share"] > _FOOTPRINT_MAX_SHARE:
+            return None, {"found": False, "reason": "colour cannot tell it from the object, and the object's "
+                          "footprint covers most of it: the object's own face, not its support", **figures}
         figures["bounded_by_footprint"] = (f"its colours (key {key:.2f}) do not tell it from the object"
                                            if colours is not None else "no colours")
         colour = key = None
@@ -471,7 +488,8 @@ def close_surface(views: list[DepthView], options: ClosureOptions | None = None)
 
     options = options or ClosureOptions()
     points, colours = _depth_points(views)
-    plane, plane_stats = (support_plane(points, np.array([v.pose.center for v in views]), colours)
+    up = -np.mean([v.pose.R[1] for v in views], axis=0)  # image up is -y: photos are held upright
+    plane, plane_stats = (support_plane(points, np.array([v.pose.center for v in views]), colours, up)
                           if options.support_plane else (None, {"found": False, "reason": "disabled"}))
     if plane is not None:
         views = [_without_support(view, plane) for view in views]

@@ -8,7 +8,7 @@ import pytest
 from capture import Camera, CaptureError, Pose, read_capture
 from capture.layouts import layout_poses
 from capture.mesh import Mesh, read_mesh, surface_samples
-from reconstruct.closure import ClosureOptions, DepthView, close_surface, manifold_check
+from reconstruct.closure import ClosureOptions, DepthView, _depth_points, close_surface, manifold_check, support_plane
 from reconstruct.masks import backdrop, mask_iou, silhouette, snap_to_image
 from reconstruct.proxy import decimate_closed, proxy_lods
 from reconstruct.reference import surface_depth
@@ -70,29 +70,32 @@ def _render(mesh, camera, pose):
     return depth, depth <= 0
 
 
-def _box_on_a_floor(rng, floor_like_the_box=False):
+def _box_on_a_floor(rng, floor_like_the_box=False, upright=False):
     """A bright unit cube standing on a large dark floor (z = 0; as bright and varied as the cube with
-    `floor_like_the_box`), seen from a ring of cameras above: the views' depth and images, and the cube."""
+    `floor_like_the_box`), seen from a ring of cameras above: the views' depth and images, and the cube.
+    `upright`: the scene turned so that the floor is a wall (x = 0) the cameras face, held level (up +z):
+    a relief on a facade."""
+    turn = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]) if upright else np.eye(3)  # +z -> +x
     corners = np.array([[x, y, z] for z in (0, 1) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], float)
     cube_faces = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
                            [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
     floor = np.array([[-4, -4, 0], [4, -4, 0], [-4, 4, 0], [4, 4, 0]], float)
-    scene = Mesh(np.concatenate([corners, floor]), np.concatenate([cube_faces, [[8, 9, 10], [9, 11, 10]]])).with_normals()
+    scene = Mesh(np.concatenate([corners, floor]) @ turn.T, np.concatenate([cube_faces, [[8, 9, 10], [9, 11, 10]]])).with_normals()
     camera = Camera.from_fov(120, 90, 50.0)
     views = []
     for k in range(12):
         azimuth, elevation = 2 * np.pi * k / 12, np.radians(35 if k % 2 else 60)
         eye = 4.0 * np.array([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation)])
-        pose = Pose.look_at(eye + (0, 0, 0.5), (0, 0, 0.5), up=(0, 0, 1))
+        pose = Pose.look_at(turn @ (eye + (0, 0, 0.5)), turn @ np.array([0, 0, 0.5]), up=(0, 0, 1))
         depth, _ = surface_depth(scene, camera, pose)
         v, u = np.nonzero(depth > 0)
         X = pose.inverse().apply(camera.unproject(np.stack([u + 0.5, v + 0.5], -1), depth[v, u].astype(np.float64)))
         image = np.zeros((90, 120, 3), np.uint8)
         floor_colours = rng.integers(0, 255, (len(v), 3)) if floor_like_the_box else rng.integers(20, 50, (len(v), 3))
         box_colours = rng.integers(0, 255, (len(v), 3)) if floor_like_the_box else rng.integers(150, 255, (len(v), 3))
-        image[v, u] = np.where((X[:, 2] > 1e-4)[:, None], box_colours, floor_colours)
+        image[v, u] = np.where(((X @ turn)[:, 2] > 1e-4)[:, None], box_colours, floor_colours)
         views.append(DepthView(f"v{k}", camera, pose, depth, None, image))
-    return views, Mesh(corners, cube_faces)
+    return views, Mesh(corners @ turn.T, cube_faces)
 
 
 def test_the_support_an_object_stands_on_is_carved_away_and_its_bottom_kept(rng):
@@ -185,6 +188,17 @@ def test_a_support_as_textured_as_the_object_is_told_apart_by_the_object_s_footp
     lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
     assert np.all(np.abs(lo[:2] + 0.5) < 0.12) and np.all(np.abs(hi - (0.5, 0.5, 1)) < 0.12)
     assert lo[2] < 0.05
+
+
+def test_a_wall_as_textured_as_its_relief_is_no_support():
+    """The same scene turned upright, the cameras held level: the plane is a face of the object (a
+    facade and its relief), which the footprint rule must not cut away."""
+    views, _ = _box_on_a_floor(np.random.default_rng(5), floor_like_the_box=True, upright=True)
+    points, colours = _depth_points(views)
+    up = -np.mean([v.pose.R[1] for v in views], axis=0)
+    plane, stats = support_plane(points, np.array([v.pose.center for v in views]), colours, up)
+    print(stats)
+    assert plane is None and "no floor under it" in stats["reason"] and stats["tilt_from_up_deg"] > 80
 
 
 def test_closing_nothing_is_a_clear_error():
