@@ -32,7 +32,7 @@ import numpy as np
 
 from .camera import CAMERA_MODELS, Camera
 from .colmap import Points3D, SparseModel, read_cameras_txt, read_images_txt
-from .files import CaptureError, contained, image_size
+from .files import CaptureError, contained, image_size, read_json
 from .pose import Pose, nearest_rotation
 
 ORTHONORMAL_TOLERANCE = 1e-4   # max |R R^T - I| that is rounding, not a wrong matrix
@@ -179,9 +179,9 @@ class _ImageSizes:
 def _checked_rotation(R: np.ndarray, where: str, counts: dict) -> np.ndarray:
     """R, or its nearest rotation if it is off by at most ORTHONORMAL_TOLERANCE (counted in `counts`);
     otherwise an error naming `where`."""
-    rotation, deviation = nearest_rotation(R)
     if not np.all(np.isfinite(R)):
         raise CaptureError(f"{where}: the rotation has non-finite entries")
+    rotation, deviation = nearest_rotation(R)
     if deviation > ORTHONORMAL_TOLERANCE or np.linalg.det(R) <= 0:
         raise CaptureError(f"{where}: the rotation is not a rotation (|R R^T - I| = {deviation:.2e}, det "
                            f"{np.linalg.det(R):.3f}; up to {ORTHONORMAL_TOLERANCE:g} is taken as rounding)")
@@ -338,8 +338,6 @@ _INTRINSIC_KEYS = ("camera_model", "fl_x", "fl_y", "camera_angle_x", "camera_ang
 
 
 def _read_transforms(path: Path, sizes: _ImageSizes) -> Calibration:
-    from .files import read_json
-
     data = read_json(path)
     if not isinstance(data, dict):
         raise CaptureError(f"{path}: expected a JSON object with intrinsics and 'frames'")

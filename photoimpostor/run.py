@@ -81,27 +81,32 @@ def _tune_if_stale(out: Path, bundle, progress: bool, executor, views_tolerance_
 
 
 def run(source, out, options: RunOptions | None = None, progress: bool = True, executor=None) -> dict:
-    """Reconstruct `source` into `out`, bake, render held-out views, write out/report/. The per-view
-    depth and the leave-one-out folds run on `executor` (capture.executor; in process by default)."""
-    from impostor.bake import bake
-    from reconstruct.pipeline import ReconstructOptions, reconstruct
-
+    """Reconstruct `source` into `out`, bake, render held-out views, write out/report/ (also for a
+    capture that cannot become an impostor: CaptureFailure). The per-view depth and the leave-one-out
+    folds run on `executor` (capture.executor; in process by default)."""
     options = options or RunOptions()
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
     try:
-        recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor)
-        t_bake = time.perf_counter()
-        try:
-            bundle, reused = _bake_if_stale(out, progress)
-        except CaptureError as e:
-            if isinstance(e, CaptureFailure):
-                raise
-            raise CaptureFailure("bake", str(e), next_steps=["add photos that see the object from every side "
-                                                             "you want to show"]) from e
-    except CaptureFailure as failure:
+        return _run(source, out, options, progress, executor, t0)
+    except CaptureFailure as failure:  # said in OUT/report/ too, with what was finished
         failure.report = write_failure_report(out / "report", source, failure, time.perf_counter() - t0)
         raise
+
+
+def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor, t0: float) -> dict:
+    from impostor.bake import bake
+    from reconstruct.pipeline import ReconstructOptions, reconstruct
+
+    recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor)
+    t_bake = time.perf_counter()
+    try:
+        bundle, reused = _bake_if_stale(out, progress)
+    except CaptureFailure:
+        raise
+    except CaptureError as e:
+        raise CaptureFailure("bake", str(e), next_steps=["add photos that see the object from every side you "
+                                                         "want to show"]) from e
     bake_s = time.perf_counter() - t_bake
     t_tune = time.perf_counter()
     if options.tune:
@@ -128,15 +133,12 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
             cases, results, images = leave_one_out_cases(out, options.folds, rows, progress, executor=executor,
                                                          views=[v.name for v in bundle.views])
         except TooFewViews as e:
-            registered, images = recon.get("registered") or 0, recon.get("images") or 0
-            if len(bundle.views) >= 3 and registered * 2 >= images:
+            registered, photos = recon.get("registered") or 0, recon.get("images") or 0
+            if len(bundle.views) >= 3 and registered * 2 >= photos:
                 raise  # the folds asked for do not fit a capture that did register: an option error
             # an impostor of a few of the photos is no impostor of the capture
-            failure = CaptureFailure("held-out", f"{e} ({recon.get('registered')} of {recon.get('images')} photos "
-                                     "registered)", recon.get("unregistered"),
-                                     ["registered_few", "overlap", "calibration"])
-            failure.report = write_failure_report(out / "report", source, failure, time.perf_counter() - t0)
-            raise failure from e
+            raise CaptureFailure("held-out", f"{e} ({registered} of {photos} photos registered)",
+                                 recon.get("unregistered"), ["registered_few", "overlap", "calibration"]) from e
         sections.append(("leave-one-out", results, images, cases))
     if sections:
         write_cases(sections[0][3], out / "held_out" / "in_bundle_frame")  # `photoimpostor view OUT` steps through these
@@ -171,10 +173,7 @@ def write_failure_report(folder: Path, source: Path, failure: CaptureFailure, wa
     lines = [f"# photoimpostor run: {source.name}: no impostor", "",
              f"- source: `{summary['source']}`",
              f"- stopped at the **{failure.stage}** stage: {failure.reason}"]
-    if recon.get("calibration"):
-        from capture.calibration import summarize
-
-        lines.append(f"- calibration: {summarize(recon['calibration'])}")
+    lines += _calibration_line(recon)
     if summary["registered"] is not None:
         lines.append(f"- registered: {summary['registered']}/{summary['images']} photos")
     done = [f"{name} {entry.get('wall_s', 0):.1f} s" for name, entry in recon.get("stages", {}).items()
@@ -186,6 +185,13 @@ def write_failure_report(folder: Path, source: Path, failure: CaptureFailure, wa
         lines += ["", "## What to try", ""] + [f"{i}. {step}" for i, step in enumerate(failure.next_steps, start=1)]
     write_text(folder / "report.md", "\n".join(lines) + "\n")
     return folder / "report.md"
+
+
+def _calibration_line(recon: dict) -> list[str]:
+    """The report's line on a calibration brought in (`--calibration`), if one was."""
+    from capture.calibration import summarize
+
+    return [f"- calibration: {summarize(recon['calibration'])}"] if recon.get("calibration") else []
 
 
 def _sheet(cases: list[Case], images: dict, rows: list[tuple[str, int]], width: int = 240) -> np.ndarray:
@@ -214,10 +220,7 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     lines = [f"# photoimpostor run: {Path(summary['source']).name}", "",
              f"- source: `{summary['source']}`",
              f"- registered: {summary['registered']}/{summary['images']} images"]
-    if recon.get("calibration"):
-        from capture.calibration import summarize
-
-        lines.insert(-1, f"- calibration: {summarize(recon['calibration'])}")
+    lines[-1:-1] = _calibration_line(recon)
     for name, why in (summary.get("unregistered") or {}).items():
         lines.append(f"  - not registered: {name} ({why})")
     depth = recon["stages"].get("depth", {}).get("statistics", {})

@@ -36,7 +36,3 @@ class CaptureFailure(CaptureError):
 
     def to_dict(self) -> dict:
         return {"stage": self.stage, "reason": self.reason, "photos": self.photos, "next_steps": self.next_steps}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "CaptureFailure":
-        return cls(data["stage"], data["reason"], data.get("photos"), data.get("next_steps", []))

@@ -86,7 +86,7 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
         raise ValueError(f"{source_dir}: the working images cannot overwrite the originals")
     _clear(images_out, masks_out, backdrop_out)  # files of an earlier run (other names, other masks) must not linger
     masks_dir = Path(masks_dir) if masks_dir is not None and Path(masks_dir).is_dir() else None
-    kept, scale, skipped, groups, figures, screening_s, backdrops, working_size_of = [], {}, [], {}, {}, 0.0, {}, {}
+    kept, scale, skipped, groups, figures, screening_s, backdrops = [], {}, [], {}, {}, 0.0, {}
     for name in names:  # names from a model file: none may read or write outside the folders
         contained(source_dir, name, "image name")
         contained(images_out, name, "image name")
@@ -108,8 +108,7 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
         if masks_dir is not None:
             _write_working_mask(masks_dir, name, image.size, orientation, size, masks_out)
         elif backdrop_masks:
-            backdrops[name] = _backdrop_feature_mask(working)
-        working_size_of[name] = size
+            backdrops[name] = (_backdrop_feature_mask(working), size)
         _group(groups, exif, image.size, size, scale[name]).names.append(name)
         kept.append(name)
     t = time.perf_counter()
@@ -120,9 +119,8 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
     out = {s["name"] for s in screened}
     for group in groups.values():
         group.names = [n for n in group.names if n not in out]
-    backdrop_masked = sorted(n for n, mask in backdrops.items() if mask is not None)
-    for name, mask in backdrops.items() if backdrop_masked else ():  # COLMAP needs a mask per image, or none
-        width, height = working_size_of[name]
+    backdrop_masked = sorted(n for n, (mask, _) in backdrops.items() if mask is not None)
+    for name, (mask, (width, height)) in backdrops.items() if backdrop_masked else ():  # a mask per image, or none
         write_image(backdrop_out / (name + ".png"), np.full((height, width), 255, np.uint8) if mask is None else mask)
     return WorkingImages(images_out, masks_out if masks_dir is not None else None,
                          [n for n in kept if n not in out], scale, [g for g in groups.values() if g.names],

@@ -24,8 +24,8 @@ from capture import CaptureError, SparseModel, artifact_path, read_capture, read
 from capture.files import read_json, write_json
 from capture.measure import PeakMemory
 
-from .failure import CaptureFailure
 from .closure import MASK_MODES, ClosureOptions, close
+from .failure import CaptureFailure
 from .fusion import FusionOptions, fusion_stage
 from .mvs import MvsOptions, coverage_views, depth_settings, depth_stage, filtered_depth_path, object_points
 from .proxy import proxy_stage
