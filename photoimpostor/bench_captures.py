@@ -45,6 +45,7 @@ def bench_captures(out: Path, quick: bool = False, progress: bool = True) -> dic
     from reconstruct.failure import CaptureFailure
     from reconstruct.pipeline import ReconstructOptions
 
+    from .bench_reconstruct import _slug
     from .run import RunOptions, run
 
     rows = []
@@ -130,7 +131,3 @@ def _plot(results: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
-
-def _slug(text: str) -> str:
-    return "".join(c if c.isalnum() else "_" for c in text).strip("_")
