@@ -215,7 +215,8 @@ def _stages(src: Source, work: Path, options: ReconstructOptions, poses: str, re
                         lambda: reference_stage(work, names, options.reference, options.mvs, progress))
     key, _ = report.run("fusion", asdict(options.fusion), key, [work / "mesh" / "dense.ply"],
                         lambda: fusion_stage(work, names, options.fusion, progress))
-    report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error}, key,
+    report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error,
+                         "cut_by": "the masks' visual hull"}, key,
                [work / "proxy"], lambda: proxy_stage(work, SURFACE, options.proxy_faces, options.proxy_error))
     stages = report.data["stages"]
     report.data["depth_views"] = names

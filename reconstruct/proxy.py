@@ -8,6 +8,14 @@ surface re-extracted by marching cubes from its signed distance on coarser grids
 target's triangle count) and decimated from there (on templeSparseRing's thin columns every direct
 decimation self-intersected); a level that no attempt makes closed is rejected with the reasons,
 never written.
+
+The levels are decimated from the surface made consistent with the masks (`consistent_with_masks`):
+the closed surface lies a pixel or two inside the object's silhouettes (the truncated distance
+follows MVS depth, which stops short of an edge), so a proxy decimated from it cut the outline of
+every renderer that draws its silhouette (templeSparseRing: its silhouettes held 91 % of the masks'
+pixels; perpixel's leave-one-out union PSNR 17.9 dB). Dilated by as much as it falls short and cut by
+the masks' visual hull, the outline is the masks' wherever a mask is tight, and the relief the
+surface's elsewhere.
 """
 from __future__ import annotations
 
@@ -17,14 +25,108 @@ from pathlib import Path
 import numpy as np
 
 from capture import CaptureError
-from capture.mesh import (Mesh, clipped_signed_distance, outward, read_mesh, surface_error, surface_samples,
-                          to_open3d)
+from capture.mesh import (Mesh, clipped_signed_distance, grid_nodes, outward, read_mesh, surface_error,
+                          surface_samples, to_open3d)
 
-from .closure import manifold_check
+from .closure import _largest_components, manifold_check
 
 _SAMPLES = 40_000
 _BUDGET_SEARCH_STEPS = 10
 _REMESH_RATIOS = (4, 2, 1)  # coarser surfaces tried, in triangles per target triangle, when decimation breaks it
+
+
+_HULL_CELLS = 256            # grid cells along the longest side of the dilated surface's box (temple: 0.6 px)
+_SHORTFALL_PERCENTILE = 75   # of the mask pixels outside the surface's silhouette: the dilation covers this
+                             # many of them (the rest: pieces of backdrop a mask kept, far from the object)
+_MAX_SHORTFALL = 0.05        # of the surface's bounding radius: a dilation no larger than this
+
+
+def mask_distances(view) -> np.ndarray:
+    """(H, W) float32 signed distance in pixels from each pixel centre to the mask's edge (negative
+    inside the mask; the edge lies halfway between a mask pixel and its background neighbour)."""
+    import cv2
+
+    mask = view.mask.astype(np.uint8)
+    inside = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
+    outside = cv2.distanceTransform(1 - mask, cv2.DIST_L2, 5)
+    return np.where(mask > 0, 0.5 - inside, outside - 0.5).astype(np.float32)
+
+
+def hull_distance(views, distances: list[np.ndarray], X: np.ndarray) -> np.ndarray:
+    """(N,) approximate signed distance (world units, positive outside) of points X (N, 3) to the
+    visual hull of the views' masks: the largest over views of the point's image distance to the mask
+    (`distances`, from mask_distances) times its depth over the focal length. A view does not cut what
+    it does not frame (outside its image or behind it: unknown, not free)."""
+    from capture.geometry import bilinear_taps, gather_bilinear
+
+    field = np.full(len(X), -np.inf)
+    for view, distance in zip(views, distances):
+        x = X @ view.pose.R.T + view.pose.t
+        z = x[:, 2]
+        ahead = z > 1e-9
+        K = view.camera.K
+        uv = np.stack([K[0, 0] * x[:, 0] / np.where(ahead, z, 1) + K[0, 2],
+                       K[1, 1] * x[:, 1] / np.where(ahead, z, 1) + K[1, 2]], -1)
+        taps = bilinear_taps(uv, view.camera.width, view.camera.height)
+        cut = ahead & taps.inside
+        d = gather_bilinear(distance, taps) * z / K[0, 0]
+        field = np.where(cut, np.maximum(field, d), field)
+    return field
+
+
+def silhouette_shortfall(surface: Mesh, views) -> float:
+    """World distance by which `surface`'s silhouettes fall short of the views' masks: each mask pixel
+    outside the silhouette at its distance (pixels) to it, times the surface centre's depth over the
+    focal length; the _SHORTFALL_PERCENTILE-th of them over every view (0 when none is short)."""
+    import cv2
+
+    from .masks import silhouette
+
+    centre = surface.vertices.mean(axis=0)
+    short = []
+    for view in views:
+        inside = silhouette(surface, view.camera, view.pose).astype(np.uint8)
+        outside_px = cv2.distanceTransform(1 - inside, cv2.DIST_L2, 5)[view.mask & (inside == 0)]
+        short.append(outside_px * (view.pose.R @ centre + view.pose.t)[2] / view.camera.K[0, 0])
+    short = np.concatenate(short) if short else np.zeros(0)
+    return float(np.percentile(short, _SHORTFALL_PERCENTILE)) if short.size else 0.0
+
+
+def consistent_with_masks(surface: Mesh, views, cells: int = _HULL_CELLS) -> tuple[Mesh, dict]:
+    """`surface` (closed) dilated by its silhouette_shortfall (at most _MAX_SHORTFALL of its radius)
+    and cut by the visual hull of the views' masks (views: camera, pose, mask): the zero level of
+    max(distance to the surface - dilation, hull_distance) by marching cubes on `cells` along the
+    longest side, its largest pieces kept.
+    Returns the mesh and the figures (dilation, silhouette IoU against the masks before and after);
+    the surface itself when fewer than two views have a mask."""
+    from skimage.measure import marching_cubes
+
+    from .masks import mask_iou, silhouette
+
+    views = [v for v in views if v.mask is not None and v.mask.any()]
+    if len(views) < 2:
+        return surface, {"skipped": f"{len(views)} view(s) with a mask: no hull to cut by"}
+    _, radius = surface.bounding_sphere()
+    dilation = min(silhouette_shortfall(surface, views), _MAX_SHORTFALL * radius)
+    lo, hi = surface.bounds
+    spacing = float((hi - lo).max() + 2 * dilation) / cells
+    lo, hi = lo - dilation - 3 * spacing, hi + dilation + 3 * spacing
+    shape = [int(np.ceil((hi[k] - lo[k]) / spacing)) + 1 for k in range(3)]
+    clip = dilation + 3 * spacing  # only the zero level is read
+    field = clipped_signed_distance(surface, lo, spacing, shape, clip) - dilation  # (Z, Y, X)
+    # the hull can only cut what the dilated surface holds (and the nodes next to its level, for the
+    # crossings' interpolation)
+    held = field < 2 * spacing
+    nodes = grid_nodes(lo, spacing, shape).astype(np.float64)[held.ravel()]
+    distances = [mask_distances(v) for v in views]
+    field[held] = np.maximum(field[held], hull_distance(views, distances, nodes))
+    field[[0, -1]] = field[:, [0, -1]] = field[:, :, [0, -1]] = clip  # closed: the box's faces are outside
+    verts, faces, _, _ = marching_cubes(field, 0.0, spacing=(spacing,) * 3, allow_degenerate=False)
+    mesh = _largest_components(Mesh(verts[:, ::-1] + lo, faces[:, ::-1].astype(np.int64)), 0.05)
+    iou = {name: [mask_iou(silhouette(m, v.camera, v.pose), v.mask) for v in views]
+           for name, m in (("surface", surface), ("consistent", mesh))}
+    return mesh, {"dilation": dilation / radius, "grid_spacing": spacing / radius,
+                  **{f"mask_iou_{k}": {"mean": float(np.mean(v)), "min": float(np.min(v))} for k, v in iou.items()}}
 
 
 def remeshed(closed: Mesh, triangles: int) -> Mesh:
@@ -133,18 +235,23 @@ def smallest_within(closed: Mesh, points: np.ndarray, error_budget: float) -> tu
 
 
 def proxy_stage(work, surface: str, faces: tuple[int, ...], error_budget: float | None = None) -> dict:
-    """Stage entry: closed LODs of work/`surface` into work/proxy/lod_<n>.ply (the folder emptied first:
-    levels of an earlier run with other targets must not linger); returns each level's figures, the
-    rejected levels and the decimations retried. No closed level at all is an error."""
+    """Stage entry: closed LODs of work/`surface`, made consistent with work's masks
+    (consistent_with_masks), into work/proxy/lod_<n>.ply (the folder emptied first: levels of an
+    earlier run with other targets must not linger); returns each level's figures, the silhouettes'
+    (the dilation, mask IoU before and after), the rejected levels and the decimations retried. No
+    closed level at all is an error."""
+    from capture import read_capture
+
     work = Path(work)
     folder = work / "proxy"
     shutil.rmtree(folder, ignore_errors=True)
-    lods, failures = proxy_lods(read_mesh(work / surface), faces, error_budget)
+    consistent, silhouettes = consistent_with_masks(read_mesh(work / surface), list(read_capture(work)))
+    lods, failures = proxy_lods(consistent, faces, error_budget)
     for name, (mesh, _) in lods.items():
         mesh.write_ply(folder / name)
     levels = {name: {"triangles": len(mesh.faces), **figures} for name, (mesh, figures) in lods.items()}
     rejected = {name: reasons for name, reasons in failures.items() if name not in lods}
     if not lods:
         raise CaptureError(f"{work / surface}: no proxy level stayed watertight: {rejected}")
-    return {"levels": levels, "rejected": rejected,
+    return {"levels": levels, "silhouettes": silhouettes, "rejected": rejected,
             "retried": {name: reasons for name, reasons in failures.items() if reasons and name in lods}}

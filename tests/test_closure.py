@@ -343,3 +343,29 @@ def test_snapping_moves_a_closed_surface_onto_the_depth_and_keeps_it_closed():
     far = [(c, p, d * 1.05) for c, p, d in views]  # 5 % behind: beyond the 2 % tolerance
     unmoved, figures = snap_to_depth(sphere, far, **limits)
     assert figures["vertices_seen"] == 0.0 and np.allclose(unmoved.vertices, sphere.vertices)
+
+
+def test_a_surface_short_of_the_masks_is_made_consistent_with_them_and_a_close_up_cuts_nothing_outside_its_frame():
+    """An ellipsoid's masks from the octa:1 views and a surface 3 % smaller: consistent_with_masks
+    dilates it by what its silhouettes lack and cuts it by the masks' hull, so its silhouettes match
+    the masks; a close-up view that frames half the object does not carve the half it does not see."""
+    from capture import View
+    from reconstruct.proxy import consistent_with_masks
+
+    base = icosphere(4)
+    truth = Mesh(base.vertices * [1.0, 0.6, 0.4], base.faces).with_normals()
+    surface = Mesh(truth.vertices * 0.97, truth.faces).with_normals()
+    camera = Camera.from_fov(128, 128, 40.0)
+    views = [View(f"v{i}", camera, pose, mask=silhouette(truth, camera, pose))
+             for i, pose in enumerate(layout_poses("octa:1", 4.0))]
+    close_up = Pose.look_at(np.array([0.5, -1.0, 0.0]), np.array([0.5, 0.0, 0.0]))  # a patch of its side
+    views.append(View("close", camera, close_up, mask=silhouette(truth, camera, close_up)))
+    assert views[-1].mask.mean() > 0.9 and views[-1].mask[:, 0].all()  # the object fills the frame, cut by it
+    consistent, figures = consistent_with_masks(surface, views, cells=96)
+    print(figures)
+    assert manifold_check(consistent)["watertight"]
+    assert 0.01 < figures["dilation"] < 0.05
+    assert figures["mask_iou_surface"]["mean"] < 0.95 and figures["mask_iou_consistent"]["mean"] > 0.97
+    far_side = surface_samples(truth, 2000)[0]
+    far_side = far_side[far_side[:, 0] < -0.5]  # the half the close-up does not frame
+    assert _inside(consistent, far_side * 0.95).mean() > 0.99  # were the unframed free, none would be
