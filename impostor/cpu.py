@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from capture import Camera, Pose
-from capture.geometry import BilinearTaps, PixelRays, bilinear_taps, gather_bilinear
+from capture.geometry import BilinearTaps, PixelRays, bilinear_taps, gather_bilinear, project_points
 
 from .bundle import Bundle
 from .frame import source_mesh
@@ -183,9 +183,20 @@ def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weigh
                                     blend > 0)
     best = np.argmax(W, axis=1)
     rows = np.arange(len(P))
-    Pbest, uv, covered = points[best, rows], uvs[best, rows], found[best, rows]
     dirs = rays.dirs[hit]
-    for j, ref in enumerate(refs):
+    slid = options.selection == "slid"
+    if slid:  # every candidate slid onto its surface on the pixel's ray; the closest to the pixel wins
+        error = np.full(found.shape, np.inf)
+        for j, ref in enumerate(refs):
+            sel = found[j]
+            points[j][sel], uvs[j][sel] = slide(ref, rays.origin, dirs[sel], pose, points[j][sel], uvs[j][sel],
+                                                options.perpixel_iterations, options.early_out)
+            error[j][sel] = np.linalg.norm(project_points(camera, pose, points[j][sel])[0] - pix[sel], axis=1)
+        best = np.where(found.any(axis=0), np.argmin(error, axis=0), best)
+        W = np.zeros_like(W)
+        W[rows, best] = 1.0
+    Pbest, uv, covered = points[best, rows], uvs[best, rows], found[best, rows]
+    for j, ref in enumerate([] if slid else refs):
         sel = np.flatnonzero(covered & (best == j))
         Pbest[sel], uv[sel] = slide(ref, rays.origin, dirs[sel], pose, Pbest[sel], uv[sel], options.perpixel_iterations,
                                     options.early_out)
@@ -199,8 +210,9 @@ def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weigh
         color *= W[np.arange(len(P)), best][:, None]
         for j, ref in enumerate(refs):
             Pj, q = points[j].copy(), uvs[j].copy()
-            Pj[found[j]], q[found[j]] = slide(ref, rays.origin, dirs[found[j]], pose, Pj[found[j]], q[found[j]],
-                                               options.perpixel_iterations, options.early_out)
+            if not slid:
+                Pj[found[j]], q[found[j]] = slide(ref, rays.origin, dirs[found[j]], pose, Pj[found[j]], q[found[j]],
+                                                   options.perpixel_iterations, options.early_out)
             agrees = found[j] & (np.abs((Pj @ pose.R.T + pose.t)[:, 2] - z) < blend) & (best != j)
             W[~agrees & (best != j), j] = 0
             color[agrees] += W[agrees, j, None] * ref.attributes(ref.taps(q[agrees]), options.bicubic)
@@ -247,7 +259,8 @@ def facing_away(C_ref, P, n):
 def closest(P, pix, refs, camera, pose, options, normals, blending):
     """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P, among
     those not facing away (options.skip_facing_away: the proxy face's `normals` (N, 3) decide). With
-    options.early_out and no `blending`, the first candidate within EARLY_OUT_PIXELS of the ideal wins.
+    options.early_out, no `blending` and a selection other than 'slid', the first candidate within
+    EARLY_OUT_PIXELS of the ideal wins.
     Returns one-hot weights (N, K), and every candidate's P_i (K, N, 3), its pixel (K, N, 2) and
     whether it was looked up with valid depth (K, N) (the candidates after an early out's are not used)."""
     dist, points, uvs = [], [], []
@@ -270,7 +283,7 @@ def closest(P, pix, refs, camera, pose, options, normals, blending):
         uvs.append(uv)
     D = np.stack(dist, 1)
     best = np.argmin(D, axis=1)
-    if options.early_out and not blending:  # the shader returns at the first such candidate
+    if options.early_out and not blending and options.selection != "slid":  # as the shader returns
         scale = 1.0 if options.selection == "screen" else (P @ pose.R.T + pose.t)[:, 2:] / camera.K[0, 0]
         near = D < EARLY_OUT_PIXELS * scale
         best = np.where(near.any(axis=1), np.argmax(near, axis=1), best)

@@ -226,7 +226,8 @@ class GLRenderer:
                     _set(prog, "u_ulr", uses_ulr(self.bundle, options))
                     _set(prog, "u_visibility_eps", options.visibility_eps * radius)
                 else:
-                    _set(prog, "u_screen_selection", options.selection == "screen")
+                    _set(prog, "u_screen_selection", options.selection != "3d")
+                    _set(prog, "u_slid_selection", options.selection == "slid")
                     _set(prog, "u_iterations", options.perpixel_iterations)
                     _set(prog, "u_blend", options.perpixel_blend * radius)
                     _set(prog, "u_early_out", options.early_out)

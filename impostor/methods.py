@@ -22,12 +22,15 @@ FACING_AWAY_COS = -0.5
 EARLY_OUT_PIXELS = 0.05
 # What RenderOptions left None takes: reconstructed reference depth disagrees between views by a pixel
 # or two, exact depth does not (measured on the 66-view torus and templeSparseRing leave-one-out, README)
-RECONSTRUCTION_DEFAULTS = {"perpixel_blend": 0.02, "visibility_eps": 0.02, "refine_candidates": 3,
-                           "refine_fallback": True}
-EXACT_DEPTH_DEFAULTS = {"perpixel_blend": 0.0, "visibility_eps": 0.01, "refine_candidates": 4,
+RECONSTRUCTION_DEFAULTS = {"selection": "slid", "perpixel_blend": 0.02, "visibility_eps": 0.02,
+                           "refine_candidates": 3, "refine_fallback": True}
+EXACT_DEPTH_DEFAULTS = {"selection": "screen", "perpixel_blend": 0.0, "visibility_eps": 0.01, "refine_candidates": 4,
                         "refine_fallback": False}
 # the options photoimpostor.tune may measure per bundle (tuned.json), and their types
 TUNABLE = {**{k: type(v) for k, v in RECONSTRUCTION_DEFAULTS.items()}, "proxy_faces": int}
+
+
+SELECTIONS = ("screen", "3d", "slid")
 
 
 @dataclass(frozen=True)
@@ -39,7 +42,13 @@ class RenderOptions:
     candidates: K reference views considered per frame (vdtm barycentric uses 3).
     vdtm_weights: 'auto' (barycentric on an octahedral view sphere, else angle/ULR), 'barycentric', 'ulr'.
     selection: perpixel's closest-point rule: 'screen' (distance of P_i's projection to the pixel, in
-      the rendered image plane; §4.2.4.3 compares in 2D for precision) or '3d' (|P - P_i|).
+      the rendered image plane; §4.2.4.3 compares in 2D for precision), '3d' (|P - P_i|) or, beyond the
+      thesis, 'slid' (every candidate's P_i slid along the pixel's ray first, perpixel_iterations times,
+      then compared in the image plane: the thesis's rule judges by the proxy point, which a proxy
+      dilated to the masks' outline holds off the surface; leave-one-out of 4, interior / union PSNR:
+      templeSparseRing 26.48 / 21.37 -> 26.69 / 21.44 dB, dinoSparseRing 25.20 / 20.76 -> 25.83 / 20.97).
+      Default: 'slid' for reconstructions, where blending slides every candidate anyway, 'screen' for
+      exact depth.
     perpixel_iterations: beyond the thesis, slide P along the view ray to the chosen P_i's depth and
       look it up again in the chosen view, this many times (0 = the thesis's rule as is).
     perpixel_blend: beyond the thesis, blend by ULR weight every candidate whose surface on the pixel's
@@ -64,7 +73,7 @@ class RenderOptions:
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
       Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR
       on the bench torus).
-    Options left None (proxy_faces, perpixel_blend, visibility_eps, refine_candidates, refine_fallback)
+    Options left None (proxy_faces, selection, perpixel_blend, visibility_eps, refine_candidates, refine_fallback)
     take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
     reconstruction, EXACT_DEPTH_DEFAULTS otherwise (proxy_faces: the largest LOD;
     impostor.render.resolved).
@@ -83,7 +92,7 @@ class RenderOptions:
     proxy_faces: int | None = None
     candidates: int = 3
     vdtm_weights: str = "auto"
-    selection: str = "screen"
+    selection: str | None = None
     perpixel_iterations: int = 2
     perpixel_blend: float | None = None
     early_out: bool = True
@@ -109,8 +118,8 @@ class RenderOptions:
             raise ValueError(f"refine_candidates must be in 1..{MAX_CANDIDATES}, got {self.refine_candidates}")
         if self.vdtm_weights not in ("auto", "barycentric", "ulr"):
             raise ValueError(f"vdtm_weights must be auto, barycentric or ulr, got {self.vdtm_weights!r}")
-        if self.selection not in ("3d", "screen"):
-            raise ValueError(f"selection must be '3d' or 'screen', got {self.selection!r}")
+        if self.selection is not None and self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
         if self.light is not None and not np.linalg.norm(self.light) > 0:
             raise ValueError(f"light direction {self.light} has no length")
         if not 1 <= self.supersample <= 4:

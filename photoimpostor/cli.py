@@ -172,7 +172,7 @@ def add_render(p: argparse.ArgumentParser) -> None:
     Render BUNDLE at every camera of a COLMAP text model; writes a capture folder (images/,
     depth/, masks/, sparse/) named after the model's images.
     """
-    from impostor.methods import METHODS, RenderOptions
+    from impostor.methods import METHODS, SELECTIONS, RenderOptions
 
     defaults = RenderOptions()
     p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
@@ -189,8 +189,8 @@ def add_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--proxy-faces", type=int, help="proxy LOD to use (default: the largest)")
     p.add_argument("--candidates", type=int, default=defaults.candidates,
                    help="K reference views per frame (default: %(default)s)")
-    p.add_argument("--selection", choices=("screen", "3d"), default=defaults.selection,
-                   help="perpixel closest-point rule (default: %(default)s)")
+    p.add_argument("--selection", choices=SELECTIONS, default=defaults.selection,
+                   help="perpixel closest-point rule (default: slid for reconstructions, screen for exact depth)")
     p.add_argument("--vdtm-weights", choices=("auto", "barycentric", "ulr"), default=defaults.vdtm_weights,
                    help="vdtm blending weights (default: %(default)s: barycentric on a view sphere, else ulr)")
     p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")

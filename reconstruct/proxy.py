@@ -121,8 +121,12 @@ def consistent_with_masks(surface: Mesh, views, cells: int = _HULL_CELLS) -> tup
     distances = [mask_distances(v) for v in views]
     field[held] = np.maximum(field[held], hull_distance(views, distances, nodes))
     field[[0, -1]] = field[:, [0, -1]] = field[:, :, [0, -1]] = clip  # closed: the box's faces are outside
-    verts, faces, _, _ = marching_cubes(field, 0.0, spacing=(spacing,) * 3, allow_degenerate=False)
+    # degenerate triangles kept: dropping those the max() of two fields makes at its crease opens holes
+    verts, faces, _, _ = marching_cubes(field, 0.0, spacing=(spacing,) * 3)
     mesh = _largest_components(Mesh(verts[:, ::-1] + lo, faces[:, ::-1].astype(np.int64)), 0.05)
+    check = manifold_check(mesh)
+    if not check["watertight"]:  # decimating it could give no closed level: the surface as it is
+        return surface, {"skipped": f"the surface cut by the masks' hull is not closed ({_broken(check)})"}
     iou = {name: [mask_iou(silhouette(m, v.camera, v.pose), v.mask) for v in views]
            for name, m in (("surface", surface), ("consistent", mesh))}
     return mesh, {"dilation": dilation / radius, "grid_spacing": spacing / radius,

@@ -145,12 +145,13 @@ def test_a_view_subset_is_unstructured(work):
     assert ids[0] == 0 and w[0] == pytest.approx(1.0)  # at a reference camera, that view takes all the weight
 
 
-# the option grid both backends must agree over: K 3-8, bilinear / Catmull-Rom, selection screen / 3d,
+# the option grid both backends must agree over: K 3-8, bilinear / Catmull-Rom, selection screen / 3d / slid,
 # frame or per-pixel weights, blending, supersampling (lit / unlit: tests/test_lighting.py)
 PARITY_GRID = [("mesh", {}),
                ("vdtm", {}), ("vdtm", {"vdtm_weights": "ulr"}), ("vdtm", {"candidates": 5}),
                ("vdtm", {"candidates": 8, "bicubic": False}),
                ("perpixel", {}), ("perpixel", {"perpixel_blend": 0.02}), ("perpixel", {"selection": "3d"}),
+               ("perpixel", {"selection": "slid"}), ("perpixel", {"selection": "slid", "perpixel_blend": 0.02}),
                ("perpixel", {"candidates": 6, "bicubic": False}), ("perpixel", {"candidates": 8, "perpixel_blend": 0.02}),
                ("perpixel", {"supersample": 2}), ("perpixel", {"early_out": False, "skip_facing_away": False}),
                ("perpixel", {"perpixel_blend": 0.02, "early_out": False}),
@@ -248,6 +249,25 @@ def test_one_perpixel_iteration_corrects_depth(bundle, truth):
           f"depth {thesis['depth_median_rel_error']:.2e} -> {iterated['depth_median_rel_error']:.2e}")
     assert iterated["depth_median_rel_error"] < 0.7 * thesis["depth_median_rel_error"]
     assert iterated["psnr_interior"] > thesis["psnr_interior"]
+
+
+def test_on_a_proxy_off_the_surface_the_candidates_slid_onto_the_ray_choose_better(bundle, truth):
+    """The 1500-face proxy pushed 4 % of the radius out along its normals (as a proxy dilated to the
+    masks' outline is): the thesis's rule judges each candidate by the proxy point, off the surface;
+    sliding every candidate first and judging where it lands does better."""
+    from dataclasses import replace
+
+    from capture.mesh import Mesh
+
+    def pushed(proxy):
+        m = proxy.mesh
+        return replace(proxy, mesh=Mesh(m.vertices + 0.04 * bundle.radius * m.vertex_normals(), m.faces).with_normals())
+
+    fat = replace(bundle, proxies=[pushed(p) for p in bundle.proxies])
+    screen = _mean(fat, truth, "perpixel", proxy_faces=1500, selection="screen")
+    slid = _mean(fat, truth, "perpixel", proxy_faces=1500, selection="slid")
+    print(f"proxy 4 % out: screen {screen['psnr_interior']:.2f} dB, slid {slid['psnr_interior']:.2f} dB")
+    assert slid["psnr_interior"] > screen["psnr_interior"] + 0.5
 
 
 def test_perpixel_early_outs_change_the_result_by_less_than_their_tolerance(bundle, truth):

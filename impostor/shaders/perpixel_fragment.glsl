@@ -1,5 +1,6 @@
 // Per-pixel viewpoint interpolation (§4.3): the reference point P_i closest to the proxy point P.
 uniform bool u_screen_selection;  // compare in the rendered image plane (§4.2.4.3) instead of 3D
+uniform bool u_slid_selection;    // beyond the thesis: compare every candidate's point after its slides
 uniform int u_iterations;         // beyond the thesis: slide P to the chosen P_i's depth, look again
 uniform float u_blend;            // beyond the thesis: blend the candidates whose surface on this ray lies
                                   // within this (world units) of the chosen one's; 0 = the chosen alone
@@ -7,6 +8,12 @@ uniform bool u_early_out;         // stop looking once a lookup cannot move the 
 uniform bool u_skip_facing_away;  // candidates that see the proxy face from behind are not looked up
 in vec3 v_world;
 in float v_z;
+
+// Distance in the rendered image from X's projection to this pixel.
+float pixel_distance(vec3 X) {
+    vec3 x = u_R * X + u_t;
+    return length(vec2(u_K.x * x.x / x.z + u_K.z, u_K.y * x.y / x.z + u_K.w) - gl_FragCoord.xy);
+}
 
 // A candidate's view of the proxy face (normal n, any length, facing the viewer) is from behind it.
 bool facing_away(int i, vec3 P, vec3 n) {
@@ -16,7 +23,8 @@ bool facing_away(int i, vec3 P, vec3 n) {
 
 // The candidate whose back-projected point is closest to P; every candidate's point and pixel are
 // kept (found[i] false where its depth is invalid or the candidate is skipped) for the blend. With
-// u_early_out and no blend, the first candidate within EARLY_OUT_PIXELS of the ideal ends the search.
+// u_early_out, no blend and no slid selection, the first candidate within EARLY_OUT_PIXELS of the ideal
+// ends the search.
 int closest(vec3 P, vec3 n, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CANDIDATES], out bool found[MAX_CANDIDATES]) {
     float best_e = 1e30;
     int best = -1;
@@ -33,14 +41,13 @@ int closest(vec3 P, vec3 n, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CA
         uvs[i] = q.xy;
         float e;
         if (u_screen_selection) {
-            vec3 x = u_R * Pi + u_t;
-            e = length(vec2(u_K.x * x.x / x.z + u_K.z, u_K.y * x.y / x.z + u_K.w) - gl_FragCoord.xy);
+            e = pixel_distance(Pi);
         } else {
             e = length(Pi - P);
         }
         if (e < best_e) { best_e = e; best = i; }
         // no candidate can do better than this one by more than EARLY_OUT_PIXELS
-        if (u_early_out && u_blend == 0.0 && e < early_out_e) return i;
+        if (u_early_out && u_blend == 0.0 && !u_slid_selection && e < early_out_e) return i;
     }
     return best;
 }
@@ -66,10 +73,20 @@ void main() {
     n *= sign(dot(n, u_camera_center - v_world));
     int best = closest(v_world, n, points, uvs, found);
     if (best < 0) { write_empty(); return; }
+    vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
+    if (u_slid_selection) {  // every candidate slid onto its surface on this ray; the closest to the pixel
+        float best_e = 1e30;
+        for (int i = 0; i < u_count; ++i) {
+            if (!found[i]) continue;
+            slide(i, dir, points[i], uvs[i]);
+            float e = pixel_distance(points[i]);
+            if (e < best_e) { best_e = e; best = i; }
+        }
+    } else {
+        slide(best, dir, points[best], uvs[best]);
+    }
     vec3 point = points[best];
     vec2 uv = uvs[best];
-    vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
-    slide(best, dir, point, uv);
     float w[MAX_CANDIDATES];
     for (int i = 0; i < u_count; ++i) w[i] = i == best ? 1.0 : 0.0;
     Taps t = ref_taps(uv);  // color and normal once, where the lookups ended
@@ -85,7 +102,7 @@ void main() {
             if (!found[i]) { w[i] = 0.0; continue; }
             vec3 Pi = points[i];
             vec2 uvi = uvs[i];
-            slide(i, dir, Pi, uvi);
+            if (!u_slid_selection) slide(i, dir, Pi, uvi);
             if (abs(virtual_z(Pi) - z) >= u_blend) { w[i] = 0.0; continue; }
             Taps ti = ref_taps(uvi);
             color += w[i] * ref_color(i, ti);
