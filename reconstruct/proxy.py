@@ -57,20 +57,14 @@ def hull_distance(views, distances: list[np.ndarray], X: np.ndarray) -> np.ndarr
     visual hull of the views' masks: the largest over views of the point's image distance to the mask
     (`distances`, from mask_distances) times its depth over the focal length. A view does not cut what
     it does not frame (outside its image or behind it: unknown, not free)."""
-    from capture.geometry import bilinear_taps, gather_bilinear
+    from capture.geometry import bilinear_taps, gather_bilinear, project_points
 
     field = np.full(len(X), -np.inf)
     for view, distance in zip(views, distances):
-        x = X @ view.pose.R.T + view.pose.t
-        z = x[:, 2]
-        ahead = z > 1e-9
-        K = view.camera.K
-        uv = np.stack([K[0, 0] * x[:, 0] / np.where(ahead, z, 1) + K[0, 2],
-                       K[1, 1] * x[:, 1] / np.where(ahead, z, 1) + K[1, 2]], -1)
+        uv, z = project_points(view.camera, view.pose, X)  # behind the camera: NaN, never inside
         taps = bilinear_taps(uv, view.camera.width, view.camera.height)
-        cut = ahead & taps.inside
-        d = gather_bilinear(distance, taps) * z / K[0, 0]
-        field = np.where(cut, np.maximum(field, d), field)
+        d = gather_bilinear(distance, taps) * z / view.camera.K[0, 0]
+        field = np.where(taps.inside, np.maximum(field, d), field)
     return field
 
 
