@@ -68,18 +68,17 @@ def hull_distance(views, distances: list[np.ndarray], X: np.ndarray) -> np.ndarr
     return field
 
 
-def silhouette_shortfall(surface: Mesh, views) -> float:
-    """World distance by which `surface`'s silhouettes fall short of the views' masks: each mask pixel
-    outside the silhouette at its distance (pixels) to it, times the surface centre's depth over the
-    focal length; the _SHORTFALL_PERCENTILE-th of them over every view (0 when none is short)."""
+def silhouette_shortfall(surface: Mesh, views, silhouettes: list[np.ndarray]) -> float:
+    """World distance by which `surface`'s `silhouettes` (one per view) fall short of the views' masks:
+    each mask pixel outside the silhouette at its distance (pixels) to it, times the surface centre's
+    depth over the focal length; the _SHORTFALL_PERCENTILE-th of them over every view (0 when none is
+    short)."""
     import cv2
-
-    from .masks import silhouette
 
     centre = surface.vertices.mean(axis=0)
     short = []
-    for view in views:
-        inside = silhouette(surface, view.camera, view.pose).astype(np.uint8)
+    for view, inside in zip(views, silhouettes):
+        inside = inside.astype(np.uint8)
         outside_px = cv2.distanceTransform(1 - inside, cv2.DIST_L2, 5)[view.mask & (inside == 0)]
         short.append(outside_px * (view.pose.R @ centre + view.pose.t)[2] / view.camera.K[0, 0])
     short = np.concatenate(short) if short else np.zeros(0)
@@ -101,7 +100,8 @@ def consistent_with_masks(surface: Mesh, views, cells: int = _HULL_CELLS) -> tup
     if len(views) < 2:
         return surface, {"skipped": f"{len(views)} view(s) with a mask: no hull to cut by"}
     _, radius = surface.bounding_sphere()
-    dilation = min(silhouette_shortfall(surface, views), _MAX_SHORTFALL * radius)
+    outlines = [silhouette(surface, v.camera, v.pose) for v in views]
+    dilation = min(silhouette_shortfall(surface, views, outlines), _MAX_SHORTFALL * radius)
     lo, hi = surface.bounds
     spacing = float((hi - lo).max() + 2 * dilation) / cells
     lo, hi = lo - dilation - 3 * spacing, hi + dilation + 3 * spacing
@@ -121,8 +121,8 @@ def consistent_with_masks(surface: Mesh, views, cells: int = _HULL_CELLS) -> tup
     check = manifold_check(mesh)
     if not check["watertight"]:  # decimating it could give no closed level: the surface as it is
         return surface, {"skipped": f"the surface cut by the masks' hull is not closed ({_broken(check)})"}
-    iou = {name: [mask_iou(silhouette(m, v.camera, v.pose), v.mask) for v in views]
-           for name, m in (("surface", surface), ("consistent", mesh))}
+    iou = {"surface": [mask_iou(s, v.mask) for s, v in zip(outlines, views)],
+           "consistent": [mask_iou(silhouette(mesh, v.camera, v.pose), v.mask) for v in views]}
     return mesh, {"dilation": dilation / radius, "grid_spacing": spacing / radius,
                   **{f"mask_iou_{k}": {"mean": float(np.mean(v)), "min": float(np.min(v))} for k, v in iou.items()}}
 
