@@ -5,7 +5,8 @@ Reference views: all, or a greedy surface-coverage choice (the thesis's manual c
 §4.3.2, automated); from photographs, their colours equalized by per-view gains fitted where they
 overlap. Proxies: the reconstruction's closed LODs, or Open3D quadric decimations of a synthetic
 source, each with its measured distance to the source surface, plus a conservative shell per LOD
-for the `refine` renderer.
+for the `refine` renderer. Optionally the textured-mesh baseline (impostor.texmesh) from every photo
+the bake was given, beside the manifest.
 """
 from __future__ import annotations
 
@@ -18,13 +19,14 @@ import numpy as np
 from tqdm import tqdm
 
 from capture import CaptureError, read_capture
-from capture.files import write_bytes
+from capture.files import write_bytes, write_json
 from capture.geometry import sample_bilinear
 from capture.coverage import choose_views
 from capture.mesh import (Mesh, clipped_signed_distance, outward, read_mesh, simplify_lods, surface_error,
                           surface_samples)
 
-from .bundle import SOURCE_MESH, Bundle, Proxy, ReferenceView, Shell, band_clip, read_bundle, write_bundle
+from .bundle import SOURCE_MESH, TEXMESH, Bundle, Proxy, ReferenceView, Shell, band_clip, read_bundle, write_bundle
+from .texmesh import TexmeshOptions, make_texmesh, write_texmesh
 
 DEFAULT_PROXY_FACES = (500, 2000, 8000)
 _SURFACE_SAMPLES = 40_000
@@ -235,7 +237,8 @@ def _given_proxies(source: Path) -> list[Mesh]:
 
 def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,
          coverage: float | None = None, exclude: tuple[str, ...] = (), proxies: list[Mesh] | None = None,
-         keep_source_mesh: bool = True, progress: bool = True) -> Bundle:
+         keep_source_mesh: bool = True, texmesh: TexmeshOptions | None = None,
+         texmesh_exclude: tuple[str, ...] | None = None, progress: bool = True) -> Bundle:
     """Bake `source` into the bundle folder `out`.
 
     `source` is a synthetic capture (images/, sparse/, depth/, normals/, gt/mesh.ply) or a
@@ -244,6 +247,10 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     decimating). Views named in `exclude` are left out (leave-one-out evaluation); `proxies`, when
     given, replace the source's LODs (to compare proxy constructions). The source mesh is copied in
     for the `mesh` baseline unless `keep_source_mesh` is off (the impostor itself never reads it).
+    With `texmesh`, the textured-mesh baseline is made from every view not in `texmesh_exclude`
+    (default: `exclude`; of any image size, levelled by exposure gains of their own) and written beside
+    the manifest (bundle.TEXMESH); without, a textured mesh an earlier bake left there is kept (tuning
+    bakes again with fewer references: the baseline keeps every photo).
     """
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
@@ -266,6 +273,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     unknown = sorted(set(exclude) - {v.name for v in all_views})
     if unknown:
         raise ValueError(f"exclude: not reference views of {source}: {', '.join(unknown)}")
+    photos = [v for v in all_views if v.name not in set(exclude if texmesh_exclude is None else texmesh_exclude)]
     all_views = [v for v in all_views if v.name not in set(exclude)]
     if not all_views:
         raise ValueError(f"exclude: leaves no reference view of {source}")
@@ -282,8 +290,15 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     timings = {}
 
     t = time.perf_counter()
+    lit_photos = info["shading"].get("source") == "photographs"  # they differ in exposure and white balance
+    if texmesh is not None:
+        photos = [replace(v) for v in photos]  # their own gains: references get theirs in place below
+        if lit_photos:
+            photo_vis = visibility_matrix(photos, points, normals, _VISIBILITY_TOLERANCE * radius)
+            for view, gain in zip(photos, exposure_gains(photos, points, photo_vis)):
+                view.color = np.clip(view.color[..., :3] * gain + 0.5, 0, 255).astype(np.uint8)
     vis = visibility_matrix(all_views, points, normals, _VISIBILITY_TOLERANCE * radius)
-    if info["shading"].get("source") == "photographs":  # photos differ in exposure and white balance
+    if lit_photos:
         gains = exposure_gains(all_views, points, vis)
         for view, gain in zip(all_views, gains):
             view.color = np.clip(view.color[..., :3] * gain + 0.5, 0, 255).astype(np.uint8)
@@ -306,6 +321,13 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     timings["proxies"] = time.perf_counter() - t
 
     out = Path(out)
+    if texmesh is not None:
+        t = time.perf_counter()
+        entry = write_texmesh(make_texmesh(dense, photos, radius, texmesh), out)
+        write_json(out / TEXMESH, {**entry, "mode": texmesh.mode, "budget_faces": texmesh.faces,
+                                   "photos": [v.name for v in photos], "source": str(source.resolve()),
+                                   "seconds": round(time.perf_counter() - t, 3)})
+        timings["texmesh"] = time.perf_counter() - t
     if keep_source_mesh:  # inside the bundle: it moves with it, and names nothing outside
         write_bytes(out / SOURCE_MESH, mesh_path.read_bytes())
     bundle = Bundle([all_views[i] for i in chosen], proxies, level, center, radius, {

@@ -12,6 +12,8 @@ Layout (format version 2; the encodings are in impostor.encoding):
                                 range, its z slices stacked as rows ([z * y, x]): where the surface
                                 band ends below the shell
   source_mesh.ply               the surface baked from (the `mesh` baseline), when kept
+  texmesh.json, texmesh/        the textured-mesh baseline (impostor.texmesh: OBJ + MTL + PNG), when
+                                made; beside the manifest, not in it, like tuned.json
 Loading validates every file and field and fails with a message naming it.
 """
 from __future__ import annotations
@@ -34,6 +36,7 @@ FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 TUNED = "tuned.json"
 SOURCE_MESH = "source_mesh.ply"  # the surface the bundle was baked from (the `mesh` baseline), in the bundle
+TEXMESH = "texmesh.json"         # the textured-mesh baseline's entry (impostor.texmesh), when one was made
 
 
 @dataclass
@@ -138,6 +141,13 @@ class Bundle:
             raise CaptureError("a bundle not read from a folder has no source mesh file")
         return contained(self.root, p, f"{self.root / MANIFEST}: provenance.source_mesh (re-bake a bundle older "
                                        "than the copy of its source mesh inside it)")
+
+
+    def texmesh_entry(self) -> dict | None:
+        """The textured-mesh baseline's entry (TEXMESH), None when the bundle has none."""
+        if self.root is None or not (self.root / TEXMESH).is_file():
+            return None
+        return read_json(self.root / TEXMESH)
 
 
 def relightable(provenance: dict) -> bool:

@@ -1,6 +1,6 @@
 """CPU reference backend (numpy, float64): the same per-pixel math as the GL shaders, the twin of
 impostor/gl.py function by function (render_<method>(bundle, camera, pose, ids, weights, options),
-render_mesh(bundle, camera, pose, options)); helpers are named after their shader twins
+render_mesh / render_texmesh(bundle, camera, pose, options)); helpers are named after their shader twins
 (view_angle and fallback_view in shaders/references.glsl, closest and slide in perpixel_fragment.glsl,
 field_distance, in_band and occupied in refine_fragment.glsl).
 
@@ -16,7 +16,7 @@ from capture import Camera, Pose
 from capture.geometry import BilinearTaps, PixelRays, bilinear_taps, gather_bilinear, project_points
 
 from .bundle import Bundle
-from .frame import source_mesh
+from .frame import source_mesh, texmesh
 from .lighting import mesh_shading
 from .methods import (EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, RenderOptions, RenderResult, cubic_support,
                       march_step, ulr_weights)
@@ -472,4 +472,22 @@ def render_mesh(bundle: Bundle, camera: Camera, pose: Pose, options: RenderOptio
     n = np.einsum("nk,nkc->nc", b, mesh.normals[f])
     covered = np.ones(hit.sum(), dtype=bool)
     _store(out, hit, covered, np.hstack([c, n]), t[hit], np.ones((hit.sum(), 1)), [-1])
+    return out
+
+
+def render_texmesh(bundle: Bundle, camera: Camera, pose: Pose, options: RenderOptions) -> RenderResult:
+    """The textured mesh, ray cast; its texture read bilinearly with clamped edges (GL_LINEAR,
+    CLAMP_TO_EDGE, no mipmaps: texmesh_fragment.glsl)."""
+    tm = texmesh(bundle)
+    mesh = tm.__dict__.setdefault("_mesh", tm.mesh)  # one ray-casting scene per textured mesh
+    out = _empty(camera, 1, [-1])
+    rays = PixelRays(camera, pose)
+    t, prim, buv = rays.cast(mesh)
+    hit = np.isfinite(t)
+    b = np.stack([1 - buv[hit].sum(1), buv[hit, 0], buv[hit, 1]], 1)
+    size = np.array([tm.texture.shape[1], tm.texture.shape[0]])
+    texel = np.clip(np.einsum("nk,nkc->nc", b, tm.uvs[prim[hit]]) * size, 0.5, size - 0.5)
+    c = gather_bilinear(tm.texture.astype(np.float64) / 255, bilinear_taps(texel, *size))
+    n = np.einsum("nk,nkc->nc", b, tm.normals[tm.faces[prim[hit]]])
+    _store(out, hit, np.ones(hit.sum(), dtype=bool), np.hstack([c, n]), t[hit], np.ones((hit.sum(), 1)), [-1])
     return out

@@ -13,7 +13,8 @@ import numpy as np
 from capture import Pose
 from capture.mesh import Mesh, read_mesh
 
-from .bundle import Bundle
+from .bundle import TEXMESH, Bundle
+from .texmesh import TexturedMesh, read_texmesh
 
 
 def shifted(pose: Pose, offset: np.ndarray) -> Pose:
@@ -54,3 +55,16 @@ def source_mesh(bundle: Bundle) -> Mesh:
             raise ValueError("this bundle records no source mesh; the 'mesh' baseline needs one")
         cache["mesh"] = _translated(read_mesh(path), -bundle.__dict__.get("_frame_offset", np.zeros(3)))
     return cache["mesh"]
+
+
+def texmesh(bundle: Bundle) -> TexturedMesh:
+    """The textured-mesh baseline (impostor.texmesh), in the bundle's frame, read once."""
+    cache = bundle.__dict__.setdefault("_source_mesh", {})
+    if "texmesh" not in cache:
+        entry = bundle.texmesh_entry()
+        if entry is None:
+            raise ValueError("this bundle has no textured mesh; the 'texmesh' baseline needs one "
+                             "(bake --texmesh, or a bundle `run` made)")
+        tm = read_texmesh(bundle.root, entry, str(bundle.root / TEXMESH))
+        cache["texmesh"] = replace(tm, vertices=tm.vertices - bundle.__dict__.get("_frame_offset", np.zeros(3)))
+    return cache["texmesh"]

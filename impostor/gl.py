@@ -1,6 +1,7 @@
 """GL backend: the renderers as moderngl shaders on float32 render targets (headless EGL), the twin of
 impostor/cpu.py function by function: render_<method>(bundle, camera, pose, ids, weights, options),
-render_mesh(bundle, camera, pose, options), in the bundle's centred frame (impostor.frame).
+render_mesh / render_texmesh(bundle, camera, pose, options), in the bundle's centred frame
+(impostor.frame).
 
 Everything per bundle (reference texture arrays, proxy buffers, programs) is uploaded once;
 a frame only sets the candidate views' uniforms and draws.
@@ -16,9 +17,9 @@ from capture import Camera, Pose, gl_projection
 from capture import gl as glcontext
 
 from .bundle import Bundle
-from .frame import source_mesh
+from .frame import source_mesh, texmesh
 from .lighting import mesh_shading
-from .methods import MAX_CANDIDATES, RenderOptions, RenderResult, cubic_support, glsl_defines, march_step
+from .methods import BASELINES, MAX_CANDIDATES, RenderOptions, RenderResult, cubic_support, glsl_defines, march_step
 from .views import uses_ulr
 
 _CLIP_MARGIN = 1.05
@@ -128,9 +129,27 @@ class GLRenderer:
                 _set(prog, "u_ambient", shading[1])
         return self._cache["mesh"]
 
+    def _texmesh_vao(self):
+        """The textured mesh as unindexed triangles (a uv per face corner: charts meet at seams)."""
+        if "texmesh" not in self._cache:
+            tm = texmesh(self.bundle)
+            prog = self.programs["texmesh"] = self.ctx.program(
+                vertex_shader=_src("texmesh_vertex"),
+                fragment_shader="#version 330\n" + _src("outputs") + _src("texmesh_fragment"))
+            corners = np.hstack([tm.vertices[tm.faces].reshape(-1, 3), tm.normals[tm.faces].reshape(-1, 3),
+                                 tm.uvs.reshape(-1, 2)])
+            vbo = self.ctx.buffer(corners.astype("f4").tobytes())
+            size = tm.texture.shape[1], tm.texture.shape[0]
+            texture = self.ctx.texture(size, 3, np.ascontiguousarray(tm.texture).tobytes(), alignment=1)
+            texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            texture.repeat_x = texture.repeat_y = False  # clamped to the edge, as the CPU twin reads it
+            self._cache["texmesh"] = (self.ctx.vertex_array(prog, [(vbo, "3f 3f 2f", "in_position", "in_normal",
+                                                                     "in_uv")]), texture)
+        return self._cache["texmesh"]
+
     def resident_bytes(self) -> int:
         """GPU memory the bundle holds now: reference textures, proxy buffers, and the fields and
-        normal maps once a frame has needed them; render targets and the `mesh` baseline left out."""
+        normal maps once a frame has needed them; render targets and the baselines left out."""
         def size(obj) -> int:
             if isinstance(obj, moderngl.Buffer):
                 return obj.size
@@ -139,7 +158,8 @@ class GLRenderer:
                     obj.depth if isinstance(obj, moderngl.Texture3D) else 1
                 return obj.width * obj.height * extent * obj.components * int(obj.dtype[1:])
             return sum(size(o) for o in obj) if isinstance(obj, tuple) else 0
-        return sum(size(o) for o in (self.ref_color, self.ref_depth, self.view_table, *self._cache.values()))
+        return sum(size(o) for key, o in (("refs", self.ref_color), ("refs", self.ref_depth),
+                                          ("refs", self.view_table), *self._cache.items()) if key not in BASELINES)
 
     def _target(self, size):
         if size not in self._targets:
@@ -196,12 +216,12 @@ class GLRenderer:
 
     def render(self, camera: Camera, pose: Pose, method: str, ids, weights, options: RenderOptions) -> RenderResult:
         """One frame of `method` from the candidate views `ids` with per-frame `weights` (ignored by
-        'mesh'); normals are written when `options.light` is set (the caller relights)."""
+        the baselines); normals are written when `options.light` is set (the caller relights)."""
         ctx = self.ctx
         t0 = time.perf_counter()
         fbo, textures = self._target(camera.size)[options.light is not None]
         near, far = self.clip_range(pose)
-        if method == "mesh":
+        if method in BASELINES:
             ids, weights = np.array([-1]), np.array([1.0])
         radius = self.bundle.radius
         proxy = self.bundle.proxy(options.proxy_faces)
@@ -217,6 +237,13 @@ class GLRenderer:
             self._set_frame(self.programs["mesh"], camera, pose, near, far)
             _set(self.programs["mesh"], "u_lit", self._mesh_lit and not need_normals)  # relit later
             _set(self.programs["mesh"], "u_camera_center", tuple(pose.center))
+            vao.render()
+        elif method == "texmesh":
+            ctx.disable(moderngl.CULL_FACE)
+            vao, texture = self._texmesh_vao()
+            self._set_frame(self.programs["texmesh"], camera, pose, near, far)
+            texture.use(0)
+            _set(self.programs["texmesh"], "u_texture", 0)
             vao.render()
         else:
             prog = self.programs[method]
@@ -291,3 +318,7 @@ def render_refine(bundle: Bundle, camera: Camera, pose: Pose, ids, weights, opti
 
 def render_mesh(bundle: Bundle, camera: Camera, pose: Pose, options: RenderOptions) -> RenderResult:
     return gl_renderer(bundle).render(camera, pose, "mesh", None, None, options)
+
+
+def render_texmesh(bundle: Bundle, camera: Camera, pose: Pose, options: RenderOptions) -> RenderResult:
+    return gl_renderer(bundle).render(camera, pose, "texmesh", None, None, options)

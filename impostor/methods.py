@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-METHODS = ("vdtm", "perpixel", "refine", "mesh")
+METHODS = ("vdtm", "perpixel", "refine", "mesh", "texmesh")
+BASELINES = ("mesh", "texmesh")  # what an impostor is judged against: meshes, no reference views
 MAX_CANDIDATES = 8      # reference views a frame may interpolate (the shaders' uniform arrays)
 MAX_BAND_CROSSINGS = 8  # refine: an oblique ray may march this many band thicknesses before giving up
 ULR_THRESHOLD = 1.2     # per pixel, the ULR threshold angle is this times the largest candidate's

@@ -2,7 +2,8 @@
 
 Methods: vdtm (§2.2, barycentric on the view sphere or angle/ULR weights, visibility-tested),
 perpixel (§4.3, closest back-projected reference point), refine (ray march from a conservative
-shell against the reference depth maps, fig. 4.14), mesh (the source mesh, the baseline).
+shell against the reference depth maps, fig. 4.14); the baselines mesh (the source mesh, vertex
+colours) and texmesh (a decimated surface textured from the photos, impostor.texmesh).
 Backends: 'gl' (impostor/gl.py, moderngl shaders, float32 targets) and 'cpu' (impostor/cpu.py, numpy,
 float64), twins with one signature: the candidate views are chosen here, once, and both render in the
 bundle's centred frame (impostor.frame). Supersampling, relighting and refine's fallback are built
@@ -20,7 +21,7 @@ from capture import Camera, Pose
 from . import cpu, gl, lighting
 from .bundle import Bundle
 from .frame import centred, is_centred, shifted
-from .methods import EXACT_DEPTH_DEFAULTS, METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions, RenderResult
+from .methods import BASELINES, EXACT_DEPTH_DEFAULTS, METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions, RenderResult
 from .views import frame_views
 
 BACKENDS = {"gl": gl, "cpu": cpu}
@@ -47,7 +48,7 @@ def render(bundle: Bundle, camera: Camera, pose: Pose, method: str = "perpixel",
     else:
         result = _draw(bundle, camera, pose, method, options, backend)
         result.timings_ms.setdefault("total", (time.perf_counter() - t0) * 1e3)
-    result.proxy_faces = None if method == "mesh" else options.proxy_faces
+    result.proxy_faces = None if method in BASELINES else options.proxy_faces
     return result
 
 
@@ -55,8 +56,8 @@ def _draw(bundle, camera, pose, method, options, backend) -> RenderResult:
     """The backend's frame of `method` (with normals when `options.light` is set), and refine's
     fallback pass."""
     module = BACKENDS[backend]
-    if method == "mesh":
-        return module.render_mesh(bundle, camera, pose, options)
+    if method in BASELINES:
+        return getattr(module, f"render_{method}")(bundle, camera, pose, options)
     ids, weights = frame_views(bundle, pose, method, options)
     result = getattr(module, f"render_{method}")(bundle, camera, pose, ids, weights, options)
     if method == "refine" and options.refine_fallback:

@@ -17,10 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from capture.files import write_json, write_text
+from impostor.methods import BASELINES
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 FOLDS = 4
-METHODS = ("vdtm", "perpixel", "refine", "mesh")
+METHODS = ("vdtm", "perpixel", "refine", "mesh", "texmesh")
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,7 @@ def bench_captures(out: Path, quick: bool = False, progress: bool = True) -> dic
                     "methods": {r["method"]: {k: r[k] for k in ("psnr_interior", "psnr_union", "ssim_interior",
                                                                 "iou", "ms_per_frame", "proxy_faces")}
                                 for r in results}})
-        best = max((m for m in row["methods"] if m != "mesh"), key=lambda m: row["methods"][m]["psnr_union"],
+        best = max((m for m in row["methods"] if m not in BASELINES), key=lambda m: row["methods"][m]["psnr_union"],
                    default=None)
         row["best_impostor"] = best
         print(f"  {capture.name}: {row['registered']}/{row['images']} registered, {row['seconds']:.0f} s; "

@@ -24,6 +24,7 @@ from impostor.bundle import read_bundle
 from impostor.methods import RenderOptions
 from impostor.metrics import compare
 from impostor.render import render
+from impostor.texmesh import TexmeshOptions
 from sample_synthetic.synth import SynthSettings, frame_distance, synthesize
 
 from .heldout import held_out_directions, held_out_model
@@ -44,10 +45,11 @@ def _bundle(capture_dir: Path, out: Path, faces, views=None):
         bundle = read_bundle(out)
         same_views = views is None or len(bundle.views) == views
         same_size = bundle.image_size == read_capture(capture_dir)[0].camera.size
-        if sorted(p.faces for p in bundle.proxies) == sorted(faces) and same_views and same_size:
+        if sorted(p.faces for p in bundle.proxies) == sorted(faces) and same_views and same_size \
+                and bundle.texmesh_entry() is not None:
             return bundle
         shutil.rmtree(out)
-    return bake(capture_dir, out, faces, views, progress=False)
+    return bake(capture_dir, out, faces, views, progress=False, texmesh=TexmeshOptions())
 
 
 def interleaved_ms(cases: dict, rounds: int = 2 * TIMING_REPEATS) -> dict:
@@ -110,6 +112,12 @@ def bench_impostor(out: Path, quick: bool = False, progress: bool = True) -> dic
             _print_row(row)
         row = {"scene": scene, "method": "mesh", "proxy_faces": bundle.provenance["source_triangles"], "K": 0,
                "views": 0, "note": "source mesh, vertex colors", **evaluate(bundle, truth, "mesh", RenderOptions())}
+        results["rows"].append(row)
+        _print_row(row)
+        tm = bundle.texmesh_entry()
+        row = {"scene": scene, "method": "texmesh", "proxy_faces": tm["faces"], "K": 0, "views": len(tm["photos"]),
+               "note": f"source mesh decimated, {tm['texture_size']}² texture from the photos ({tm['mode']}), "
+                       f"{tm['bytes'] / 1e6:.1f} MB", **evaluate(bundle, truth, "texmesh", RenderOptions())}
         results["rows"].append(row)
         _print_row(row)
         results["axes"].setdefault("storage", {})[scene] = _storage(bundle, cap, truth, lods[-1])
@@ -239,8 +247,8 @@ def _plot(results: dict, out: Path) -> None:
 
     scenes = sorted({r["scene"] for r in results["rows"]})
     fig, axes = plt.subplots(1, len(scenes), figsize=(7 * len(scenes), 5), squeeze=False)
-    markers = {"vdtm": "o", "perpixel": "s", "refine": "^", "mesh": "*"}
-    colors = {"vdtm": "tab:blue", "perpixel": "tab:green", "refine": "tab:red", "mesh": "black"}
+    markers = {"vdtm": "o", "perpixel": "s", "refine": "^", "mesh": "*", "texmesh": "P"}
+    colors = {"vdtm": "tab:blue", "perpixel": "tab:green", "refine": "tab:red", "mesh": "black", "texmesh": "tab:gray"}
     for ax, scene in zip(axes[0], scenes):
         for r in (r for r in results["rows"] if r["scene"] == scene):
             label = (f"{r['method']} {r['proxy_faces']}f K{r['K']}" + (" bary" if "bary" in r["note"] else "")

@@ -138,6 +138,15 @@ def add_bake(p: argparse.ArgumentParser) -> None:
     pick.add_argument("--coverage", type=float, help="take views until this fraction of the surface is covered")
     p.add_argument("--no-source-mesh", action="store_true",
                    help="leave the source mesh out (it is only the `mesh` baseline's; the impostor never reads it)")
+    from impostor.texmesh import TEXMESH_MODES, TexmeshOptions
+
+    p.add_argument("--texmesh", action="store_true",
+                   help="also make the `texmesh` baseline: the surface decimated and textured from the photos "
+                        "(impostor.texmesh; OBJ + MTL + PNG under BUNDLE/texmesh/)")
+    p.add_argument("--texmesh-faces", type=int, default=TexmeshOptions.faces,
+                   help="its face budget (default: %(default)s)")
+    p.add_argument("--texmesh-mode", choices=TEXMESH_MODES, default=TexmeshOptions.mode,
+                   help="how texels are coloured from the photos (default: %(default)s)")
 
 
 def cmd_bake(args) -> int:
@@ -149,13 +158,20 @@ def cmd_bake(args) -> int:
         raise ValueError(f"--coverage must be in (0, 1], got {args.coverage}")
     if args.views is not None and args.views < 1:
         raise ValueError(f"--views must be >= 1, got {args.views}")
+    from impostor.texmesh import TexmeshOptions
+
+    texmesh = TexmeshOptions(args.texmesh_faces, mode=args.texmesh_mode) if args.texmesh else None
     bundle = bake(args.source, args.out, tuple(args.proxy_faces), args.views, args.coverage,
-                  keep_source_mesh=not args.no_source_mesh, progress=not args.quiet)
+                  keep_source_mesh=not args.no_source_mesh, texmesh=texmesh, progress=not args.quiet)
     lods = ", ".join(f"{p.faces} faces (Chamfer {100 * p.error['chamfer']:.3f}% of the diagonal)"
                      for p in bundle.proxies)
     print(f"bake: {len(bundle.views)} reference views (surface coverage "
           f"{100 * bundle.provenance['surface_coverage']:.1f}%), proxies {lods}; "
           f"{args.out} ({bundle_bytes(bundle.root) / 1e6:.1f} MB) in {time.perf_counter() - t:.1f} s")
+    if texmesh is not None:
+        tm = bundle.texmesh_entry()
+        print(f"bake: textured mesh {tm['faces']} faces, {tm['texture_size']}² texture ({tm['mode']}), "
+              f"{tm['bytes'] / 1e6:.1f} MB")
     return 0
 
 
@@ -526,6 +542,7 @@ def _leave_one_out(args) -> int:
     from capture.files import write_json
     from impostor.bundle import read_bundle
 
+    from .heldout import METHODS as HELD_OUT_METHODS
     from .heldout import leave_one_out_cases
     from .run import render_rows
 
@@ -534,7 +551,7 @@ def _leave_one_out(args) -> int:
     if not (bundle_dir / "manifest.json").is_file():
         raise FileNotFoundError(f"{bundle_dir}: no bundle; run `photoimpostor run` first (or bake WORK --out WORK/bundle)")
     bundle = read_bundle(bundle_dir)
-    rows = render_rows(bundle, ("vdtm", "perpixel", "refine", "mesh"))
+    rows = render_rows(bundle, HELD_OUT_METHODS)
     cases, results, _ = leave_one_out_cases(work, args.leave_one_out, rows, progress=not args.quiet,
                                             views=[v.name for v in bundle.views])  # the bundle's, when tuning cut them
     _print_held_out(f"leave-one-out ({', '.join(c.name for c in cases)})", results)

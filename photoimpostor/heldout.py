@@ -17,7 +17,7 @@ from capture.colmap import Points3D
 from capture.files import contained, read_json
 from capture.layouts import ViewSphere, poses_from_directions
 
-METHODS = ("vdtm", "perpixel", "refine", "mesh")
+METHODS = ("vdtm", "perpixel", "refine", "mesh", "texmesh")
 
 
 @dataclass
@@ -230,7 +230,8 @@ def fold_folder(work, name: str) -> Path:
 class _FoldTask:
     work: str
     name: str
-    exclude: tuple[str, ...]   # the photo and its near-duplicates
+    exclude: tuple[str, ...]   # the photo and its near-duplicates, and photos not among the references
+    held_out: tuple[str, ...]  # the photo and its near-duplicates: the texmesh baseline has every other photo
     rows: tuple                # (method, RenderOptions) pairs
 
 
@@ -240,11 +241,14 @@ def _fold(task: _FoldTask) -> tuple[dict, tuple[list[dict], dict]]:
     import shutil
 
     from impostor.bake import bake
+    from impostor.texmesh import TexmeshOptions
 
     view = read_capture(task.work)[task.name]
     folder = fold_folder(task.work, task.name)
     shutil.rmtree(folder, ignore_errors=True)
-    bundle = bake(task.work, folder, exclude=task.exclude, progress=False)
+    with_texmesh = any(method == "texmesh" for method, _ in task.rows)
+    bundle = bake(task.work, folder, exclude=task.exclude, progress=False,
+                  texmesh=TexmeshOptions() if with_texmesh else None, texmesh_exclude=task.held_out)
     case = _photo_case(view)
     return selection_ceiling(bundle, case, view.depth), score(bundle, [case], list(task.rows))
 
@@ -310,7 +314,7 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
             raise TooFewViews(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
         cases.append(_photo_case(view))
         also_left_out[view.name] = list(exclude[1:])
-        tasks.append(_FoldTask(str(work.resolve()), view.name, exclude + left_out, tuple(rows)))
+        tasks.append(_FoldTask(str(work.resolve()), view.name, exclude + left_out, exclude, tuple(rows)))
     done = executor.map(_fold, tasks, Resources(cpus=1), "leave-one-out", progress)
     ceilings = {c.name: ceiling for c, (ceiling, _) in zip(cases, done)}
     per_fold = [scored for _, scored in done]

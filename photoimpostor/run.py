@@ -33,7 +33,7 @@ class RunOptions:
     reconstruct: object = None          # reconstruct.pipeline.ReconstructOptions (None: defaults)
     held_out: int = DEFAULT_HELD_OUT    # new cameras of a synthetic capture
     folds: int = DEFAULT_FOLDS          # leave-one-out folds for photographs (0: none)
-    methods: tuple[str, ...] = ("vdtm", "perpixel", "refine", "mesh")
+    methods: tuple[str, ...] = ("vdtm", "perpixel", "refine", "mesh", "texmesh")
     tune: bool = True                   # measure the render options for the bundle (photoimpostor.tune)
     views_tolerance_db: float | None = VIEWS_TOLERANCE_DB  # and keep the fewest reference views within it
                                                            # (photoimpostor.tune; None: every view)
@@ -51,17 +51,20 @@ def render_rows(bundle, methods) -> list[tuple[str, object]]:
     return [(m, RenderOptions(**bundle.tuned.get(m, {}))) for m in methods]
 
 
-def _bake_if_stale(out: Path, progress: bool):
-    """OUT/bundle baked from OUT unless it was baked from these reconstruct stage keys already."""
+def _bake_if_stale(out: Path, progress: bool, with_texmesh: bool):
+    """OUT/bundle baked from OUT (with the texmesh baseline if asked) unless it was baked from these
+    reconstruct stage keys already."""
     from impostor.bake import bake
     from impostor.bundle import read_bundle
+    from impostor.texmesh import TexmeshOptions
 
     stages = read_json(out / "report.json")["stages"]
     key = hashlib.sha256(json.dumps({k: v.get("key") for k, v in stages.items()}, sort_keys=True).encode()).hexdigest()[:16]
     stamp = out / "bundle" / "run_key.txt"
+    key = f"{key} texmesh" if with_texmesh else key
     if stamp.is_file() and stamp.read_text().strip() == key and (out / "bundle" / "manifest.json").is_file():
         return read_bundle(out / "bundle"), True
-    bundle = bake(out, out / "bundle", progress=progress)
+    bundle = bake(out, out / "bundle", progress=progress, texmesh=TexmeshOptions() if with_texmesh else None)
     write_text(stamp, key + "\n")
     return bundle, False
 
@@ -101,7 +104,7 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
     recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor)
     t_bake = time.perf_counter()
     try:
-        bundle, reused = _bake_if_stale(out, progress)
+        bundle, reused = _bake_if_stale(out, progress, "texmesh" in options.methods)
     except CaptureFailure:
         raise
     except CaptureError as e:
@@ -126,7 +129,8 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
         others = tuple(v.name for v in read_capture(source) if v.name not in set(references))  # same references
         truth_bundle = bake(source, out / "held_out" / "bundle_from_gt_depth", exclude=others, progress=False)
         truth_cases = synthetic_cases(source, None, out / "held_out", options.held_out, references)  # its frame
-        gt_results, gt_images = score(truth_bundle, truth_cases, render_rows(truth_bundle, options.methods))
+        exact = [m for m in options.methods if m != "texmesh"]  # the textured mesh is judged on the reconstruction
+        gt_results, gt_images = score(truth_bundle, truth_cases, render_rows(truth_bundle, exact))
         sections.append(("exact depth (the synthetic capture's own)", gt_results, gt_images, truth_cases))
     elif options.folds > 0:
         try:
@@ -147,7 +151,8 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
                "images": recon.get("images"), "unregistered": recon.get("unregistered"),
                "bundle": {"views": len(bundle.views), "proxies": [p.faces for p in bundle.proxies],
                           "reused": reused, "exposure_gains": bundle.provenance.get("exposure_gains"),
-                          "left_out_for_image_size": bundle.provenance.get("left_out_for_image_size", [])},
+                          "left_out_for_image_size": bundle.provenance.get("left_out_for_image_size", []),
+                          "texmesh": {k: v for k, v in (bundle.texmesh_entry() or {}).items() if k != "photos"}},
                "stages_s": {k: v.get("wall_s") for k, v in recon["stages"].items()},
                "bake_s": round(bake_s, 3), "tune_s": round(tune_s, 3), "tuning": tuning,
                "held_out_s": round(held_s, 3),
@@ -249,6 +254,11 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     if summary["bundle"]["left_out_for_image_size"]:
         lines.append("- not reference views (another image size than the others): "
                      + ", ".join(summary["bundle"]["left_out_for_image_size"]))
+    texmesh = summary["bundle"].get("texmesh")
+    if texmesh:
+        lines.append(f"- textured mesh (the `texmesh` baseline): {texmesh['faces']} faces, {texmesh['texture_size']}² "
+                     f"texture ({texmesh['mode']}), {texmesh['bytes'] / 1e6:.1f} MB as OBJ + PNG, "
+                     f"{texmesh['seconds']:.0f} s to make")
     gains = summary["bundle"].get("exposure_gains")
     if gains:
         g = np.array(list(gains.values()))
@@ -281,6 +291,7 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
                    f"held-out renders {summary['held_out_s']:.1f} s; "
                    f"total this run {summary['wall_s']:.1f} s")
     fig, ax = plt.subplots(figsize=(7, 4))
+    order = list(dict.fromkeys(r["method"] for _, results, _, _ in sections for r in results))
     for index, (name, results, images, cases) in enumerate(sections):
         lines += ["", f"## Held-out views: {name} ({len(cases)} views)", "",
                   "| method | proxy | interior PSNR | union PSNR | interior SSIM | IoU | ms/frame |",
@@ -297,10 +308,10 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
         write_image(folder / sheet, _sheet(cases, images, [(r["method"], r["proxy_faces"]) for r in results]))
         lines += ["", f"![{name}: the truth (top row), then " + ", ".join(r["method"] for r in results)
                   + f"]({sheet})"]
-        x = np.arange(len(results)) + 0.4 * index
+        x = np.array([order.index(r["method"]) for r in results]) + 0.4 * index
         ax.bar(x, [r["psnr_interior"] for r in results], width=0.4, label=name)
-        ax.set_xticks(np.arange(len(results)) + 0.2 * (len(sections) - 1))
-        ax.set_xticklabels([r["method"] for r in results])
+        ax.set_xticks(np.arange(len(order)) + 0.2 * (len(sections) - 1))
+        ax.set_xticklabels(order)
     if sections:
         ax.set_ylabel("interior PSNR, dB")
         ax.legend(fontsize=8)

@@ -271,7 +271,7 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     out = run("bench", "impostor", "reconstruct", "--quick", "--out", str(tmp_path)).stdout
     assert "bench: impostor" in out and "bench: reconstruct" in out and "end-to-end" not in out
     impostor = json.loads((tmp_path / "impostor" / "bench_impostor.json").read_text())
-    assert {row["method"] for row in impostor["rows"]} == {"vdtm", "perpixel", "refine", "mesh"}
+    assert {row["method"] for row in impostor["rows"]} == {"vdtm", "perpixel", "refine", "mesh", "texmesh"}
     assert all(np.isfinite(row["psnr_interior"]) and row["frame_ms"] > 0 for row in impostor["rows"])
     storage = impostor["axes"]["storage"]["torus"]
     assert storage["disk_bytes"] < storage["format1_view_and_field_bytes"] / 5

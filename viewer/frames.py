@@ -9,7 +9,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from capture import Camera, Pose
-from impostor.methods import MAX_CANDIDATES, RenderOptions
+from impostor.methods import BASELINES, MAX_CANDIDATES, RenderOptions
 from impostor.render import render, resolved
 from impostor.views import coarsest_lod
 
@@ -24,7 +24,7 @@ COMPARE_MODES = ("off", "split", "blend", "reference")
 KEY_MAP = (
     ("drag left", "orbit"), ("drag right / shift+drag", "pan"), ("scroll", "zoom"),
     ("ctrl+drag", "move the light"), ("r", "reset the view"),
-    ("m", "next method (vdtm, perpixel, refine, mesh)"), (", .", "coarser / finer proxy LOD"),
+    ("m", "next method (vdtm, perpixel, refine, mesh, texmesh)"), (", .", "coarser / finer proxy LOD"),
     ("a", "automatic LOD (screen-space error)"), ("- =", "fewer / more candidate views K"),
     ("[ ]", "previous / next reference camera"), ("b n", "previous / next held-out camera"),
     ("c", "compare: off, split, blend, reference image only"), ("l", "relight on / off"),
@@ -36,7 +36,8 @@ KEY_MAP = (
 
 def methods_of(scene: Scene) -> tuple[str, ...]:
     has_mesh = scene.bundle.source_mesh_path() is not None
-    return ("vdtm", "perpixel", "refine") + (("mesh",) if has_mesh else ())
+    has_texmesh = scene.bundle.texmesh_entry() is not None
+    return ("vdtm", "perpixel", "refine") + (("mesh",) if has_mesh else ()) + (("texmesh",) if has_texmesh else ())
 
 
 def relightable(scene: Scene) -> bool:
@@ -159,7 +160,7 @@ def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose |
     key = "total" if options.light is not None else "draw"
     draw_ms = result.timings_ms.get(key, result.timings_ms.get("total", 0.0))
     rgb = np.clip(result.color, 0, 1)
-    if state.source_colors and state.method != "mesh":
+    if state.source_colors and state.method not in BASELINES:
         rgb = np.where(result.mask[..., None], source_palette(len(scene.bundle.views))[result.source], 0)
     image = np.zeros((size[1], size[0], 3), np.float32)
     image[offset[1]:offset[1] + camera.height, offset[0]:offset[0] + camera.width] = rgb

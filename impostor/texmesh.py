@@ -1,0 +1,325 @@
+"""The textured-mesh baseline (`texmesh`): what a photogrammetry user would pick instead of an impostor.
+
+The bundle's source surface decimated to a face budget, UV-unwrapped by Open3D's UVAtlas, and textured
+from the photos at their own resolution (texels about as dense on the surface as the photos' pixels):
+each texel is a point on the surface, coloured from the photos that see it. Three ways, chosen by
+measurement (`bench texmesh`, README):
+  'best'   per face the one photo that sees it largest and most frontally (sharp; seams where the
+           chosen photos disagree in exposure, levelled by the bake's exposure gains),
+  'blend'  per texel every photo that sees it, weighted by cos^4 of the viewing angle times its
+           resolution there (no seams; a little blur where the photos disagree by a pixel),
+  'open3d' Open3D's `project_images_to_albedo` (its own blend and visibility), as a reference.
+
+Conventions: uv in [0, 1] with (0, 0) the top-left corner of the texture's first texel and v down the
+rows, as glTF has it (`uv * size` are texel coordinates with centres at half-integers, as pixels are).
+Stored in a bundle as texmesh/mesh.obj + mesh.mtl + texture.png (OBJ's v points up: written 1 - v).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from capture import CaptureError
+from capture.files import contained, read_image, write_image, write_text
+from capture.geometry import PixelRays, bilinear_taps, gather_bilinear, project_points
+from capture.mesh import Mesh, outward, simplify_lods
+
+TEXMESH_MODES = ("best", "blend", "open3d")
+_MIN_SIZE, _MAX_SIZE = 256, 4096
+_CONSERVATIVE_TEXELS = 0.75   # texels whose centre is this close to a face (texels) belong to it:
+                              # bilinear lookups along a chart's border read coloured texels
+_GUTTER_TEXELS = 2            # then empty texels next to a chart take their neighbours' colour
+_VISIBILITY_EPS = 0.005       # of the bounding radius, plus a pixel's footprint: z against the z-buffer
+_ATLAS_FILL = 0.62            # of the texture UVAtlas's charts cover (0.61-0.67 measured on the demo)
+_BLEND_POWER = 4              # 'blend': cos^k of the viewing angle (k = 1 blurred the demo by 0.4 dB)
+
+
+@dataclass(frozen=True)
+class TexmeshOptions:
+    """faces: the face budget (50k: on the demo 8k faces scored 2 dB under it, leave-one-out; bench texmesh);
+    texture_size: texels per side, a power of two; None = the photos' resolution on the surface;
+    mode: one of TEXMESH_MODES (module docstring)."""
+
+    faces: int = 50_000
+    texture_size: int | None = None
+    mode: str = "blend"
+
+    def __post_init__(self):
+        if self.faces < 4:
+            raise ValueError(f"texmesh faces must be at least 4, got {self.faces}")
+        if self.mode not in TEXMESH_MODES:
+            raise ValueError(f"texmesh mode must be one of {', '.join(TEXMESH_MODES)}, got {self.mode!r}")
+        s = self.texture_size
+        if s is not None and (s < 16 or s > _MAX_SIZE or s & (s - 1)):
+            raise ValueError(f"texmesh texture_size must be a power of two in [16, {_MAX_SIZE}], got {s}")
+
+
+@dataclass
+class TexturedMesh:
+    """vertices (N, 3) float64, faces (M, 3) int64, uvs (M, 3, 2) float64 per face corner (charts meet at
+    seams: a vertex has one uv per chart), texture (S, S, 3) uint8, normals (N, 3) unit."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uvs: np.ndarray
+    texture: np.ndarray
+    normals: np.ndarray
+
+    @property
+    def mesh(self) -> Mesh:
+        return Mesh(self.vertices, self.faces, self.normals)
+
+
+def uv_atlas(mesh: Mesh, size: int) -> np.ndarray:
+    """(M, 3, 2) uv per face corner from Open3D's UVAtlas (charts packed for a `size`² texture)."""
+    import open3d as o3d
+
+    t = o3d.t.geometry.TriangleMesh()
+    t.vertex.positions = o3d.core.Tensor(mesh.vertices.astype(np.float32))
+    t.triangle.indices = o3d.core.Tensor(mesh.faces.astype(np.int32))
+    t.compute_uvatlas(size=int(size), gutter=2.0 + _GUTTER_TEXELS, parallel_partitions=1)
+    return t.triangle.texture_uvs.numpy().astype(np.float64)
+
+
+@dataclass
+class Texels:
+    """The texels a face covers: their (row, col), face, barycentric coordinates and surface points."""
+
+    rows: np.ndarray
+    cols: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray    # (T, 3), clamped to the face for the conservative border texels
+    points: np.ndarray  # (T, 3) world
+
+
+def rasterize_uv(mesh: Mesh, uvs: np.ndarray, size: int) -> Texels:
+    """Every texel whose centre lies in (or within _CONSERVATIVE_TEXELS of) a face's uv triangle, once:
+    a texel two faces claim goes to the one it lies deepest in."""
+    p = uvs * size                                          # (M, 3, 2) texel coordinates
+    lo = np.floor(p.min(axis=1) - _CONSERVATIVE_TEXELS).astype(np.int64).clip(0, size - 1)
+    hi = np.ceil(p.max(axis=1) + _CONSERVATIVE_TEXELS).astype(np.int64).clip(1, size)
+    extent = hi - lo                                        # (M, 2) columns, rows of each bounding box
+    counts = extent[:, 0] * extent[:, 1]
+    face = np.repeat(np.arange(len(p)), counts)
+    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    cols = lo[face, 0] + local % extent[face, 0]
+    rows = lo[face, 1] + local // extent[face, 0]
+    q = np.stack([cols + 0.5, rows + 0.5], axis=1)
+    a, b, c = p[face, 0], p[face, 1], p[face, 2]
+
+    def cross(u, v):
+        return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+
+    area = cross(b - a, c - a)
+    sign = np.where(area < 0, -1.0, 1.0)
+    # signed distances (texels, positive inside) to the edges opposite a, b, c
+    edges = [(b, c), (c, a), (a, b)]
+    dist = np.stack([sign * cross(v - u, q - u) / np.maximum(np.linalg.norm(v - u, axis=1), 1e-12)
+                     for u, v in edges], axis=1)
+    depth = dist.min(axis=1)
+    keep = (depth >= -_CONSERVATIVE_TEXELS) & (np.abs(area) > 1e-12)
+    face, rows, cols, dist, depth = face[keep], rows[keep], cols[keep], dist[keep], depth[keep]
+    order = np.lexsort((-depth, rows * size + cols))        # per texel, the deepest face first
+    texel = (rows * size + cols)[order]
+    first = np.ones(len(texel), dtype=bool)
+    first[1:] = texel[1:] != texel[:-1]
+    pick = order[first]
+    face, rows, cols, dist = face[pick], rows[pick], cols[pick], dist[pick]
+    bary = np.maximum(dist, 0) * np.linalg.norm(
+        np.stack([p[face, (k + 2) % 3] - p[face, (k + 1) % 3] for k in range(3)], axis=1), axis=2)
+    bary /= np.maximum(bary.sum(axis=1, keepdims=True), 1e-12)  # outside texels: clamped onto the face
+    points = np.einsum("tk,tkd->td", bary, mesh.vertices[mesh.faces[face]])
+    return Texels(rows, cols, face, bary, points)
+
+
+def zbuffers(mesh: Mesh, views) -> list[np.ndarray]:
+    """Each view's (H, W) camera z of `mesh` (inf where it sees none), for the visibility tests."""
+    return [PixelRays(v.camera, v.pose).cast(mesh)[0].reshape(v.camera.height, v.camera.width) for v in views]
+
+
+def _view_terms(view, zbuf: np.ndarray, points: np.ndarray, normals: np.ndarray, radius: float):
+    """Per point: colour in `view` (bilinear), and the weight terms cos(angle) and resolution (pixels per
+    world unit, squared); zero where the view does not see the point (behind, off the image, outside
+    its object mask where it has one, occluded by the mesh)."""
+    uv, z = project_points(view.camera, view.pose, points)
+    w, h = view.camera.size
+    taps = bilinear_taps(uv, w, h)
+    to_camera = view.pose.center - points
+    dist = np.linalg.norm(to_camera, axis=1)
+    cos = np.einsum("nd,nd->n", normals, to_camera) / np.maximum(dist, 1e-300)
+    ok = taps.inside & (z > 0) & (cos > 0)
+    px = np.clip(np.floor(uv).astype(np.int64), 0, [w - 1, h - 1])
+    if view.depth is not None:  # the object's mask: reference depth is 0 off the object
+        ok &= view.depth[px[:, 1], px[:, 0]] > 0
+    zbuf = zbuf[px[:, 1], px[:, 0]]
+    focal = max(view.camera.focal)
+    ok &= z <= zbuf + _VISIBILITY_EPS * radius + 2 * z / focal / np.maximum(cos, 0.1)
+    color = gather_bilinear(view.color[..., :3].astype(np.float64), taps)
+    resolution = (focal / np.maximum(z, 1e-300)) ** 2
+    return color, np.where(ok, cos, 0.0), np.where(ok, resolution, 0.0)
+
+
+def photo_resolution_size(mesh: Mesh, views, zbufs, radius: float) -> int:
+    """Texels per side (a power of two) for about one texel per photo pixel on the surface: the sum over
+    faces of their area in the photo that sees them largest, over the part of the texture UVAtlas's
+    charts fill (_ATLAS_FILL)."""
+    centroids = mesh.vertices[mesh.faces].mean(axis=1)
+    normals = mesh.face_normals()
+    area = np.linalg.norm(mesh.face_normals(unit=False), axis=1) / 2
+    best = np.zeros(len(mesh.faces))
+    for view, zbuf in zip(views, zbufs):
+        _, cos, resolution = _view_terms(view, zbuf, centroids, normals, radius)
+        best = np.maximum(best, area * cos * resolution)
+    side = np.sqrt(best.sum() / _ATLAS_FILL)
+    return int(np.clip(2 ** np.round(np.log2(max(side, 1))), _MIN_SIZE, _MAX_SIZE))
+
+
+def atlas_fill(uvs: np.ndarray) -> float:
+    """The fraction of the texture the charts cover."""
+    e1, e2 = uvs[:, 1] - uvs[:, 0], uvs[:, 2] - uvs[:, 0]
+    return float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() / 2)
+
+
+def _fill_gutter(texture: np.ndarray, filled: np.ndarray, rounds: int) -> np.ndarray:
+    """Empty texels next to filled ones take their filled neighbours' mean, `rounds` texels deep."""
+    import cv2
+
+    color, have = texture.astype(np.float32), filled.astype(np.float32)
+    kernel = np.ones((3, 3), np.float32)
+    for _ in range(rounds):
+        total = cv2.filter2D(color * have[..., None], -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        count = cv2.filter2D(have, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        grow = (have == 0) & (count > 0)
+        color[grow] = total[grow] / count[grow, None]
+        have = np.where(grow, 1.0, have)
+    return color
+
+
+def texture_from_views(mesh: Mesh, uvs: np.ndarray, size: int, views, radius: float,
+                       mode: str = "blend", zbufs: list[np.ndarray] | None = None) -> np.ndarray:
+    """(size, size, 3) uint8 texture of `mesh` (uv per face corner) coloured from `views` (objects with
+    camera, pose, color (H, W, 3) uint8 and depth (H, W) or None), by `mode` (module docstring)."""
+    if mode == "open3d":
+        return _open3d_albedo(mesh, uvs, size, views)
+    zbufs = zbuffers(mesh, views) if zbufs is None else zbufs
+    texels = rasterize_uv(mesh, uvs, size)
+    normals = mesh.face_normals()[texels.face]
+    total = np.zeros((len(texels.face), 3))
+    weight = np.zeros(len(texels.face))
+    best_score = np.zeros((len(views), len(mesh.faces)))
+    colors = []
+    for i, (view, zbuf) in enumerate(zip(views, zbufs)):
+        color, cos, resolution = _view_terms(view, zbuf, texels.points, normals, radius)
+        if mode == "best":
+            best_score[i] = np.bincount(texels.face, weights=cos * resolution, minlength=len(mesh.faces))
+            colors.append((color, cos > 0))
+        w = cos ** _BLEND_POWER * resolution
+        total += w[:, None] * color
+        weight += w
+    result = total / np.maximum(weight, 1e-300)[:, None]
+    if mode == "best":  # each face from its best photo, where that photo sees the texel
+        chosen = best_score.argmax(axis=0)[texels.face]
+        for i, (color, seen) in enumerate(colors):
+            take = (chosen == i) & seen
+            result[take] = color[take]
+    texture = np.zeros((size, size, 3))
+    filled = np.zeros((size, size), dtype=bool)
+    seen = weight > 0
+    texture[texels.rows[seen], texels.cols[seen]] = result[seen]
+    filled[texels.rows[seen], texels.cols[seen]] = True
+    # texels no photo sees (under the object, in a crease) take their chart's neighbours' colour
+    texture = _fill_gutter(texture, filled, rounds=_GUTTER_TEXELS + 8)
+    return np.clip(texture + 0.5, 0, 255).astype(np.uint8)
+
+
+def _open3d_albedo(mesh: Mesh, uvs: np.ndarray, size: int, views) -> np.ndarray:
+    import open3d as o3d
+
+    t = o3d.t.geometry.TriangleMesh()
+    t.vertex.positions = o3d.core.Tensor(mesh.vertices.astype(np.float32))
+    t.triangle.indices = o3d.core.Tensor(mesh.faces.astype(np.int32))
+    t.triangle.texture_uvs = o3d.core.Tensor(uvs.astype(np.float32))
+    images, intrinsics, extrinsics = [], [], []
+    for v in views:
+        K = v.camera.K.copy()
+        K[:2, 2] -= 0.5  # Open3D's first pixel centre is (0, 0)
+        E = np.eye(4)
+        E[:3, :3], E[:3, 3] = v.pose.R, v.pose.t
+        images.append(o3d.t.geometry.Image(np.ascontiguousarray(v.color[..., :3])))
+        intrinsics.append(o3d.core.Tensor(K))
+        extrinsics.append(o3d.core.Tensor(E))
+    albedo = t.project_images_to_albedo(images, intrinsics, extrinsics, int(size), False)
+    return np.ascontiguousarray(albedo.as_tensor().numpy()[::-1, :, :3]).astype(np.uint8)  # its rows run up
+
+
+def make_texmesh(surface: Mesh, views, radius: float, options: TexmeshOptions = TexmeshOptions()) -> TexturedMesh:
+    """The textured-mesh baseline of `surface` from `views` (module docstring)."""
+    mesh = surface if len(surface.faces) <= options.faces else simplify_lods(surface, (options.faces,))[0]
+    mesh = outward(mesh).with_normals()
+    zbufs = zbuffers(mesh, views)
+    size = options.texture_size or photo_resolution_size(mesh, views, zbufs, radius)
+    uvs = uv_atlas(mesh, size)  # the charts' gutters are packed for the texture size
+    texture = texture_from_views(mesh, uvs, size, views, radius, options.mode, zbufs)
+    return TexturedMesh(mesh.vertices, mesh.faces, uvs, texture, mesh.normals)
+
+
+# --- files: OBJ + MTL + PNG, what every tool reads ---
+
+TEXMESH_OBJ, TEXMESH_MTL, TEXMESH_TEXTURE = "texmesh/mesh.obj", "texmesh/mesh.mtl", "texmesh/texture.png"
+
+
+def write_texmesh(tm: TexturedMesh, root) -> dict:
+    """Write the textured mesh under root/texmesh/ (atomically, file by file); returns its manifest entry."""
+    root = Path(root)
+    write_image(root / TEXMESH_TEXTURE, tm.texture)
+    write_text(root / TEXMESH_MTL, f"newmtl photos\nKa 1 1 1\nKd 1 1 1\nmap_Kd {Path(TEXMESH_TEXTURE).name}\n")
+    corner_uv = tm.uvs.reshape(-1, 2)
+    lines = [f"mtllib {Path(TEXMESH_MTL).name}", "usemtl photos"]
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in tm.vertices]
+    lines += [f"vn {x:.6g} {y:.6g} {z:.6g}" for x, y, z in tm.normals]
+    lines += [f"vt {u:.8g} {1 - v:.8g}" for u, v in corner_uv]
+    idx = tm.faces + 1
+    lines += [f"f {a}/{3 * i + 1}/{a} {b}/{3 * i + 2}/{b} {c}/{3 * i + 3}/{c}" for i, (a, b, c) in enumerate(idx)]
+    write_text(root / TEXMESH_OBJ, "\n".join(lines) + "\n")
+    return {"obj": TEXMESH_OBJ, "mtl": TEXMESH_MTL, "texture": TEXMESH_TEXTURE, "faces": int(len(tm.faces)),
+            "texture_size": int(tm.texture.shape[0]), "atlas_fill": round(atlas_fill(tm.uvs), 4),
+            "bytes": sum((root / f).stat().st_size for f in (TEXMESH_OBJ, TEXMESH_MTL, TEXMESH_TEXTURE))}
+
+
+def read_texmesh(root, entry: dict, where: str) -> TexturedMesh:
+    """The textured mesh a bundle's manifest entry names (files inside `root`), validated."""
+    root = Path(root)
+    obj = contained(root, str(entry.get("obj", "")), f"{where}: field 'obj'")
+    texture_path = contained(root, str(entry.get("texture", "")), f"{where}: field 'texture'")
+    if not obj.is_file():
+        raise CaptureError(f"{obj}: textured mesh not found")
+    v, vn, vt, faces = [], [], [], []
+    try:
+        for line in obj.read_text().splitlines():
+            head, _, rest = line.partition(" ")
+            if head == "v":
+                v.append([float(x) for x in rest.split()])
+            elif head == "vn":
+                vn.append([float(x) for x in rest.split()])
+            elif head == "vt":
+                vt.append([float(x) for x in rest.split()[:2]])
+            elif head == "f":
+                faces.append([[int(i) for i in corner.split("/")[:2]] for corner in rest.split()])
+        vertices, normals = np.array(v, np.float64).reshape(-1, 3), np.array(vn, np.float64).reshape(-1, 3)
+        uv_table = np.array(vt, np.float64).reshape(-1, 2)
+        corners = np.array(faces, np.int64).reshape(-1, 3, 2) - 1
+    except ValueError as err:
+        raise CaptureError(f"{obj}: not a triangle OBJ with uv per corner ({err})") from None
+    if len(corners) == 0 or corners.min() < 0 or corners[..., 0].max() >= len(vertices) or \
+            corners[..., 1].max() >= len(uv_table) or len(normals) != len(vertices):
+        raise CaptureError(f"{obj}: faces index vertices or uvs that do not exist")
+    if not (np.isfinite(vertices).all() and np.isfinite(uv_table).all()):
+        raise CaptureError(f"{obj}: NaN or infinite coordinates")
+    uvs = uv_table[corners[..., 1]]
+    uvs[..., 1] = 1 - uvs[..., 1]
+    texture = read_image(texture_path)
+    if texture.ndim != 3 or texture.shape[2] < 3:
+        raise CaptureError(f"{texture_path}: expected an RGB texture, got {texture.shape}")
+    return TexturedMesh(vertices, corners[..., 0], uvs, np.ascontiguousarray(texture[..., :3]), normals)
