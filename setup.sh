@@ -23,9 +23,12 @@ have_lib 'libEGL_mesa.so.0' || missing+=(libegl-mesa0)
 compgen -G '/usr/lib/*/dri/swrast_dri.so' >/dev/null || missing+=(libgl1-mesa-dri)
 have_lib 'libGL.so.1' || missing+=(libgl1)
 have_lib 'libGLX_mesa.so.0' || missing+=(libglx-mesa0)
+# the web export vendors three.js and the tests run the Khronos glTF validator: both from npm
+command -v npm >/dev/null || missing+=(nodejs npm)
 if [ "$mode" = test ]; then
   command -v Xvfb >/dev/null || missing+=(xvfb)
   command -v xauth >/dev/null || missing+=(xauth)
+  command -v chromium >/dev/null || missing+=(chromium)  # the web export's browser test
 fi
 if [ ${#missing[@]} -gt 0 ]; then
   [ "$(id -u)" -eq 0 ] || die "missing system packages: ${missing[*]} (run as root, or apt-get install them)"
@@ -48,6 +51,18 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     die "pip install failed (full log: $log)"
   fi
   echo "$want" > "$stamp"
+fi
+
+# --- JavaScript the exports vendor (viewer/web/package-lock.json), fetched here, never at run time ---
+web=viewer/web
+want_js=$(sha256sum "$web/package-lock.json" | cut -d' ' -f1)
+if [ "$(cat "$web/node_modules/.photoimpostor-installed" 2>/dev/null)" != "$want_js" ]; then
+  echo "setup.sh: installing the web export's JavaScript into $web/node_modules"
+  if ! (cd "$web" && npm ci --no-audit --no-fund >../../.venv/npm-install.log 2>&1); then
+    tail -n 30 .venv/npm-install.log >&2
+    die "npm ci failed (full log: .venv/npm-install.log)"
+  fi
+  echo "$want_js" > "$web/node_modules/.photoimpostor-installed"
 fi
 
 case "$mode" in

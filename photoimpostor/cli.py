@@ -257,6 +257,30 @@ def _load_scene(source, quiet: bool):
     return load_scene(source, progress=not quiet)
 
 
+def add_export(p: argparse.ArgumentParser) -> None:
+    """export a bundle for other tools: glTF 2.0 binary (.glb)
+
+    Export BUNDLE (or a `run` OUT folder's bundle) to --out: 'glb' writes the textured mesh (shown by any
+    glTF viewer), the proxy LODs (a second scene), the reference cameras, and the impostor's data
+    (reference colour and depth images, exact cameras, tuned options) under extras.photoimpostor.
+    """
+    from .export import FORMATS, ExportOptions
+
+    p.add_argument("bundle", help="bundle folder, or a `run` output folder")
+    p.add_argument("--format", choices=FORMATS, default=ExportOptions.format, help="(default: %(default)s)")
+    p.add_argument("--out", required=True, help="file (glb) to write")
+
+
+def cmd_export(args) -> int:
+    from .export import ExportOptions, export
+
+    t = time.perf_counter()
+    summary = export(args.bundle, args.out, ExportOptions(args.format), progress=not args.quiet)
+    print(f"export: {args.format} {summary['path']} ({summary['bytes'] / 1e6:.2f} MB: {summary['shown']}, "
+          f"{summary['views']} reference views, proxies {summary['proxies']}) in {time.perf_counter() - t:.1f} s")
+    return 0
+
+
 def add_view(p: argparse.ArgumentParser) -> None:
     """the interactive window on a bundle, run output, WORK folder or capture
 
@@ -715,7 +739,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
     for add, handler in ((add_synth, cmd_synth), (add_bake, cmd_bake), (add_render, cmd_render),
                          (add_reconstruct, cmd_reconstruct), (add_run, cmd_run), (add_batch, cmd_batch),
-                         (add_evaluate, cmd_evaluate),
+                         (add_evaluate, cmd_evaluate), (add_export, cmd_export),
                          (add_bench, cmd_bench), (add_view, cmd_view), (add_turntable, cmd_turntable),
                          (add_demo, cmd_demo)):
         # each add_<name>'s docstring is its subcommand's help (first line) and description (the rest)
