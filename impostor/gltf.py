@@ -4,14 +4,16 @@ Scene 0 ("textured mesh", the default): the texmesh baseline (impostor.texmesh) 
 unlit material (KHR_materials_unlit: the photos' light is in the texture), or the source mesh with its
 vertex colours where the bundle has no textured mesh, and the reference views' cameras.
 Scene 1 ("impostor proxies"): the proxy LODs, named `proxy_<faces>`, and the same cameras.
-Both under a root node that maps the bundle's world into glTF's frame (+Y up, the object's centre at
-the origin, the bundle's units).
+Both under a root node that turns the bundle's frame into glTF's (+Y up, the bundle's units); positions
+are stored in the bundle's centred frame (impostor.frame: world minus the bundle's centre, where
+float32 keeps its precision), so the root is a rotation.
 
 The impostor's data rides in the top-level `extras.photoimpostor` (GLTF_EXTRAS below documents it):
 per reference view its exact pinhole camera (glTF cameras cannot hold a principal point), its pose in
-the bundle's world, its colour (PNG) and depth (16-bit PNG codes, as in the bundle) as glTF images, and
-the render options tuned for the bundle. A renderer that knows it can draw `perpixel` from the file
-alone (the web export does).
+the bundle's world, its colour (PNG) and depth (the bundle's 16-bit codes as the red and green bytes of
+an 8-bit PNG, which browsers decode exactly) as glTF images; the render options each method uses on
+this bundle, the view sphere and the retakes among the views. A renderer that knows it can draw
+`perpixel` and `vdtm` from the file alone (the web export does).
 """
 from __future__ import annotations
 
@@ -23,17 +25,18 @@ from pathlib import Path
 import numpy as np
 
 from capture import CaptureError
-from capture.files import write_bytes
+from capture.files import read_image, write_bytes
 
 from .bundle import Bundle
 from .frame import source_mesh, texmesh
 
 GLTF_EXTRAS = {
     "format": "photoimpostor-gltf", "version": 1,
-    "conventions": "world_to_gltf: 4x4 row-major, bundle world -> glTF node space; views[].K = fx, fy, cx, cy in "
+    "conventions": "world_to_gltf: 4x4 row-major, bundle world -> glTF; views[].K = fx, fy, cx, cy in "
                    "pixels with the image origin at the top-left corner (the first pixel's centre is (0.5, 0.5)); "
                    "views[].cam_from_world: R (3x3 row-major) and t, x_cam = R x + t, camera looking along +z, "
-                   "y down; depth images: 16-bit codes, camera z = near + (code - 1) * step, 0 = none",
+                   "y down; depth images: code = 256 red + green, camera z = near + (code - 1) * step, "
+                   "code 0 = none; mesh positions are world minus `center`",
 }
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 _FLOAT, _UNSIGNED_INT = 5126, 5125
@@ -41,7 +44,8 @@ _LINEAR, _LINEAR_MIPMAP_LINEAR, _CLAMP_TO_EDGE = 9729, 9987, 33071
 
 
 def gltf_frame(center: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """4x4 world -> glTF: `center` to the origin, `up` to +Y (a proper rotation, float64)."""
+    """4x4 world -> glTF: `center` to the origin, `up` to +Y (a proper rotation, float64); the root node
+    holds its rotation (positions are stored minus `center`)."""
     y = np.asarray(up, np.float64) / np.linalg.norm(up)
     helper = np.array([1.0, 0, 0]) if abs(y[0]) < 0.9 else np.array([0, 0, 1.0])
     x = np.cross(y, helper)
@@ -119,8 +123,17 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
     returns a summary (bytes, what each scene holds)."""
     if bundle.root is None:
         raise CaptureError("a bundle not read from a folder cannot be exported")
+    from dataclasses import asdict
+
+    from .frame import centred
+    from .methods import RenderOptions
+    from .render import resolved
+    from .views import _retakes
+
+    world = bundle
+    bundle = centred(bundle)  # positions and poses minus the centre (float32 keeps its precision)
     b = _Builder()
-    frame = gltf_frame(bundle.center, up)
+    frame = gltf_frame(np.zeros(3), up)
     meshes, materials, textures, samplers, nodes = [], [], [], [], []
 
     def add_mesh(name, vertices, faces, normals, extra_attributes=None, material=None) -> int:
@@ -168,14 +181,17 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
         cameras.append({"type": "perspective", "name": v.name, "perspective": {
             "yfov": float(2 * np.arctan(h / 2 / fy)), "aspectRatio": float((w / fx) / (h / fy)),
             "znear": float(bundle.radius * 1e-2)}})
-        rotation = frame[:3, :3] @ v.pose.R.T @ flip
+        rotation = frame[:3, :3] @ v.pose.R.T @ flip  # in the root's (centred) frame
         nodes.append({"name": f"camera {v.name}", "camera": len(cameras) - 1, "rotation": _quaternion_xyzw(rotation),
                       "translation": (frame[:3, :3] @ v.pose.center + frame[:3, 3]).tolist()})
         camera_nodes.append(len(nodes) - 1)
         files = v.files(bundle.relightable)
-        depth_png = (bundle.root / files["depth"]).read_bytes()  # the bundle's own codes, unchanged
+        codes = read_image(bundle.root / files["depth"], keep_16bit=True).astype(np.uint16)
+        depth_png = _png(np.dstack([codes >> 8, codes & 255, np.zeros_like(codes)]).astype(np.uint8))
+        world_pose = world.views[len(views)].pose
         views.append({"name": v.name, "width": w, "height": h, "K": [fx, fy, cx, cy],
-                      "cam_from_world": {"R": v.pose.R.reshape(-1).tolist(), "t": v.pose.t.tolist()},
+                      "cam_from_world": {"R": world_pose.R.reshape(-1).tolist(), "t": world_pose.t.tolist()},
+                      "cam_from_centred": {"R": v.pose.R.reshape(-1).tolist(), "t": v.pose.t.tolist()},
                       "camera_node": camera_nodes[-1],
                       "color_image": b.image(_png(np.ascontiguousarray(v.color[..., :3])), f"{v.name} colour"),
                       "depth_image": b.image(depth_png, f"{v.name} depth codes"),
@@ -206,16 +222,32 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
         "images": b.images,
         **({"textures": textures, "samplers": samplers} if textures else {}),
         "extras": {"photoimpostor": {
-            **GLTF_EXTRAS, "world_to_gltf": frame.reshape(-1).tolist(),
-            "center": np.asarray(bundle.center).tolist(), "radius": bundle.radius,
+            **GLTF_EXTRAS, "world_to_gltf": gltf_frame(world.center, up).reshape(-1).tolist(),
+            "center": np.asarray(world.center).tolist(), "radius": bundle.radius,
             "views": views, "proxies": proxies, "shown_node": shown_node,
-            "render_options": bundle.tuned, "method": bundle.method,
-            "relightable": bundle.relightable}},
+            "render_options": {m: asdict(resolved(world, RenderOptions(), m)) for m in ("vdtm", "perpixel")},
+            "method": bundle.method, "relightable": bundle.relightable,
+            "view_sphere": None if bundle.view_sphere_level is None else {
+                "level": bundle.view_sphere_level, "faces": bundle.view_sphere().faces.tolist(),
+                "vertices": bundle.view_sphere().vertices.tolist()},
+            "retakes": np.argwhere(_retakes(bundle)).tolist(),
+            "constants": shared_constants()}},
     }
     data = _glb(gltf, bytes(b.blob))
     write_bytes(path, data)
     return {"path": str(path), "bytes": len(data), "shown": shown_name, "views": len(views),
             "proxies": [p.faces for p in bundle.proxies], "images": len(b.images)}
+
+
+def shared_constants() -> dict:
+    """What a renderer of the impostor must agree on with this project's (impostor.methods), the GLSL
+    #defines among them (glsl_defines)."""
+    from . import methods
+
+    return {"MAX_CANDIDATES": methods.MAX_CANDIDATES, "MAX_BAND_CROSSINGS": methods.MAX_BAND_CROSSINGS,
+            "ULR_THRESHOLD": methods.ULR_THRESHOLD, "ANGLE_FLOOR": methods._ANGLE_FLOOR,
+            "FACING_AWAY_COS": methods.FACING_AWAY_COS, "EARLY_OUT_PIXELS": methods.EARLY_OUT_PIXELS,
+            "glsl_defines": methods.glsl_defines()}
 
 
 def _depth_code(bundle: Bundle, name: str) -> dict:

@@ -258,17 +258,19 @@ def _load_scene(source, quiet: bool):
 
 
 def add_export(p: argparse.ArgumentParser) -> None:
-    """export a bundle for other tools: glTF 2.0 binary (.glb)
+    """export a bundle for other tools: glTF 2.0 binary (.glb), a web page
 
     Export BUNDLE (or a `run` OUT folder's bundle) to --out: 'glb' writes the textured mesh (shown by any
     glTF viewer), the proxy LODs (a second scene), the reference cameras, and the impostor's data
-    (reference colour and depth images, exact cameras, tuned options) under extras.photoimpostor.
+    (reference colour and depth images, exact cameras, tuned options) under extras.photoimpostor; 'web'
+    writes a folder any static host serves (e.g. `python3 -m http.server` in it): the impostor drawn in
+    WebGL2 by the project's own shaders, orbit controls, a method switch and the textured mesh.
     """
     from .export import FORMATS, ExportOptions
 
     p.add_argument("bundle", help="bundle folder, or a `run` output folder")
     p.add_argument("--format", choices=FORMATS, default=ExportOptions.format, help="(default: %(default)s)")
-    p.add_argument("--out", required=True, help="file (glb) to write")
+    p.add_argument("--out", required=True, help="file (glb) or folder (web) to write")
 
 
 def cmd_export(args) -> int:

@@ -1,7 +1,9 @@
 """Impostors taken out of the tool: `photoimpostor export BUNDLE|OUT --format F --out PATH`.
 
 Formats: 'glb' (impostor.gltf: the textured mesh any glTF viewer shows, the proxies, the reference
-cameras, the impostor's data in extras).
+cameras, the impostor's data in extras) and 'web' (a static folder: viewer/web/src's page, the
+project's own shaders, three.js vendored from viewer/web/node_modules, and the glb; it draws perpixel
+and vdtm in WebGL2 and the textured mesh with three.js).
 """
 from __future__ import annotations
 
@@ -10,7 +12,15 @@ from pathlib import Path
 
 from capture import CaptureError
 
-FORMATS = ("glb",)
+FORMATS = ("glb", "web")
+WEB = Path(__file__).resolve().parents[1] / "viewer" / "web"
+# what the page imports of three.js (viewer/web/node_modules, installed by setup.sh from the lock file)
+THREE_FILES = {"build/three.module.js": "three.module.js", "build/three.core.js": "three.core.js",
+               "LICENSE": "three.LICENSE",
+               **{f"examples/jsm/{p}": f"addons/{p}" for p in (
+                   "controls/OrbitControls.js", "loaders/GLTFLoader.js", "utils/BufferGeometryUtils.js",
+                   "utils/SkeletonUtils.js")}}
+WEB_SHADERS = ("references", "proxy_vertex", "perpixel_fragment", "vdtm_fragment")
 
 
 @dataclass(frozen=True)
@@ -48,4 +58,26 @@ def export(source, out, options: ExportOptions = ExportOptions(), progress: bool
     up = world_up([v.pose for v in bundle.views])
     from impostor.gltf import write_glb
 
-    return write_glb(bundle, Path(out), up)
+    if options.format == "glb":
+        return write_glb(bundle, Path(out), up)
+    return write_web(bundle, Path(out), up)
+
+
+def write_web(bundle, out: Path, up) -> dict:
+    """The web viewer folder at `out` (module docstring); every file written atomically, the glb last."""
+    from capture.files import write_bytes
+    from impostor.gltf import write_glb
+
+    modules = WEB / "node_modules" / "three"
+    if not (modules / "package.json").is_file():
+        raise CaptureError(f"{modules}: three.js is not installed; run `bash setup.sh demo` (or `npm ci` in {WEB})")
+    for name in ("index.html", "app.js", "impostor.js"):
+        write_bytes(out / name, (WEB / "src" / name).read_bytes())
+    shaders = Path(__file__).resolve().parents[1] / "impostor" / "shaders"
+    for name in WEB_SHADERS:
+        write_bytes(out / "shaders" / f"{name}.glsl", (shaders / f"{name}.glsl").read_bytes())
+    for source, target in THREE_FILES.items():
+        write_bytes(out / "vendor" / target, (modules / source).read_bytes())
+    glb = write_glb(bundle, out / "impostor.glb", up)
+    total = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    return {**glb, "path": str(out), "bytes": total, "glb_bytes": glb["bytes"]}

@@ -1,5 +1,6 @@
 """Exports: the glb (Khronos validator, a second reader, the impostor's data round-tripped)."""
 import json
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -76,9 +77,10 @@ def test_the_glb_carries_the_impostor_reference_views_exactly(synthetic):
     bundle = read_bundle(synthetic / "bundle")
     assert [v["name"] for v in data["views"]] == [v.name for v in bundle.views]
     for entry, view in zip(data["views"], bundle.views):
-        codes = np.array(Image.open(io.BytesIO(buffer_view_bytes(gltf, blob, gltf["images"][entry["depth_image"]]
-                                                                 ["bufferView"]))))
-        depth = decode_depth(codes.astype(np.uint16), entry["depth_code"]["near"], entry["depth_code"]["step"])
+        rg = np.array(Image.open(io.BytesIO(buffer_view_bytes(gltf, blob, gltf["images"][entry["depth_image"]]
+                                                              ["bufferView"])))).astype(np.uint16)
+        codes = rg[..., 0] * 256 + rg[..., 1]  # 16-bit codes as two bytes: browsers decode 8-bit PNG exactly
+        depth = decode_depth(codes, entry["depth_code"]["near"], entry["depth_code"]["step"])
         np.testing.assert_array_equal(depth, view.depth)
         color = np.array(Image.open(io.BytesIO(buffer_view_bytes(gltf, blob, gltf["images"][entry["color_image"]]
                                                                  ["bufferView"]))))
@@ -143,3 +145,95 @@ def test_the_glb_of_the_temple_is_valid(temple_work, tmp_path):
     export(tmp_path / "bundle", tmp_path / "temple.glb")
     report = validate(tmp_path / "temple.glb")
     assert report["issues"]["numErrors"] == 0, [m for m in report["issues"]["messages"] if m["severity"] == 0]
+
+
+# --- the web export in a real browser (Debian's Chromium, installed by setup.sh; driven by Playwright) ---
+
+BROWSER_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=BROWSER_ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture(scope="module")
+def served(synthetic):
+    """The web export of the synthetic bundle, served on localhost as any static host would."""
+    import functools
+    import http.server
+    import threading
+
+    folder = synthetic / "web"
+    export(synthetic / "bundle", folder, ExportOptions("web"))
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(folder))
+    handler.log_message = lambda *args: None
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield folder, f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+
+
+def _open(browser, url: str, until: str):
+    """The page at `url` once its status starts with `until` (or with 'error'); its console errors."""
+    page = browser.new_page()
+    problems = []
+    page.on("console", lambda m: problems.append(m.text) if m.type in ("error", "warning") else None)
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    page.goto(url)
+    page.wait_for_function(f"(s => s.startsWith({until!r}) || s.startsWith('error'))"
+                           "(document.getElementById('status').textContent)", timeout=120_000)
+    return page, problems
+
+
+@pytest.mark.parametrize("method", ["perpixel", "vdtm"])
+def test_the_browser_draws_what_the_gl_renderer_draws(browser, served, synthetic, method):
+    import base64
+
+    from capture import Camera
+    from capture.layouts import poses_from_directions
+    from impostor.frame import centred, shifted
+    from impostor.methods import RenderOptions
+    from impostor.render import render, resolved
+    from impostor.views import frame_views
+    from sample_synthetic.synth import frame_distance
+
+    folder, url = served
+    bundle = read_bundle(synthetic / "bundle")
+    camera = Camera.from_fov(320, 240, 50)  # between the references (no view-sphere edge: no tie to break)
+    direction = np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81])
+    pose = poses_from_directions(direction[None], frame_distance(bundle.radius, camera), bundle.center)[0]
+    local = shifted(pose, np.asarray(bundle.center))  # the bundle's centred frame, as the page draws
+    (fx, fy), (cx, cy) = camera.focal, camera.principal_point
+    (folder / f"{method}.json").write_text(json.dumps({
+        "width": camera.width, "height": camera.height, "K": [fx, fy, cx, cy], "R": local.R.reshape(-1).tolist(),
+        "t": local.t.tolist(), "method": method}))
+    page, problems = _open(browser, f"{url}/index.html?test={method}.json", "ready")
+    assert page.text_content("#status") == "ready" and not problems, (page.text_content("#status"), problems)
+    drawn = json.loads(page.get_attribute("#frame", "data-views"))
+    ids, weights = frame_views(centred(bundle), local, method, resolved(bundle, RenderOptions(), method))
+    assert drawn["ids"] == ids.tolist()  # the same candidate views, chosen by the port of impostor/views.py
+    np.testing.assert_allclose(drawn["weights"], weights, atol=1e-9)
+    pixels = np.frombuffer(base64.b64decode(page.text_content("#frame")), np.uint8).reshape(240, 320, 4)
+    page.close()
+    ours = render(bundle, camera, pose, method)
+    truth = (np.clip(ours.color, 0, 1) * 255 + 0.5).astype(np.uint8).astype(float)
+    mse = np.mean((pixels[..., :3] - truth) ** 2)
+    assert 10 * np.log10(255 ** 2 / mse) >= 40  # measured 43.6 dB (perpixel), 46 dB (vdtm)
+    assert np.mean((pixels[..., 3] > 127) == ours.mask) > 0.999
+
+
+def test_the_web_page_runs_interactively_without_errors(browser, served):
+    folder, url = served
+    page, problems = _open(browser, f"{url}/index.html", "perpixel:")
+    assert "ms/frame" in page.text_content("#status") and not problems, (page.text_content("#status"), problems)
+    page.check("input[value=texmesh]")  # the textured mesh, drawn by three.js from the same glb
+    page.wait_for_function("document.getElementById('status').textContent.startsWith('texmesh:')", timeout=60_000)
+    assert not problems, problems
+    page.close()
