@@ -258,28 +258,40 @@ def _load_scene(source, quiet: bool):
 
 
 def add_export(p: argparse.ArgumentParser) -> None:
-    """export a bundle for other tools: glTF 2.0 binary (.glb), a web page
+    """export a bundle for other tools: glTF 2.0 binary (.glb), a web page, an octahedral impostor atlas
 
     Export BUNDLE (or a `run` OUT folder's bundle) to --out: 'glb' writes the textured mesh (shown by any
     glTF viewer), the proxy LODs (a second scene), the reference cameras, and the impostor's data
     (reference colour and depth images, exact cameras, tuned options) under extras.photoimpostor; 'web'
     writes a folder any static host serves (e.g. `python3 -m http.server` in it): the impostor drawn in
-    WebGL2 by the project's own shaders, orbit controls, a method switch and the textured mesh.
+    WebGL2 by the project's own shaders, orbit controls, a method switch and the textured mesh;
+    'octa-atlas' writes albedo.png, normal_depth.png and atlas.json (the layout engines' octahedral
+    impostor shaders read) into a folder, and says what drawing the atlas loses against the renderers.
     """
     from .export import FORMATS, ExportOptions
 
     p.add_argument("bundle", help="bundle folder, or a `run` output folder")
     p.add_argument("--format", choices=FORMATS, default=ExportOptions.format, help="(default: %(default)s)")
-    p.add_argument("--out", required=True, help="file (glb) or folder (web) to write")
+    p.add_argument("--out", required=True, help="file (glb) or folder (web, octa-atlas) to write")
+    p.add_argument("--frames", type=int, default=ExportOptions.frames,
+                   help="octa-atlas: frames per side (default: %(default)s)")
+    p.add_argument("--size", type=int, default=ExportOptions.size,
+                   help="octa-atlas: texels per frame side (default: %(default)s)")
+    p.add_argument("--layout", choices=("full", "hemi"), default=ExportOptions.layout,
+                   help="octa-atlas: the whole sphere of directions or the upper hemisphere (default: %(default)s)")
 
 
 def cmd_export(args) -> int:
     from .export import ExportOptions, export
 
     t = time.perf_counter()
-    summary = export(args.bundle, args.out, ExportOptions(args.format), progress=not args.quiet)
+    summary = export(args.bundle, args.out, ExportOptions(args.format, args.frames, args.size, args.layout),
+                     progress=not args.quiet)
     print(f"export: {args.format} {summary['path']} ({summary['bytes'] / 1e6:.2f} MB: {summary['shown']}, "
           f"{summary['views']} reference views, proxies {summary['proxies']}) in {time.perf_counter() - t:.1f} s")
+    for method, f in summary.get("against", {}).items():
+        print(f"export: the atlas drawn by the reference octahedral-impostor shader against {method}: interior PSNR "
+              f"{f['psnr_interior']:.2f} dB, union {f['psnr_union']:.2f} dB, IoU {f['iou']:.3f}")
     return 0
 
 

@@ -237,3 +237,47 @@ def test_the_web_page_runs_interactively_without_errors(browser, served):
     page.wait_for_function("document.getElementById('status').textContent.startsWith('texmesh:')", timeout=60_000)
     assert not problems, problems
     page.close()
+
+
+# --- the octahedral atlas ---
+
+@pytest.mark.parametrize("layout", ["full", "hemi"])
+def test_octahedral_encoding_round_trips_and_frames_are_proper_cameras(layout):
+    from impostor.octa_atlas import frame_basis, oct_decode, oct_encode
+
+    uv = np.random.default_rng(0).random((500, 2))
+    d = oct_decode(uv, layout)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-12)
+    np.testing.assert_allclose(oct_encode(d, layout), uv, atol=1e-12)
+    if layout == "hemi":
+        assert d[:, 1].min() >= -1e-12  # the upper hemisphere only
+    for direction in oct_decode(np.stack(np.meshgrid(np.linspace(0, 1, 5), np.linspace(0, 1, 5)), -1).reshape(-1, 2),
+                                layout):
+        right, down = frame_basis(direction)
+        R = np.stack([right, down, -direction])
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) > 0
+
+
+def test_the_octahedral_atlas_holds_the_impostor_and_the_reference_shader_draws_it(synthetic, tmp_path):
+    from PIL import Image
+
+    from impostor.octa_atlas import draw_atlas, frame_camera, oct_decode
+
+    summary = export(synthetic / "bundle", tmp_path / "atlas", ExportOptions("octa-atlas", frames=8, size=64))
+    meta = json.loads((tmp_path / "atlas" / "atlas.json").read_text())
+    albedo = np.array(Image.open(tmp_path / "atlas" / "albedo.png"))
+    normal_depth = np.array(Image.open(tmp_path / "atlas" / "normal_depth.png"))
+    assert albedo.shape == normal_depth.shape == (8 * 64, 8 * 64, 4)
+    assert summary["bytes"] == sum(meta["bytes"].values())
+    # at a frame's own direction, from afar, the shader gives back that frame
+    i, j = 3, 2
+    camera, pose = frame_camera(oct_decode(np.array([i, j]) / 7, "full"), meta["radius"], 64)
+    color, shown = draw_atlas(albedo, normal_depth, meta, camera, pose)
+    tile = albedo[j * 64:(j + 1) * 64, i * 64:(i + 1) * 64]
+    assert np.mean(shown == (tile[..., 3] > 127)) > 0.99
+    assert np.abs(color * 255 - tile[..., :3])[shown & (tile[..., 3] == 255)].mean() < 2
+    # between the frames, near: what an engine's impostor costs against this project's renderers
+    against = meta["drawn_by_the_reference_shader_against"]
+    assert set(against) == {"perpixel", "refine"}
+    assert against["perpixel"]["iou"] > 0.85 and against["perpixel"]["psnr_interior"] > 27  # measured 0.905, 30.5
