@@ -10,8 +10,8 @@ float32 keeps its precision), so the root is a rotation.
 
 The impostor's data rides in the top-level `extras.photoimpostor` (GLTF_EXTRAS below documents it):
 per reference view its exact pinhole camera (glTF cameras cannot hold a principal point), its pose in
-the bundle's world, its colour (PNG) and depth (the bundle's 16-bit codes as the red and green bytes of
-an 8-bit PNG, which browsers decode exactly) as glTF images; the render options each method uses on
+the bundle's world, its colour and depth (the bundle's 16-bit codes as the red and green bytes of an
+8-bit image, which browsers decode exactly) as lossless WebP glTF images (EXT_texture_webp); the render options each method uses on
 this bundle, the view sphere and the retakes among the views. A renderer that knows it can draw
 `perpixel` and `vdtm` from the file alone (the web export does).
 """
@@ -91,16 +91,21 @@ class _Builder:
         self.accessors.append(entry)
         return len(self.accessors) - 1
 
-    def image(self, data: bytes, name: str) -> int:
-        self.images.append({"bufferView": self.view(data), "mimeType": "image/png", "name": name})
+    def image(self, data: bytes, name: str, mime: str = "image/png") -> int:
+        self.images.append({"bufferView": self.view(data), "mimeType": mime, "name": name})
         return len(self.images) - 1
 
 
-def _png(array: np.ndarray) -> bytes:
+def _encoded(array: np.ndarray, kind: str) -> bytes:
+    """PNG, or lossless WebP (the reference views: 25 % smaller than PNG on the demo, and exact: lossy WebP
+    at quality 98 cost the demo's perpixel 0.7 dB, its chroma subsampling)."""
     from PIL import Image
 
     out = io.BytesIO()
-    Image.fromarray(array).save(out, format="PNG", optimize=False)
+    if kind == "webp":
+        Image.fromarray(array).save(out, format="WEBP", lossless=True, quality=100, method=4)
+    else:
+        Image.fromarray(array).save(out, format="PNG", optimize=False)
     return out.getvalue()
 
 
@@ -153,7 +158,7 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
         source, uv, faces = _split_by_uv(tm.faces, tm.uvs)
         samplers.append({"magFilter": _LINEAR, "minFilter": _LINEAR_MIPMAP_LINEAR, "wrapS": _CLAMP_TO_EDGE,
                          "wrapT": _CLAMP_TO_EDGE})
-        textures.append({"sampler": 0, "source": b.image(_png(tm.texture), "texmesh texture")})
+        textures.append({"sampler": 0, "source": b.image(_encoded(tm.texture, "png"), "texmesh texture")})
         materials.append({"name": "photos", "pbrMetallicRoughness": {
             "baseColorTexture": {"index": 0}, "metallicFactor": 0.0, "roughnessFactor": 1.0},
             "extensions": {"KHR_materials_unlit": {}}})
@@ -187,14 +192,15 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
         camera_nodes.append(len(nodes) - 1)
         files = v.files(bundle.relightable)
         codes = read_image(bundle.root / files["depth"], keep_16bit=True).astype(np.uint16)
-        depth_png = _png(np.dstack([codes >> 8, codes & 255, np.zeros_like(codes)]).astype(np.uint8))
+        depth_rg = _encoded(np.dstack([codes >> 8, codes & 255, np.zeros_like(codes)]).astype(np.uint8), "webp")
         world_pose = world.views[len(views)].pose
         views.append({"name": v.name, "width": w, "height": h, "K": [fx, fy, cx, cy],
                       "cam_from_world": {"R": world_pose.R.reshape(-1).tolist(), "t": world_pose.t.tolist()},
                       "cam_from_centred": {"R": v.pose.R.reshape(-1).tolist(), "t": v.pose.t.tolist()},
                       "camera_node": camera_nodes[-1],
-                      "color_image": b.image(_png(np.ascontiguousarray(v.color[..., :3])), f"{v.name} colour"),
-                      "depth_image": b.image(depth_png, f"{v.name} depth codes"),
+                      "color_image": b.image(_encoded(np.ascontiguousarray(v.color[..., :3]), "webp"),
+                                             f"{v.name} colour", "image/webp"),
+                      "depth_image": b.image(depth_rg, f"{v.name} depth codes", "image/webp"),
                       "depth_code": _depth_code(bundle, v.name)})
 
     proxy_nodes, proxies = [], []
@@ -213,7 +219,7 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
     b.blob += b"\0" * (-len(b.blob) % 4)
     gltf = {
         "asset": {"version": "2.0", "generator": "photoimpostor"},
-        "extensionsUsed": ["KHR_materials_unlit"],
+        "extensionsUsed": ["KHR_materials_unlit", "EXT_texture_webp"],  # webp: the reference views' images
         "scene": 0,
         "scenes": [{"name": "textured mesh", "nodes": [root_shown]},
                    {"name": "impostor proxies", "nodes": [root_proxies]}],

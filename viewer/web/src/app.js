@@ -12,8 +12,8 @@ const report = (text) => { status.textContent = text; };
 const params = new URLSearchParams(location.search);
 const SHADERS = ["references", "proxy_vertex", "perpixel_fragment", "vdtm_fragment"];
 
-async function decodePng(bytes) {  // exact 8-bit values: no colour management, no premultiplication
-  const bitmap = await createImageBitmap(new Blob([bytes], { type: "image/png" }),
+async function decodeImage(bytes, type) {  // exact 8-bit values: no colour management, no premultiplication
+  const bitmap = await createImageBitmap(new Blob([bytes], { type }),
     { premultiplyAlpha: "none", colorSpaceConversion: "none" });
   const canvas = new OffscreenCanvas(bitmap.width, bitmap.height);
   const context = canvas.getContext("2d", { colorSpace: "srgb" });
@@ -23,7 +23,8 @@ async function decodePng(bytes) {  // exact 8-bit values: no colour management, 
 
 async function impostorInputs(parser, data) {
   const json = parser.json;
-  const image = async (index) => decodePng(await parser.getDependency("bufferView", json.images[index].bufferView));
+  const image = async (index) => decodeImage(await parser.getDependency("bufferView", json.images[index].bufferView),
+    json.images[index].mimeType);
   const colors = [], depthCodes = [];
   for (const v of data.views) {
     colors.push(new Uint8Array((await image(v.color_image)).buffer));
