@@ -577,11 +577,11 @@ def _print_held_out(label: str, results: list[dict]) -> None:
 
 
 def _leave_one_out(args) -> int:
-    from capture.files import write_json
-    from impostor.bundle import read_bundle
+    from capture.files import read_json, write_json
+    from impostor.bundle import TEXMESH, read_bundle
 
     from .heldout import METHODS as HELD_OUT_METHODS
-    from .heldout import leave_one_out_cases
+    from .heldout import fold_folder, leave_one_out_cases
     from .run import render_rows
 
     work = Path(args.estimate)
@@ -595,8 +595,14 @@ def _leave_one_out(args) -> int:
     _print_held_out(f"leave-one-out ({', '.join(c.name for c in cases)})", results)
     print(f"selection ceiling (the best reference colour per pixel through each photo's own reference depth, an "
           f"oracle): interior PSNR {results[0]['ceiling_psnr_interior']:.2f} dB")
+    made = [read_json(fold_folder(work, c.name) / TEXMESH) for c in cases
+            if (fold_folder(work, c.name) / TEXMESH).is_file()]
+    if made:
+        print(f"texmesh: {made[0]['faces']} faces, {made[0]['texture_size']}² texture ({made[0]['mode']}), "
+              f"{np.mean([m['bytes'] for m in made]) / 1e6:.1f} MB as OBJ + PNG (mean of the folds' own)")
     if args.json:
-        write_json(args.json, {"views": [c.name for c in cases], "results": results})
+        write_json(args.json, {"views": [c.name for c in cases], "results": results,
+                               "texmesh": [{k: v for k, v in m.items() if k != "photos"} for m in made]})
     return 0
 
 
