@@ -636,6 +636,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                         "bundle)")
     p.add_argument("--all-views", dest="views_tolerance", action="store_const", const=None,
                    help="keep every reference view in the bundle")
+    p.add_argument("--no-texmesh", dest="texmesh", action="store_false",
+                   help="do not make and judge the textured-mesh baseline (20-50 s per bundle and per fold)")
     _add_reconstruct_options(p)
     _add_executor_option(p)
 
@@ -643,7 +645,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 def _run_options(args):
     from .run import RunOptions
 
-    return RunOptions(_reconstruct_options(args), args.held_out, args.folds, tune=args.tune,
+    methods = tuple(m for m in RunOptions.methods if args.texmesh or m != "texmesh")
+    return RunOptions(_reconstruct_options(args), args.held_out, args.folds, methods=methods, tune=args.tune,
                       views_tolerance_db=args.views_tolerance)
 
 

@@ -78,7 +78,7 @@ def test_synth_layout_then_synth_at_its_cameras(tmp_path):
 def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     out = run("demo", "--size", "160x120", "--layout", "octa:1", "--out", str(tmp_path)).stdout
     assert "18 views" in out and "median relative residual" in out
-    for method in ("vdtm", "perpixel", "refine", "mesh"):
+    for method in ("vdtm", "perpixel", "refine", "mesh", "texmesh"):
         assert f"demo: held-out, reconstruction: {method:>8}" in out and "exact depth" in out
     assert (tmp_path / "capture_preview.png").stat().st_size > 1000
     report = json.loads((tmp_path / "run" / "report" / "report.json").read_text())
@@ -86,6 +86,7 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
                                                                       "exact depth (the synthetic capture's own)"}
     md = (tmp_path / "run" / "report" / "report.md").read_text()
     assert "| perpixel |" in md and "comparison_0.png" in md and (tmp_path / "run" / "report" / "comparison_0.png").is_file()
+    assert "| texmesh |" in md and "- textured mesh (the `texmesh` baseline)" in md and report["bundle"]["texmesh"]["bytes"] > 0
     # each depth view's plane count, in the stage report and stated in the run's
     depth = report["reconstruct"]["stages"]["depth"]["statistics"]["views"]
     assert all(16 <= v["planes"] <= 48 for v in depth.values()) and "- depth: 18 views swept; " in md
@@ -111,13 +112,16 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     # leave-one-out on the run's output: bundles without each photo, judged against it
     out = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "1", "--json", str(tmp_path / "loo.json")).stdout
     loo = json.loads((tmp_path / "loo.json").read_text())
-    assert len(loo["views"]) == 1 and {r["method"] for r in loo["results"]} == {"vdtm", "perpixel", "refine", "mesh"}
+    assert len(loo["views"]) == 1 and {r["method"] for r in loo["results"]} == {"vdtm", "perpixel", "refine", "mesh",
+                                                                                 "texmesh"}
     assert all(np.isfinite(r["psnr_interior"]) and 0 < r["iou"] <= 1 for r in loo["results"])
     assert "leave-one-out" in out
     assert not set(loo["views"]) & set(tuning["folds"])  # tuned on other photos than those scored
     for view in loo["views"]:
         manifest = json.loads((tmp_path / "run" / "leave_one_out" / view.replace(".png", "") / "manifest.json").read_text())
         assert view not in [v["name"] for v in manifest["views"]]  # the photo judged is not in its bundle
+        textured = json.loads((tmp_path / "run" / "leave_one_out" / view.replace(".png", "") / "texmesh.json").read_text())
+        assert view not in textured["photos"] and len(textured["photos"]) >= len(manifest["views"])  # nor in its texture
     p = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "40", check=False)
     assert p.returncode == 2 and "--leave-one-out must be between 1 and" in p.stderr
     # run again: every stage, the bundle and its tuning reused, and reported as such
