@@ -229,6 +229,21 @@ def _decimated(dense: Mesh, faces: tuple[int, ...]) -> list[Mesh]:
                     normals=None if m.normals is None else m.normals.copy()) for m in _decimated_cache[key]]
 
 
+def _resized(view: ReferenceView, scale: float) -> ReferenceView:
+    """The view at `scale` of its size: colour averaged over the texels it covers; depth and normals by
+    the nearest texel (an average would blend across silhouettes, where 0 means none)."""
+    import cv2
+
+    camera = view.camera.scaled(scale)
+    size = camera.size
+
+    def nearest(a):
+        return None if a is None else cv2.resize(a, size, interpolation=cv2.INTER_NEAREST)
+
+    return replace(view, camera=camera, color=cv2.resize(view.color, size, interpolation=cv2.INTER_AREA),
+                   depth=nearest(view.depth), normals=nearest(view.normals))
+
+
 def _given_proxies(source: Path) -> list[Mesh]:
     folder = source / "proxy"
     meshes = [outward(read_mesh(p).with_normals()) for p in folder.glob("*.ply")] if folder.is_dir() else []
@@ -238,7 +253,8 @@ def _given_proxies(source: Path) -> list[Mesh]:
 def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,
          coverage: float | None = None, exclude: tuple[str, ...] = (), proxies: list[Mesh] | None = None,
          keep_source_mesh: bool = True, texmesh: TexmeshOptions | None = None,
-         texmesh_exclude: tuple[str, ...] | None = None, progress: bool = True) -> Bundle:
+         texmesh_exclude: tuple[str, ...] | None = None, reference_scale: float = 1.0,
+         progress: bool = True) -> Bundle:
     """Bake `source` into the bundle folder `out`.
 
     `source` is a synthetic capture (images/, sparse/, depth/, normals/, gt/mesh.ply) or a
@@ -250,7 +266,8 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     With `texmesh`, the textured-mesh baseline is made from every view not in `texmesh_exclude`
     (default: `exclude`; of any image size, levelled by exposure gains of their own) and written beside
     the manifest (bundle.TEXMESH); without, a textured mesh an earlier bake left there is kept (tuning
-    bakes again with fewer references: the baseline keeps every photo).
+    bakes again with fewer references: the baseline keeps every photo). `reference_scale` < 1 stores the
+    reference views resized by it (a smaller bundle; `export --max-bytes` measures what it costs).
     """
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
@@ -259,6 +276,8 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
         raise CaptureError(f"{source}: reference views must be undistorted (pinhole) images")
     if any(int(n) < 4 for n in proxy_faces):
         raise ValueError(f"--proxy-faces must be at least 4, got {list(proxy_faces)}")
+    if not 0.1 <= reference_scale <= 1:
+        raise ValueError(f"reference_scale must be in [0.1, 1], got {reference_scale}")
     if (source / "gt" / "mesh.ply").is_file():
         dense, mesh_path, all_views, info = _synthetic_source(source, capture)
         given = []
@@ -330,7 +349,10 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
         timings["texmesh"] = time.perf_counter() - t
     if keep_source_mesh:  # inside the bundle: it moves with it, and names nothing outside
         write_bytes(out / SOURCE_MESH, mesh_path.read_bytes())
-    bundle = Bundle([all_views[i] for i in chosen], proxies, level, center, radius, {
+    references = [all_views[i] if reference_scale == 1 else _resized(all_views[i], reference_scale) for i in chosen]
+    if reference_scale != 1:
+        info["reference_scale"] = reference_scale
+    bundle = Bundle(references, proxies, level, center, radius, {
         "source": str(source.resolve()), **({"source_mesh": SOURCE_MESH} if keep_source_mesh else {}),
         "source_triangles": len(dense.faces), **info,
         "chosen_views": [all_views[i].name for i in chosen], "surface_coverage": covered,

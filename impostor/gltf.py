@@ -178,7 +178,7 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
     nodes.append({"name": shown_name, "mesh": shown})
     shown_node = len(nodes) - 1
 
-    cameras, camera_nodes, views = [], [], []
+    cameras, camera_nodes, views, view_bytes = [], [], [], 0
     flip = np.diag([1.0, -1.0, -1.0])  # our camera looks along +z with y down; glTF's along -z with y up
     for v in bundle.views:
         (fx, fy), (cx, cy) = v.camera.focal, v.camera.principal_point
@@ -190,16 +190,14 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
         nodes.append({"name": f"camera {v.name}", "camera": len(cameras) - 1, "rotation": _quaternion_xyzw(rotation),
                       "translation": (frame[:3, :3] @ v.pose.center + frame[:3, 3]).tolist()})
         camera_nodes.append(len(nodes) - 1)
-        files = v.files(bundle.relightable)
-        codes = read_image(bundle.root / files["depth"], keep_16bit=True).astype(np.uint16)
-        depth_rg = _encoded(np.dstack([codes >> 8, codes & 255, np.zeros_like(codes)]).astype(np.uint8), "webp")
+        color, depth_rg = view_images(bundle, v)
+        view_bytes += len(color) + len(depth_rg)
         world_pose = world.views[len(views)].pose
         views.append({"name": v.name, "width": w, "height": h, "K": [fx, fy, cx, cy],
                       "cam_from_world": {"R": world_pose.R.reshape(-1).tolist(), "t": world_pose.t.tolist()},
                       "cam_from_centred": {"R": v.pose.R.reshape(-1).tolist(), "t": v.pose.t.tolist()},
                       "camera_node": camera_nodes[-1],
-                      "color_image": b.image(_encoded(np.ascontiguousarray(v.color[..., :3]), "webp"),
-                                             f"{v.name} colour", "image/webp"),
+                      "color_image": b.image(color, f"{v.name} colour", "image/webp"),
                       "depth_image": b.image(depth_rg, f"{v.name} depth codes", "image/webp"),
                       "depth_code": _depth_code(bundle, v.name)})
 
@@ -242,7 +240,14 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
     data = _glb(gltf, bytes(b.blob))
     write_bytes(path, data)
     return {"path": str(path), "bytes": len(data), "shown": shown_name, "views": len(views),
-            "proxies": [p.faces for p in bundle.proxies], "images": len(b.images)}
+            "proxies": [p.faces for p in bundle.proxies], "images": len(b.images), "view_image_bytes": view_bytes}
+
+
+def view_images(bundle: Bundle, view) -> tuple[bytes, bytes]:
+    """A reference view's colour and depth codes (red = high byte, green = low) as lossless WebP."""
+    codes = read_image(bundle.root / view.files(bundle.relightable)["depth"], keep_16bit=True).astype(np.uint16)
+    return (_encoded(np.ascontiguousarray(view.color[..., :3]), "webp"),
+            _encoded(np.dstack([codes >> 8, codes & 255, np.zeros_like(codes)]).astype(np.uint8), "webp"))
 
 
 def shared_constants() -> dict:

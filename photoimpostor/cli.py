@@ -277,6 +277,8 @@ def add_export(p: argparse.ArgumentParser) -> None:
                    help="octa-atlas: frames per side (default: %(default)s)")
     p.add_argument("--size", type=int, default=ExportOptions.size,
                    help="octa-atlas: texels per frame side (default: %(default)s)")
+    p.add_argument("--max-bytes", type=int, help="glb, web: at most this many bytes: fewer and smaller reference "
+                                                 "views, chosen by leave-one-out (bakes again from the bundle's source)")
     p.add_argument("--layout", choices=("full", "hemi"), default=ExportOptions.layout,
                    help="octa-atlas: the whole sphere of directions or the upper hemisphere (default: %(default)s)")
 
@@ -285,10 +287,17 @@ def cmd_export(args) -> int:
     from .export import ExportOptions, export
 
     t = time.perf_counter()
-    summary = export(args.bundle, args.out, ExportOptions(args.format, args.frames, args.size, args.layout),
-                     progress=not args.quiet)
+    summary = export(args.bundle, args.out, ExportOptions(args.format, args.frames, args.size, args.layout,
+                                                          args.max_bytes), progress=not args.quiet)
     print(f"export: {args.format} {summary['path']} ({summary['bytes'] / 1e6:.2f} MB: {summary['shown']}, "
           f"{summary['views']} reference views, proxies {summary['proxies']}) in {time.perf_counter() - t:.1f} s")
+    trade = summary.get("max_bytes")
+    if trade:
+        tried = "; ".join(f"{t['views']} views at {t['scale']}: union {t['psnr_union']:.2f} dB" for t in trade["tried"])
+        print(f"export: {trade['full_bytes'] / 1e6:.2f} MB with every view is over --max-bytes: kept "
+              f"{trade['chosen']['views']} views at {trade['chosen']['scale']} of their size, the best {trade['method']} "
+              f"leave-one-out union PSNR that fits, {trade['union_loss_db']:.2f} dB under every view at full size "
+              f"(tried: {tried})")
     for method, f in summary.get("against", {}).items():
         print(f"export: the atlas drawn by the reference octahedral-impostor shader against {method}: interior PSNR "
               f"{f['psnr_interior']:.2f} dB, union {f['psnr_union']:.2f} dB, IoU {f['iou']:.3f}")

@@ -28,14 +28,18 @@ WEB_SHADERS = ("references", "proxy_vertex", "perpixel_fragment", "vdtm_fragment
 @dataclass(frozen=True)
 class ExportOptions:
     """format: one of FORMATS; frames, size, layout: the octahedral atlas's frames per side, texels per
-    frame and 'full' sphere or 'hemi' (upper hemisphere) grid."""
+    frame and 'full' sphere or 'hemi' (upper hemisphere) grid; max_bytes: a size budget (fitting_bundle)."""
 
     format: str = "glb"
     frames: int = 12
     size: int = 256
     layout: str = "full"
+    max_bytes: int | None = None  # glb, web: fewer reference views and smaller ones until the export fits
 
     def __post_init__(self):
+        if self.max_bytes is not None and (self.max_bytes <= 0 or self.format == "octa-atlas"):
+            raise ValueError(f"--max-bytes must be positive and applies to glb and web exports, got {self.max_bytes} "
+                             f"for {self.format}")
         if self.format not in FORMATS:
             raise ValueError(f"--format must be one of {', '.join(FORMATS)}, got {self.format!r}")
         if not 2 <= self.frames <= 64:
@@ -56,17 +60,97 @@ def bundle_folder(source) -> Path:
 def export(source, out, options: ExportOptions = ExportOptions(), progress: bool = True) -> dict:
     """Export the bundle at `source` (a bundle or a `run` OUT) to `out`; a summary of what was written."""
     from impostor.bundle import read_bundle
+    from impostor.gltf import write_glb
     from viewer.camera import world_up
 
     bundle = read_bundle(bundle_folder(source))
     up = world_up([v.pose for v in bundle.views])
-    from impostor.gltf import write_glb
+    if options.format == "octa-atlas":
+        return write_octa_atlas(bundle, Path(out), up, options, progress)
+    write = write_glb if options.format == "glb" else write_web
+    summary = write(bundle, Path(out), up)
+    if options.max_bytes is None or summary["bytes"] <= options.max_bytes:
+        return summary
+    import tempfile
 
-    if options.format == "glb":
-        return write_glb(bundle, Path(out), up)
-    if options.format == "web":
-        return write_web(bundle, Path(out), up)
-    return write_octa_atlas(bundle, Path(out), up, options, progress)
+    with tempfile.TemporaryDirectory(prefix="photoimpostor-export-") as tmp:
+        smaller, trade = fitting_bundle(bundle, summary["bytes"], summary["view_image_bytes"], options.max_bytes,
+                                        Path(tmp) / "bundle", progress)
+        summary = write(smaller, Path(out), up)
+    if summary["bytes"] > options.max_bytes:
+        raise CaptureError(f"--max-bytes {options.max_bytes}: the export came to {summary['bytes']} bytes with "
+                           f"{trade['chosen']['views']} views at {trade['chosen']['scale']} of their size (the "
+                           f"estimate was {trade['chosen']['estimated_bytes']}); allow a little more")
+    return {**summary, "max_bytes": trade}
+
+
+SCALES = (1.0, 0.75, 0.5)  # of the reference views' size, tried by fitting_bundle
+
+
+def fitting_bundle(bundle, exported: int, view_bytes: int, max_bytes: int, root: Path, progress: bool):
+    """The bundle baked again with the fewest reference views (a prefix of the spread order, as tuning
+    keeps them) and the scale of SCALES whose export should fit `max_bytes` (estimated from the full
+    export's `exported` bytes, `view_bytes` of them the views' images, which scale with count and area),
+    the one whose leave-one-out
+    union PSNR (tuning's folds, the bundle's renderer) is best; (that bundle at `root`, what was measured)."""
+    import shutil
+
+    import numpy as np
+
+    from capture import read_capture
+    from capture.files import write_json
+    from impostor.bake import bake
+    from impostor.bundle import TEXMESH, TUNED, manifest_digest, read_bundle
+    from impostor.methods import RenderOptions
+
+    from .heldout import TooFewViews, _reference_photos, leave_one_out_cases, spread_order
+    from .tune import FIRST_FOLD, FOLDS, MIN_REFERENCE_VIEWS, view_counts
+
+    work = Path(bundle.provenance.get("source", ""))
+    if not (work / "sparse").is_dir():
+        raise CaptureError(f"--max-bytes bakes the bundle again from the folder it was baked from, {work}, which is "
+                           "not there")
+    names = {v.name for v in bundle.views}
+    order = [n for n in spread_order(work) if n in names]
+    per_view = view_bytes / len(bundle.views)
+    fixed = exported - per_view * len(bundle.views)
+    counts = [len(order)] + [c for c in view_counts(len(order)) if c >= MIN_REFERENCE_VIEWS]
+    fits = []
+    for scale in SCALES:  # per scale, the most views that fit
+        for count in counts:
+            estimate = int(fixed + count * per_view * scale ** 2)
+            if estimate <= 0.97 * max_bytes:
+                fits.append({"views": count, "scale": scale, "estimated_bytes": estimate})
+                break
+    if not fits:
+        smallest = int(fixed + min(counts) * per_view * SCALES[-1] ** 2)
+        raise CaptureError(f"--max-bytes {max_bytes}: even {min(counts)} reference views at {SCALES[-1]} of their size "
+                           f"come to about {smallest} bytes (the textured mesh and proxies alone {int(fixed)})")
+    method = bundle.method or "perpixel"
+    rows = [(method, RenderOptions(**bundle.tuned.get(method, {})))]
+    full = {"views": len(order), "scale": 1.0, "estimated_bytes": exported}  # what the budget is judged against
+    for fit in [full, *fits]:
+        try:
+            _, results, _ = leave_one_out_cases(work, FOLDS, rows, progress, first=FIRST_FOLD,
+                                                views=order[:fit["views"]], reference_scale=fit["scale"])
+            fit.update({k: results[0][k] for k in ("psnr_interior", "psnr_union", "iou")})
+        except TooFewViews as e:
+            fit["psnr_union"], fit["skipped"] = -np.inf, str(e)
+    chosen = max(fits, key=lambda f: f["psnr_union"])
+    kept = set(order[:chosen["views"]])
+    others = tuple(v.name for v in _reference_photos(read_capture(work)) if v.name not in kept)
+    bake(work, root, tuple(p.faces for p in bundle.proxies), exclude=others, reference_scale=chosen["scale"],
+         progress=progress)
+    if bundle.texmesh_entry() is not None:  # the same baseline: it does not depend on the references
+        shutil.copytree(bundle.root / "texmesh", root / "texmesh")
+        shutil.copy2(bundle.root / TEXMESH, root / TEXMESH)
+    if bundle.tuned:
+        write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), "render_options": bundle.tuned,
+                                  "method": bundle.method})
+    return read_bundle(root), {"max_bytes": max_bytes, "full_bytes": exported, "method": method, "full": full,
+                               "tried": fits, "chosen": chosen,
+                               "union_loss_db": full["psnr_union"] - chosen["psnr_union"]}
+
 
 
 ATLAS_HELD_OUT = 6  # cameras the atlas is judged at (world directions between an octa:1 capture's views)

@@ -233,6 +233,7 @@ class _FoldTask:
     exclude: tuple[str, ...]   # the photo and its near-duplicates, and photos not among the references
     held_out: tuple[str, ...]  # the photo and its near-duplicates: the texmesh baseline has every other photo
     rows: tuple                # (method, RenderOptions) pairs
+    reference_scale: float = 1.0
 
 
 def _fold(task: _FoldTask) -> tuple[dict, tuple[list[dict], dict]]:
@@ -247,7 +248,7 @@ def _fold(task: _FoldTask) -> tuple[dict, tuple[list[dict], dict]]:
     folder = fold_folder(task.work, task.name)
     shutil.rmtree(folder, ignore_errors=True)
     with_texmesh = any(method == "texmesh" for method, _ in task.rows)
-    bundle = bake(task.work, folder, exclude=task.exclude, progress=False,
+    bundle = bake(task.work, folder, exclude=task.exclude, progress=False, reference_scale=task.reference_scale,
                   texmesh=TexmeshOptions() if with_texmesh else None, texmesh_exclude=task.held_out)
     case = _photo_case(view)
     return selection_ceiling(bundle, case, view.depth), score(bundle, [case], list(task.rows))
@@ -277,12 +278,14 @@ def spread_order(work) -> list[str]:
 
 
 def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: int = 0, executor=None,
-                        views: list[str] | None = None) -> tuple[list[Case], list[dict], dict]:
+                        views: list[str] | None = None, reference_scale: float = 1.0
+                        ) -> tuple[list[Case], list[dict], dict]:
     """Virtual rephotography: for each of `folds` reference photos spread over the capture (from the
     `first`-th on in the spread order), a bundle baked from `work` without it and without its
     near-duplicates (no depth map, no colour of them) is rendered at its calibrated pose and compared
     with the undistorted photo inside its mask. `views`: the reference photos the bundles are made of
-    (a bundle's own views; None: every photo with depth), the folds picked among them. The closed
+    (a bundle's own views; None: every photo with depth), the folds picked among them, stored at
+    `reference_scale` of their size (impostor.bake). The closed
     surface, the proxies and the other views' depth were made with every photo, so geometry still owes
     it a little; colour does not.
     Returns the cases and score()'s (results, images) pooled over the folds; each result's per-view
@@ -314,7 +317,8 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
             raise TooFewViews(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
         cases.append(_photo_case(view))
         also_left_out[view.name] = list(exclude[1:])
-        tasks.append(_FoldTask(str(work.resolve()), view.name, exclude + left_out, exclude, tuple(rows)))
+        tasks.append(_FoldTask(str(work.resolve()), view.name, exclude + left_out, exclude, tuple(rows),
+                               reference_scale))
     done = executor.map(_fold, tasks, Resources(cpus=1), "leave-one-out", progress)
     ceilings = {c.name: ceiling for c, (ceiling, _) in zip(cases, done)}
     per_fold = [scored for _, scored in done]

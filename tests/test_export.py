@@ -281,3 +281,18 @@ def test_the_octahedral_atlas_holds_the_impostor_and_the_reference_shader_draws_
     against = meta["drawn_by_the_reference_shader_against"]
     assert set(against) == {"perpixel", "refine"}
     assert against["perpixel"]["iou"] > 0.85 and against["perpixel"]["psnr_interior"] > 27  # measured 0.905, 30.5
+
+
+def test_max_bytes_trades_views_and_resolution_by_leave_one_out(synthetic, tmp_path):
+    full = export(synthetic / "bundle", tmp_path / "full.glb")
+    budget = int(full["bytes"] - 0.4 * full["view_image_bytes"])  # 60 % of the views' images
+    summary = export(synthetic / "bundle", tmp_path / "small.glb", ExportOptions("glb", max_bytes=budget))
+    assert summary["bytes"] <= budget < full["bytes"]
+    trade, (gltf, _) = summary["max_bytes"], read_glb(tmp_path / "small.glb")
+    chosen, views = trade["chosen"], gltf["extras"]["photoimpostor"]["views"]
+    assert len(views) == chosen["views"] and views[0]["width"] == round(64 * chosen["scale"])
+    assert chosen["psnr_union"] == max(t["psnr_union"] for t in trade["tried"])  # the best of those that fit
+    assert trade["union_loss_db"] == trade["full"]["psnr_union"] - chosen["psnr_union"]
+    assert validate(tmp_path / "small.glb")["issues"]["numErrors"] == 0
+    with pytest.raises(CaptureError, match="--max-bytes 1000: even"):
+        export(synthetic / "bundle", tmp_path / "tiny.glb", ExportOptions("glb", max_bytes=1000))
