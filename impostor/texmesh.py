@@ -79,7 +79,8 @@ def uv_atlas(mesh: Mesh, size: int) -> np.ndarray:
     t = o3d.t.geometry.TriangleMesh()
     t.vertex.positions = o3d.core.Tensor(mesh.vertices.astype(np.float32))
     t.triangle.indices = o3d.core.Tensor(mesh.faces.astype(np.int32))
-    t.compute_uvatlas(size=int(size), gutter=2.0 + _GUTTER_TEXELS, parallel_partitions=1)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Warning):  # no INFO line per call
+        t.compute_uvatlas(size=int(size), gutter=2.0 + _GUTTER_TEXELS, parallel_partitions=1)
     return t.triangle.texture_uvs.numpy().astype(np.float64)
 
 
