@@ -225,7 +225,7 @@ def test_the_browser_draws_what_the_gl_renderer_draws(browser, served, synthetic
     ours = render(bundle, camera, pose, method)
     truth = (np.clip(ours.color, 0, 1) * 255 + 0.5).astype(np.uint8).astype(float)
     mse = np.mean((pixels[..., :3] - truth) ** 2)
-    assert 10 * np.log10(255 ** 2 / mse) >= 40  # measured 43.6 dB (perpixel), 46 dB (vdtm)
+    assert 10 * np.log10(255 ** 2 / mse) >= 40  # measured 43.6 dB (perpixel), 45.4 dB (vdtm)
     assert np.mean((pixels[..., 3] > 127) == ours.mask) > 0.999
 
 
