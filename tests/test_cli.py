@@ -62,6 +62,11 @@ def test_option_defaults_are_the_modules_own():
     every_plane = _reconstruct_options(parser.parse_args(["run", "photos", "--out", "o", "--all-planes"])).mvs
     assert every_plane.plane_pixels is None and every_plane.planes == ReconstructOptions().mvs.planes
     assert _render_options(parser.parse_args(["render", "b", "--cameras", "c", "--out", "o"])) == RenderOptions()
+    from photoimpostor.cli import _run_options
+    from photoimpostor.run import RunOptions
+
+    assert _run_options(parser.parse_args(["run", "photos", "--out", "o"])).methods == RunOptions.methods
+    assert "texmesh" not in _run_options(parser.parse_args(["run", "photos", "--out", "o", "--no-texmesh"])).methods
 
 
 @pytest.mark.slow
