@@ -132,7 +132,7 @@ def test_export_names_what_is_not_a_bundle(tmp_path):
 def test_the_glb_of_a_reconstruction_is_valid(torus_work, tmp_path):
     """The demo's kind of bundle: reconstructed proxies (marching cubes), a texmesh of the snapped surface."""
     _, work, _ = torus_work
-    bake(work, tmp_path / "bundle", texmesh=TexmeshOptions(faces=5000), progress=False)
+    bake(work, tmp_path / "bundle", texmesh=TexmeshOptions(faces=2000, texture_size=256), progress=False)
     export(tmp_path / "bundle", tmp_path / "torus.glb")
     report = validate(tmp_path / "torus.glb")
     assert report["issues"]["numErrors"] == 0, [m for m in report["issues"]["messages"] if m["severity"] == 0]
@@ -141,7 +141,7 @@ def test_the_glb_of_a_reconstruction_is_valid(torus_work, tmp_path):
 @pytest.mark.slow
 def test_the_glb_of_the_temple_is_valid(temple_work, tmp_path):
     work, _ = temple_work
-    bake(work, tmp_path / "bundle", texmesh=TexmeshOptions(faces=5000), progress=False)
+    bake(work, tmp_path / "bundle", texmesh=TexmeshOptions(faces=2000, texture_size=256), progress=False)
     export(tmp_path / "bundle", tmp_path / "temple.glb")
     report = validate(tmp_path / "temple.glb")
     assert report["issues"]["numErrors"] == 0, [m for m in report["issues"]["messages"] if m["severity"] == 0]
