@@ -200,11 +200,11 @@ def test_too_few_reference_views_to_judge_stop_at_held_out_with_a_report(torus_w
     shutil.copytree(work, tmp_path / "out")
     # folds that do not fit a capture that registered: an option error, not a capture's failure
     p = run_here("run", str(tmp_path / "photos"), "--out", str(tmp_path / "out"), "--proxy-faces", "300", "1200",
-                 "--no-tune", "--folds", "30", check=False)
+                 "--no-tune", "--no-texmesh", "--folds", "30", check=False)
     assert p.returncode == 2 and "--leave-one-out must be between 1 and" in p.stderr and "try:" not in p.stderr
     # an impostor of two of the photos cannot be judged by leaving one out: the capture's failure
     stderr, failure = failed_run(tmp_path / "out", str(tmp_path / "photos"), "--proxy-faces", "300", "1200",
-                                 "--no-tune", "--depth-views", "2")
+                                 "--no-tune", "--no-texmesh", "--depth-views", "2")
     assert failure["stage"] == "held-out" and "stopped at held-out:" in stderr
     assert (tmp_path / "out" / "bundle" / "manifest.json").is_file()  # the impostor made is kept
 
