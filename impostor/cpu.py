@@ -479,7 +479,9 @@ def render_texmesh(bundle: Bundle, camera: Camera, pose: Pose, options: RenderOp
     """The textured mesh, ray cast; its texture read bilinearly with clamped edges (GL_LINEAR,
     CLAMP_TO_EDGE, no mipmaps: texmesh_fragment.glsl)."""
     tm = texmesh(bundle)
-    mesh = tm.__dict__.setdefault("_mesh", tm.mesh)  # one ray-casting scene per textured mesh
+    if "_mesh" not in tm.__dict__:  # built once: its ray-casting scene is cached on it
+        tm.__dict__["_mesh"] = tm.mesh
+    mesh = tm.__dict__["_mesh"]
     out = _empty(camera, 1, [-1])
     rays = PixelRays(camera, pose)
     t, prim, buv = rays.cast(mesh)

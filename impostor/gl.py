@@ -134,7 +134,7 @@ class GLRenderer:
         if "texmesh" not in self._cache:
             tm = texmesh(self.bundle)
             prog = self.programs["texmesh"] = self.ctx.program(
-                vertex_shader=_src("texmesh_vertex"),
+                vertex_shader=_src("mesh_vertex").replace("#version 330\n", "#version 330\n#define TEXTURED\n", 1),
                 fragment_shader="#version 330\n" + _src("outputs") + _src("texmesh_fragment"))
             corners = np.hstack([tm.vertices[tm.faces].reshape(-1, 3), tm.normals[tm.faces].reshape(-1, 3),
                                  tm.uvs.reshape(-1, 2)])

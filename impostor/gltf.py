@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from capture import CaptureError
-from capture.files import read_image, write_bytes
+from capture.files import read_image, read_json, write_bytes
 
-from .bundle import Bundle
+from .bundle import MANIFEST, Bundle
 from .frame import source_mesh, texmesh
 
 GLTF_EXTRAS = {
@@ -179,6 +179,7 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
     shown_node = len(nodes) - 1
 
     cameras, camera_nodes, views, view_bytes = [], [], [], 0
+    depth_codes = {e["name"]: e["depth_code"] for e in read_json(bundle.root / MANIFEST)["views"]}
     flip = np.diag([1.0, -1.0, -1.0])  # our camera looks along +z with y down; glTF's along -z with y up
     for v in bundle.views:
         (fx, fy), (cx, cy) = v.camera.focal, v.camera.principal_point
@@ -199,7 +200,7 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
                       "camera_node": camera_nodes[-1],
                       "color_image": b.image(color, f"{v.name} colour", "image/webp"),
                       "depth_image": b.image(depth_rg, f"{v.name} depth codes", "image/webp"),
-                      "depth_code": _depth_code(bundle, v.name)})
+                      "depth_code": depth_codes[v.name]})
 
     proxy_nodes, proxies = [], []
     for p in bundle.proxies:
@@ -259,15 +260,6 @@ def shared_constants() -> dict:
             "ULR_THRESHOLD": methods.ULR_THRESHOLD, "ANGLE_FLOOR": methods._ANGLE_FLOOR,
             "FACING_AWAY_COS": methods.FACING_AWAY_COS, "EARLY_OUT_PIXELS": methods.EARLY_OUT_PIXELS,
             "glsl_defines": methods.glsl_defines()}
-
-
-def _depth_code(bundle: Bundle, name: str) -> dict:
-    from capture.files import read_json
-
-    for entry in read_json(bundle.root / "manifest.json")["views"]:
-        if entry["name"] == name:
-            return entry["depth_code"]
-    raise CaptureError(f"{bundle.root / 'manifest.json'}: no view {name!r}")
 
 
 def _glb(gltf: dict, blob: bytes) -> bytes:
