@@ -310,17 +310,20 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
 
     t = time.perf_counter()
     lit_photos = info["shading"].get("source") == "photographs"  # they differ in exposure and white balance
+    vis = visibility_matrix(all_views, points, normals, _VISIBILITY_TOLERANCE * radius)
+    same_photos = [v.name for v in photos] == [v.name for v in all_views]
     if texmesh is not None:
-        photos = [replace(v) for v in photos]  # their own gains: references get theirs in place below
-        if lit_photos:
+        photos = [replace(v) for v in photos]  # their own colours: references get their gains in place below
+        if lit_photos and not same_photos:  # gains fitted among the photos the texture is made of
             photo_vis = visibility_matrix(photos, points, normals, _VISIBILITY_TOLERANCE * radius)
             for view, gain in zip(photos, exposure_gains(photos, points, photo_vis)):
                 view.color = np.clip(view.color[..., :3] * gain + 0.5, 0, 255).astype(np.uint8)
-    vis = visibility_matrix(all_views, points, normals, _VISIBILITY_TOLERANCE * radius)
     if lit_photos:
         gains = exposure_gains(all_views, points, vis)
         for view, gain in zip(all_views, gains):
             view.color = np.clip(view.color[..., :3] * gain + 0.5, 0, 255).astype(np.uint8)
+        if texmesh is not None and same_photos:  # the same photos: the same gains, fitted once
+            photos = [replace(p, color=v.color) for p, v in zip(photos, all_views)]
         info["exposure_gains"] = {v.name: [round(float(g), 4) for g in gain] for v, gain in zip(all_views, gains)}
     timings["exposure"] = time.perf_counter() - t
     if reference_views is None and coverage is None:
