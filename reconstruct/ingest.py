@@ -15,7 +15,7 @@ import math
 import shutil
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
@@ -226,7 +226,7 @@ def _write_working_mask(masks_dir: Path, name: str, stored_size: tuple[int, int]
     from PIL import UnidentifiedImageError
 
     Image = pil_image()
-    path = masks_dir / (Path(name).stem + ".png")
+    path = contained(masks_dir, str(PurePosixPath(name).with_suffix(".png")), "image name")  # artifact_path's place
     if not path.is_file():
         mask = Image.new("L", stored_size, 255)
     else:

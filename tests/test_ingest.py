@@ -170,6 +170,24 @@ def test_capture_masks_turn_and_shrink_with_their_photo(tmp_path):
     assert read_image(working.masks_dir / "b.jpg.png").all()  # no mask: every feature counts
 
 
+
+def test_masks_of_images_in_sub_folders_are_found(tmp_path):
+    """An image `left/a.jpg` has its mask at masks/left/a.png (capture.artifact_path), not masks/a.png:
+    a lost mask became an all-white one that closure then preferred to the capture's."""
+    _photo(tmp_path / "capture" / "images" / "left" / "a.jpg", (100, 100))
+    _photo(tmp_path / "capture" / "images" / "right" / "a.jpg", (100, 100))
+    masks = tmp_path / "capture" / "masks"
+    for side, rows in (("left", slice(0, 50)), ("right", slice(50, 100))):
+        mask = np.zeros((100, 100), np.uint8)
+        mask[rows] = 255
+        (masks / side).mkdir(parents=True)
+        Image.fromarray(mask).save(masks / side / "a.png")
+    working = ingest(tmp_path / "capture" / "images", ["left/a.jpg", "right/a.jpg"], tmp_path / "sfm",
+                     masks_dir=masks)
+    left, right = (read_image(working.masks_dir / f"{side}/a.jpg.png") for side in ("left", "right"))
+    assert left[:50].all() and not left[50:].any()
+    assert right[50:].all() and not right[:50].any()
+
 @pytest.mark.slow
 def test_photos_on_a_uniform_backdrop_get_feature_masks_off_it(tmp_path, rng):
     """A textured object on black: its feature mask is 0 on the backdrop and 255 on the object and a
