@@ -46,6 +46,16 @@ def float_target(size: tuple[int, int], channels: tuple[int, ...]) -> tuple[mode
     return ctx.framebuffer(color_attachments=textures, depth_attachment=depth), textures
 
 
+def release_target(fbo: moderngl.Framebuffer) -> None:
+    """Release a framebuffer and what is attached to it (releasing the framebuffer alone leaves its
+    textures and depth buffer in the context)."""
+    attached = [*fbo.color_attachments, fbo.depth_attachment]
+    fbo.release()
+    for obj in attached:
+        if obj is not None:
+            obj.release()
+
+
 def read_texture(texture: moderngl.Texture) -> np.ndarray:
     """(H, W, C) float32 (from f4 or f2 textures), first row = first GL row (our projections put the
     image top there)."""

@@ -4,11 +4,15 @@ render_mesh / render_texmesh(bundle, camera, pose, options), in the bundle's cen
 (impostor.frame).
 
 Everything per bundle (reference texture arrays, proxy buffers, programs) is uploaded once;
-a frame only sets the candidate views' uniforms and draws.
+a frame only sets the candidate views' uniforms and draws. moderngl's gc_mode is None here: a GL
+object lives in the context until released, so the renderer owns all it makes and releases them when
+its bundle is dropped (gl_renderer); render targets are kept for the last few sizes drawn.
 """
 from __future__ import annotations
 
 import time
+import weakref
+from collections import OrderedDict
 
 import moderngl
 import numpy as np
@@ -23,6 +27,7 @@ from .methods import BASELINES, MAX_CANDIDATES, RenderOptions, RenderResult, cub
 from .views import uses_ulr
 
 _CLIP_MARGIN = 1.05
+_TARGET_SIZES = 3  # a frame's own, its supersampled and its shadow map's: sizes beyond are released
 
 
 def _src(name: str) -> str:
@@ -41,45 +46,69 @@ def _set(prog: moderngl.Program, name: str, value):
 
 class GLRenderer:
     def __init__(self, bundle: Bundle):
-        self.bundle = bundle
+        # the bundle holds its renderer, not the reverse: no cycle, so its last reference releases this
+        self._bundle = weakref.ref(bundle)
         ctx = self.ctx = glcontext.context()
+        self._objects: list = []  # every GL object made for the bundle, in creation order
         w, h = bundle.image_size
         n = len(bundle.views)
         color = np.zeros((n, h, w, 4), np.uint8)
         for i, v in enumerate(bundle.views):
             color[i, ..., :3] = v.color
             color[i, ..., 3] = cubic_support(v.depth) * 255
-        self.ref_color = ctx.texture_array((w, h, n), 4, color.tobytes())
-        self.ref_depth = ctx.texture_array((w, h, n), 1, np.stack([v.depth for v in bundle.views])
-                                           .astype("f4").tobytes(), dtype="f4")
+        self.ref_color = self._own(ctx.texture_array((w, h, n), 4, color.tobytes()))
+        self.ref_depth = self._own(ctx.texture_array((w, h, n), 1, np.stack([v.depth for v in bundle.views])
+                                                     .astype("f4").tobytes(), dtype="f4"))
         table = np.zeros((n, 5, 4), np.float32)
         for j, v in enumerate(bundle.views):
             table[j, :3, :3], table[j, :3, 3] = v.pose.R, v.pose.t
             table[j, 3] = (*v.camera.focal, *v.camera.principal_point)
             table[j, 4, :3] = v.pose.center
-        self.view_table = ctx.texture((5, n), 4, table.tobytes(), dtype="f4")
+        self.view_table = self._own(ctx.texture((5, n), 4, table.tobytes(), dtype="f4"))
         for tex in (self.ref_color, self.ref_depth, self.view_table):
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)  # lookups are texelFetch, bilinear by hand
         vertex = _src("proxy_vertex")
         common = "#version 330\n" + glsl_defines() + _src("outputs") + _src("references")
         self.programs = {
-            name: ctx.program(vertex_shader=vertex, fragment_shader=common + _src(f"{name}_fragment"))
+            name: self._own(ctx.program(vertex_shader=vertex, fragment_shader=common + _src(f"{name}_fragment")))
             for name in ("vdtm", "perpixel", "refine")}
-        self.programs["depth_only"] = ctx.program(vertex_shader=vertex,
-                                                  fragment_shader="#version 330\nvoid main() {}\n")
+        self.programs["depth_only"] = self._own(ctx.program(vertex_shader=vertex,
+                                                            fragment_shader="#version 330\nvoid main() {}\n"))
         self._cache: dict = {}
-        self._targets: dict = {}
+        self._targets: OrderedDict = OrderedDict()  # by size, least recently drawn first
+
+    @property
+    def bundle(self) -> Bundle:
+        bundle = self._bundle()
+        if bundle is None:
+            raise RuntimeError("this GL renderer's bundle was dropped, and its GL objects released with it: "
+                               "hold the bundle while using gl_renderer(bundle)")
+        return bundle
 
     # --- resources ---
+
+    def _own(self, obj):
+        self._objects.append(obj)
+        return obj
+
+    def release(self) -> None:
+        """Release every GL object this renderer made (the context keeps them until then)."""
+        for size in list(self._targets):
+            self._release_target(size)
+        for obj in reversed(self._objects):  # vertex arrays before their buffers and programs
+            obj.release()
+        self._objects.clear()
+        self._cache.clear()
+        self.programs.clear()
 
     def _vao(self, key, mesh, program_name: str):
         if (key, program_name) not in self._cache:
             if key not in self._cache:
-                self._cache[key] = (self.ctx.buffer(mesh.vertices.astype("f4").tobytes()),
-                                   self.ctx.buffer(mesh.faces.astype("u4").tobytes()))
+                self._cache[key] = (self._own(self.ctx.buffer(mesh.vertices.astype("f4").tobytes())),
+                                   self._own(self.ctx.buffer(mesh.faces.astype("u4").tobytes())))
             vbo, ibo = self._cache[key]
-            self._cache[(key, program_name)] = self.ctx.vertex_array(
-                self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4)
+            self._cache[(key, program_name)] = self._own(self.ctx.vertex_array(
+                self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4))
         return self._cache[(key, program_name)]
 
     def _depth_prepass(self, fbo, camera, pose, near, far, proxy):
@@ -97,7 +126,7 @@ class GLRenderer:
         if "normals" not in self._cache:
             w, h = self.bundle.image_size
             data = np.stack([v.normals for v in self.bundle.views]).astype("f4")
-            tex = self.ctx.texture_array((w, h, len(self.bundle.views)), 3, data.tobytes(), dtype="f4")
+            tex = self._own(self.ctx.texture_array((w, h, len(self.bundle.views)), 3, data.tobytes(), dtype="f4"))
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             self._cache["normals"] = tex
         return self._cache["normals"]
@@ -106,7 +135,7 @@ class GLRenderer:
         key = ("field", proxy.faces)
         if key not in self._cache:
             nz, ny, nx = proxy.shell.field.shape
-            tex = self.ctx.texture3d((nx, ny, nz), 1, proxy.shell.field.astype("f4").tobytes(), dtype="f4")
+            tex = self._own(self.ctx.texture3d((nx, ny, nz), 1, proxy.shell.field.astype("f4").tobytes(), dtype="f4"))
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
             self._cache[key] = tex
         return self._cache[key]
@@ -116,12 +145,12 @@ class GLRenderer:
             mesh = source_mesh(self.bundle)
             colors = (mesh.colors / 255.0 if mesh.colors is not None else np.full((len(mesh.vertices), 3), 0.7))
             normals = mesh.normals if mesh.normals is not None else mesh.vertex_normals()
-            prog = self.programs["mesh"] = self.ctx.program(
-                vertex_shader=_src("mesh_vertex"), fragment_shader="#version 330\n" + _src("outputs") + _src("mesh_fragment"))
-            vbo = self.ctx.buffer(np.hstack([mesh.vertices, normals, colors]).astype("f4").tobytes())
-            ibo = self.ctx.buffer(mesh.faces.astype("u4").tobytes())
-            self._cache["mesh"] = self.ctx.vertex_array(prog, [(vbo, "3f 3f 3f", "in_position", "in_normal",
-                                                               "in_color")], ibo, index_element_size=4)
+            prog = self.programs["mesh"] = self._own(self.ctx.program(
+                vertex_shader=_src("mesh_vertex"), fragment_shader="#version 330\n" + _src("outputs") + _src("mesh_fragment")))
+            vbo = self._own(self.ctx.buffer(np.hstack([mesh.vertices, normals, colors]).astype("f4").tobytes()))
+            ibo = self._own(self.ctx.buffer(mesh.faces.astype("u4").tobytes()))
+            self._cache["mesh"] = self._own(self.ctx.vertex_array(
+                prog, [(vbo, "3f 3f 3f", "in_position", "in_normal", "in_color")], ibo, index_element_size=4))
             shading = mesh_shading(self.bundle.provenance.get("shading"))
             self._mesh_lit = shading is not None
             if shading is not None:
@@ -133,18 +162,18 @@ class GLRenderer:
         """The textured mesh as unindexed triangles (a uv per face corner: charts meet at seams)."""
         if "texmesh" not in self._cache:
             tm = texmesh(self.bundle)
-            prog = self.programs["texmesh"] = self.ctx.program(
+            prog = self.programs["texmesh"] = self._own(self.ctx.program(
                 vertex_shader=_src("mesh_vertex").replace("#version 330\n", "#version 330\n#define TEXTURED\n", 1),
-                fragment_shader="#version 330\n" + _src("outputs") + _src("texmesh_fragment"))
+                fragment_shader="#version 330\n" + _src("outputs") + _src("texmesh_fragment")))
             corners = np.hstack([tm.vertices[tm.faces].reshape(-1, 3), tm.normals[tm.faces].reshape(-1, 3),
                                  tm.uvs.reshape(-1, 2)])
-            vbo = self.ctx.buffer(corners.astype("f4").tobytes())
+            vbo = self._own(self.ctx.buffer(corners.astype("f4").tobytes()))
             size = tm.texture.shape[1], tm.texture.shape[0]
-            texture = self.ctx.texture(size, 3, np.ascontiguousarray(tm.texture).tobytes(), alignment=1)
+            texture = self._own(self.ctx.texture(size, 3, np.ascontiguousarray(tm.texture).tobytes(), alignment=1))
             texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
             texture.repeat_x = texture.repeat_y = False  # clamped to the edge, as the CPU twin reads it
-            self._cache["texmesh"] = (self.ctx.vertex_array(prog, [(vbo, "3f 3f 2f", "in_position", "in_normal",
-                                                                     "in_uv")]), texture)
+            self._cache["texmesh"] = (self._own(self.ctx.vertex_array(
+                prog, [(vbo, "3f 3f 2f", "in_position", "in_normal", "in_uv")])), texture)
         return self._cache["texmesh"]
 
     def resident_bytes(self) -> int:
@@ -162,7 +191,11 @@ class GLRenderer:
                                           ("refs", self.view_table), *self._cache.items()) if key not in BASELINES)
 
     def _target(self, size):
-        if size not in self._targets:
+        if size in self._targets:
+            self._targets.move_to_end(size)
+        else:
+            if len(self._targets) == _TARGET_SIZES:
+                self._release_target(next(iter(self._targets)))
             ctx = self.ctx
             # half floats where 11 bits are plenty (color, source id, weights, normals); depth in float32
             textures = [ctx.texture(size, c, dtype=t) for c, t in
@@ -172,6 +205,11 @@ class GLRenderer:
             self._targets[size] = {True: (ctx.framebuffer(textures, depth), textures),
                                    False: (ctx.framebuffer(textures[:5], depth), textures)}
         return self._targets[size]
+
+    def _release_target(self, size):
+        target = self._targets.pop(size)
+        target[False][0].release()
+        glcontext.release_target(target[True][0])  # the lit framebuffer has every texture attached
 
     # --- frame ---
 
@@ -297,11 +335,13 @@ class GLRenderer:
 
 
 def gl_renderer(bundle: Bundle) -> GLRenderer:
-    """The bundle's GL renderer, created on first use (uploads happen once)."""
-    cache = bundle.__dict__.setdefault("_gl_renderer", {})
-    if "renderer" not in cache:
-        cache["renderer"] = GLRenderer(bundle)
-    return cache["renderer"]
+    """The bundle's GL renderer, created on first use (uploads happen once) and released when the
+    bundle is dropped (its last reference: no garbage-collection pass needed)."""
+    renderer = bundle.__dict__.get("_gl_renderer")
+    if renderer is None:
+        renderer = bundle.__dict__["_gl_renderer"] = GLRenderer(bundle)
+        weakref.finalize(bundle, renderer.release).atexit = False  # at exit the context goes with the process
+    return renderer
 
 
 def render_vdtm(bundle: Bundle, camera: Camera, pose: Pose, ids, weights, options: RenderOptions) -> RenderResult:

@@ -107,10 +107,8 @@ class BackgroundRenderer:
         return gl.read_texture(color)[..., :3]
 
     def release(self) -> None:
-        for fbo, textures in self._targets.values():
-            fbo.release()
-            for t in textures:
-                t.release()
+        for fbo, _ in self._targets.values():
+            gl.release_target(fbo)
         for obj in (self.vao, self.program):
             obj.release()
         self._targets.clear()

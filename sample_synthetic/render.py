@@ -158,15 +158,14 @@ class SceneRenderer:
         ctx.disable(moderngl.DEPTH_TEST)
         vao.render(moderngl.POINTS)
         rgb = gl.read_texture(tex).reshape(-1, 4)[:n, :3]
-        for obj in (vao, prog, fbo, tex):
+        for obj in (vao, prog):
             obj.release()
+        gl.release_target(fbo)
         return (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
 
     def release(self) -> None:
-        for fbo, textures in self._targets.values():
-            fbo.release()
-            for t in textures:
-                t.release()
+        for fbo, _ in self._targets.values():
+            gl.release_target(fbo)
         for obj in (self.vao, self.vbo, self.ibo, self.program):
             obj.release()
         self._targets.clear()
