@@ -46,6 +46,8 @@ def _data_lines(path: Path):
         raise CaptureError(f"{path}: file not found") from None
     except UnicodeDecodeError:
         raise CaptureError(f"{path}: not a text file") from None
+    except OSError as e:  # a folder, or no permission
+        raise CaptureError(f"{path}: cannot be read ({e.strerror})") from None
     for number, line in enumerate(text.splitlines(), start=1):
         yield number, line
 
@@ -63,6 +65,29 @@ def _numbers(path: Path, number: int, tokens: list[str], names: list[str], kind=
     return values
 
 
+def _ids(path: Path, number: int, tokens: list[str], names: list[str]) -> list[int]:
+    """COLMAP's camera and image ids are 32-bit unsigned integers (camera_t, image_t)."""
+    values = _numbers(path, number, tokens, names, int)
+    for value, name in zip(values, names):
+        if not 0 <= value < 2 ** 32:
+            raise CaptureError(f"{path}:{number}: field {name} = {value} is not an id in 0..{2 ** 32 - 1}")
+    return values
+
+
+def check_image_name(name: str, where: str) -> None:
+    """A CaptureError naming `where` unless `name` can be an image name of a COLMAP text model: its
+    lines are split on whitespace (COLMAP's own reader keeps a name up to its first space), and the
+    files are UTF-8."""
+    if any(c.isspace() for c in name):
+        raise CaptureError(f"{where}: image name {name!r} contains whitespace, which a COLMAP text model "
+                           "(images.txt) cannot hold; rename the file")
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        raise CaptureError(f"{where}: image name {name!r} is not valid UTF-8, which a COLMAP text model "
+                           "(images.txt) needs; rename the file") from None
+
+
 def read_cameras_txt(path: Path) -> dict[int, Camera]:
     cameras = {}
     for number, line in _data_lines(path):
@@ -71,7 +96,7 @@ def read_cameras_txt(path: Path) -> dict[int, Camera]:
             continue
         if len(tokens) < 4:
             raise CaptureError(f"{path}:{number}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS[], got {line!r}")
-        (camera_id,) = _numbers(path, number, tokens[:1], ["CAMERA_ID"], int)
+        (camera_id,) = _ids(path, number, tokens[:1], ["CAMERA_ID"])
         model = tokens[1]
         if model not in CAMERA_MODELS:
             raise CaptureError(f"{path}:{number}: field MODEL = {model!r} is not supported "
@@ -106,11 +131,12 @@ def read_images_txt(path: Path, cameras: dict[int, Camera]) -> list[tuple[int, s
         if len(tokens) < 10:
             raise CaptureError(f"{path}:{number}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, "
                                f"got {len(tokens)} fields")
-        (image_id,) = _numbers(path, number, tokens[:1], ["IMAGE_ID"], int)
+        (image_id,) = _ids(path, number, tokens[:1], ["IMAGE_ID"])
         q = _numbers(path, number, tokens[1:5], ["QW", "QX", "QY", "QZ"])
         t = _numbers(path, number, tokens[5:8], ["TX", "TY", "TZ"])
-        (camera_id,) = _numbers(path, number, tokens[8:9], ["CAMERA_ID"], int)
+        (camera_id,) = _ids(path, number, tokens[8:9], ["CAMERA_ID"])
         name = " ".join(tokens[9:])
+        check_image_name(name, f"{path}:{number}")  # what write_model and COLMAP's reader can hold
         if camera_id not in cameras:
             raise CaptureError(f"{path}:{number}: field CAMERA_ID = {camera_id} of image {name!r} "
                                f"is not in cameras.txt")
@@ -138,12 +164,13 @@ def read_points3d_txt(path: Path) -> Points3D:
             raise CaptureError(f"{path}:{number}: expected POINT3D_ID X Y Z R G B ERROR TRACK[] "
                                "(TRACK as IMAGE_ID POINT2D_IDX pairs)")
         xyz.append(_numbers(path, number, tokens[1:4], ["X", "Y", "Z"]))
-        rgb.append(_numbers(path, number, tokens[4:7], ["R", "G", "B"], int))
+        colour = _numbers(path, number, tokens[4:7], ["R", "G", "B"], int)
+        for value, name in zip(colour, "RGB"):
+            if not 0 <= value <= 255:
+                raise CaptureError(f"{path}:{number}: field {name} = {value} is not a colour value in 0..255")
+        rgb.append(colour)
         err.append(_numbers(path, number, tokens[7:8], ["ERROR"])[0])
-        try:
-            images = [int(token) for token in tokens[8::2]]
-        except ValueError:
-            raise CaptureError(f"{path}:{number}: field TRACK holds an IMAGE_ID that is not an integer") from None
+        images = _ids(path, number, tokens[8::2], ["TRACK IMAGE_ID"] * len(tokens[8::2]))
         observed_point += [len(xyz) - 1] * len(images)
         observed_image += images
     return Points3D(np.array(xyz, dtype=np.float64).reshape(-1, 3),
@@ -177,8 +204,7 @@ def write_model(sparse_dir, model: SparseModel) -> None:
         cams.append(f"{cid} {cam.model} {cam.width} {cam.height} {_fmt(cam.params)}")
     imgs = ["# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", "# POINTS2D[] as (X, Y, POINT3D_ID)"]
     for image_id, name, camera_id, pose in model.images:
-        if any(c.isspace() for c in name):
-            raise CaptureError(f"image name {name!r} contains whitespace, which COLMAP text models cannot hold")
+        check_image_name(name, str(sparse_dir / "images.txt"))
         imgs.append(f"{image_id} {_fmt(pose.quaternion)} {_fmt(pose.t)} {camera_id} {name}")
         imgs.append("")
     pts = ["# POINT3D_ID X Y Z R G B ERROR TRACK[]"]

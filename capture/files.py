@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from pathlib import Path, PurePosixPath
+from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import cv2
 import numpy as np
@@ -20,11 +20,13 @@ MAX_IMAGE_PIXELS = 1 << 28  # 268 Mpx, past any camera's photo: a larger header 
 
 def contained(root: str | os.PathLike, name: str, what: str) -> Path:
     """root / name, for a `name` read from a file (an image name in a model, a file in a manifest):
-    a relative POSIX path that stays inside `root`, through symbolic links too; anything else is a
-    CaptureError naming `what`, before any file is opened or written."""
-    pure = PurePosixPath(str(name))
-    if not pure.parts or pure.is_absolute() or "\\" in str(name) or ".." in pure.parts or \
-            ":" in pure.parts[0]:  # no parts: "" or ".", the folder itself
+    a relative POSIX path that stays inside `root`, through symbolic links too, and would on Windows
+    too (no drive, no backslash); anything else is a CaptureError naming `what`, before any file is
+    opened or written. A ':' elsewhere is a legal name ("12:30:01.jpg")."""
+    name = str(name)
+    pure = PurePosixPath(name)
+    if not pure.parts or pure.is_absolute() or "\\" in name or ".." in pure.parts or \
+            PureWindowsPath(name).drive or "\0" in name:  # no parts: "" or ".", the folder itself
         raise CaptureError(f"{what}: {name!r} is not a relative path inside {root}")
     path = Path(root) / pure
     base = Path(root).resolve()

@@ -259,7 +259,7 @@ class _Entry:
     def vector(self, key: str, size: int | None = None) -> np.ndarray:
         try:
             value = np.asarray(self._raw(key), dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: an integer past float64's range
             raise self._error(key, "a list of numbers") from None
         if value.ndim != 1 or (size is not None and len(value) != size) or not np.isfinite(value).all():
             raise self._error(key, f"{size or 'a list of'} finite numbers")
@@ -267,10 +267,13 @@ class _Entry:
 
     def number(self, key: str, minimum: float = -np.inf) -> float:
         value = self._raw(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) \
-                or value < minimum:
+        try:
+            number = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else np.nan
+        except OverflowError:  # an integer past float64's range
+            number = np.nan
+        if not np.isfinite(number) or number < minimum:
             raise self._error(key, f"a finite number >= {minimum}")
-        return float(value)
+        return number
 
     def positive(self, key: str) -> float:
         value = self.number(key)
@@ -319,6 +322,14 @@ def _shell(root: Path, e: _Entry) -> Shell:
                  e.vector("field_origin", 3), e.positive("field_spacing"), e.text("file"), e.text("field_file"))
 
 
+def _proxy(root: Path, e: _Entry) -> Proxy:
+    error = e.value.get("error", {})
+    if not isinstance(error, dict):
+        raise e._error("error", "an object")
+    return Proxy(e.integer("faces", 4), read_mesh(e.file(root, "file")), e.text("file"), error,
+                 _shell(root, e.entry("shell")) if "shell" in e else None)
+
+
 def read_bundle(root) -> Bundle:
     """Load and validate a bundle; any missing/corrupt file, bad field or old format is named in the error."""
     root = Path(root)
@@ -332,20 +343,22 @@ def read_bundle(root) -> Bundle:
         raise CaptureError(f"{mpath}: bundle format version {m.value.get('version')!r}; this photoimpostor reads "
                            f"version {FORMAT_VERSION}: re-bake it")
     provenance = m.value.get("provenance", {})
-    if not isinstance(provenance, dict):
-        raise CaptureError(f"{mpath}: field 'provenance' must be an object")
+    if not isinstance(provenance, dict) or not isinstance(provenance.get("shading") or {}, dict):
+        raise CaptureError(f"{mpath}: field 'provenance' must be an object, its 'shading' too")
     views = [_view(root, e, relightable(provenance)) for e in m.entries("views")]
     if not views:
         raise CaptureError(f"{mpath}: no reference views")
     if len({v.camera.size for v in views}) > 1:
         raise CaptureError(f"{mpath}: reference views differ in image size; one size per bundle")
-    proxies = [Proxy(e.integer("faces", 4), read_mesh(e.file(root, "file")), e.text("file"),
-                     e.value.get("error", {}), _shell(root, e.entry("shell")) if "shell" in e else None)
-               for e in m.entries("proxies")]
+    proxies = [_proxy(root, e) for e in m.entries("proxies")]
     if not proxies:
         raise CaptureError(f"{mpath}: no proxy meshes")
     level = m.entry("view_sphere").integer("level") if "view_sphere" in m else None
-    if level is not None and len(ViewSphere.octahedron(level).vertices) != len(views):
+    try:
+        sphere_views = None if level is None else len(ViewSphere.octahedron(level).vertices)
+    except ValueError as err:  # a level past the octahedron's
+        raise CaptureError(f"{mpath}: view_sphere: {err}") from None
+    if level is not None and sphere_views != len(views):
         raise CaptureError(f"{mpath}: view_sphere level {level} does not match {len(views)} views")
     sphere = m.entry("bounding_sphere")
     return Bundle(views, proxies, level, sphere.vector("center", 3), sphere.positive("radius"), provenance, root,
@@ -384,8 +397,8 @@ def read_tuned(root, lods: list[int] | None = None) -> tuple[dict[str, dict], st
             raise CaptureError(f"{where}: {', '.join(unknown)} cannot be tuned (only {', '.join(TUNABLE)})")
         for key, value in values.items():
             want = TUNABLE[key]
-            if isinstance(value, bool) != (want is bool) or not isinstance(value, (int, float)) or (
-                    want is int and not isinstance(value, int)):
+            kinds = (int, float) if want is float else (want,)  # a whole number is a float too
+            if not isinstance(value, kinds) or (isinstance(value, bool) and want is not bool):
                 raise CaptureError(f"{where}.{key}: must be {want.__name__}, got {value!r}")
         if lods is not None and "proxy_faces" in values and values["proxy_faces"] not in lods:
             raise CaptureError(f"{where}.proxy_faces: the bundle has no {values['proxy_faces']}-face proxy "

@@ -408,6 +408,7 @@ def _reconstruct_options(args):
 
 def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
     """The options of reconstruct and run, their defaults those of reconstruct.pipeline.ReconstructOptions."""
+    from capture import CAMERA_MODELS
     from reconstruct.closure import MASK_MODES
     from reconstruct.pipeline import POSES, ReconstructOptions
     from reconstruct.sfm import MAPPERS, MATCHERS, WIDE_BASELINE
@@ -434,7 +435,7 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                    help="SfM again with affine-adapted SIFT for views far apart: auto = when the first try "
                         "leaves photos unregistered (twice if the first registers no more), kept if it registers "
                         "more (default: %(default)s)")
-    p.add_argument("--camera-model", default=defaults.sfm.camera_model,
+    p.add_argument("--camera-model", choices=tuple(CAMERA_MODELS), default=defaults.sfm.camera_model,
                    help="camera model to estimate (default: %(default)s, one camera per image size)")
     p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
     p.add_argument("--max-features", type=int, help="SIFT features per image (default: 16384 up to 1000 px, "

@@ -12,7 +12,7 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from capture import Camera, Pose, SparseModel, read_capture, read_model, write_model
+from capture import Camera, CaptureError, Pose, SparseModel, read_capture, read_model, write_model
 from capture.colmap import Points3D
 from capture.files import contained, read_json
 from capture.layouts import ViewSphere, poses_from_directions
@@ -80,12 +80,11 @@ def synthetic_cases(capture_root, work, out, count: int = 8, references: list[st
     the reconstruction `work` (the inverse of the similarity of its camera centres to the truth's);
     work=None keeps them in the capture's frame."""
     from reconstruct.evaluate import similarity_to_truth
-    from sample_synthetic.synth import SynthSettings, synthesize
+    from sample_synthetic.synth import synthesize
 
     capture_root, out = Path(capture_root), Path(out)
+    synth, center = synthetic_truth(capture_root)
     truth = read_capture(capture_root)
-    settings = truth.metadata["settings"]
-    center = np.asarray(read_json(capture_root / "gt" / "scene.json")["bounding_center"], float)
     distance = float(np.median([np.linalg.norm(v.pose.center - center) for v in truth]))
     camera = truth[0].camera.to_pinhole()
     # by name: the bundle lists its views in SfM's image order, which varies from run to run, and
@@ -93,7 +92,6 @@ def synthetic_cases(capture_root, work, out, count: int = 8, references: list[st
     around = [truth[n] for n in sorted(references)] if references else sorted(truth, key=lambda v: v.name)
     directions = between_views(np.array([v.pose.center - center for v in around]), count)
     write_model(out / "cameras", held_out_cameras(camera, distance, directions, center))
-    synth = SynthSettings(**_synth_fields(settings))
     rendered = synthesize(out / "truth", replace(synth, cameras=str(out / "cameras")), progress=progress)
     if work is None:
         return [Case(v.name, v.camera, v.pose, v.image / 255.0, v.mask) for v in rendered]
@@ -104,6 +102,34 @@ def synthetic_cases(capture_root, work, out, count: int = 8, references: list[st
         pose = Pose(v.pose.R @ R, (v.pose.R @ t + v.pose.t) / s)
         cases.append(Case(v.name, v.camera, pose, v.image / 255.0, v.mask, s))
     return cases
+
+
+def synthetic_truth(capture_root):
+    """What re-renders a synthetic capture's scene at new cameras: its SynthSettings (capture.json's
+    "settings", as sample_synthetic wrote them) and its scene's centre (gt/scene.json's
+    "bounding_center"); a CaptureError naming the file and field that is missing or wrong. It reads
+    two small files: a capture can be checked with it before any work."""
+    from sample_synthetic.synth import SynthSettings
+
+    meta_path, scene_path = Path(capture_root) / "capture.json", Path(capture_root) / "gt" / "scene.json"
+    why = "the capture has gt/mesh.ply, so it is judged as a synthetic capture, its scene re-rendered"
+    meta = read_json(meta_path) if meta_path.is_file() else {}
+    settings = meta.get("settings") if isinstance(meta, dict) else None
+    if not isinstance(settings, dict) or not isinstance(settings.get("scene"), str):
+        raise CaptureError(f"{meta_path}: no field 'settings' with the 'scene' that made the capture ({why}; "
+                           "made by `photoimpostor synth`, or remove gt/ to judge it as photographs)")
+    try:
+        synth = SynthSettings(**_synth_fields(settings))
+    except (TypeError, ValueError, AttributeError) as e:  # a field of the wrong type or shape
+        raise CaptureError(f"{meta_path}: field 'settings' does not describe a synthetic scene ({e})") from None
+    scene = read_json(scene_path)
+    try:
+        center = np.asarray(scene["bounding_center"], np.float64).reshape(3)
+    except (TypeError, ValueError, KeyError, OverflowError):  # missing, or not 3 numbers
+        center = np.full(3, np.nan)
+    if not np.isfinite(center).all():
+        raise CaptureError(f"{scene_path}: field 'bounding_center' must be 3 finite numbers ({why})")
+    return synth, center
 
 
 def _synth_fields(settings: dict) -> dict:

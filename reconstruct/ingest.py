@@ -20,6 +20,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from capture import CaptureError
+from capture.colmap import check_image_name
 from capture.files import MAX_IMAGE_PIXELS, contained, pil_image, write_bytes, write_image
 
 DEFAULT_MAX_SIZE = 1600          # longest side of a working image, in pixels
@@ -90,6 +91,7 @@ def ingest(source_dir, names: list[str], out_dir, max_size: int = DEFAULT_MAX_SI
     for name in names:  # names from a model file: none may read or write outside the folders
         contained(source_dir, name, "image name")
         contained(images_out, name, "image name")
+        check_image_name(name, str(source_dir / name))  # SfM's model is COLMAP text: refused now, not after SfM
     for name in names:
         try:
             data, image = _decode(source_dir / name)

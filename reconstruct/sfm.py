@@ -125,6 +125,9 @@ class SfmOptions:
             raise ValueError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
         if self.mapper not in MAPPERS:
             raise ValueError(f"mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
+        if self.camera_model not in CAMERA_MODELS:
+            raise ValueError(f"camera_model (--camera-model) must be one of {', '.join(CAMERA_MODELS)}, "
+                             f"got {self.camera_model!r}")
         if self.hierarchical_piece_images < 3:
             raise ValueError(f"hierarchical_piece_images (--piece-images) must be at least 3, "
                              f"got {self.hierarchical_piece_images}")
