@@ -141,16 +141,18 @@ def grid_nodes(origin: np.ndarray, spacing: float, shape) -> np.ndarray:
 
 
 def clipped_signed_distance(mesh: Mesh, origin: np.ndarray, spacing: float, shape, clip: float,
-                            coarse: int = 4) -> np.ndarray:
+                            coarse: int = 4, signed: bool = True) -> np.ndarray:
     """Signed distance to the closed `mesh` (negative inside) at a grid's nodes, clipped to
     [-clip, clip]: (Z, Y, X) float32 for shape (X, Y, Z). Exact where it is not clipped, at a fraction
     of the cost: it is measured on a grid `coarse` times sparser first, and a node whose nearest coarse
     node is farther than clip plus their distance from the surface takes that node's sign times clip
-    (a distance is 1-Lipschitz, so the surface cannot come between them)."""
+    (a distance is 1-Lipschitz, so the surface cannot come between them). `signed` off: the unsigned
+    distance, which any mesh has (open or self-intersecting ones too)."""
     scene = mesh.raycasting_scene()
+    distance = scene.compute_signed_distance if signed else scene.compute_distance
     nx, ny, nz = (int(n) for n in shape)
     coarse_shape = [int(np.ceil((n - 1) / coarse)) + 1 for n in (nx, ny, nz)]
-    far_values = scene.compute_signed_distance(grid_nodes(origin, spacing * coarse, coarse_shape)).numpy()
+    far_values = distance(grid_nodes(origin, spacing * coarse, coarse_shape)).numpy()
     far_values = far_values.reshape(coarse_shape[2], coarse_shape[1], coarse_shape[0])
     nearest = [np.rint(np.arange(n) / coarse).astype(np.int64) for n in (nz, ny, nx)]
     at_nearest = far_values[np.ix_(*nearest)]
@@ -159,7 +161,7 @@ def clipped_signed_distance(mesh: Mesh, origin: np.ndarray, spacing: float, shap
     field = np.where(far, np.sign(at_nearest) * clip, 0.0).astype(np.float32)
     iz, iy, ix = np.nonzero(~far)
     near = (np.asarray(origin) + spacing * np.stack([ix, iy, iz], -1)).astype(np.float32)
-    field[~far] = np.clip(scene.compute_signed_distance(near).numpy(), -clip, clip)
+    field[~far] = np.clip(distance(near).numpy(), -clip, clip)
     return field
 
 

@@ -10,6 +10,7 @@ the bake was given, beside the manifest.
 """
 from __future__ import annotations
 
+import sys
 import time
 import warnings
 from dataclasses import replace
@@ -26,6 +27,9 @@ from capture.mesh import (Mesh, clipped_signed_distance, outward, read_mesh, sim
                           surface_samples)
 
 from .bundle import SOURCE_MESH, TEXMESH, Bundle, Proxy, ReferenceView, Shell, band_clip, read_bundle, write_bundle
+from .methods import RenderOptions
+from .metrics import compare
+from .render import render, resolved
 from .texmesh import TexmeshOptions, make_texmesh, write_texmesh
 
 DEFAULT_PROXY_FACES = (500, 2000, 8000)
@@ -38,8 +42,50 @@ _GAIN_DARKEST, _GAIN_BRIGHTEST = 8, 247  # 8-bit colours outside this range (noi
 _GAIN_MAX_ROUNDS = 50
 _GAIN_TOLERANCE = 1e-4         # log-gain change at which the fit stops
 _GAIN_MIN_SAMPLES = 50         # shared samples a view needs for a gain of its own
+_CHECK_VIEWS = 2               # references left out in turn to judge refine against perpixel at bake time
+_CHECK_SIZE = 96               # longest side of those renders, in pixels (CPU: about a second in all)
+REFINE_MARGIN_DB = 1.0         # refine is worse than perpixel past this much union PSNR below it,
+REFINE_MARGIN_IOU = 0.05       # or this much mask IoU
 
 
+def refine_check(bundle: Bundle, name) -> dict:
+    """Refine against perpixel where the truth is known at bake time: each of `_CHECK_VIEWS` spread
+    references left out of the bundle in turn and rendered small (CPU, the bundle kind's defaults),
+    its own colour and depth the truth. Refine is worse when its union PSNR is more than
+    REFINE_MARGIN_DB under perpixel's or its IoU more than REFINE_MARGIN_IOU under (a shell or band
+    that does not hold the surface draws only part of it); then its fallback to perpixel is turned on
+    for this bundle (provenance render_defaults, read by impostor.render.resolved), or, where it was
+    on, refine is marked not usable, and a message naming the bundle `name` says so. The figures go
+    into the provenance (refine_check)."""
+    if len(bundle.views) < 2:
+        check = bundle.provenance["refine_check"] = {"skipped": "one reference view: none to leave out"}
+        return check
+    centres = np.array([v.pose.center for v in bundle.views])
+    picks = [0, int(np.argmax(np.linalg.norm(centres - centres[0], axis=1)))][:min(_CHECK_VIEWS, len(bundle.views) - 1)]
+    figures = {"perpixel": [], "refine": []}
+    for i in picks:
+        rest = replace(bundle, views=[v for j, v in enumerate(bundle.views) if j != i], view_sphere_level=None,
+                       tuned={})
+        truth = _resized(bundle.views[i], _CHECK_SIZE / max(bundle.views[i].camera.size))
+        for method, rows in figures.items():
+            r = render(rest, truth.camera, truth.pose, method, RenderOptions(), backend="cpu")
+            rows.append(compare(truth.color[..., :3] / 255.0, truth.depth, r.color, r.depth))
+    mean = {m: {k: round(float(np.mean([row[k] for row in rows])), 3) for k in ("psnr_union", "iou")}
+            for m, rows in figures.items()}
+    check = {"left_out": [bundle.views[i].name for i in picks], "size": _CHECK_SIZE, **mean,
+             "worse": bool(mean["refine"]["psnr_union"] < mean["perpixel"]["psnr_union"] - REFINE_MARGIN_DB
+                           or mean["refine"]["iou"] < mean["perpixel"]["iou"] - REFINE_MARGIN_IOU)}
+    if check["worse"]:
+        fallback_on = resolved(bundle, RenderOptions(), "refine").refine_fallback
+        check["action"] = "refine not usable" if fallback_on else "refine_fallback on"
+        if not fallback_on:
+            bundle.provenance["render_defaults"] = {"refine": {"refine_fallback": True}}
+        print(f"bake {name}: refine is worse than perpixel at {len(picks)} references left out (union PSNR "
+              f"{mean['refine']['psnr_union']:.2f} against {mean['perpixel']['psnr_union']:.2f} dB, IoU "
+              f"{mean['refine']['iou']:.3f} against {mean['perpixel']['iou']:.3f}): {check['action']}",
+              file=sys.stderr)
+    bundle.provenance["refine_check"] = check
+    return check
 
 
 def visibility_matrix(views, points: np.ndarray, normals: np.ndarray, tolerance: float) -> np.ndarray:
@@ -66,15 +112,20 @@ def visibility_matrix(views, points: np.ndarray, normals: np.ndarray, tolerance:
 
 
 
-def conservative_shell(proxy: Mesh, source: Mesh, source_points: np.ndarray, radius: float, faces: int) -> Shell:
-    """A closed mesh that holds the source surface, for `refine`: the proxy pushed out along its vertex
-    normals, each vertex as far as the source samples near it need (thin where the proxy is close, so
-    refine marches little empty space); where normals cannot get there (thin parts the LOD lost,
-    concavities), the iso-surface a few grid cells out of the union of the proxy and the source. With
-    the band depth below the proxy that holds the source and the proxy's signed distance field.
-    Checked: every source sample is inside, or this raises."""
+def conservative_shell(proxy: Mesh, source: Mesh, source_points: np.ndarray, radius: float, faces: int,
+                       source_closed: bool | None = None) -> Shell:
+    """A closed mesh that holds the source surface, for `refine`, with the band about the proxy that
+    holds the source and the proxy's distance field. A closed source and LOD: the proxy pushed out
+    along its vertex normals, each vertex as far as the source samples near it need (thin where the
+    proxy is close, so refine marches little empty space); where normals cannot get there (thin parts
+    the LOD lost, concavities), the iso-surface a few grid cells out of the union of the proxy and the
+    source; the band from `inner` below the proxy to the shell. Otherwise (open, or not consistently
+    wound) inside and outside mean nothing: a tube about the proxy (_tube_shell). `source_closed`:
+    closed(source), when the caller knows it. Checked: every source sample is inside, or this raises."""
     points = source_points.astype(np.float32)
     margin = _SHELL_MARGIN * radius
+    if not (closed(proxy) and (closed(source) if source_closed is None else source_closed)):
+        return _tube_shell(proxy, points, margin, faces)
     proxy_scene = proxy.raycasting_scene()
     shell = _pushed_along_normals(proxy, points, margin)
     if shell is None:
@@ -86,6 +137,45 @@ def conservative_shell(proxy: Mesh, source: Mesh, source_points: np.ndarray, rad
     field = clipped_signed_distance(proxy, origin, spacing, shape, band_clip(inner + margin, offset, spacing))
     return Shell(shell, offset, inner + margin, field, origin, spacing, f"proxy/shell_{faces}.ply",
                  f"proxy/field_{faces}.png")
+
+
+def closed(mesh: Mesh) -> bool:
+    """Every edge shared by exactly two faces that run along it in opposite directions: a mesh whose
+    signed distance (ray parity, Open3D) and pushed normals mean inside and outside."""
+    a, b = mesh.faces.T, mesh.faces[:, [1, 2, 0]].T
+    n = len(mesh.vertices)  # edges as int64 keys: np.unique on rows is 50x slower
+    _, counts = np.unique(np.minimum(a, b) * n + np.maximum(a, b), return_counts=True)
+    return bool(np.all(counts == 2)) and len(np.unique(a * n + b)) == a.size
+
+
+def _tube_shell(proxy: Mesh, points: np.ndarray, margin: float, faces: int) -> Shell:
+    """For a proxy of an open or self-intersecting source: the band is every point within `reach` of
+    the proxy, both sides (the unsigned distance, which any mesh has), and the shell its boundary, a
+    marching-cubes iso-surface (closed, and wound outward from the band). Rays that look into an open
+    part (a scan's missing base) enter the band's inner side and find the inside walls there."""
+    from skimage.measure import marching_cubes
+
+    reach = float(proxy.raycasting_scene().compute_distance(points).numpy().max()) + margin
+    levels = (0.5, 1.0, 1.5, 2.0, 3.0)  # grid cells past the farthest sample, until every sample is inside
+    lo = np.minimum(points.min(axis=0), proxy.vertices.min(axis=0)) - reach
+    hi = np.maximum(points.max(axis=0), proxy.vertices.max(axis=0)) + reach
+    origin, spacing, shape = _grid(lo, hi, pad=12)  # room for the level's cells on every side
+    clip = band_clip(0.0, reach + (levels[-1] + 1) * spacing, spacing)  # a cell past the highest level
+    field = clipped_signed_distance(proxy, origin, spacing, shape, clip, signed=False)
+    for cells in levels:
+        level = reach + cells * spacing
+        verts, tris, _, _ = marching_cubes(field, level=level, spacing=(spacing,) * 3)
+        shell = outward(Mesh(verts[:, ::-1] + origin, tris[:, ::-1].astype(np.int64))).with_normals()
+        outside = _outside(shell, points)
+        if outside.max() <= 0:
+            break
+    else:
+        raise RuntimeError(f"proxy LOD {faces}: no tube encloses the source surface ({int((outside > 0).sum())} "
+                           f"samples stay up to {outside.max():.3g} outside)")
+    offset = float(proxy.raycasting_scene().compute_distance(shell.vertices.astype(np.float32)).numpy().max())
+    # the band's inner limit: a distance is never negative; a margin keeps the stored codes of 0 in it
+    return Shell(shell, offset, margin, np.minimum(field, band_clip(margin, offset, spacing)), origin, spacing,
+                 f"proxy/shell_{faces}.ply", f"proxy/field_{faces}.png")
 
 
 def _outside(mesh: Mesh, points: np.ndarray) -> np.ndarray:
@@ -337,8 +427,9 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     t = time.perf_counter()
     lods = given or _decimated(dense, tuple(proxy_faces))
     keys = [len(m.faces) for m in given] if given else sorted(int(n) for n in proxy_faces)
+    dense_closed = closed(dense)
     proxies = [Proxy(n, lod, f"proxy/lod_{n}.ply", surface_error(lod, points, dense, dense.diagonal),
-                     conservative_shell(lod, dense, points, radius, n))
+                     conservative_shell(lod, dense, points, radius, n, dense_closed))
                for n, lod in tqdm(list(zip(keys, lods)), desc="bake: proxies", disable=not progress)]
     timings["proxies"] = time.perf_counter() - t
 
@@ -361,6 +452,9 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
         "chosen_views": [all_views[i].name for i in chosen], "surface_coverage": covered,
         "timings_s": {**{k: round(v, 3) for k, v in timings.items()},
                       "total": round(time.perf_counter() - t0, 3)}})
+    t = time.perf_counter()
+    refine_check(bundle, out)
+    bundle.provenance["timings_s"]["refine_check"] = round(time.perf_counter() - t, 3)
     write_bundle(bundle, out)
     bundle = read_bundle(out)  # what the renderers get is what was stored, encodings included
     return bundle

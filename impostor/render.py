@@ -74,9 +74,11 @@ def from_reconstruction(bundle: Bundle) -> bool:
 
 def resolved(bundle: Bundle, options: RenderOptions, method: str | None = None) -> RenderOptions:
     """`options` with what it left None taken from what was measured best for `method` on this bundle
-    (bundle.tuned), else from the defaults for this kind of bundle."""
+    (bundle.tuned), else from what its bake's check set (provenance render_defaults: refine's
+    fallback, impostor.bake.refine_check), else from the defaults for this kind of bundle."""
     defaults = RECONSTRUCTION_DEFAULTS if from_reconstruction(bundle) else EXACT_DEPTH_DEFAULTS
-    defaults = {**defaults, **bundle.tuned.get(method, {})}
+    defaults = {**defaults, **bundle.provenance.get("render_defaults", {}).get(method, {}),
+                **bundle.tuned.get(method, {})}
     missing = {k: v for k, v in defaults.items() if getattr(options, k) is None}
     return replace(options, **missing) if missing else options
 

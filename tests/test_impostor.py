@@ -588,3 +588,73 @@ def test_bench_bundles_are_baked_again_when_their_settings_change(work, tmp_path
     again = _bundle(work / "capture", tmp_path / "b", (300, 1500))  # a full run after a --quick one
     assert [p.faces for p in again.proxies] == [300, 1500]
     assert [p.faces for p in _bundle(work / "capture", tmp_path / "b", (300, 1500)).proxies] == [300, 1500]
+
+
+def _character(path):
+    """An artist's kind of mesh: a body with a ring through it, their triangles concatenated (no
+    boolean: the parts intersect) and the body's base cut away (open), written as a PLY file."""
+    from capture.mesh import Mesh
+    from sample_synthetic.scenes import displaced_torus, icosphere
+
+    body = icosphere(4)
+    keep = body.vertices[body.faces][:, :, 2].max(axis=1) > -0.75  # the base cut away: open
+    ring = displaced_torus(3, n_major=128, n_minor=48, major=0.95, minor=0.22, relief=0.03)
+    c, s = np.cos(0.5), np.sin(0.5)
+    tilt = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    Mesh.concatenate([Mesh(body.vertices, body.faces[keep]),
+                      Mesh(ring.vertices @ tilt.T + [0.15, 0, 0.15], ring.faces)]).write_ply(path)
+    return path
+
+
+@pytest.fixture(scope="module", params=["character", "bunny"])
+def open_source(request, tmp_path_factory):
+    """(bundle, held-out truth) of a source that is not closed: the character above (self-intersecting
+    and open) or the Stanford bunny (open at its base)."""
+    root = tmp_path_factory.mktemp(f"open_{request.param}")
+    if request.param == "bunny":
+        scene = request.getfixturevalue("shared_data") / "meshes" / "stanford-bunny.obj"
+    else:
+        scene = _character(root / "character.ply")
+    synthesize(root / "capture", SynthSettings(scene=str(scene), layout="octa:1", size=(SIZE, SIZE)), progress=False)
+    bundle = bake(root / "capture", root / "bundle", (300, 1500), progress=False)
+    camera, poses = held_out(bundle, 4)
+    model = SparseModel({1: camera}, [(i + 1, f"held_{i}.png", 1, p) for i, p in enumerate(poses)], Points3D())
+    write_model(root / "held_cameras", model)
+    truth = synthesize(root / "held_gt", SynthSettings(scene=str(scene), cameras=str(root / "held_cameras")),
+                       progress=False)
+    return bundle, truth
+
+
+def test_refine_from_exact_depth_draws_open_and_self_intersecting_sources_as_well_as_perpixel(open_source):
+    """The shells and band of a source whose inside is undefined (open, or parts that intersect) hold
+    its surface: refine draws it whole (it drew only the outline when they assumed a closed source:
+    union PSNR 10-13 dB, IoU 0.3-0.4 at 320x240)."""
+    bundle, truth = open_source
+    perpixel = _mean(bundle, truth, "perpixel")
+    refine = _mean(bundle, truth, "refine")
+    print(f"perpixel {perpixel['psnr_interior']:.2f} / {perpixel['psnr_union']:.2f} dB IoU {perpixel['iou']:.3f}; "
+          f"refine {refine['psnr_interior']:.2f} / {refine['psnr_union']:.2f} dB IoU {refine['iou']:.3f}")
+    # measured at this size: union -2.2 / -1.4 dB, IoU -0.012 / -0.015, interior -0.6 / +1.2 dB (character /
+    # bunny): refine's pixels at grazing silhouettes that a reference carves; with the fallback, none lost
+    assert refine["psnr_union"] > perpixel["psnr_union"] - 3 and refine["iou"] > perpixel["iou"] - 0.03
+    assert refine["psnr_interior"] > perpixel["psnr_interior"] - 1
+    filled = _mean(bundle, truth, "refine", refine_fallback=True)
+    assert filled["psnr_union"] > perpixel["psnr_union"] - 0.5 and filled["iou"] >= perpixel["iou"]
+
+
+def test_the_bake_checks_refine_against_perpixel_and_turns_its_fallback_on_where_it_is_worse(bundle, capsys):
+    from dataclasses import replace
+
+    from impostor.bake import REFINE_MARGIN_IOU, refine_check
+
+    assert bundle.provenance["refine_check"]["worse"] is False and "render_defaults" not in bundle.provenance
+    # a band that holds nothing, as the shells of an open source did: refine draws no pixel
+    broken = replace(bundle, proxies=[replace(p, shell=replace(p.shell, field=np.full_like(p.shell.field, 1e3)))
+                                      for p in bundle.proxies], provenance=dict(bundle.provenance))
+    check = refine_check(broken, "broken")
+    assert check["worse"] and check["refine"]["iou"] < 0.05 < check["perpixel"]["iou"] - REFINE_MARGIN_IOU
+    assert "bake broken: refine is worse than perpixel" in capsys.readouterr().err
+    assert check["action"] == "refine_fallback on" and broken.provenance["refine_check"] is check
+    assert resolved(broken, RenderOptions(), "refine").refine_fallback and not resolved(bundle, RenderOptions(),
+                                                                                        "refine").refine_fallback
+    assert not refine_check(replace(broken, provenance=dict(broken.provenance)), "filled")["worse"]  # by perpixel
