@@ -18,7 +18,7 @@ import moderngl
 import numpy as np
 
 from capture import Camera, Pose, gl_projection
-from capture import gl as glcontext
+from capture.runtime import gl as glcontext
 
 from .bundle import Bundle
 from .frame import source_mesh, texmesh

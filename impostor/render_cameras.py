@@ -1,6 +1,6 @@
 """The render stage: a bundle rendered at every camera of a COLMAP text model, written as a
 capture folder (images/, depth/, masks/, sparse/) named after the model's images. One task per
-camera on an executor (capture.executor); each process reads the bundle, and uploads it to its GL
+camera on an executor (capture.runtime.executor); each process reads the bundle, and uploads it to its GL
 context, once."""
 from __future__ import annotations
 
@@ -77,7 +77,7 @@ def render_cameras(bundle_dir, cameras, out, method: str = "perpixel", options: 
     """Render `bundle_dir` at the cameras of the COLMAP model `cameras`, one task per camera on
     `executor` (in process by default); returns per-view timings and, with `gt` (a capture at the same
     cameras), metrics; debug images go to out/debug/."""
-    from capture.executor import InProcess, Resources
+    from capture.runtime.executor import InProcess, Resources
 
     out, bundle_dir = Path(out).resolve(), Path(bundle_dir).resolve()
     _bundle(str(bundle_dir), _stamp(bundle_dir))  # a broken bundle fails here, before any task

@@ -4,7 +4,7 @@ Every sub-folder of CAPTURES_DIR (hidden ones aside) is a capture: a capture fol
 sparse/) or a folder of photos. OUT/<name>/ is that capture's `run` output, bundle included;
 OUT/summary.json and OUT/summary.md tabulate every object (poses, depth, proxy, held-out PSNR,
 time). A capture that fails is listed with its reason while the others go on. Each run is one task
-of the executor (capture.executor: in process, or one Ray task per capture), and resumes like `run`
+of the executor (capture.runtime.executor: in process, or one Ray task per capture), and resumes like `run`
 itself, so a batch killed half way picks up where it was.
 """
 from __future__ import annotations
@@ -70,7 +70,7 @@ def _run_one(task: _RunTask) -> dict:
 
 def batch(captures_dir, out, options: RunOptions | None = None, executor=None, progress: bool = True) -> dict:
     """`run` every capture of `captures_dir` into out/<name>/ on `executor`; out/summary.{json,md}."""
-    from capture.executor import InProcess, Resources
+    from capture.runtime.executor import InProcess, Resources
 
     executor = executor or InProcess()
     out = Path(out).resolve()  # tasks get absolute paths: a Ray worker's working folder is not ours

@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from capture.files import write_json, write_text
-from capture.measure import PeakMemory
+from capture.runtime.measure import PeakMemory
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ import numpy as np
 from capture import Camera, read_capture, write_model
 from capture.files import write_json
 from capture.layouts import poses_from_directions
-from capture import gl
+from capture.runtime import gl
 from impostor.bake import bake
 from impostor.bundle import read_bundle
 from impostor.methods import RenderOptions

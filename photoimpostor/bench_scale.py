@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from capture import read_model
-from capture.executor import RayExecutor
+from capture.runtime.executor import RayExecutor
 from capture.files import write_json
 from reconstruct.mvs import dense_depth, photometric_paths
 from sample_synthetic.synth import SynthSettings, synthesize
@@ -36,7 +36,7 @@ def _depth(work: Path, names: list[str], executor) -> tuple[float, dict]:
 
 
 def _large_capture_rows(out: Path, counts: tuple[int, ...], piece_images: int, progress: bool) -> list[dict]:
-    from capture.measure import PeakMemory
+    from capture.runtime.measure import PeakMemory
     from reconstruct.pipeline import read_source
     from reconstruct.sfm import SfmOptions
 

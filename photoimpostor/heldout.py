@@ -315,9 +315,9 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
     surface, the proxies and the other views' depth were made with every photo, so geometry still owes
     it a little; colour does not.
     Returns the cases and score()'s (results, images) pooled over the folds; each result's per-view
-    figures carry that view's selection_ceiling. One task per fold on `executor` (capture.executor;
+    figures carry that view's selection_ceiling. One task per fold on `executor` (capture.runtime.executor;
     in process by default)."""
-    from capture.executor import InProcess, Resources
+    from capture.runtime.executor import InProcess, Resources
 
     executor = executor or InProcess()
     work = Path(work)

@@ -15,7 +15,7 @@ import moderngl
 import numpy as np
 
 from capture import Camera, Pose
-from capture import gl
+from capture.runtime import gl
 
 from .render import Shading
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from capture import Camera, Pose, gl_projection, sample_bilinear
 from capture.mesh import Mesh
-from capture import gl
+from capture.runtime import gl
 
 if TYPE_CHECKING:
     from .background import BackgroundRenderer

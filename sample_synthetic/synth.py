@@ -18,7 +18,7 @@ from capture import Camera, Capture, CaptureError, View, read_capture, read_mode
 from capture.files import read_json, write_json
 from capture.layouts import layout_poses
 from capture.model import METADATA_FILE, artifact_path
-from capture import gl
+from capture.runtime import gl
 
 from .background import BackgroundRenderer, fit_background
 from .render import SceneRenderer, Shading

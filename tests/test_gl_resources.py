@@ -7,7 +7,7 @@ import psutil
 import pytest
 
 from capture import Camera
-from capture import gl
+from capture.runtime import gl
 from capture.layouts import ViewSphere, poses_from_directions
 from capture.mesh import read_mesh
 from impostor.bake import bake

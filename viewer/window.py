@@ -22,7 +22,7 @@ import numpy as np
 
 from capture import CaptureError
 from capture.files import write_image, write_json
-from capture import gl
+from capture.runtime import gl
 
 from . import frames as F
 from .scene import Scene
