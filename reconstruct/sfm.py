@@ -41,10 +41,9 @@ EXHAUSTIVE_MAX_IMAGES = 300   # beyond this, exhaustive matching's n^2 pairs cos
 # 0.83x / 0.81x / 0.56x the time at 40 / 80 / 160 frames, at a median rotation error 0.10 deg / 0.15 deg
 # worse, then 0.02 deg better (without loop closure, a short walk's ends drift apart)
 SEQUENTIAL_MIN_IMAGES = 120
-# the wide-baseline retry is tried again when it registers no more than plain SIFT: COLMAP's two-view
-# verification draws a new random seed per run (the octa:1 torus's verified inliers varied from 5741 to
-# 5791 over eight runs of the same features, a fixed seed included), and one bench run of it registered
-# 5/18 where eight others registered 18/18
+# the wide-baseline retry is tried again, with the next seed, when it registers no more than plain SIFT:
+# one bench run of it registered 5/18 of the octa:1 torus where eight others registered 18/18 (those
+# runs varied by the order threaded SIFT numbered the images in, now fixed: extract_features)
 WIDE_BASELINE_TRIES = 2
 _MIN_FEATURES = 16            # an image with fewer SIFT features cannot be registered
 # a global model whose relative rotations differ by more from the incremental model's, on the photos
@@ -55,7 +54,6 @@ GLOBAL_AGREEMENT_DEG = 1.0
 # few says nothing of the rest (torus octa:1, 5/18 registered incrementally:
 # a global model agreeing with those 5 had the others 8 deg median, 72 deg max off)
 GLOBAL_MIN_SHARE = 0.5
-SEED = 0                      # COLMAP's RANSAC and mappers, for runs that repeat
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
 # SIFT on the 2x-upsampled image helps small images (templeSparseRing and the torus at 640x480);
 # beyond this longest side it runs on the image itself, with fewer features
@@ -74,6 +72,7 @@ class SfmOptions:
     # each sharing a quarter of that with its neighbours, mapped incrementally, then merged
     # (pycolmap.hierarchical_mapping)
     hierarchical_piece_images: int = 500
+    seed: int = 0   # COLMAP's RANSAC, mappers and two-view verification: the same seed, the same run
     camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per image size
     fix_intrinsics: bool = False          # keep given intrinsics fixed while estimating poses
     # principal point in a last bundle adjustment: 'auto' keeps it only where it lowers the mean
@@ -230,9 +229,18 @@ def extract_features(database: Path, working: WorkingImages, plans: list[CameraP
     its plan."""
     import pycolmap
 
+    pycolmap.Database.open(database).close()
+    readers = []
     for plan in plans:
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = plan.camera.model
+        # the images entered first, in order: threaded extraction numbers them as they finish, and
+        # mapping follows the numbers (the 30-photo walk's hierarchical model varied from 0.45 to 0.56
+        # deg median rotation error over eight runs; one run 2.65 deg)
+        pycolmap.import_images(database, working.images_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                               image_names=plan.names, options=reader)
+        readers.append(reader)
+    for plan, reader in zip(plans, readers):
         if masks_dir is not None:
             reader.mask_path = str(masks_dir)
         extraction = pycolmap.FeatureExtractionOptions()
@@ -279,8 +287,11 @@ def match_features(database: Path, matcher: str, guided: bool, options: SfmOptio
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.guided_matching = guided
+    # COLMAP's guided matching on several threads varies from run to run (the 30-photo walk: 3 sets of
+    # matches in 10 runs, 1 in 10 on one thread, which took as long here, on 2 cores)
+    matching.num_threads = 1 if guided else -1
     verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.random_seed = SEED
+    verification.ransac.random_seed = options.seed
     common = {"matching_options": matching, "verification_options": verification}
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(database, **common)
@@ -455,11 +466,12 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
                                                scratch, options=triangulation), "triangulation (given poses)"
         fixed = prior is not None and options.fix_intrinsics
         if options.mapper == "global":
-            models = pycolmap.global_mapping(database, working.images_dir, scratch, _global_options(fixed))
+            models = pycolmap.global_mapping(database, working.images_dir, scratch,
+                                             _global_options(fixed, options.seed))
         else:
             hierarchy = pycolmap.HierarchicalPipelineOptions() if options.mapper == "hierarchical" else None
             mapping = hierarchy.incremental_options if hierarchy else pycolmap.IncrementalPipelineOptions()
-            mapping.random_seed = mapping.mapper.random_seed = mapping.triangulation.random_seed = SEED
+            mapping.random_seed = mapping.mapper.random_seed = mapping.triangulation.random_seed = options.seed
             if wide:
                 mapping.mapper.abs_pose_min_num_inliers = options.wide_baseline_pose_inliers
                 # most correspondences between views 45 degrees apart are in two views only, and they
@@ -474,7 +486,8 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
                 # COLMAP's overlap is 50 images whatever the piece size: pieces of 40 would each hold
                 # most of a 160-photo walk
                 clusters.image_overlap = max(2, options.hierarchical_piece_images // HIERARCHICAL_OVERLAP_FRACTION)
-                models = pycolmap.hierarchical_mapping(database, working.images_dir, scratch, hierarchy)
+                models = _continued(database, working, mapping, scratch,
+                                    pycolmap.hierarchical_mapping(database, working.images_dir, scratch, hierarchy))
             else:
                 models = pycolmap.incremental_mapping(database, working.images_dir, scratch, mapping)
         best = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D())) if models else None
@@ -483,19 +496,39 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
         shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _global_options(fixed_intrinsics: bool):
+def _continued(database: Path, working: WorkingImages, mapping, scratch: Path, models: dict) -> dict:
+    """The largest of the hierarchical mapper's `models`, mapped on incrementally (`mapping`) over the
+    whole database: tracks triangulated again across the pieces, all bundle-adjusted together, and
+    the images no merged piece holds tried again. COLMAP aligns each piece onto the others once, and
+    which alignment it finds varies between runs, a fixed seed included (its workers' threads): on
+    the 30-photo walk, pieces of 20, median / max rotation error after `refine` 0.45-0.56 / 1.9-10.4
+    deg over ten runs of one database, 0.29 / 0.59 deg in each of them continued."""
+    import pycolmap
+
+    if not models:
+        return models
+    merged = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))
+    (scratch / "merged").mkdir()
+    merged.write(str(scratch / "merged"))
+    (scratch / "continued").mkdir()
+    continued = pycolmap.incremental_mapping(database, working.images_dir, scratch / "continued", mapping,
+                                             input_path=str(scratch / "merged"))
+    return continued or models
+
+
+def _global_options(fixed_intrinsics: bool, seed: int):
     import pycolmap
 
     options = pycolmap.GlobalPipelineOptions()
-    options.random_seed = options.mapper.random_seed = SEED
-    options.mapper.rotation_averaging.random_seed = options.mapper.global_positioning.random_seed = SEED
+    options.random_seed = options.mapper.random_seed = seed
+    options.mapper.rotation_averaging.random_seed = options.mapper.global_positioning.random_seed = seed
     if fixed_intrinsics:
         options.mapper.bundle_adjustment.refine_focal_length = False
         options.mapper.bundle_adjustment.refine_extra_params = False
     return options
 
 
-def _global_fallback(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path):
+def _global_fallback(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path, seed: int):
     """The global model of `database` with the cameras held at `incremental`'s intrinsics (or the
     given ones, `fixed`), if it registers more photos than `incremental` and agrees with it: on the
     photos both registered (at least 3), relative rotations within GLOBAL_AGREEMENT_DEG. Else None.
@@ -503,12 +536,13 @@ def _global_fallback(database: Path, working: WorkingImages, incremental, fixed:
     shutil.rmtree(scratch, ignore_errors=True)
     scratch.mkdir(parents=True)
     try:
-        return _agreeing_global_model(database, working, incremental, fixed, scratch)
+        return _agreeing_global_model(database, working, incremental, fixed, scratch, seed)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _agreeing_global_model(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path):
+def _agreeing_global_model(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path,
+                           seed: int):
     import pycolmap
 
     from capture.colmap import from_pycolmap
@@ -533,7 +567,7 @@ def _agreeing_global_model(database: Path, working: WorkingImages, incremental, 
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # a fallback that finds no model is an answer, not an error to print
     try:
-        models = pycolmap.global_mapping(copy, working.images_dir, scratch / "models", _global_options(True))
+        models = pycolmap.global_mapping(copy, working.images_dir, scratch / "models", _global_options(True, seed))
     finally:
         pycolmap.logging.minloglevel = level
     if not models:
@@ -550,7 +584,7 @@ def _agreeing_global_model(database: Path, working: WorkingImages, incremental, 
     (scratch / "global_model").mkdir()
     model.write(str(scratch / "global_model"))
     continued = pycolmap.IncrementalPipelineOptions()
-    continued.random_seed = continued.mapper.random_seed = continued.triangulation.random_seed = SEED
+    continued.random_seed = continued.mapper.random_seed = continued.triangulation.random_seed = seed
     continued.ba_refine_focal_length = continued.ba_refine_extra_params = False
     continued.triangulation.ignore_two_view_tracks = False
     (scratch / "continued").mkdir()
@@ -618,8 +652,8 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
             if tries > 1:
                 steps.total += 3  # features, matches, mapping once more
                 steps.refresh()
-            retry = _calibrate(out_dir / "database.wide.db", working, plans, prior, poses, matcher, guided, options,
-                               True, out_dir, steps, masks)
+            retry = _calibrate(out_dir / "database.wide.db", working, plans, prior, poses, matcher, guided,
+                               replace(options, seed=options.seed + tries - 1), True, out_dir, steps, masks)
             if retry.registered > attempt.registered:
                 break
         wide_baseline = {"tried": True, "kept": retry.registered > attempt.registered, "tries": tries,
@@ -724,7 +758,7 @@ def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], 
             and len(working.names) > registered >= GLOBAL_MIN_SHARE * len(working.names)):
         steps.set_postfix_str("global mapping")
         rescued = _global_fallback(database, working, model, prior is not None and options.fix_intrinsics,
-                                   out_dir / "mapping_global")
+                                   out_dir / "mapping_global", options.seed)
         global_fallback = {"tried": True, "kept": rescued is not None, "registered_incremental": registered,
                            "registered_global": None if rescued is None else rescued.num_reg_images()}
         if rescued is not None:

@@ -228,13 +228,18 @@ def test_hierarchical_mapping_registers_a_walk_mapped_in_pieces(tmp_path):
     capture = synthesize(tmp_path / "walk", SynthSettings(scene="torus", layout="handheld:30", size=(320, 240)),
                          progress=False)
     src = read_source(capture.root)
-    # pieces of 20 photos sharing 5: 30/30 at 0.45 deg median (incremental: 0.34); pieces of 10 merged 15/30
+    # pieces of 20 photos sharing 5, merged, then mapped on over the whole walk: 30/30 at 0.28-0.29 deg
+    # median and 0.57-0.59 max rotation error over nine runs (incremental: 0.34 median; COLMAP's merge
+    # alone: 0.45-0.56 median and 1.7-10.4 max over 34 runs, and 2.65 median once)
     stats = run_sfm(src.images_dir, src.names, tmp_path / "sfm", poses="estimate", ordered=True,
                     options=SfmOptions(matcher="sequential", mapper="hierarchical", hierarchical_piece_images=20),
                     progress=False)
     assert stats["mapper"] == "hierarchical"  # no wide-baseline retry: the first mapping registered all
     errors = pose_errors(read_model(tmp_path / "sfm" / "model"), read_model(capture.root / "sparse"))
-    assert errors["registered"] == 30 and errors["relative_rotation_deg"]["median"] < 1.0
+    rotation = errors["relative_rotation_deg"]
+    print(f"hierarchical walk: {errors['registered']}/30, rotation error median {rotation['median']:.3f} deg, "
+          f"max {rotation['max']:.3f}")
+    assert errors["registered"] == 30 and rotation["median"] < 0.4 and rotation["max"] < 1.0
     with pytest.raises(ValueError, match="hierarchical_piece_images"):
         SfmOptions(mapper="hierarchical", hierarchical_piece_images=2)
 
