@@ -9,8 +9,11 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
+    """The shared reference photographs (../shared/data beside the repository); a test that needs them
+    is skipped, with the reason, on a clone without them."""
     path = SHARED / "data"
-    assert path.is_dir(), f"shared reference data expected at {path} (the folder beside the repository)"
+    if not path.is_dir():
+        pytest.skip(f"../shared/data not found (looked for {path})")
     return path
 
 

@@ -69,6 +69,15 @@ def test_option_defaults_are_the_modules_own():
     assert "texmesh" not in _run_options(parser.parse_args(["run", "photos", "--out", "o", "--no-texmesh"])).methods
 
 
+def test_proxy_error_is_the_reconstruct_option_of_run_and_reconstruct():
+    from photoimpostor.cli import _reconstruct_options, build_parser
+
+    parser = build_parser()
+    for command in ("run", "reconstruct"):
+        options = _reconstruct_options(parser.parse_args([command, "photos", "--out", "o", "--proxy-error", "0.004"]))
+        assert options.proxy_error == 0.004
+
+
 @pytest.mark.slow
 def test_synth_layout_then_synth_at_its_cameras(tmp_path):
     run("synth", "--scene", "torus", "--layout", "octa:1", "--size", "96x72", "--out", str(tmp_path / "a"))
@@ -253,7 +262,6 @@ def test_reconstruct_resumes_and_evaluate_judges_it(torus_work, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.slow
 def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     run("bench", "skips", "--quick", "--out", str(tmp_path))
     raw = json.loads((tmp_path / "skips" / "bench_skips.json").read_text())
@@ -276,6 +284,7 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     assert sum(k.startswith("skip ") and k.endswith(", frame time") for k in ratios) == 2
 
 
+@pytest.mark.slow
 def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     out = run("bench", "impostor", "reconstruct", "--quick", "--out", str(tmp_path)).stdout
     assert "bench: impostor" in out and "bench: reconstruct" in out and "end-to-end" not in out

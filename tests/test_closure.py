@@ -176,6 +176,27 @@ def test_proxy_levels_are_watertight_and_a_broken_decimation_is_rejected(torus):
     assert lods == {} and all("not closed (boundary or non-manifold edges)" in r[0] for r in failures.values())
 
 
+def test_the_proxy_error_budget_gives_the_smallest_closed_level_within_it():
+    """--proxy-error (ReconstructOptions.proxy_error): lod_budget.ply is within the Chamfer budget
+    (a fraction of the diagonal) and a level a third smaller is not; a budget <= 0 is refused."""
+    from capture.mesh import surface_error
+    from reconstruct.proxy import _SAMPLES
+
+    sphere = icosphere(4)  # 5120 triangles
+    budget = 0.004
+    lods, _ = proxy_lods(sphere, (500,), error_budget=budget)
+    assert sorted(lods) == ["lod_500.ply", "lod_budget.ply"]
+    mesh, figures = lods["lod_budget.ply"]
+    print(f"budget {budget}: {len(mesh.faces)} triangles, Chamfer {figures['chamfer']:.5f}")
+    assert figures["chamfer"] <= budget and figures["watertight"] and not figures["self_intersecting"]
+    coarser, _ = decimate_closed(sphere, int(len(mesh.faces) / 1.5))
+    points, _ = surface_samples(sphere, _SAMPLES)
+    assert surface_error(coarser, points, sphere, sphere.diagonal)["chamfer"] > budget
+    assert len(mesh.faces) < len(lods["lod_500.ply"][0].faces)  # 420 here: 500 are more than it takes
+    with pytest.raises(ValueError, match="budget must be positive"):
+        proxy_lods(sphere, (500,), error_budget=0.0)
+
+
 def test_a_support_as_textured_as_the_object_is_told_apart_by_the_object_s_footprint(rng):
     """A table as varied as the object on it: colour cannot tell them apart, so the plane's points
     outside where the object meets it are the support, and the object's bottom (inside) stays."""

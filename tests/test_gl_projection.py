@@ -64,6 +64,54 @@ def test_rasterizer_samples_where_numpy_projects_to_001_px(tilt_axis):
     assert np.percentile(np.abs(offset_px), 95) < 0.01
 
 
-def test_one_context_per_process():
-    assert gl.context() is gl.context()
-    assert gl.renderer_name()
+_POINT_VERTEX = """
+#version 330
+uniform mat4 mvp;
+in vec3 world;
+in float id;
+flat out float point_id;
+void main() { gl_Position = mvp * vec4(world, 1.0); point_id = id; }
+"""
+_POINT_FRAGMENT = """
+#version 330
+flat in float point_id;
+out float color;
+void main() { color = point_id; }
+"""
+
+
+def test_points_drawn_through_the_projection_light_the_pixels_numpy_projects_them_to(rng):
+    """World points at known pixels (off-centre principal point, fx != fy, depths 0.5-40), drawn as GL
+    points through the pose and gl_projection: each lights the pixel Camera.project puts it in, rows
+    from the image top (a flipped y, a half-pixel shift or a swapped fx/fy moves them)."""
+    cam = Camera.pinhole(300.0, 280.0, 97.3, 61.1, 200, 120)
+    pose = Pose.look_at([0.3, -2.0, 0.5], [0.0, 0.0, 0.0])
+    cells = rng.choice(cam.width * cam.height, 300, replace=False)  # one point per pixel at most
+    pixel = np.column_stack([cells % cam.width, cells // cam.width]) + rng.uniform(0.25, 0.75, (300, 2))
+    depth = rng.uniform(0.5, 40.0, 300)
+    world = (cam.pixel_rays(pixel) * depth[:, None] - pose.t) @ pose.R
+    uv, z = cam.project(pose.apply(world))
+    np.testing.assert_allclose(uv, pixel, atol=1e-9)
+    mvp = gl_projection(cam.K, cam.width, cam.height, 0.1, 50.0) @ np.vstack([np.column_stack([pose.R, pose.t]),
+                                                                                [0, 0, 0, 1]])
+    ctx = gl.context()
+    program = ctx.program(vertex_shader=_POINT_VERTEX, fragment_shader=_POINT_FRAGMENT)
+    program["mvp"].write(mvp.T.astype("f4").tobytes())  # GL matrices are column-major
+    data = np.column_stack([world, np.arange(1, 301)]).astype("f4")
+    vbo = ctx.buffer(data.tobytes())
+    vao = ctx.vertex_array(program, [(vbo, "3f 1f", "world", "id")])
+    target = ctx.texture(cam.size, 1, dtype="f4")
+    fbo = ctx.framebuffer(color_attachments=[target])
+    try:
+        fbo.use()
+        fbo.clear(0.0)
+        ctx.disable(ctx.DEPTH_TEST)
+        vao.render(ctx.POINTS)
+        image = gl.read_texture(target)[..., 0]
+    finally:
+        for obj in (fbo, target, vao, vbo, program):
+            obj.release()
+    rows, cols = np.nonzero(image)
+    lit = {int(image[r, c]): (c, r) for r, c in zip(rows, cols)}
+    assert len(rows) == len(lit) == 300  # one pixel each
+    np.testing.assert_array_equal([lit[i + 1] for i in range(300)], np.floor(uv).astype(int))

@@ -188,7 +188,7 @@ def test_masks_of_images_in_sub_folders_are_found(tmp_path):
     assert left[:50].all() and not left[50:].any()
     assert right[50:].all() and not right[:50].any()
 
-@pytest.mark.slow
+
 def test_photos_on_a_uniform_backdrop_get_feature_masks_off_it(tmp_path, rng):
     """A textured object on black: its feature mask is 0 on the backdrop and 255 on the object and a
     margin around it; a photo without a backdrop (texture to its border) keeps every feature."""
@@ -207,6 +207,7 @@ def test_photos_on_a_uniform_backdrop_get_feature_masks_off_it(tmp_path, rng):
     assert read_image(working.backdrop_masks_dir / "busy.png.png").min() == 255
 
 
+@pytest.mark.slow
 def test_sfm_registers_sideways_phone_photos_upright(shared_data, tmp_path):
     """6 of the monstree photos (4032x3024 stored landscape, EXIF orientation 6): about 20 s on 2 cores."""
     from reconstruct.sfm import run_sfm
@@ -226,6 +227,7 @@ def test_sfm_registers_sideways_phone_photos_upright(shared_data, tmp_path):
     assert Image.open(tmp_path / "images" / names[0]).size == (1200, 1600)
 
 
+@pytest.mark.slow
 def test_sfm_skips_an_unreadable_photo_and_says_why(shared_data, tmp_path):
     import shutil
 

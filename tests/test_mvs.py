@@ -149,3 +149,136 @@ def test_views_of_the_same_file_name_in_two_folders_keep_two_depth_maps(tmp_path
     assert photometric_paths(tmp_path, "x.png") == (tmp_path / "mvs" / "x.depth.npy",
                                                     tmp_path / "mvs" / "x.confidence.npy")  # old folders resume
     assert filtered_depth_path(tmp_path, "left/x.png") != filtered_depth_path(tmp_path, "right/x.png")
+
+
+def _ring_model(points, angles_deg, shared=None, image_ids=None, radius=5.0):
+    """Cameras on a circle of `radius` about the z axis, looking at the origin (one per angle), named
+    by their angle ('a000', 'a020', ...); each of `points` observed by every camera that frames it, or
+    with `shared` ({image index: point indices}) by those cameras only."""
+    from capture import Camera, Points3D, SparseModel
+
+    camera = Camera.pinhole(150.0, 150.0, 80.0, 60.0, 160, 120)
+    ids = image_ids or list(range(1, len(angles_deg) + 1))
+    images = []
+    for iid, angle in zip(ids, angles_deg):
+        a = np.radians(angle)
+        pose = Pose.look_at([radius * np.cos(a), radius * np.sin(a), 0.0], [0.0, 0.0, 0.0])
+        images.append((iid, f"a{angle % 360:03.0f}", 1, pose))
+    points = np.asarray(points, float).reshape(-1, 3)
+    observations = []
+    for index, (iid, _, _, pose) in enumerate(images):
+        if shared is not None:
+            seen = np.asarray(shared.get(index, []), int)
+        else:
+            uv, z = camera.project(pose.apply(points))
+            with np.errstate(invalid="ignore"):
+                seen = np.flatnonzero((z > 0) & np.all((uv >= 0) & (uv < [160, 120]), axis=1))
+        observations += [(p, iid) for p in seen]
+    observations = np.array(observations, np.int64).reshape(-1, 2)
+    return SparseModel({1: camera}, images, Points3D(points, np.zeros((len(points), 3), np.uint8),
+                                                     np.zeros(len(points)), observations))
+
+
+def test_object_points_keep_what_most_views_frame_and_leave_a_background_out():
+    from reconstruct.mvs import object_points
+
+    rng = np.random.default_rng(5)
+    torus_like = rng.uniform(-0.5, 0.5, (60, 3))  # framed by every camera of the ring
+    # a wall behind the object as the cameras at 180 degrees see it: 200 points, more than the object's
+    wall = np.column_stack([np.full(200, 20.0), rng.uniform(-8, 8, 200), rng.uniform(-5, 5, 200)])
+    model = _ring_model(np.concatenate([torus_like, wall]), range(0, 360, 36), image_ids=list(range(20, 10, -1)))
+    assert len(model.points.observations) > 10 * 60  # the wall is observed too
+    kept = object_points(model)
+    np.testing.assert_array_equal(kept.points.xyz, torus_like)
+    # every observation still names its own point and an image that saw it
+    before = {(tuple(model.points.xyz[p]), i) for p, i in model.points.observations if p < 60}
+    after = {(tuple(kept.points.xyz[p]), i) for p, i in kept.points.observations}
+    assert after == before and len(kept.points.observations) == 60 * 10
+    assert kept.images == model.images and kept.cameras == model.cameras
+    # no common field (fewer than 50 points framed by most views): every point stays
+    sparse = _ring_model(np.concatenate([torus_like[:40], wall]), range(0, 360, 36))
+    assert object_points(sparse) is sparse
+
+
+def test_neighbours_share_the_most_points_at_a_usable_angle_then_the_nearest_axes():
+    from reconstruct.mvs import select_neighbours
+
+    rng = np.random.default_rng(6)
+    points = rng.uniform(-0.1, 0.1, (400, 3))  # near the origin: triangulation angle ~ the cameras' angle
+    # image 0 at 0 deg shares 30 points with 20 deg, 20 with 40, 10 with -30; 100 with 80 deg (too wide
+    # for stereo, over 60) and 100 with 1 deg (too narrow, under 3)
+    angles = [0, 20, 40, 80, 1, -30]
+    counts = {1: 30, 2: 20, 3: 100, 4: 100, 5: 10}
+    shared, start = {0: np.arange(260)}, 0
+    for image, count in counts.items():
+        shared[image] = np.arange(start, start + count)
+        start += count
+    model = _ring_model(points, angles, shared)
+    assert select_neighbours(model, "a000", 3) == ["a020", "a040", "a330"]
+    assert select_neighbours(model, "a000", 1) == ["a020"]
+    # more asked than points vouch for: the rest by optical axis, within 90 deg and not under 3
+    assert select_neighbours(model, "a000", 5) == ["a020", "a040", "a330", "a080"]
+    alone = _ring_model(points, [0, 50, 10, 95], {})  # no shared points at all
+    assert select_neighbours(alone, "a000", 3) == ["a010", "a050"]
+
+
+def test_depth_range_spans_the_points_in_the_frustum_widened():
+    from reconstruct.mvs import depth_range
+
+    # image a180 stands at (-5, 0, 0) looking along +x: points on its axis at depths 4..6, two behind
+    # it and two beside it, far outside its field of view
+    on_axis = np.column_stack([np.linspace(-1, 1, 101), np.zeros(101), np.zeros(101)])
+    model = _ring_model(np.concatenate([on_axis, [[-6, 0, 0], [-7, 0, 0], [0, 50, 0], [0.5, -50, 0]]]), [180, 90])
+    near, far = depth_range(model, "a180")
+    z1, z99 = 4.02, 5.98  # 1st and 99th percentiles of depths 4..6
+    span = z99 - z1
+    assert near == pytest.approx(z1 - 0.1 * span - 0.05 * z1, rel=1e-9)
+    assert far == pytest.approx(z99 + 0.1 * span + 0.05 * z99, rel=1e-9)
+    # no points: the depth of the point nearest every optical axis (the origin, 5 away), +- half
+    empty = _ring_model(np.zeros((0, 3)), [180, 90, 0])
+    assert depth_range(empty, "a180") == pytest.approx((2.5, 7.5), rel=1e-9)
+    assert depth_range(_ring_model(np.zeros((0, 3)), [180]), "a180") is None  # one view: no common centre
+
+
+def test_coverage_views_take_the_views_that_add_most_then_spread_the_rest():
+    from reconstruct.mvs import coverage_views
+
+    # names in angle order, image ids the other way round: rows follow the names, not the ids
+    shared = {0: np.arange(60), 1: np.arange(40, 100), 2: np.arange(30), 3: []}
+    model = _ring_model(np.zeros((100, 3)), [0, 10, 20, 180], shared, image_ids=[4, 3, 2, 1])
+    assert coverage_views(model, None) == coverage_views(model, 4) == ["a000", "a010", "a020", "a180"]
+    assert coverage_views(model, 1) == ["a000"]
+    assert coverage_views(model, 2) == ["a000", "a010"]  # 60 new points, then 40 new + 20 seen twice
+    assert coverage_views(model, 3) == ["a000", "a010", "a020"]  # a180 adds nothing, a020 some redundancy
+    # one view vouched for by the points: the next is the one facing farthest from it
+    alone = _ring_model(np.zeros((10, 3)), [0, 10, 20, 180], {0: np.arange(10)})
+    assert coverage_views(alone, 2) == ["a000", "a180"]
+
+
+def test_refine_around_finds_the_depth_near_its_prior_and_nothing_beyond_its_span(rng):
+    from reconstruct.mvs import refine_around
+
+    views = _plane_views(rng, (0.5, 0.0, -1.0), -0.2, [(0, 0), (0.6, 0), (-0.6, 0), (0, 0.6), (0, -0.6)])
+    (ref, pose, truth), others = views[0], views[1:]
+    neighbours = [(im, K, p.R, p.t) for im, p, _ in others]
+    prior = truth * 1.03  # 3 % off: inside a +-10 % span
+    prior[:, :40] = 0     # no prior: no depth
+    prior[:, 120:] = truth[:, 120:] * 1.5  # far beyond the span: the truth cannot be found
+    depth, score = refine_around(ref, K, pose.R, pose.t, neighbours, prior, 0.1, 21,
+                                 MvsOptions(neighbours=4, best_of=2), device=torch.device("cpu"))
+    inner = np.zeros_like(truth, bool)
+    inner[12:-12, 40:120] = True
+    valid = (depth > 0) & inner
+    relative = np.abs(depth[valid] - truth[valid]) / truth[valid]
+    print(f"refine_around: valid {valid.sum() / inner.sum():.3f}, median relative error {np.median(relative):.2e}")
+    assert valid.sum() > 0.9 * inner.sum() and np.median(relative) < 2e-3 and np.percentile(relative, 95) < 1e-2
+    assert not depth[:, :40].any() and not score[:, :40].any()
+    # beyond the span: mostly nothing (16 % of pixels kept, a wrong match that passed min_ncc), and
+    # what is kept lies inside the span swept, never at the truth
+    beyond = depth[:, 120:] > 0
+    assert beyond.mean() < 0.25
+    kept = depth[:, 120:][beyond] / prior[:, 120:][beyond]
+    assert kept.min() >= 1 / 1.1 - 1e-4 and kept.max() <= 1 / 0.9 + 1e-4
+    assert np.all(score[depth > 0] >= MvsOptions().min_ncc) and np.all(score[depth == 0] == 0)
+    with pytest.raises(ValueError, match="odd"):
+        refine_around(ref, K, pose.R, pose.t, neighbours, prior, 0.1, 20)
