@@ -581,7 +581,7 @@ def test_tuning_that_keeps_fewer_views_bakes_the_bundle_with_them_and_its_option
 
 @pytest.mark.slow
 def test_bench_bundles_are_baked_again_when_their_settings_change(work, tmp_path):
-    from photoimpostor.bench_impostor import _bundle
+    from photoimpostor.bench.impostor import _bundle
 
     first = _bundle(work / "capture", tmp_path / "b", (300,))
     assert [p.faces for p in first.proxies] == [300]

@@ -10,7 +10,7 @@ without in one run.
   exhaustive; 40 frames, below that size, where it is measured to cost accuracy.
 - The renderers' skips, on the torus octa:1 at 320x240 baked twice, from its exact depth and from its
   reconstruction (given poses), judged at 4 held-out cameras midway between the references, frame
-  times interleaved side by side (bench_impostor.interleaved_ms): perpixel's early outs
+  times interleaved side by side (bench.impostor.interleaved_ms): perpixel's early outs
   (RenderOptions.early_out), its candidates facing away skipped (skip_facing_away), and, on the
   reconstruction (LODS) tuned by its own leave-one-out (photoimpostor.tune), the proxy LOD tuned for
   perpixel and refine against the largest: held-out cameras the tuning never saw (--quick: the
@@ -145,10 +145,10 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
     from impostor.bundle import read_bundle
     from reconstruct.pipeline import ReconstructOptions, reconstruct
 
-    from .bench_impostor import interleaved_ms
-    from .heldout import score, synthetic_cases
-    from .run import render_rows
-    from .tune import tune
+    from .impostor import interleaved_ms
+    from ..heldout import score, synthetic_cases
+    from ..run import render_rows
+    from ..tune import tune
 
     capture = synthesize(out / "capture", SynthSettings(scene="torus", layout="octa:1", size=SIZE), progress=progress)
     bundles = {}
@@ -192,9 +192,9 @@ def _views_skip(out: Path, progress: bool) -> dict:
     from impostor.frame import centred
     from impostor.gl import gl_renderer
 
-    from .heldout import score, synthetic_cases
-    from .run import render_rows
-    from .tune import METHOD_CHOICES, VIEWS_TOLERANCE_DB, fewest_reference_views, tune
+    from ..heldout import score, synthetic_cases
+    from ..run import render_rows
+    from ..tune import METHOD_CHOICES, VIEWS_TOLERANCE_DB, fewest_reference_views, tune
 
     capture = synthesize(out / "capture", SynthSettings(scene="torus", layout=f"handheld:{VIDEO_FRAMES}", size=SIZE),
                          progress=progress)

@@ -27,7 +27,7 @@ from impostor.render import render
 from impostor.texmesh import TexmeshOptions
 from sample_synthetic.synth import SynthSettings, frame_distance, synthesize
 
-from .heldout import held_out_directions, held_out_model
+from ..heldout import held_out_directions, held_out_model
 
 FOV_DEG = 50.0
 TIMING_REPEATS = 5

@@ -19,7 +19,7 @@ from pathlib import Path
 from capture.files import write_json, write_text
 from impostor.methods import BASELINES
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 FOLDS = 4
 METHODS = ("vdtm", "perpixel", "refine", "mesh", "texmesh")
 
@@ -46,8 +46,8 @@ def bench_captures(out: Path, quick: bool = False, progress: bool = True) -> dic
     from reconstruct.failure import CaptureFailure
     from reconstruct.pipeline import ReconstructOptions
 
-    from .bench_reconstruct import _slug
-    from .run import RunOptions, run
+    from .reconstruct import _slug
+    from ..run import RunOptions, run
 
     rows = []
     for capture in shared_captures():

@@ -39,7 +39,7 @@ def _record(stage, method, scene, wall_s, peak_mb, errors, **parameters) -> dict
 # --- reconstruct: SfM, MVS, fusion, proxy ---
 
 def _run_reconstruct(out: Path, quick: bool, progress: bool) -> dict:
-    from .bench_reconstruct import bench_reconstruct
+    from .reconstruct import bench_reconstruct
 
     return bench_reconstruct(out, quick=quick, progress=progress)
 
@@ -63,7 +63,7 @@ def _reconstruct_records(raw: dict, peak: float) -> list[dict]:
 
 
 def _reconstruct_ratios(raw: dict) -> dict:
-    from .bench_reconstruct import ALL_PLANES, PATCH_MATCH
+    from .reconstruct import ALL_PLANES, PATCH_MATCH
 
     ratios = {}
     for r in raw["sfm"]:
@@ -89,7 +89,7 @@ def _reconstruct_ratios(raw: dict) -> dict:
 # --- impostor: renderers ---
 
 def _run_impostor(out: Path, quick: bool, progress: bool) -> dict:
-    from .bench_impostor import bench_impostor
+    from .impostor import bench_impostor
 
     return bench_impostor(out, quick=quick, progress=progress)
 
@@ -130,7 +130,7 @@ def _run_end_to_end(out: Path, quick: bool, progress: bool) -> dict:
     from reconstruct.reference import ReferenceOptions
     from sample_synthetic.synth import SynthSettings, synthesize
 
-    from .run import RunOptions, run
+    from ..run import RunOptions, run
 
     passes = ReferenceOptions().passes
     # octa:2 (66 views): the sparse octa:1 registers only a few views from photos alone (issue 10)
@@ -181,7 +181,7 @@ def _end_to_end_ratios(raw: dict) -> dict:
             a["held_out"]["perpixel"]["psnr_interior"] - b["held_out"]["perpixel"]["psnr_interior"]
     tuning = (at_default[-1] if at_default else rows[-1]).get("tuning") or {}
     if tuning.get("method"):  # the renderer tuning chose against the most accurate one, in its folds
-        from .tune import fewest_faces
+        from ..tune import fewest_faces
 
         measured = tuning["measured"]
         chosen = fewest_faces([m for m in measured if m["method"] == tuning["method"]])  # the row it draws
@@ -195,7 +195,7 @@ def _end_to_end_ratios(raw: dict) -> dict:
 # --- skips: each skip decision with and without ---
 
 def _run_skips(out: Path, quick: bool, progress: bool) -> dict:
-    from .bench_skips import bench_skips
+    from .skips import bench_skips
 
     return bench_skips(out, quick=quick, progress=progress)
 
@@ -218,7 +218,7 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
 
 
 def _skips_ratios(raw: dict) -> dict:
-    from .bench_skips import skip_pairs
+    from .skips import skip_pairs
 
     ratios = {}
     for with_skip, without in skip_pairs(raw["rows"]):
@@ -247,7 +247,7 @@ def _skips_ratios(raw: dict) -> dict:
 # --- scale: Ray against in process ---
 
 def _run_scale(out: Path, quick: bool, progress: bool) -> dict:
-    from .bench_scale import bench_scale
+    from .scale import bench_scale
 
     return bench_scale(out, quick=quick, progress=progress)
 
@@ -275,7 +275,7 @@ def _scale_ratios(raw: dict) -> dict:
 # --- captures: every shared real capture through `run` ---
 
 def _run_captures(out: Path, quick: bool, progress: bool) -> dict:
-    from .bench_captures import bench_captures
+    from .captures import bench_captures
 
     return bench_captures(out, quick=quick, progress=progress)
 

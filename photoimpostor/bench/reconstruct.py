@@ -47,7 +47,7 @@ from reconstruct.sfm import SfmOptions, quiet_colmap, run_sfm
 from reconstruct.undistort import undistort
 from sample_synthetic.synth import SynthSettings, synthesize
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 TEMPLE = SHARED_DATA / "middlebury" / "templeSparseRing"
 DINO = SHARED_DATA / "middlebury" / "dinoSparseRing"
 MONSTREE = SHARED_DATA / "monstree"
@@ -331,8 +331,8 @@ def _proxy_axis(out: Path, work: Path, capture: Path, names: list[str], dense: M
     from impostor.bake import bake
     from reconstruct.closure import ClosureOptions, close_surface, estimated_view
 
-    from .heldout import score, synthetic_cases
-    from .run import render_rows
+    from ..heldout import score, synthetic_cases
+    from ..run import render_rows
 
     targets = (500, 2000, 8000)
     gt = read_mesh(capture / "gt" / "mesh.ply")

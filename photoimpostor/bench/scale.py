@@ -24,8 +24,8 @@ from capture.files import write_json
 from reconstruct.mvs import dense_depth, photometric_paths
 from sample_synthetic.synth import SynthSettings, synthesize
 
-from .bench_reconstruct import _sfm_row, _true_pose_work
-from .run import RunOptions, run
+from .reconstruct import _sfm_row, _true_pose_work
+from ..run import RunOptions, run
 
 
 def _depth(work: Path, names: list[str], executor) -> tuple[float, dict]:
