@@ -5,8 +5,9 @@ Reference views: all, or a greedy surface-coverage choice (the thesis's manual c
 §4.3.2, automated); from photographs, their colours equalized by per-view gains fitted where they
 overlap. Proxies: the reconstruction's closed LODs, or Open3D quadric decimations of a synthetic
 source, each with its measured distance to the source surface, plus a conservative shell per LOD
-for the `refine` renderer. Optionally the textured-mesh baseline (impostor.texmesh) from every photo
-the bake was given, beside the manifest.
+for the `refine` renderer (a tube about the LOD where the source is open or not consistently wound),
+and refine checked against perpixel at references left out (refine_check). Optionally the
+textured-mesh baseline (impostor.texmesh) from every photo the bake was given, beside the manifest.
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ _SURFACE_SAMPLES = 40_000
 _VISIBILITY_TOLERANCE = 0.005  # of the bounding radius: a sample is seen if it is this close to the view's depth
 _SHELL_MARGIN = 0.002          # of the bounding radius, added to the largest outside distance
 _FIELD_RESOLUTION = 96         # grid nodes along the longest side of the distance field
+_TUBE_SHELL_FACES = 5000       # a tube shell is decimated to this many faces, or 2 per proxy face if more
 _SHELL_ROUNDS = 8              # rounds of pushes along the proxy's normals before the iso-surface
 _GAIN_DARKEST, _GAIN_BRIGHTEST = 8, 247  # 8-bit colours outside this range (noise, clipping) fit no gain
 _GAIN_MAX_ROUNDS = 50
@@ -172,6 +174,10 @@ def _tube_shell(proxy: Mesh, points: np.ndarray, margin: float, faces: int) -> S
     else:
         raise RuntimeError(f"proxy LOD {faces}: no tube encloses the source surface ({int((outside > 0).sum())} "
                            f"samples stay up to {outside.max():.3g} outside)")
+    # marching cubes makes ~100k faces: decimated, refine draws twice as fast, its figures unchanged
+    fewer = simplify_lods(shell, (max(_TUBE_SHELL_FACES, 2 * faces),))[0]
+    if _outside(fewer, points).max() <= 0:
+        shell = fewer
     offset = float(proxy.raycasting_scene().compute_distance(shell.vertices.astype(np.float32)).numpy().max())
     # the band's inner limit: a distance is never negative; a margin keeps the stored codes of 0 in it
     return Shell(shell, offset, margin, np.minimum(field, band_clip(margin, offset, spacing)), origin, spacing,

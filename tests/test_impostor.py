@@ -658,3 +658,23 @@ def test_the_bake_checks_refine_against_perpixel_and_turns_its_fallback_on_where
     assert resolved(broken, RenderOptions(), "refine").refine_fallback and not resolved(bundle, RenderOptions(),
                                                                                         "refine").refine_fallback
     assert not refine_check(replace(broken, provenance=dict(broken.provenance)), "filled")["worse"]  # by perpixel
+
+
+def test_the_shells_of_open_sources_hold_them_and_closed_tells_them_apart(open_source):
+    from capture.mesh import Mesh
+    from impostor.bake import closed
+    from impostor.cpu import in_band
+    from sample_synthetic.scenes import icosphere
+
+    bundle, _ = open_source
+    source = read_mesh(bundle.source_mesh_path())
+    assert not closed(source)
+    points, _ = surface_samples(source, 5000, seed=7)
+    for p in bundle.proxies:
+        signed = p.shell.mesh.raycasting_scene().compute_signed_distance(points.astype(np.float32)).numpy()
+        assert signed.max() <= 1e-6 and in_band(p.shell, points).all()
+    sphere = icosphere(2)
+    flipped = sphere.faces.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert closed(sphere) and not closed(Mesh(sphere.vertices, sphere.faces[1:]))
+    assert not closed(Mesh(sphere.vertices, flipped))
