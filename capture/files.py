@@ -55,12 +55,21 @@ def atomic_path(path: str | os.PathLike):
         try:
             yield Path(tmp)
             os.chmod(tmp, 0o666 & ~_umask())
+            _fsync(tmp)  # on disk before it takes the name: a power cut never leaves a named, empty file
             os.replace(tmp, target)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
 
     return managed()
+
+
+def _fsync(path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -117,6 +126,8 @@ def read_json(path) -> dict:
         raise CaptureError(f"{path}: file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CaptureError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise CaptureError(f"{path}: nested too deeply to be a photoimpostor file") from None
 
 
 def read_image(path, keep_16bit: bool = False) -> np.ndarray:
@@ -187,3 +198,45 @@ def read_npy(path, shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise CaptureError(f"{path}: contains NaN or infinite values (invalid pixels must be 0)")
     return arr
+
+
+_HELD_LOCKS: dict[Path, list] = {}  # folder -> [open lock file, depth]: nested entries in one process share it
+
+
+def folder_lock(folder, what: str = "photoimpostor"):
+    """Context manager: `folder`/.lock held exclusively (flock, released by the kernel when the
+    process ends, however it ends), or a CaptureError naming the folder and the process that holds
+    it. Re-entrant within a process (run holds OUT while reconstruct, inside it, asks again)."""
+    import fcntl
+    from contextlib import contextmanager
+
+    @contextmanager
+    def held():
+        key = Path(folder).resolve()
+        if key in _HELD_LOCKS:
+            _HELD_LOCKS[key][1] += 1
+        else:
+            key.mkdir(parents=True, exist_ok=True)
+            handle = open(key / ".lock", "a+")
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                handle.seek(0)
+                holder = handle.read().strip() or "another process"
+                handle.close()
+                raise CaptureError(f"{folder}: in use by {holder}; wait for it to finish, or give another output "
+                                   "folder") from None
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"{what} (pid {os.getpid()})\n")
+            handle.flush()
+            _HELD_LOCKS[key] = [handle, 1]
+        try:
+            yield
+        finally:
+            _HELD_LOCKS[key][1] -= 1
+            if not _HELD_LOCKS[key][1]:
+                handle = _HELD_LOCKS.pop(key)[0]
+                handle.close()  # the flock goes with the file description
+
+    return held()

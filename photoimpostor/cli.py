@@ -123,13 +123,13 @@ def cmd_synth(args) -> int:
 def add_bake(p: argparse.ArgumentParser) -> None:
     """bake a capture into an impostor bundle (reference views + proxy LODs)
 
-    Bake SOURCE (a synthetic capture folder with gt/) into BUNDLE: reference views (all, a
+    Bake SOURCE (a synthetic capture folder with gt/, or a reconstruct WORK folder) into BUNDLE: reference views (all, a
     count, or a coverage fraction chosen greedily), Open3D-simplified proxy LODs with their
     measured error, and conservative shells for `refine`.
     """
     from impostor.bake import DEFAULT_PROXY_FACES
 
-    p.add_argument("source", help="capture folder (from `photoimpostor synth`)")
+    p.add_argument("source", help="capture folder (from `photoimpostor synth`) or WORK folder (from `reconstruct`)")
     p.add_argument("--out", required=True, help="bundle folder to write")
     p.add_argument("--proxy-faces", type=int, nargs="+", default=list(DEFAULT_PROXY_FACES),
                    help="triangle counts of the proxy LODs (default: %(default)s)")
@@ -202,7 +202,7 @@ def add_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=METHODS,
                    help="renderer (default: the one tuning chose for the bundle, else perpixel)")
     p.add_argument("--backend", choices=("gl", "cpu"), default="gl", help="GL shaders or the CPU reference")
-    p.add_argument("--proxy-faces", type=int, help="proxy LOD to use (default: the largest)")
+    p.add_argument("--proxy-faces", type=int, help="proxy LOD to use (default: the one tuned for the bundle, else the largest)")
     p.add_argument("--candidates", type=int, default=defaults.candidates,
                    help="K reference views per frame (default: %(default)s)")
     p.add_argument("--selection", choices=SELECTIONS, default=defaults.selection,
@@ -436,7 +436,7 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                         "leaves photos unregistered (twice if the first registers no more), kept if it registers "
                         "more (default: %(default)s)")
     p.add_argument("--camera-model", choices=tuple(CAMERA_MODELS), default=defaults.sfm.camera_model,
-                   help="camera model to estimate (default: %(default)s, one camera per image size)")
+                   help="camera model to estimate (default: %(default)s, one camera per EXIF device, image size and focal length)")
     p.add_argument("--fix-intrinsics", action="store_true", help="keep a capture's intrinsics fixed in SfM")
     p.add_argument("--max-features", type=int, help="SIFT features per image (default: 16384 up to 1000 px, "
                                                     "8192 beyond)")
@@ -481,7 +481,7 @@ def _add_executor_option(p: argparse.ArgumentParser) -> None:
 
 @contextlib.contextmanager
 def _executor(args):
-    from capture.executor import executor_for
+    from capture.runtime.executor import executor_for
 
     executor = executor_for(args.ray)
     try:
@@ -507,6 +507,12 @@ def add_reconstruct(p: argparse.ArgumentParser) -> None:
     _add_executor_option(p)
 
 
+def _stage_why(entry: dict) -> str:
+    """" (up to date)" or why a stage ran, for a summary line (nothing for a first run)."""
+    why = entry.get("why", "up to date" if entry.get("skipped") else "not run before")
+    return "" if why == "not run before" else f" ({why})"
+
+
 def cmd_reconstruct(args) -> int:
     from reconstruct.pipeline import reconstruct
 
@@ -514,8 +520,7 @@ def cmd_reconstruct(args) -> int:
     with _executor(args) as executor:
         report = reconstruct(args.capture, args.out, options, progress=not args.quiet, executor=executor)
     stages = report["stages"]
-    times = ", ".join(f"{name} {s['wall_s']:.1f} s" + (" (up to date)" if s.get("skipped") else "")
-                      for name, s in stages.items())
+    times = ", ".join(f"{name} {s['wall_s']:.1f} s" + _stage_why(s) for name, s in stages.items())
     print(f"reconstruct: {report['registered']}/{report['images']} images registered ({report['poses']} poses); "
           f"depth for {len(report['depth_views'])} views; {times}")
     if report.get("calibration"):

@@ -1,7 +1,7 @@
 """`photoimpostor run`: photos (or a capture) -> impostor, in one resumable command.
 
 reconstruct (OUT keeps its WORK layout: OUT/sparse/ is the final COLMAP model) -> bake (OUT/bundle/)
--> renders of held-out views -> OUT/report/ (report.md, report.json, comparison.png,
+-> renders of held-out views -> OUT/report/ (report.md, report.json, comparison_<n>.png,
 held_out_psnr.png). Held-out views: for a synthetic capture, new cameras between its views with the
 scene re-rendered there (and the same figures from a bundle of the same reference views baked from
 their exact depth, for the gap);
@@ -9,21 +9,21 @@ for photographs, leave-one-out folds (photoimpostor.heldout).
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from capture import CaptureError, read_capture
-from capture.files import read_json, write_image, write_json, write_text
+from capture import CaptureError, digest, read_capture
+from capture.files import folder_lock, read_json, write_image, write_json, write_text
 from reconstruct.failure import CaptureFailure
 
-from .heldout import Case, TooFewViews, leave_one_out_cases, proxy_label, score, synthetic_cases, write_cases
+from .heldout import (Case, TooFewViews, leave_one_out_cases, proxy_label, score, synthetic_cases, synthetic_truth,
+                      write_cases)
 from .tune import VIEWS_TOLERANCE_DB
 
+RUN_STAMP = "run_key.json"  # in OUT/bundle: the keys of the bake and of the tuning it holds
 DEFAULT_HELD_OUT = 8
 DEFAULT_FOLDS = 2
 
@@ -51,47 +51,59 @@ def render_rows(bundle, methods) -> list[tuple[str, object]]:
     return [(m, RenderOptions(**bundle.tuned.get(m, {}))) for m in methods]
 
 
-def _bake_if_stale(out: Path, progress: bool, with_texmesh: bool):
-    """OUT/bundle baked from OUT (with the texmesh baseline if asked) unless it was baked from these
-    reconstruct stage keys already."""
-    from impostor.bake import bake
-    from impostor.bundle import read_bundle
+def _bake_if_stale(out: Path, progress: bool, with_texmesh: bool, tune_key: str | None):
+    """OUT/bundle baked from OUT (with the texmesh baseline if asked), or the one there if it was baked
+    from these reconstruct stages by this code with these settings (`tune_key`: the tuning it is to
+    get, None for none: a bundle tuned with other settings, or tuned at all when no tuning is asked
+    for, is baked again). Returns (bundle, why it was baked or "up to date")."""
+    from impostor.bundle import MANIFEST, read_bundle
     from impostor.texmesh import TexmeshOptions
 
+    from .tune import bake_in_place
+
     stages = read_json(out / "report.json")["stages"]
-    key = hashlib.sha256(json.dumps({k: v.get("key") for k, v in stages.items()}, sort_keys=True).encode()).hexdigest()[:16]
-    stamp = out / "bundle" / "run_key.txt"
-    key = f"{key} texmesh" if with_texmesh else key
-    if stamp.is_file() and stamp.read_text().strip() == key and (out / "bundle" / "manifest.json").is_file():
-        return read_bundle(out / "bundle"), True
-    bundle = bake(out, out / "bundle", progress=progress, texmesh=TexmeshOptions() if with_texmesh else None)
-    write_text(stamp, key + "\n")
-    return bundle, False
+    key = digest.of({"stages": {k: v.get("key") for k, v in stages.items()}, "texmesh": with_texmesh,
+                     "code": digest.code_version("impostor")})
+    stamp_path = out / "bundle" / RUN_STAMP
+    stamp = read_json(stamp_path) if stamp_path.is_file() else {}
+    if stamp.get("bake") == key and stamp.get("tune") in (tune_key, None) and (out / "bundle" / MANIFEST).is_file():
+        bundle = read_bundle(out / "bundle")
+        if stamp.get("tune") == tune_key or not bundle.tuned:  # untuned, or tuned as asked
+            return bundle, "up to date"
+    why = ("not baked before" if not stamp else "the reconstruction or the bake's code changed"
+           if stamp.get("bake") != key else "tuned with other settings")
+    bake_in_place(out, out / "bundle", progress=progress, texmesh=TexmeshOptions() if with_texmesh else None)
+    write_json(stamp_path, {"bake": key, "tune": None})
+    return read_bundle(out / "bundle"), why
 
 
-def _tune_if_stale(out: Path, bundle, progress: bool, executor, views_tolerance_db: float | None):
+def _tune_if_stale(out: Path, bundle, progress: bool, executor, views_tolerance_db: float | None, tune_key: str):
     """OUT/bundle with the render options measured for it (photoimpostor.tune), unless measured on it
-    already, and what was measured."""
+    already with these settings, and what was measured."""
     from impostor.bundle import TUNED, read_bundle
 
     from .tune import tune
 
-    if bundle.tuned:  # read_bundle keeps a TUNED file only if it was measured on this manifest
+    stamp_path = out / "bundle" / RUN_STAMP
+    stamp = read_json(stamp_path)
+    if stamp.get("tune") == tune_key and bundle.tuned:  # read_bundle keeps a TUNED file only for this manifest
         return bundle, {"reused": True, **{k: v for k, v in read_json(out / "bundle" / TUNED).items()
                                            if k != "manifest_sha256"}}
     tuning = tune(out, bundle, progress, executor, views_tolerance_db)
+    write_json(stamp_path, {**stamp, "tune": tune_key})
     return read_bundle(out / "bundle"), tuning
 
 
 def run(source, out, options: RunOptions | None = None, progress: bool = True, executor=None) -> dict:
     """Reconstruct `source` into `out`, bake, render held-out views, write out/report/ (also for a
     capture that cannot become an impostor: CaptureFailure). The per-view depth and the leave-one-out
-    folds run on `executor` (capture.executor; in process by default)."""
+    folds run on `executor` (capture.runtime.executor; in process by default)."""
     options = options or RunOptions()
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
     try:
-        return _run(source, out, options, progress, executor, t0)
+        with folder_lock(out, f"photoimpostor run {source}"):
+            return _run(source, out, options, progress, executor, t0)
     except CaptureFailure as failure:  # said in OUT/report/ too, with what was finished
         failure.report = write_failure_report(out / "report", source, failure, time.perf_counter() - t0)
         raise
@@ -101,10 +113,14 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
     from impostor.bake import bake
     from reconstruct.pipeline import ReconstructOptions, reconstruct
 
+    if (source / "gt" / "mesh.ply").is_file():
+        synthetic_truth(source)  # its held-out views need the scene re-rendered: refused now, not after the work
     recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor)
     t_bake = time.perf_counter()
+    tune_key = (digest.of({"views_tolerance_db": options.views_tolerance_db, "code": digest.code_version("photoimpostor.tune", "photoimpostor.heldout")})
+                if options.tune else None)
     try:
-        bundle, reused = _bake_if_stale(out, progress, "texmesh" in options.methods)
+        bundle, baked = _bake_if_stale(out, progress, "texmesh" in options.methods, tune_key)
     except CaptureFailure:
         raise
     except CaptureError as e:
@@ -113,7 +129,7 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
     bake_s = time.perf_counter() - t_bake
     t_tune = time.perf_counter()
     if options.tune:
-        bundle, tuning = _tune_if_stale(out, bundle, progress, executor, options.views_tolerance_db)
+        bundle, tuning = _tune_if_stale(out, bundle, progress, executor, options.views_tolerance_db, tune_key)
     else:
         tuning = {"skipped": "not asked for (--no-tune)"}
     tune_s = time.perf_counter() - t_tune
@@ -150,7 +166,7 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
     summary = {"source": str(source.resolve()), "synthetic": synthetic, "registered": recon.get("registered"),
                "images": recon.get("images"), "unregistered": recon.get("unregistered"),
                "bundle": {"views": len(bundle.views), "proxies": [p.faces for p in bundle.proxies],
-                          "reused": reused, "exposure_gains": bundle.provenance.get("exposure_gains"),
+                          "reused": baked == "up to date", "why": baked, "exposure_gains": bundle.provenance.get("exposure_gains"),
                           "left_out_for_image_size": bundle.provenance.get("left_out_for_image_size", []),
                           "texmesh": {k: v for k, v in (bundle.texmesh_entry() or {}).items() if k != "photos"}},
                "stages_s": {k: v.get("wall_s") for k, v in recon["stages"].items()},
@@ -197,6 +213,21 @@ def _calibration_line(recon: dict) -> list[str]:
     from capture.calibration import summarize
 
     return [f"- calibration: {summarize(recon['calibration'])}"] if recon.get("calibration") else []
+
+
+def _tuning_table(tuning: dict) -> list[str]:
+    """report.md's table of what tuning measured (photoimpostor.tune): a row per method and setting,
+    the kept ones marked."""
+    rows = ["", f"## Render options tuned ({len(tuning['folds'])} folds)", "",
+            "| method | setting | proxy | union PSNR | interior PSNR | IoU | ms/frame | kept |", "|---|---|---|---|---|---|---|---|"]
+    for m in tuning["measured"]:
+        setting = {k: v for k, v in m["setting"].items() if k != "proxy_faces"}
+        kept = tuning["render_options"].get(m["method"]) == m["setting"]
+        chosen = " (drawn by default)" if kept and tuning.get("method") == m["method"] else ""
+        rows.append(f"| {m['method']} | {', '.join(f'{k} {v}' for k, v in setting.items()) or '-'} "
+                    f"| {m['setting'].get('proxy_faces', '-')} | {m['psnr_union']:.2f} dB | {m['psnr_interior']:.2f} dB "
+                    f"| {m['iou']:.3f} | {m.get('ms_per_frame', float('nan')):.0f} | {'yes' + chosen if kept else ''} |")
+    return rows
 
 
 def _sheet(cases: list[Case], images: dict, rows: list[tuple[str, int]], width: int = 240) -> np.ndarray:
@@ -266,14 +297,14 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
     from .tune import METHOD_TOLERANCE_DB
 
     tuning = summary.get("tuning") or {}
+    tuning_table = []
     if "skipped" in tuning:
         lines.append(f"- render options: the defaults (not tuned: {tuning['skipped']})")
     elif tuning:
-        lines.append(f"- render options tuned by leave-one-out of {', '.join(tuning['folds'])} (photoimpostor.tune): "
-                     + "; ".join(f"{m['method']}{' ' + str(m['setting']) if m['setting'] else ''}: union "
-                                 f"{m['psnr_union']:.2f} dB" + (f", {m['ms_per_frame']:.0f} ms" if "ms_per_frame" in m else "")
-                                 for m in tuning["measured"])
-                     + "; kept " + "; ".join(f"{method} {setting}" for method, setting in tuning["render_options"].items()))
+        lines.append(f"- render options tuned by leave-one-out of {', '.join(tuning['folds'])} (photoimpostor.tune"
+                     + (", measured by an earlier run on this bundle" if tuning.get("reused") else "")
+                     + "): the table below")
+        tuning_table = _tuning_table(tuning)
         views = tuning.get("reference_views")
         if views:
             tried = "; ".join(f"{r['views']} views {r['method']} {r['union_change_db']:+.2f} dB"
@@ -290,6 +321,10 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
                  + f", bake {summary['bake_s']:.1f} s, tuning {summary['tune_s']:.1f} s, "
                    f"held-out renders {summary['held_out_s']:.1f} s; "
                    f"total this run {summary['wall_s']:.1f} s")
+    lines.append("- stages: " + ", ".join(f"{name} {entry.get('why', 'up to date')}" for name, entry in
+                                          recon["stages"].items())
+                 + f", bake {summary['bundle']['why']}")
+    lines += tuning_table
     fig, ax = plt.subplots(figsize=(7, 4))
     order = list(dict.fromkeys(r["method"] for _, results, _, _ in sections for r in results))
     for index, (name, results, images, cases) in enumerate(sections):

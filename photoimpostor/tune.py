@@ -64,7 +64,6 @@ def tune(work, bundle, progress: bool = True, executor=None,
     to its manifest (read the bundle again for its options) and returns the same record: what was
     measured and chosen, or {"skipped": reason} when the capture has too few reference views for folds
     unseen by the scoring."""
-    from impostor.bake import bake
     from impostor.bundle import TUNED, manifest_digest
 
     from .heldout import TooFewViews, leave_one_out_cases, spread_order
@@ -104,9 +103,36 @@ def tune(work, bundle, progress: bool = True, executor=None,
                                      "tolerance_db": views_tolerance_db, "measured": trials}
         size_left_out = len(bundle.provenance.get("left_out_for_image_size", []))
         if kept < len(order) or len(bundle.views) + size_left_out < len(order):  # fewer, or all again
-            bake(work, root, exclude=tuple(order[kept:]), progress=progress)
+            bake_in_place(work, root, exclude=tuple(order[kept:]), progress=progress)
     write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), **record})
     return record
+
+
+def bake_in_place(work, root, **options):
+    """impostor.bake.bake(work, root, **options) as one step: baked into a folder beside `root` that
+    starts as a copy of it (hard links: a textured mesh a bake without one keeps, the source mesh),
+    then swapped in, so a crash leaves the old bundle or the new one, never a mix. What only held
+    for the old manifest (bundle.TUNED, run's stamp) is not carried over."""
+    import os
+    import shutil
+
+    from impostor.bake import bake
+    from impostor.bundle import TUNED
+
+    from .run import RUN_STAMP
+
+    root = Path(root)
+    fresh, old = root.with_name(f".{root.name}.baking"), root.with_name(f".{root.name}.old")
+    shutil.rmtree(fresh, ignore_errors=True)
+    shutil.rmtree(old, ignore_errors=True)
+    if root.is_dir():
+        shutil.copytree(root, fresh, copy_function=os.link,
+                        ignore=lambda folder, names: [n for n in names if n in (TUNED, RUN_STAMP)])
+    bake(work, fresh, **options)
+    if root.is_dir():
+        os.replace(root, old)
+    os.replace(fresh, root)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def fewest_faces(rows: list[dict]) -> dict:

@@ -15,7 +15,7 @@ with it: the support plane, found by RANSAC among the depth points with every ca
 (almost) nothing seen beyond it, is background where its pixels have the support's colour (the
 object's bottom lies in the plane's band too) or, where colour cannot tell them apart, outside the
 object's footprint in the plane, and the half-space beyond it is free (`support_plane`).
-The grid is padded with free voxels, so the zero level set is closed; Lewiner marching cubes gives a
+The grid is padded with free voxels, so the zero level set is closed; Lorensen marching cubes gives a
 watertight 2-manifold mesh (checked). Space outside every view's frustum is free: no reference view
 could texture it. Tensor shapes: depth (H, W) float32 camera z (0 invalid), background (H, W) bool.
 """

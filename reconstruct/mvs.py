@@ -548,12 +548,12 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
                 progress: bool = True, executor=None) -> dict:
     """Depth for each of `names` (registered images of work/sparse, pictures in work/images):
     photometric depth and confidence in work/mvs/ (kept, so an interrupted run resumes per view; one
-    task per view on `executor`, capture.executor, in process by default), then the
+    task per view on `executor`, capture.runtime.executor, in process by default), then the
     geometric-consistency-filtered depth in work/mvs/filtered/<stem>.npy."""
     from tqdm import tqdm
 
     from capture import read_model
-    from capture.executor import InProcess, Resources
+    from capture.runtime.executor import InProcess, Resources
     from capture.files import read_npy, write_npy
 
     options = options or MvsOptions()
@@ -573,8 +573,9 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
         neighbours = select_neighbours(model, name, options.neighbours)
         depths = depth_range(model, name)
         per_view[name] = {"neighbours": neighbours, "depth_range": list(depths) if depths else None}
+        done = _complete(raw, camera) and _complete(conf, camera)  # a map cut short by a crash is made again
         if len(neighbours) < 2 or depths is None:
-            if not (raw.is_file() and conf.is_file()):
+            if not done:
                 write_npy(raw, np.zeros((camera.height, camera.width), np.float32))
                 write_npy(conf, np.zeros((camera.height, camera.width), np.float32))
             per_view[name]["skipped"] = "too few neighbour views or sparse points"
@@ -583,7 +584,7 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
         span = epipolar_span(*geometry[name], camera.size, [o[1:] for o in others], *depths)
         planes = sweep_planes(span, options)
         per_view[name].update({"epipolar_span_px": span if np.isfinite(span) else None, "planes": planes})
-        if raw.is_file() and conf.is_file():
+        if done:
             continue
         tasks.append(_ViewTask(str(work.resolve()), name, geometry[name], others, depths,
                                replace(options, planes=planes), None if device is None else str(device)))
@@ -608,6 +609,17 @@ def dense_depth(work, names: list[str], options: MvsOptions | None = None, devic
     devices = sorted({r["device"] for r in done}) or [str(device or default_device())]
     return {"device": ", ".join(devices), "executor": executor.describe(), "views": per_view,
             "options": asdict(options)}
+
+
+def _complete(path: Path, camera: Camera) -> bool:
+    """Whether `path` holds a whole, valid depth or confidence map of `camera`'s size."""
+    from capture.files import read_npy
+
+    try:
+        read_npy(path, (camera.height, camera.width))
+    except (CaptureError, ValueError, OSError):  # missing, truncated, or not a map
+        return False
+    return True
 
 
 def depth_settings(names: list[str], options: MvsOptions) -> dict:

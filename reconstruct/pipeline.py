@@ -8,21 +8,21 @@ depth: the closed surface refined photometrically), mesh/surface.ply (the closed
 the reference depth), mesh/dense.ply (TSDF fusion, textured), proxy/lod_<n>.ply (closed LODs of
 mesh/surface.ply), report.json.
 
-A stage is skipped when report.json records it done with the same key (a hash of its settings and of
-the keys of the stages before it) and its outputs exist. Every file is written atomically, so an
+A stage is skipped when report.json records it done with the same key (a digest of its settings, the
+contents of the files it reads — the photos, the capture's masks —, its code and the key of the stage
+before it, capture.digest) and its outputs exist; each stage's entry says why it ran or was skipped. Every file is written atomically, so an
 interrupted or failed run keeps what it finished; the depth stage resumes per view.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Callable
 
-from capture import CaptureError, SparseModel, artifact_path, read_capture, read_model
-from capture.files import read_json, write_json
-from capture.measure import PeakMemory
+from capture import CaptureError, SparseModel, artifact_path, digest, read_capture, read_model
+from capture.files import folder_lock, read_json, write_json
+from capture.runtime.measure import PeakMemory
 
 from .closure import MASK_MODES, ClosureOptions, close
 from .failure import CaptureFailure
@@ -30,7 +30,7 @@ from .fusion import FusionOptions, fusion_stage
 from .mvs import MvsOptions, coverage_views, depth_settings, depth_stage, filtered_depth_path, object_points
 from .proxy import proxy_stage
 from .reference import SURFACE, ReferenceOptions, reference_stage
-from .sfm import SfmOptions, run_sfm
+from .sfm import SfmOptions, capture_masks_dir, run_sfm
 from .undistort import undistort
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -123,15 +123,22 @@ class _Report:
     def save(self):
         write_json(self.path, self.data)
 
-    def run(self, name: str, settings: dict, upstream: str, outputs: list[Path], fn) -> tuple[str, dict]:
-        """Run `fn() -> stats` unless the stage is up to date; returns (key, stats)."""
-        key = hashlib.sha256(json.dumps([settings, upstream], sort_keys=True, default=str).encode()).hexdigest()[:16]
+    def run(self, name: str, parts: dict, outputs: list[Path], fn) -> tuple[str, dict]:
+        """Run `fn() -> stats` unless the stage is up to date; returns (key, stats). `parts`: what the
+        outputs depend on ("settings", "inputs": digests of the files read, "code": capture.digest.code_version
+        of the stage's modules, "upstream": the key of the stage before); the key is their digest, and
+        the report says, per stage, why it ran or was skipped (`why`)."""
+        settings, parts = parts.get("settings"), {part: digest.of(value) for part, value in parts.items()}
+        key = digest.of(parts)
         entry = self.data["stages"].get(name, {})
-        if entry.get("key") == key and entry.get("status") == "done" and all(p.exists() for p in outputs):
-            entry["skipped"] = True
+        missing = [str(p.relative_to(self.path.parent)) for p in outputs if not p.exists()]
+        why = _why_run(entry, parts, key, missing)
+        if why is None:
+            entry.update({"skipped": True, "why": "up to date"})
             self.save()
             return key, entry.get("statistics", {})
-        self.data["stages"][name] = {"key": key, "status": "running", "settings": settings}
+        self.data["stages"][name] = {"key": key, "parts": parts, "status": "running", "why": why,
+                                     "settings": settings}
         self.save()
         t0 = time.perf_counter()
         try:
@@ -142,17 +149,33 @@ class _Report:
                                               "wall_s": round(time.perf_counter() - t0, 3)})
             self.save()
             raise
-        self.data["stages"][name] = {"key": key, "status": "done", "skipped": False, "settings": settings,
+        self.data["stages"][name] = {"key": key, "parts": parts, "status": "done", "skipped": False, "why": why,
+                                     "settings": settings,
                                      "wall_s": round(time.perf_counter() - t0, 3),
                                      "peak_rss_mb": round(memory.peak / 2 ** 20, 1), "statistics": stats}
         self.save()
         return key, stats
 
 
+def _why_run(entry: dict, parts: dict, key: str, missing: list[str]) -> str | None:
+    """Why a stage recorded as `entry` must run for `parts` (None: it is up to date)."""
+    if not entry:
+        return "not run before"
+    if entry.get("key") != key:
+        before = entry.get("parts", {})
+        changed = [part for part, value in parts.items() if before.get(part) != value]
+        return f"changed: {', '.join(changed) or 'the key'}"
+    if entry.get("status") != "done":
+        return f"the last run stopped in it ({entry.get('status')})"
+    if missing:
+        return f"outputs missing: {', '.join(missing[:3])}" + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+    return None
+
+
 def reconstruct(source, work, options: ReconstructOptions | None = None, progress: bool = True,
                 executor=None) -> dict:
     """Run (or resume) every stage of `source` (see read_source) into the folder `work`; returns the
-    report. The per-view depth runs on `executor` (capture.executor; in process by default)."""
+    report. The per-view depth runs on `executor` (capture.runtime.executor; in process by default)."""
     options = options or ReconstructOptions()
     work = Path(work)
     src = read_source(source, options.calibration)
@@ -164,7 +187,12 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
                            "only" if options.calibration else
                            f"{source}: --poses given needs a capture folder with sparse/ (cameras and poses), "
                            "or a --calibration with poses")
-    work.mkdir(parents=True, exist_ok=True)
+    with folder_lock(work, f"photoimpostor reconstruct {source}"):
+        return _reconstruct(src, Path(source), work, options, poses, progress, executor)
+
+
+def _reconstruct(src: Source, source: Path, work: Path, options: ReconstructOptions, poses: str, progress: bool,
+                 executor) -> dict:
     report = _Report(work)
     t0 = time.perf_counter()
     report.data.update({"source": str(Path(source).resolve()), "poses": poses,
@@ -179,9 +207,102 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
         raise
 
 
+@dataclass
+class _Run:
+    """What the stages of one reconstruct call share: the source, WORK, the options, the poses and
+    their prior, and the statistics of the stages run so far."""
+
+    src: Source
+    work: Path
+    options: ReconstructOptions
+    poses: str
+    prior: SparseModel | None
+    progress: bool
+    executor: object
+    report: "_Report"
+    upstream: str = ""  # the key of the stage before
+    stats: dict = field(default_factory=dict)  # stage name -> its statistics
+    views: list[str] | None = None
+
+    @property
+    def depth_views(self) -> list[str]:
+        """The views depth is made for (mvs.coverage_views of the undistorted model's object points)."""
+        if self.views is None:
+            self.views = coverage_views(object_points(read_model(self.work / "sparse")), self.options.depth_views)
+        return self.views
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One reconstruct stage, as the pipeline keys, skips and runs it: each function takes the _Run.
+    `settings`: the options its outputs depend on; `inputs`: digests of the files it reads besides the
+    stages' before it; `modules`: its code (capture.digest.code_version); `outputs`: what must exist
+    for it to count as done; `run`: the stage's entry function, returning its statistics; `then`:
+    what the pipeline does with them (a failure said before the next stage starts)."""
+
+    name: str
+    modules: tuple[str, ...]
+    settings: Callable[[_Run], dict]
+    outputs: Callable[[_Run], list[Path]]
+    run: Callable[[_Run], dict]
+    inputs: Callable[[_Run], dict | None] = lambda r: None
+    then: Callable[[_Run, dict], None] = lambda r, stats: None
+
+
+def _sfm_settings(r: _Run) -> dict:
+    settings = {"poses": r.poses, "names": r.src.names, "prior": _model_digest(r.prior), **asdict(r.options.sfm)}
+    if r.options.sfm.mapper != "hierarchical":  # its piece size changes nothing else: no reason to map again
+        del settings["hierarchical_piece_images"]
+    return settings
+
+
+def _photos(r: _Run) -> dict:
+    """The photos' contents (two phones' IMG_0001.jpg are other photos) and the masks SfM reads."""
+    masks = capture_masks_dir(r.src.images_dir) if r.options.sfm.feature_masks else None
+    return {"images": digest.files_digest(r.src.images_dir, r.src.names), "masks": masks and digest.folder_digest(masks)}
+
+
+def _registered(r: _Run, stats: dict) -> None:
+    r.report.data["registered"] = stats.get("registered")
+    r.report.data["unregistered"] = {**r.src.uncalibrated, **(stats.get("unregistered") or {})}
+
+
+STAGES = (
+    Stage("sfm", ("reconstruct.sfm", "reconstruct.ingest", "reconstruct.screen", "reconstruct.masks"),
+          _sfm_settings, lambda r: [r.work / "sfm" / "model"],
+          lambda r: run_sfm(r.src.images_dir, r.src.names, r.work / "sfm", r.prior, r.poses, r.src.ordered,
+                            r.options.sfm, r.progress),
+          inputs=_photos, then=_registered),
+    Stage("undistort", ("reconstruct.undistort",), lambda r: {"max_size": r.options.dense_max_size},
+          lambda r: [r.work / "sparse", r.work / "images"],
+          lambda r: undistort(r.work / "sfm" / "images", r.work / "sfm" / "model", r.work, r.progress,
+                              r.options.dense_max_size)),
+    Stage("depth", ("reconstruct.mvs",), lambda r: depth_settings(r.depth_views, r.options.mvs),
+          lambda r: [filtered_depth_path(r.work, n) for n in r.depth_views],
+          lambda r: depth_stage(r.work, r.depth_views, r.options.mvs, r.upstream, r.progress, r.executor),
+          then=lambda r, stats: _check_depth_found(stats, r.stats["sfm"], r.report)),
+    Stage("closure", ("reconstruct.closure", "reconstruct.masks"),
+          lambda r: {"masks": r.options.masks, **asdict(r.options.closure)},
+          lambda r: [r.work / "mesh" / "closed.ply", r.work / "masks"],
+          lambda r: close(r.work, r.depth_views, r.src.capture_root, r.options.masks, r.options.closure, r.progress),
+          inputs=lambda r: {"masks": r.src.capture_root and digest.folder_digest(r.src.capture_root / "masks")}),
+    Stage("reference", ("reconstruct.reference",),
+          lambda r: {**asdict(r.options.reference), "mvs": asdict(r.options.mvs)},
+          lambda r: [r.work / SURFACE] + [artifact_path(r.work, k, n) for n in r.depth_views for k in ("depth", "normals")],
+          lambda r: reference_stage(r.work, r.depth_views, r.options.reference, r.options.mvs, r.progress)),
+    Stage("fusion", ("reconstruct.fusion",), lambda r: asdict(r.options.fusion), lambda r: [r.work / "mesh" / "dense.ply"],
+          lambda r: fusion_stage(r.work, r.depth_views, r.options.fusion, r.progress)),
+    Stage("proxy", ("reconstruct.proxy",),
+          lambda r: {"faces": list(r.options.proxy_faces), "error_budget": r.options.proxy_error,
+                     "cut_by": "the masks' visual hull"},
+          lambda r: [r.work / "proxy"],
+          lambda r: proxy_stage(r.work, SURFACE, r.options.proxy_faces, r.options.proxy_error)),
+)
+
+
 def _stages(src: Source, work: Path, options: ReconstructOptions, poses: str, report: _Report, t0: float,
             progress: bool, executor) -> dict:
-    """Every stage in order, each resumed where it is up to date (reconstruct)."""
+    """Every stage of STAGES in order, each resumed where it is up to date (reconstruct)."""
     if options.masks == "estimate":  # judged without the capture's masks: SfM must not see them either
         options = replace(options, sfm=replace(options.sfm, feature_masks=False))
     if src.calibration is not None:  # a measured calibration beats SfM's self-calibration: kept as it is
@@ -189,37 +310,14 @@ def _stages(src: Source, work: Path, options: ReconstructOptions, poses: str, re
         options = replace(options, sfm=replace(options.sfm, fix_intrinsics=True))
     else:
         prior = src.prior if poses == "given" else _intrinsics_prior(src.prior, options.sfm.camera_model)
-    sfm_settings = {"poses": poses, "names": src.names, "prior": _model_digest(prior), **asdict(options.sfm)}
-    if options.sfm.mapper != "hierarchical":  # its piece size changes nothing else: no reason to map again
-        del sfm_settings["hierarchical_piece_images"]
-    key, sfm_stats = report.run("sfm", sfm_settings, "", [work / "sfm" / "model"], lambda: run_sfm(
-        src.images_dir, src.names, work / "sfm", prior, poses, src.ordered, options.sfm, progress))
-    report.data["registered"] = sfm_stats.get("registered")
-    report.data["unregistered"] = {**src.uncalibrated, **(sfm_stats.get("unregistered") or {})}
-    key, _ = report.run("undistort", {"max_size": options.dense_max_size}, key, [work / "sparse", work / "images"],
-                        lambda: undistort(work / "sfm" / "images", work / "sfm" / "model", work, progress,
-                                          options.dense_max_size))
-
-    names = coverage_views(object_points(read_model(work / "sparse")), options.depth_views)
-    depth_outputs = [filtered_depth_path(work, n) for n in names]
-    key, depth_stats = report.run("depth", depth_settings(names, options.mvs), key, depth_outputs,
-                                  lambda: depth_stage(work, names, options.mvs, key, progress, executor))
-    _check_depth_found(depth_stats, sfm_stats, report)
-
-    capture_root = src.capture_root
-    key, _ = report.run("closure", {"masks": options.masks, **asdict(options.closure)}, key,
-                        [work / "mesh" / "closed.ply", work / "masks"],
-                        lambda: close(work, names, capture_root, options.masks, options.closure, progress))
-    key, _ = report.run("reference", {**asdict(options.reference), "mvs": asdict(options.mvs)}, key,
-                        [work / SURFACE] + [artifact_path(work, k, n) for n in names for k in ("depth", "normals")],
-                        lambda: reference_stage(work, names, options.reference, options.mvs, progress))
-    key, _ = report.run("fusion", asdict(options.fusion), key, [work / "mesh" / "dense.ply"],
-                        lambda: fusion_stage(work, names, options.fusion, progress))
-    report.run("proxy", {"faces": list(options.proxy_faces), "error_budget": options.proxy_error,
-                         "cut_by": "the masks' visual hull"}, key,
-               [work / "proxy"], lambda: proxy_stage(work, SURFACE, options.proxy_faces, options.proxy_error))
+    r = _Run(src, work, options, poses, prior, progress, executor, report)
+    for stage in STAGES:
+        parts = {"settings": stage.settings(r), "inputs": stage.inputs(r),
+                 "code": digest.code_version(*stage.modules), "upstream": r.upstream}
+        r.upstream, r.stats[stage.name] = report.run(stage.name, parts, stage.outputs(r), lambda: stage.run(r))
+        stage.then(r, r.stats[stage.name])
     stages = report.data["stages"]
-    report.data["depth_views"] = names
+    report.data["depth_views"] = r.depth_views
     report.data["wall_s"] = {"this_run": round(time.perf_counter() - t0, 3),
                              "stages_sum": round(sum(s.get("wall_s", 0) for s in stages.values()), 3)}
     report.save()
@@ -266,8 +364,7 @@ def _intrinsics_prior(prior: SparseModel | None, camera_model: str) -> SparseMod
 def _model_digest(model: SparseModel | None) -> str | None:
     if model is None:
         return None
-    text = json.dumps({"cameras": {k: [c.model, c.width, c.height, list(map(float, c.params))]
-                                   for k, c in model.cameras.items()},
-                       "images": [(i, n, c, None if p is None else [list(map(float, p.R.ravel())), list(map(float, p.t))])
-                                  for i, n, c, p in model.images]})
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return digest.of({"cameras": {k: [c.model, c.width, c.height, list(map(float, c.params))]
+                                  for k, c in model.cameras.items()},
+                      "images": [(i, n, c, None if p is None else [list(map(float, p.R.ravel())), list(map(float, p.t))])
+                                 for i, n, c, p in model.images]})

@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from capture import Camera, CaptureError, SparseModel
+from capture import Camera, CaptureError, SparseModel, digest
 from capture.camera import CAMERA_MODELS
+from capture.files import write_text
 
 from .failure import CaptureFailure
 from .ingest import DEFAULT_MAX_SIZE, WorkingImages, ingest
@@ -73,7 +74,7 @@ class SfmOptions:
     # (pycolmap.hierarchical_mapping)
     hierarchical_piece_images: int = 500
     seed: int = 0   # COLMAP's RANSAC, mappers and two-view verification: the same seed, the same run
-    camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per image size
+    camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per EXIF device, size and focal
     fix_intrinsics: bool = False          # keep given intrinsics fixed while estimating poses
     # principal point in a last bundle adjustment: 'auto' keeps it only where it lowers the mean
     # reprojection error by more than PRINCIPAL_POINT_GAIN (templeSparseRing's is 18 px off centre;
@@ -638,10 +639,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         weak_texture = {"tried": True, "kept": retry.registered > attempt.registered,
                         "registered_plain": attempt.registered, "registered_weak_texture": retry.registered}
         if weak_texture["kept"]:
-            os.replace(out_dir / "database.weak.db", database)
             attempt, options, masks = retry, weak, weak_masks
-        else:
-            (out_dir / "database.weak.db").unlink()
     wide_baseline = {"tried": wide, "kept": wide}
     if (options.wide_baseline == "auto" and poses != "given"
             and attempt.registered < len(working.names)):
@@ -653,16 +651,13 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
                 steps.total += 3  # features, matches, mapping once more
                 steps.refresh()
             retry = _calibrate(out_dir / "database.wide.db", working, plans, prior, poses, matcher, guided,
-                               replace(options, seed=options.seed + tries - 1), True, out_dir, steps, masks)
+                               replace(options, seed=options.seed + tries - 1), True, out_dir, steps, masks, tries)
             if retry.registered > attempt.registered:
                 break
         wide_baseline = {"tried": True, "kept": retry.registered > attempt.registered, "tries": tries,
                          "registered_plain": attempt.registered, "registered_wide": retry.registered}
         if wide_baseline["kept"]:
-            os.replace(out_dir / "database.wide.db", database)
             attempt = retry
-        else:
-            (out_dir / "database.wide.db").unlink()
     if attempt.model is None:
         raise _registration_failure(attempt.problem or f"SfM registered no images (mapper {options.mapper})",
                                     working, set(), attempt.features, attempt.links, prior)
@@ -673,6 +668,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     model, principal_point = refine(model, options, fix_poses=poses == "given",
                                     fix_intrinsics=poses == "given" or (prior is not None and options.fix_intrinsics))
     write_reconstruction(model, out_dir / "model")
+    _keep_database(attempt.database, database)
     steps.update()
     steps.close()
 
@@ -705,6 +701,16 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     }
 
 
+def _keep_database(kept: Path, database: Path) -> None:
+    """The kept attempt's database (and its key) as `database`; the other attempts' removed."""
+    if kept != database:
+        os.replace(kept, database)
+        os.replace(kept.with_suffix(".key"), database.with_suffix(".key"))
+    for other in ("database.weak", "database.wide"):
+        for suffix in (".db", ".key"):
+            (database.parent / (other + suffix)).unlink(missing_ok=True)
+
+
 def _registration_failure(reason: str, working: WorkingImages, registered: set[str], features: dict[str, int],
                           links: dict[str, dict[str, int]], prior: SparseModel | None) -> CaptureFailure:
     """Why SfM made no model, each photo's part in it, and what to try (texture first where features
@@ -725,6 +731,7 @@ class _Attempt:
     links: dict[str, dict[str, int]]
     problem: str | None = None
     global_fallback: dict = field(default_factory=lambda: {"tried": False})
+    database: Path | None = None  # its features and matches
 
     @property
     def registered(self) -> int:
@@ -733,21 +740,37 @@ class _Attempt:
 
 def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], prior: SparseModel | None,
                poses: str, matcher: str, guided: bool, options: SfmOptions, wide: bool, out_dir: Path,
-               steps, masks_dir: Path | None) -> _Attempt:
-    """Features (off `masks_dir`'s 0s), matches and the mapped (or triangulated) model in a fresh
-    `database`; `wide`: affine-adapted SIFT and options.wide_baseline_pose_inliers."""
-    database.unlink(missing_ok=True)
-    steps.set_postfix_str("affine SIFT" if wide else "SIFT")
-    extract_features(database, working, plans, options, affine=wide, masks_dir=masks_dir)
-    if matcher == "spatial":
-        _write_pose_priors(database, prior)
-    steps.update()
-    steps.set_postfix_str(f"{matcher} matching")
-    match_features(database, matcher, guided, options)
+               steps, masks_dir: Path | None, attempt: int = 1) -> _Attempt:
+    """Features (off `masks_dir`'s 0s) and matches in `database`, and the mapped (or triangulated)
+    model; `wide`: affine-adapted SIFT and options.wide_baseline_pose_inliers. The database is kept
+    with the key of what made it (its `.key` file): a run resumed after a crash maps again but does
+    not extract and match again (`attempt` counts the tries of one setting, each matched afresh:
+    two-view verification is random)."""
+    key = digest.of({"images": digest.files_digest(working.images_dir, working.names),
+                     "masks": masks_dir and digest.folder_digest(masks_dir), "plans": repr(plans),
+                     "options": asdict(options), "affine": wide, "matcher": matcher, "guided": guided,
+                     "priors": [(n, p.R.tolist(), p.t.tolist()) for _, n, _, p in prior.images] if matcher == "spatial" else None,
+                     "try": attempt})
+    stamp = database.with_suffix(".key")
+    if database.is_file() and stamp.is_file() and stamp.read_text() == key:  # kept across a crash
+        steps.update(2)
+    else:
+        stamp.unlink(missing_ok=True)
+        partial = database.with_name(database.name + ".partial")  # a crash leaves no half-filled database
+        partial.unlink(missing_ok=True)
+        steps.set_postfix_str("affine SIFT" if wide else "SIFT")
+        extract_features(partial, working, plans, options, affine=wide, masks_dir=masks_dir)
+        if matcher == "spatial":
+            _write_pose_priors(partial, prior)
+        steps.update()
+        steps.set_postfix_str(f"{matcher} matching")
+        match_features(partial, matcher, guided, options)
+        os.replace(partial, database)
+        write_text(stamp, key)
+        steps.update()
     features, links = database_statistics(database)
     # with given poses, matches only add sparse points (MVS has a fallback)
     problem = _match_problem(features, links) if poses != "given" else None
-    steps.update()
     steps.set_postfix_str("triangulation" if poses == "given" else f"{options.mapper} mapping")
     model, mapper = (None, options.mapper) if problem else map_images(
         database, working, prior, poses, options, out_dir / "mapping", wide)
@@ -764,7 +787,7 @@ def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], 
         if rescued is not None:
             model, mapper = rescued, mapper + ", then global (agreeing)"
     steps.update()
-    return _Attempt(model, mapper, features, links, problem, global_fallback)
+    return _Attempt(model, mapper, features, links, problem, global_fallback, database)
 
 
 def _check_readable(images_dir: Path, working: WorkingImages) -> None:

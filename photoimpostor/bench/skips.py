@@ -216,7 +216,8 @@ def _views_skip(out: Path, progress: bool) -> dict:
     for _ in range(2):  # read and upload, in turn: the faster of two each
         for name, bundle in bundles.items():
             t = time.perf_counter()
-            gpu[name] = gl_renderer(centred(read_bundle(bundle.root))).resident_bytes()
+            uploaded = centred(read_bundle(bundle.root))  # held while measured: its GL objects go with it
+            gpu[name] = gl_renderer(uploaded).resident_bytes()
             load_s[name].append(time.perf_counter() - t)
     rows = []
     for name, bundle in bundles.items():
