@@ -350,7 +350,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
          coverage: float | None = None, exclude: tuple[str, ...] = (), proxies: list[Mesh] | None = None,
          keep_source_mesh: bool = True, texmesh: TexmeshOptions | None = None,
          texmesh_exclude: tuple[str, ...] | None = None, reference_scale: float = 1.0,
-         progress: bool = True) -> Bundle:
+         check_refine: bool = True, progress: bool = True) -> Bundle:
     """Bake `source` into the bundle folder `out`.
 
     `source` is a synthetic capture (images/, sparse/, depth/, normals/, gt/mesh.ply) or a
@@ -364,6 +364,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     the manifest (bundle.TEXMESH); without, a textured mesh an earlier bake left there is kept (tuning
     bakes again with fewer references: the baseline keeps every photo). `reference_scale` < 1 stores the
     reference views resized by it (a smaller bundle; `export --max-bytes` measures what it costs).
+    `check_refine`: refine judged against perpixel at two references left out (refine_check, 1-3 s).
     """
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
@@ -458,9 +459,10 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
         "chosen_views": [all_views[i].name for i in chosen], "surface_coverage": covered,
         "timings_s": {**{k: round(v, 3) for k, v in timings.items()},
                       "total": round(time.perf_counter() - t0, 3)}})
-    t = time.perf_counter()
-    refine_check(bundle, out)
-    bundle.provenance["timings_s"]["refine_check"] = round(time.perf_counter() - t, 3)
+    if check_refine:  # off for leave-one-out's bundles: they judge the bundle that was checked
+        t = time.perf_counter()
+        refine_check(bundle, out)
+        bundle.provenance["timings_s"]["refine_check"] = round(time.perf_counter() - t, 3)
     write_bundle(bundle, out)
     bundle = read_bundle(out)  # what the renderers get is what was stored, encodings included
     return bundle

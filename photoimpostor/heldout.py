@@ -205,6 +205,10 @@ def farthest_cameras(centres: np.ndarray, count: int) -> list[int]:
 
 NEAR_DUPLICATE_DISTANCE = 0.02  # of the median camera distance to the cameras' centroid
 NEAR_DUPLICATE_DEG = 3.0         # between viewing axes
+# Looser than the renderer's retakes (impostor.views._SAME_PLACE, _SAME_AXIS_DEG: 1 % / 1 deg) on
+# purpose: a photo kept beside its near twin left out would score the twin, not a new view, while one
+# left out too many costs a fold a reference; the renderer drops only a viewpoint shot again, since
+# every view it drops is a candidate lost to every frame.
 
 
 def near_duplicates(poses: list[Pose], index: int) -> list[int]:
@@ -275,7 +279,8 @@ def _fold(task: _FoldTask) -> tuple[dict, tuple[list[dict], dict]]:
     shutil.rmtree(folder, ignore_errors=True)
     with_texmesh = any(method == "texmesh" for method, _ in task.rows)
     bundle = bake(task.work, folder, exclude=task.exclude, progress=False, reference_scale=task.reference_scale,
-                  texmesh=TexmeshOptions() if with_texmesh else None, texmesh_exclude=task.held_out)
+                  texmesh=TexmeshOptions() if with_texmesh else None, texmesh_exclude=task.held_out,
+                  check_refine=False)
     case = _photo_case(view)
     return selection_ceiling(bundle, case, view.depth), score(bundle, [case], list(task.rows))
 
