@@ -44,6 +44,19 @@ def depth_to_points(camera: Camera, pose: Pose, depth: np.ndarray) -> np.ndarray
     return X
 
 
+def depth_points(camera: Camera, pose: Pose, depth: np.ndarray,
+                 pixels: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """World points (N, 3) float64 of valid depth pixels: the (H, W) z-depth's pixels at `pixels`, a
+    (rows, cols) pair of N integer indices (a caller's subsample), or, when None, of every pixel with
+    depth > 0 in row-major order (np.nonzero's). Each point lies on the ray through its pixel's centre
+    (col + 0.5, row + 0.5). Unlike depth_to_points, no (H, W, 3) grid: only the valid pixels' points."""
+    rows, cols = np.nonzero(np.asarray(depth) > 0) if pixels is None else pixels
+    z = np.asarray(depth)[rows, cols].astype(np.float64)
+    if not np.all(z > 0):
+        raise ValueError(f"depth_points: {int(np.sum(~(z > 0)))} of the {len(z)} pixels asked for have no depth")
+    return pose.inverse().apply(camera.unproject(np.stack([cols + 0.5, rows + 0.5], -1), z))
+
+
 def project_points(camera: Camera, pose: Pose, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points (..., 3) -> pixel coordinates (..., 2) and camera z (...)."""
     return camera.project(pose.apply(points_world))

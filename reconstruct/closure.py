@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import Camera, CaptureError, Pose
+from capture import Camera, CaptureError, Pose, depth_points
 from capture.mesh import Mesh, outward
 
 from .failure import CaptureFailure
@@ -147,9 +147,7 @@ def _depth_points(views: list[DepthView], samples_per_view: int = 20_000) -> tup
         if len(v) == 0:
             continue
         pick = rng.choice(len(v), size=min(len(v), samples_per_view), replace=False)
-        uv = np.stack([u[pick] + 0.5, v[pick] + 0.5], -1)
-        cam = view.camera.unproject(uv, view.depth[v[pick], u[pick]].astype(np.float64))
-        chunks.append(view.pose.inverse().apply(cam))
+        chunks.append(depth_points(view.camera, view.pose, view.depth, (v[pick], u[pick])))
         if view.image is not None:
             colours.append(view.image[v[pick], u[pick], :3] / 255.0)
     if not chunks:
@@ -349,8 +347,7 @@ def _object_depth(view: DepthView, lo: np.ndarray, hi: np.ndarray) -> tuple[np.n
 
     h, w = view.depth.shape
     v, u = np.nonzero(view.depth > 0)
-    X = view.pose.inverse().apply(view.camera.unproject(np.stack([u + 0.5, v + 0.5], -1),
-                                                        view.depth[v, u].astype(np.float64)))
+    X = depth_points(view.camera, view.pose, view.depth, (v, u))
     within = np.all((X >= lo) & (X <= hi), axis=1)
     pixels = np.zeros((h, w), np.uint8)
     pixels[v[within], u[within]] = 1
@@ -520,8 +517,7 @@ def close_surface(views: list[DepthView], options: ClosureOptions | None = None)
 def _without_support(view: DepthView, plane: SupportPlane) -> DepthView:
     """The view with its pixels whose depth is the support's (see SupportPlane.support) made background."""
     v, u = np.nonzero(view.depth > 0)
-    X = view.pose.inverse().apply(view.camera.unproject(np.stack([u + 0.5, v + 0.5], -1),
-                                                        view.depth[v, u].astype(np.float64)))
+    X = depth_points(view.camera, view.pose, view.depth, (v, u))
     background = np.zeros(view.depth.shape, bool) if view.background is None else view.background.copy()
     support = plane.support(X, None if view.image is None else view.image[v, u, :3] / 255.0)
     background[v[support], u[support]] = True

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from capture import CaptureError, read_capture
+from capture import CaptureError, depth_points, read_capture
 from capture.mesh import Mesh
 
 
@@ -50,9 +50,7 @@ def robust_extent(work: Path, names: list[str], percentile: float = 1.0) -> tupl
         if len(v) == 0:
             continue
         pick = np.random.default_rng(0).choice(len(v), size=min(len(v), 20_000), replace=False)
-        v, u = v[pick], u[pick]
-        cam = view.camera.unproject(np.stack([u + 0.5, v + 0.5], -1), depth[v, u].astype(np.float64))
-        chunks.append(view.pose.inverse().apply(cam))
+        chunks.append(depth_points(view.camera, view.pose, depth, (v[pick], u[pick])))
     if not chunks:
         raise CaptureError(f"{work / 'depth'}: every depth map is empty; nothing to fuse")
     points = np.concatenate(chunks)

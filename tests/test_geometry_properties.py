@@ -2,11 +2,12 @@
 quaternions, the view-sphere search and its barycentrics, similarity alignment. Scales run from
 1e-3 to 1e4 and offsets to 1e5: float64 must hold there."""
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from capture import Camera, Pose
+from capture import Camera, Pose, depth_points, depth_to_points
 from capture.layouts import ViewSphere
 from capture.pose import quaternion_to_rotation, rotation_to_quaternion
 from reconstruct.evaluate import umeyama
@@ -100,3 +101,30 @@ def test_umeyama_recovers_any_similarity_and_never_a_reflection(q, s, t, n, seed
         tol = 1e-8 + 100 * np.finfo(float).eps * np.abs(t).max() / s
         assert np.isclose(s_est, s, rtol=tol) and np.allclose(R_est, R, atol=tol)
         assert np.allclose(s_est * src @ R_est.T + t_est, dst, rtol=0, atol=1e-8 * (s + np.abs(t).max()))
+
+
+@settings(max_examples=100, deadline=None)
+@given(quaternions, arrays(np.float64, 3, elements=finite), scales, st.floats(0, 1e5),
+       st.integers(0, 2 ** 31 - 1), st.sampled_from(["PINHOLE", "OPENCV"]))
+def test_depth_points_lie_on_their_pixel_centres_rays_at_their_depth(q, t, scale, offset, seed, model):
+    """depth_points: one point per pixel with depth, row-major, that projects back onto the pixel's
+    centre at its depth; the points of depth_to_points' grid; a subsample of pixels gives those
+    pixels' points, bit for bit, and a pixel without depth is refused."""
+    rng = np.random.default_rng(seed)
+    distortion = [0.05, -0.01, 0.001, -0.001] if model == "OPENCV" else []
+    camera = Camera(model, 32, 24, np.array([40.0, 42.0, 16.3, 11.8] + distortion))
+    pose = _pose(q, t * scale + offset)
+    depth = np.where(rng.random((24, 32)) < 0.3, 0, rng.uniform(0.5, 2.0, (24, 32)) * scale).astype(np.float32)
+    points = depth_points(camera, pose, depth)
+    rows, cols = np.nonzero(depth > 0)
+    assert points.shape == (len(rows), 3) and points.dtype == np.float64
+    relative = 1e-13 * (offset + scale) / scale + 1e-12  # world points are rounded to |t| * eps
+    uv, z = camera.project(pose.apply(points))
+    assert np.allclose(uv, np.stack([cols + 0.5, rows + 0.5], -1), rtol=0, atol=100 * relative + 1e-9)
+    assert np.allclose(z, depth[rows, cols], rtol=relative, atol=0)
+    grid = depth_to_points(camera, pose, depth)[depth > 0]
+    assert np.allclose(points, grid, rtol=0, atol=1e-11 * (offset + scale))
+    pick = rng.permutation(len(rows))[:len(rows) // 3]
+    assert np.array_equal(depth_points(camera, pose, depth, (rows[pick], cols[pick])), points[pick])
+    with pytest.raises(ValueError, match="have no depth"):
+        depth_points(camera, pose, depth, np.nonzero(depth == 0))
