@@ -273,7 +273,7 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     assert screened["registered"] == screened["of"] == 40 and screened["rotation_median_deg"] < 0.5
     assert {r["matcher"] for r in raw["rows"] if r["decision"] == "sequential matching"} == {"sequential", "exhaustive"}
     # the renderers' skips (--quick: on the exact-depth bundle), each losing nothing measurable
-    from photoimpostor.bench_skips import skip_pairs
+    from photoimpostor.bench.skips import skip_pairs
 
     renders = raw["render_rows"]
     assert {r["decision"] for r in renders} == {"perpixel early out", "perpixel facing-away candidates"}
@@ -307,7 +307,7 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     assert all(r["median_abs_relative"] < 0.02 for r in results["mvs"])
     assert all(r["vga_ratio_to_yardstick"] > 0 for r in results["mvs"])
     # fewer planes where the sparse points bound the depth (the torus seen from above), at no loss
-    from photoimpostor.bench_reconstruct import ALL_PLANES
+    from photoimpostor.bench.reconstruct import ALL_PLANES
 
     mvs = {r["setting"]: r for r in results["mvs"]}
     ours, every = mvs["ours"], mvs[ALL_PLANES]
@@ -408,7 +408,7 @@ def test_the_pareto_front_keeps_what_nothing_beats_in_both_time_and_error():
 
 def test_the_captures_table_has_a_row_per_capture_failures_included():
     from photoimpostor.bench import _captures_ratios
-    from photoimpostor.bench_captures import table
+    from photoimpostor.bench.captures import table
 
     figures = {"vdtm": (25.0, 18.0, 0.90), "perpixel": (25.5, 18.5, 0.91), "refine": (25.2, 19.0, 0.92),
                "mesh": (23.0, 17.0, 0.88)}

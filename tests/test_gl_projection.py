@@ -4,7 +4,7 @@ import pytest
 
 from capture import Camera, Pose, gl_projection
 from capture.mesh import Mesh
-from capture import gl
+from capture.runtime import gl
 from sample_synthetic.render import SceneRenderer
 
 

@@ -1,4 +1,4 @@
-"""Scale-out (capture.executor): a local Ray cluster of 2 CPUs runs the per-view depth and a batch of
+"""Scale-out (capture.runtime.executor): a local Ray cluster of 2 CPUs runs the per-view depth and a batch of
 captures with the in-process outputs, bit for bit; a worker killed mid-run loses nothing."""
 import json
 import os
@@ -12,7 +12,7 @@ import numpy as np
 import psutil
 import pytest
 
-from capture.executor import InProcess, RayExecutor, Resources, executor_for, ray_task_options
+from capture.runtime.executor import InProcess, RayExecutor, Resources, executor_for, ray_task_options
 from reconstruct.mvs import dense_depth, filtered_depth_path, photometric_paths
 
 
