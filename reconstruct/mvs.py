@@ -313,6 +313,7 @@ def consistency_votes(depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.nda
     h, w = depth.shape
     v, u = np.mgrid[0:h, 0:w].astype(np.float64) + 0.5
     valid = depth > 0
+    # capture.depth_points' rounding (within 1e-15) moves a few votes at the tolerance's edge (4 on the torus)
     rays = np.linalg.inv(K) @ np.stack([u[valid], v[valid], np.ones(valid.sum())])
     world = R.T @ (rays * depth[valid].astype(np.float64) - t[:, None])
     support = np.zeros(valid.sum(), np.int32)
