@@ -52,17 +52,30 @@ def test_given_poses_pipeline_writes_the_work_layout_and_a_full_report(given):
 
 
 def test_given_poses_reconstruction_against_ground_truth(given, capture_dir):
-    work, _ = given
+    """One tight figure per stage, so that a regression fails, not only a breakage: each bound is 1.5x
+    the error measured on this fixture (or the share measured less a margin), the figure beside it."""
+    from reconstruct.evaluate import depth_errors
+
+    work, report = given
     e = evaluate_reconstruction(work, capture_dir)
     print({k: v for k, v in e["depth"].items() if k != "per_view"}, e["mesh"])
     assert e["poses"]["relative_rotation_deg"]["max"] < 1e-6  # given poses are kept exactly
     assert abs(e["alignment"]["scale"] - 1) < 1e-9
-    assert e["depth"]["median_abs_relative"] < 0.01 and e["depth"]["valid"] > 0.6
-    assert e["mesh"]["accuracy_mean"] < 0.01 and e["mesh"]["chamfer"] < 0.02
-    assert e["proxy"]["lod_1200.ply"]["chamfer"] < 0.03
-    # snapped onto the reference depth, the closed surface comes nearer the truth
+    assert report["stages"]["sfm"]["statistics"]["points3D"] > 200  # sfm: 272 points triangulated
+    # depth: the consistency-filtered MVS depth, median relative error 0.0034 on 67 % of the object's pixels
+    stereo = depth_errors(work, read_capture(capture_dir), 1.0, stereo_only=True)
+    print("MVS depth", {k: v for k, v in stereo.items() if k != "per_view"})
+    assert stereo["median_abs_relative"] < 1.5 * 0.0034 and stereo["valid"] > 0.62
+    # reference: 0.0021 on 99.9995 %
+    assert e["depth"]["median_abs_relative"] < 1.5 * 0.0021 and e["depth"]["valid"] > 0.99
+    assert e["masks"]["iou_min"] > 0.99  # closure: the given masks kept (1.0)
     print(f"closed surface Chamfer {e['closed_surface']['chamfer']:.5f}, snapped {e['snapped_surface']['chamfer']:.5f}")
-    assert e["snapped_surface"]["chamfer"] < 0.9 * e["closed_surface"]["chamfer"]
+    assert e["closed_surface"]["chamfer"] < 1.5 * 0.00353
+    # snapped onto the reference depth, the closed surface comes nearer the truth: 0.00208
+    assert e["snapped_surface"]["chamfer"] < min(1.5 * 0.00208, 0.9 * e["closed_surface"]["chamfer"])
+    assert e["mesh"]["chamfer"] < 1.5 * 0.00208  # fusion: 0.00208
+    assert e["proxy"]["lod_1200.ply"]["chamfer"] < 1.5 * 0.00328  # proxy: 0.00328
+    assert e["proxy"]["lod_300.ply"]["chamfer"] < 1.5 * 0.00437  # 0.00437
 
 
 def test_colmap_patch_match_where_cuda_exists_else_a_clear_refusal(given, capture_dir, tmp_path):
@@ -93,10 +106,33 @@ def test_colmap_patch_match_where_cuda_exists_else_a_clear_refusal(given, captur
     assert len(e["per_view"]) == 3 and e["median_abs_relative"] < 0.01 and e["valid"] > 0.3
 
 
-def test_a_reconstruction_bakes_into_an_impostor(given, tmp_path):
+def test_a_reconstruction_bakes_into_an_impostor(given, capture_dir, tmp_path):
+    from impostor.methods import RenderOptions
+    from photoimpostor.heldout import score, synthetic_cases
+
     work, _ = given
     bundle = bake(work, tmp_path / "bundle", progress=False)
     assert len(bundle.views) == 18 and [abs(p.faces - n) <= 5 for p, n in zip(bundle.proxies, (300, 1200))] == [True] * 2
+    # the bundle at 4 cameras midway between the views, against the scene rendered there: perpixel
+    # 29.92 dB interior PSNR, mask IoU 0.969
+    cases = synthetic_cases(capture_dir, work, tmp_path / "cases", count=4)
+    (row,), _ = score(bundle, cases, [("perpixel", RenderOptions())])
+    print(f"perpixel at 4 new cameras: {row['psnr_interior']:.2f} dB interior, IoU {row['iou']:.3f}")
+    assert row["psnr_interior"] > 29.92 - 1.0 and row["iou"] > 0.969 - 0.01
+
+
+def test_the_proxy_error_budget_adds_the_smallest_level_within_it(given, capture_dir, tmp_path):
+    """--proxy-error through the pipeline: only the proxy stage runs again, and lod_budget.ply is the
+    fewest triangles within the Chamfer budget (742 for 0.003; the 300 and 1200 levels: 0.0038, 0.0021)."""
+    work = tmp_path / "work"
+    shutil.copytree(given[0], work)
+    budget = reconstruct(capture_dir, work, ReconstructOptions(proxy_faces=(300, 1200), proxy_error=0.003),
+                         progress=False)
+    assert [budget["stages"][n]["skipped"] for n in STAGES] == [True] * 6 + [False]
+    levels = budget["stages"]["proxy"]["statistics"]["levels"]
+    assert sorted(levels) == ["lod_1200.ply", "lod_300.ply", "lod_budget.ply"]
+    assert levels["lod_budget.ply"]["chamfer"] <= 0.003 < levels["lod_300.ply"]["chamfer"]
+    assert 300 < levels["lod_budget.ply"]["triangles"] < 1200 and (work / "proxy" / "lod_budget.ply").is_file()
 
 
 def test_rerun_skips_what_is_up_to_date_and_redoes_what_changed(given, capture_dir, tmp_path):

@@ -94,11 +94,26 @@ def test_folders_are_told_apart_and_unknown_ones_refused(unlit, tmp_path):
         folder_kind(tmp_path / "missing")
 
 
-def test_a_capture_is_baked_in_memory_and_its_other_views_are_held_out(unlit):
+def test_a_folder_is_baked_in_memory_and_the_views_it_left_out_are_held_out(unlit, torus_work, tmp_path):
+    """A synthetic capture bakes every view (each has depth): none held out. A WORK folder bakes its
+    depth views: the others are held out, each with its own photograph, camera and pose."""
+    from capture import read_capture
+
     captured = load_scene(unlit / "capture", progress=False)
-    assert captured.kind == "capture" and len(captured.bundle.views) > 0
-    names = {v.name for v in captured.bundle.views}
-    assert all(s.name not in names for s in captured.held_out)
+    assert captured.kind == "capture" and len(captured.bundle.views) == 18 and captured.held_out == []
+    work = tmp_path / "work"
+    shutil.copytree(torus_work[1], work)
+    left_out = ["view_003.png", "view_011.png"]
+    for name in left_out:  # as `reconstruct --depth-views 16` leaves them
+        (work / "depth" / name.replace(".png", ".npy")).unlink()
+    scene = load_scene(work, progress=False)
+    assert scene.kind == "work" and len(scene.bundle.views) == 16
+    assert sorted(shot.name for shot in scene.held_out) == left_out
+    views = read_capture(work)
+    for shot in scene.held_out:
+        view = views[shot.name]
+        np.testing.assert_array_equal(shot.image, view.image[..., :3] / 255.0)
+        assert np.array_equal(shot.camera.K, view.camera.K) and np.array_equal(shot.pose.R, view.pose.R)
 
 
 def test_a_frame_without_overlays_is_the_renderers_image(scene):
