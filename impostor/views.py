@@ -16,6 +16,11 @@ from .methods import RenderOptions, ulr_weights
 _ANGLE_EPS = 1e-6  # radians: a candidate this close to the virtual direction takes all the weight
 _SAME_PLACE = 0.01   # of the distance to the object: a view this close to a nearer-ranked one ...
 _SAME_AXIS_DEG = 1.0 # ... looking the same way is a retake of it and takes no candidate's place
+# Tighter than leave-one-out's near duplicates (photoimpostor.heldout.NEAR_DUPLICATE_*, 2 % / 3 deg) on
+# purpose: a view dropped here is lost to every frame's candidates, so only a viewpoint shot again
+# counts; a fold drops generously, since a near twin of the photo left out would hand it the answer.
+# On the Middlebury rings' calibrations both find the same pair (templeSR0001/0011, 0 % / 0 deg) and
+# nothing else: the next closest pairs are 14-21 % and 7.5-10.5 deg apart.
 
 
 def nearest_by_angle(bundle: Bundle, pose: Pose, k: int) -> tuple[np.ndarray, np.ndarray]:
