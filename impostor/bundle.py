@@ -57,7 +57,9 @@ class ReferenceView:
 @dataclass
 class Shell:
     """A conservative proxy for `refine`: the LOD pushed out by `offset` so the surface is inside it,
-    and the signed distance to the LOD on a grid; the surface lies where -inner <= distance <= offset."""
+    and the signed distance to the LOD on a grid; the surface lies where -inner <= distance <= offset.
+    For a source or LOD that is not closed (impostor.bake.closed: no inside to sign by), a tube: the
+    distance is unsigned and the band holds both sides of the LOD."""
 
     mesh: Mesh
     offset: float
