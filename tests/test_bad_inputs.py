@@ -100,17 +100,19 @@ def test_held_out_truth_names_the_missing_field_of_a_synthetic_capture(tmp_path,
     assert not (tmp_path / "held_out").exists()  # nothing rendered
 
 
-@pytest.mark.slow
-def test_run_of_a_synthetic_capture_without_settings_exits_2_naming_capture_json(torus_work, tmp_path):
-    capture, work, _ = torus_work
-    shutil.copytree(capture, tmp_path / "capture")
-    shutil.copytree(work, tmp_path / "out")
-    meta = json.loads((tmp_path / "capture" / "capture.json").read_text())
+def test_run_of_a_synthetic_capture_without_settings_exits_2_naming_capture_json(tmp_path):
+    """Refused before any work: its held-out views would need the scene re-rendered, after the
+    reconstruction and the bake."""
+    from sample_synthetic.synth import SynthSettings, synthesize
+
+    capture = tmp_path / "capture"
+    synthesize(capture, SynthSettings(layout="octa:0", size=(64, 48)), progress=False)
+    meta = json.loads((capture / "capture.json").read_text())
     del meta["settings"]
-    (tmp_path / "capture" / "capture.json").write_text(json.dumps(meta))
-    p = run_here("run", str(tmp_path / "capture"), "--out", str(tmp_path / "out"), "--proxy-faces", "300", "1200",
-                 "--no-tune", "--no-texmesh", check=False)
+    (capture / "capture.json").write_text(json.dumps(meta))
+    p = run_here("run", str(capture), "--out", str(tmp_path / "out"), check=False)
     assert p.returncode == 2 and "capture.json: no field 'settings'" in p.stderr, p.stderr
+    assert not (tmp_path / "out" / "report.json").exists()
 
 
 # ---- 4. names: ':' is legal, leaving the folder is not; whitespace cannot go through COLMAP's text model
