@@ -60,6 +60,8 @@ class ReconstructOptions:
             raise ValueError(f"poses must be one of {', '.join(POSES)}, got {self.poses!r}")
         if self.depth_views is not None and self.depth_views < 1:
             raise ValueError(f"depth_views must be at least 1, got {self.depth_views}")
+        if self.proxy_error is not None and not self.proxy_error > 0:
+            raise ValueError(f"--proxy-error must be a positive fraction of the diagonal, got {self.proxy_error}")
         if self.masks not in MASK_MODES:
             raise ValueError(f"masks must be one of {', '.join(MASK_MODES)}, got {self.masks!r}")
 

@@ -744,8 +744,8 @@ def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], 
     """Features (off `masks_dir`'s 0s) and matches in `database`, and the mapped (or triangulated)
     model; `wide`: affine-adapted SIFT and options.wide_baseline_pose_inliers. The database is kept
     with the key of what made it (its `.key` file): a run resumed after a crash maps again but does
-    not extract and match again (`attempt` counts the tries of one setting, each matched afresh:
-    two-view verification is random)."""
+    not extract and match again (`attempt` counts the tries of one setting, each matched afresh at
+    its own seed)."""
     key = digest.of({"images": digest.files_digest(working.images_dir, working.names),
                      "masks": masks_dir and digest.folder_digest(masks_dir), "plans": repr(plans),
                      "options": asdict(options), "affine": wide, "matcher": matcher, "guided": guided,

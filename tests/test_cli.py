@@ -76,6 +76,8 @@ def test_proxy_error_is_the_reconstruct_option_of_run_and_reconstruct():
     for command in ("run", "reconstruct"):
         options = _reconstruct_options(parser.parse_args([command, "photos", "--out", "o", "--proxy-error", "0.004"]))
         assert options.proxy_error == 0.004
+        with pytest.raises(ValueError, match="--proxy-error must be a positive"):  # before any work, not at the proxy stage
+            _reconstruct_options(parser.parse_args([command, "photos", "--out", "o", "--proxy-error", "0"]))
 
 
 @pytest.mark.slow
