@@ -115,6 +115,8 @@ def consistent_with_masks(surface: Mesh, views, cells: int = _HULL_CELLS) -> tup
     distances = [mask_distances(v) for v in views]
     field[held] = np.maximum(field[held], hull_distance(views, distances, nodes))
     field[[0, -1]] = field[:, [0, -1]] = field[:, :, [0, -1]] = clip  # closed: the box's faces are outside
+    if not (field < 0).any():  # masks that disagree with the surface everywhere: nothing left to draw
+        return surface, {"skipped": "the masks' hull leaves nothing of the surface"}
     # degenerate triangles kept: dropping those the max() of two fields makes at its crease opens holes
     verts, faces, _, _ = marching_cubes(field, 0.0, spacing=(spacing,) * 3)
     mesh = _largest_components(Mesh(verts[:, ::-1] + lo, faces[:, ::-1].astype(np.int64)), 0.05)

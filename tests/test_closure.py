@@ -366,6 +366,23 @@ def test_snapping_moves_a_closed_surface_onto_the_depth_and_keeps_it_closed():
     assert figures["vertices_seen"] == 0.0 and np.allclose(unmoved.vertices, sphere.vertices)
 
 
+def test_masks_that_miss_the_surface_everywhere_leave_it_as_it_is():
+    """Masks whose hull holds nothing of the surface (edited masks, masks of another object): the
+    surface is kept, with the reason, instead of a marching cubes of an empty field (a ValueError)."""
+    from capture import View
+    from reconstruct.proxy import consistent_with_masks
+
+    surface = icosphere(3).with_normals()
+    camera = Camera.from_fov(64, 64, 40.0)
+    views = []
+    for i, pose in enumerate(layout_poses("octa:0", 4.0)):
+        mask = np.zeros((64, 64), bool)
+        mask[:2, :2] = True  # a corner: the object is elsewhere
+        views.append(View(f"v{i}", camera, pose, mask=mask))
+    kept, figures = consistent_with_masks(surface, views, cells=32)
+    assert kept is surface and figures == {"skipped": "the masks' hull leaves nothing of the surface"}
+
+
 def test_a_surface_short_of_the_masks_is_made_consistent_with_them_and_a_close_up_cuts_nothing_outside_its_frame():
     """An ellipsoid's masks from the octa:1 views and a surface 3 % smaller: consistent_with_masks
     dilates it by what its silhouettes lack and cuts it by the masks' hull, so its silhouettes match
