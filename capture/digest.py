@@ -26,8 +26,11 @@ def file_digest(path) -> str:
     path = Path(path)
     if not path.is_file():
         return "missing"
+    h = hashlib.sha256()
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def files_digest(root, names) -> str:

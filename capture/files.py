@@ -55,7 +55,7 @@ def atomic_path(path: str | os.PathLike):
         try:
             yield Path(tmp)
             os.chmod(tmp, 0o666 & ~_umask())
-            _fsync(tmp)  # on disk before it takes the name: a power cut never leaves a named, empty file
+            fsync(tmp)  # on disk before it takes the name: a power cut never leaves a named, empty file
             os.replace(tmp, target)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -64,7 +64,8 @@ def atomic_path(path: str | os.PathLike):
     return managed()
 
 
-def _fsync(path) -> None:
+def fsync(path) -> None:
+    """`path`'s data on disk (before a rename gives it the name a resume trusts)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -206,13 +207,15 @@ _HELD_LOCKS: dict[Path, list] = {}  # folder -> [open lock file, depth]: nested 
 def folder_lock(folder, what: str = "photoimpostor"):
     """Context manager: `folder`/.lock held exclusively (flock, released by the kernel when the
     process ends, however it ends), or a CaptureError naming the folder and the process that holds
-    it. Re-entrant within a process (run holds OUT while reconstruct, inside it, asks again)."""
+    it. Re-entrant within a process (run holds OUT while reconstruct, inside it, asks again). A folder
+    the lock made and nothing else wrote to is removed with it (input refused before any work)."""
     import fcntl
     from contextlib import contextmanager
 
     @contextmanager
     def held():
         key = Path(folder).resolve()
+        made = not key.exists()
         if key in _HELD_LOCKS:
             _HELD_LOCKS[key][1] += 1
         else:
@@ -237,6 +240,9 @@ def folder_lock(folder, what: str = "photoimpostor"):
             _HELD_LOCKS[key][1] -= 1
             if not _HELD_LOCKS[key][1]:
                 handle = _HELD_LOCKS.pop(key)[0]
+                if made and [p.name for p in key.iterdir()] == [".lock"]:  # refused before any work: no folder left
+                    (key / ".lock").unlink()
+                    key.rmdir()
                 handle.close()  # the flock goes with the file description
 
     return held()

@@ -151,7 +151,7 @@ def closed(mesh: Mesh) -> bool:
 
 
 def _tube_shell(proxy: Mesh, points: np.ndarray, margin: float, faces: int) -> Shell:
-    """For a proxy of an open or self-intersecting source: the band is every point within `reach` of
+    """For a proxy of an open source (or an open LOD: bake.closed): the band is every point within `reach` of
     the proxy, both sides (the unsigned distance, which any mesh has), and the shell its boundary, a
     marching-cubes iso-surface (closed, and wound outward from the band). Rays that look into an open
     part (a scan's missing base) enter the band's inner side and find the inside walls there."""
@@ -176,7 +176,7 @@ def _tube_shell(proxy: Mesh, points: np.ndarray, margin: float, faces: int) -> S
                            f"samples stay up to {outside.max():.3g} outside)")
     # marching cubes makes ~100k faces: decimated, refine draws twice as fast, its figures unchanged
     fewer = simplify_lods(shell, (max(_TUBE_SHELL_FACES, 2 * faces),))[0]
-    if _outside(fewer, points).max() <= 0:
+    if closed(fewer) and _outside(fewer, points).max() <= 0:  # an opened decimation has no outside to test
         shell = fewer
     offset = float(proxy.raycasting_scene().compute_distance(shell.vertices.astype(np.float32)).numpy().max())
     # the band's inner limit: a distance is never negative; a margin keeps the stored codes of 0 in it

@@ -68,7 +68,8 @@ def _bake_if_stale(out: Path, progress: bool, with_texmesh: bool, tune_key: str 
     stamp = read_json(stamp_path) if stamp_path.is_file() else {}
     if stamp.get("bake") == key and stamp.get("tune") in (tune_key, None) and (out / "bundle" / MANIFEST).is_file():
         bundle = read_bundle(out / "bundle")
-        if stamp.get("tune") == tune_key or not bundle.tuned:  # untuned, or tuned as asked
+        # tuned as asked, or as baked (tuning to come); a tuned.json without the stamp's word is not trusted
+        if (tune_key is not None and stamp.get("tune") == tune_key) or not bundle.tuned:
             return bundle, "up to date"
     why = ("not baked before" if not stamp else "the reconstruction or the bake's code changed"
            if stamp.get("bake") != key else "tuned with other settings")
@@ -101,12 +102,12 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
     options = options or RunOptions()
     source, out = Path(source), Path(out)
     t0 = time.perf_counter()
-    try:
-        with folder_lock(out, f"photoimpostor run {source}"):
+    with folder_lock(out, f"photoimpostor run {source}"):
+        try:
             return _run(source, out, options, progress, executor, t0)
-    except CaptureFailure as failure:  # said in OUT/report/ too, with what was finished
-        failure.report = write_failure_report(out / "report", source, failure, time.perf_counter() - t0)
-        raise
+        except CaptureFailure as failure:  # said in OUT/report/ too, with what was finished
+            failure.report = write_failure_report(out / "report", source, failure, time.perf_counter() - t0)
+            raise
 
 
 def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor, t0: float) -> dict:

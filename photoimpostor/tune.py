@@ -123,6 +123,8 @@ def bake_in_place(work, root, **options):
 
     root = Path(root)
     fresh, old = root.with_name(f".{root.name}.baking"), root.with_name(f".{root.name}.old")
+    if not root.is_dir() and old.is_dir():  # a crash between the two renames below: the old one back
+        os.replace(old, root)
     shutil.rmtree(fresh, ignore_errors=True)
     shutil.rmtree(old, ignore_errors=True)
     if root.is_dir():

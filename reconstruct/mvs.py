@@ -628,10 +628,11 @@ def depth_settings(names: list[str], options: MvsOptions) -> dict:
     return {"views": names, **asdict(options)}
 
 
-def depth_stage(work, names: list[str], options: MvsOptions, upstream: str, progress: bool = True,
+def depth_stage(work, names: list[str], options: MvsOptions, key: str, progress: bool = True,
                 executor=None) -> dict:
     """Stage entry: `dense_depth` of `names`, resumable per view. The photometric depth in work/mvs/ is
-    reused only if it was made with these settings from this model (`upstream`: the stage key before);
+    reused only if it was made with these settings from this model by this code (`key`: the stage's
+    own, reconstruct.pipeline.stage_key);
     the filtered depth is rebuilt (maps of views no longer chosen must go)."""
     import json
     import shutil
@@ -640,7 +641,7 @@ def depth_stage(work, names: list[str], options: MvsOptions, upstream: str, prog
 
     work = Path(work)
     stamp = work / "mvs" / "settings.json"
-    mine = {"settings": depth_settings(names, options), "upstream": upstream}
+    mine = {"settings": depth_settings(names, options), "key": key}
     if not stamp.is_file() or json.loads(stamp.read_text()) != json.loads(json.dumps(mine, default=str)):
         shutil.rmtree(work / "mvs", ignore_errors=True)
         write_json(stamp, mine)

@@ -130,8 +130,8 @@ class _Report:
         outputs depend on ("settings", "inputs": digests of the files read, "code": capture.digest.code_version
         of the stage's modules, "upstream": the key of the stage before); the key is their digest, and
         the report says, per stage, why it ran or was skipped (`why`)."""
-        settings, parts = parts.get("settings"), {part: digest.of(value) for part, value in parts.items()}
-        key = digest.of(parts)
+        settings, key = parts.get("settings"), stage_key(parts)
+        parts = {part: digest.of(value) for part, value in parts.items()}
         entry = self.data["stages"].get(name, {})
         missing = [str(p.relative_to(self.path.parent)) for p in outputs if not p.exists()]
         why = _why_run(entry, parts, key, missing)
@@ -157,6 +157,11 @@ class _Report:
                                      "peak_rss_mb": round(memory.peak / 2 ** 20, 1), "statistics": stats}
         self.save()
         return key, stats
+
+
+def stage_key(parts: dict) -> str:
+    """The key of a stage from what its outputs depend on (_Report.run's `parts`)."""
+    return digest.of({part: digest.of(value) for part, value in parts.items()})
 
 
 def _why_run(entry: dict, parts: dict, key: str, missing: list[str]) -> str | None:
@@ -223,6 +228,7 @@ class _Run:
     executor: object
     report: "_Report"
     upstream: str = ""  # the key of the stage before
+    key: str = ""       # the key of the stage running
     stats: dict = field(default_factory=dict)  # stage name -> its statistics
     views: list[str] | None = None
 
@@ -270,7 +276,8 @@ def _registered(r: _Run, stats: dict) -> None:
 
 
 STAGES = (
-    Stage("sfm", ("reconstruct.sfm", "reconstruct.ingest", "reconstruct.screen", "reconstruct.masks"),
+    Stage("sfm", ("reconstruct.sfm", "reconstruct.ingest", "reconstruct.screen", "reconstruct.masks", "capture.colmap",
+                  "capture.camera"),
           _sfm_settings, lambda r: [r.work / "sfm" / "model"],
           lambda r: run_sfm(r.src.images_dir, r.src.names, r.work / "sfm", r.prior, r.poses, r.src.ordered,
                             r.options.sfm, r.progress),
@@ -281,7 +288,7 @@ STAGES = (
                               r.options.dense_max_size)),
     Stage("depth", ("reconstruct.mvs",), lambda r: depth_settings(r.depth_views, r.options.mvs),
           lambda r: [filtered_depth_path(r.work, n) for n in r.depth_views],
-          lambda r: depth_stage(r.work, r.depth_views, r.options.mvs, r.upstream, r.progress, r.executor),
+          lambda r: depth_stage(r.work, r.depth_views, r.options.mvs, r.key, r.progress, r.executor),
           then=lambda r, stats: _check_depth_found(stats, r.stats["sfm"], r.report)),
     Stage("closure", ("reconstruct.closure", "reconstruct.masks"),
           lambda r: {"masks": r.options.masks, **asdict(r.options.closure)},
@@ -316,6 +323,7 @@ def _stages(src: Source, work: Path, options: ReconstructOptions, poses: str, re
     for stage in STAGES:
         parts = {"settings": stage.settings(r), "inputs": stage.inputs(r),
                  "code": digest.code_version(*stage.modules), "upstream": r.upstream}
+        r.key = stage_key(parts)
         r.upstream, r.stats[stage.name] = report.run(stage.name, parts, stage.outputs(r), lambda: stage.run(r))
         stage.then(r, r.stats[stage.name])
     stages = report.data["stages"]

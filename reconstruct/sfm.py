@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from capture import Camera, CaptureError, SparseModel, digest
 from capture.camera import CAMERA_MODELS
-from capture.files import write_text
+from capture.files import fsync, write_text
 
 from .failure import CaptureFailure
 from .ingest import DEFAULT_MAX_SIZE, WorkingImages, ingest
@@ -703,7 +703,8 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
 
 def _keep_database(kept: Path, database: Path) -> None:
     """The kept attempt's database (and its key) as `database`; the other attempts' removed."""
-    if kept != database:
+    if kept != database:  # the key last: a crash between leaves a database without one, made again
+        database.with_suffix(".key").unlink(missing_ok=True)
         os.replace(kept, database)
         os.replace(kept.with_suffix(".key"), database.with_suffix(".key"))
     for other in ("database.weak", "database.wide"):
@@ -765,6 +766,7 @@ def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], 
         steps.update()
         steps.set_postfix_str(f"{matcher} matching")
         match_features(partial, matcher, guided, options)
+        fsync(partial)
         os.replace(partial, database)
         write_text(stamp, key)
         steps.update()

@@ -1,9 +1,10 @@
 """A small `run`, optionally killed (SIGKILL, the process's own) in the middle of one stage: the
-resume tests' subprocess. `python resume_driver.py CAPTURE OUT [STAGE[:after=NAME]]`.
+resume tests' subprocess. `python resume_driver.py CAPTURE OUT [STAGE[:after=NAME|:renames=N]]`.
 
-The kill comes at the stage's second atomic rename (one output written, the rest not), or at the
-first rename after one onto a file called NAME; or when the stage returns, if it renames less. The
-stages: reconstruct's (reconstruct.pipeline), then bake, tune and held_out (photoimpostor.run)."""
+The kill comes at the stage's second atomic rename (one output written, the rest not), at the
+first rename after one onto a file called NAME, or after N renames; or when the stage returns, if it
+renames less. The stages: reconstruct's (reconstruct.pipeline), then bake, tune and held_out
+(photoimpostor.run)."""
 from __future__ import annotations
 
 import os
@@ -23,7 +24,7 @@ def options():
     return RunOptions(reconstruct=reconstruct, held_out=2, methods=("perpixel", "refine"))
 
 
-def _arm(stage: str, after: str | None):
+def _arm(stage: str, after: str | None, renames: int = 1):
     """Kill this process inside `stage` (see the module's docstring)."""
     import photoimpostor.run
     import photoimpostor.tune
@@ -40,7 +41,7 @@ def _arm(stage: str, after: str | None):
     def watched_replace(src, dst, *args, **kwargs):
         if armed["on"]:
             armed["renames"] += 1
-            if armed["seen"] and (after is not None or armed["renames"] >= 2):
+            if armed["seen"] and (after is not None or armed["renames"] > renames):
                 die()
             armed["seen"] = armed["seen"] or Path(dst).name == after
         return replace(src, dst, *args, **kwargs)
@@ -70,8 +71,9 @@ def _arm(stage: str, after: str | None):
 if __name__ == "__main__":
     capture, out = sys.argv[1:3]
     if len(sys.argv) > 3:
-        stage, _, after = sys.argv[3].partition(":after=")
-        _arm(stage, after or None)
+        stage, _, spec = sys.argv[3].partition(":")
+        kind, _, value = spec.partition("=")
+        _arm(stage, value if kind == "after" else None, int(value) if kind == "renames" else 1)
     from photoimpostor.run import run
 
     run(capture, out, options(), progress=False)

@@ -112,7 +112,7 @@ def test_run_of_a_synthetic_capture_without_settings_exits_2_naming_capture_json
     (capture / "capture.json").write_text(json.dumps(meta))
     p = run_here("run", str(capture), "--out", str(tmp_path / "out"), check=False)
     assert p.returncode == 2 and "capture.json: no field 'settings'" in p.stderr, p.stderr
-    assert not (tmp_path / "out" / "report.json").exists()
+    assert not (tmp_path / "out").exists()  # nothing made, not even the folder
 
 
 # ---- 4. names: ':' is legal, leaving the folder is not; whitespace cannot go through COLMAP's text model

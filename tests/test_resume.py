@@ -2,6 +2,7 @@
 a resumed `run` makes what an uninterrupted one makes, or makes it again."""
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -13,7 +14,6 @@ import pytest
 
 from capture import CaptureError
 from capture.files import folder_lock, read_image, write_image
-from capture.mesh import read_mesh
 from photoimpostor.run import run
 from reconstruct.pipeline import reconstruct
 from resume_driver import options
@@ -80,9 +80,9 @@ def test_edited_masks_close_again(tiny, tmp_path):
     stages = reconstruct(edited, work, options().reconstruct, progress=False)["stages"]
     assert [stages[s]["skipped"] for s in RECONSTRUCT_STAGES[:3]] == [True] * 3
     assert stages["closure"]["why"] == "changed: inputs"
-    closed = [read_mesh(w / "mesh" / "closed.ply") for w in (out, work)]
-    assert len(closed[1].vertices) < len(closed[0].vertices), [len(c.vertices) for c in closed]
     assert stages["closure"]["statistics"]["triangles"] != before["triangles"]
+    assert stages["closure"]["statistics"]["views"]["view_000.png"]["background"] > \
+        _report(out)["stages"]["closure"]["statistics"]["views"]["view_000.png"]["background"]
 
 
 @pytest.mark.slow
@@ -119,18 +119,24 @@ def test_a_run_killed_in_any_stage_resumes_to_the_same_figures(tiny, tmp_path):
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(DRIVER.parent.parent), str(DRIVER.parent)])}
     database = out / "sfm" / "database.db"
-    kills = ["sfm:after=database.key"] + RECONSTRUCT_STAGES[1:] + ["bake", "tune", "held_out"]
+    # SfM killed after its features and matches, depth after its first view (its stamp, then two maps)
+    kills = ["sfm:after=database.key", "undistort", "depth:renames=3"] + RECONSTRUCT_STAGES[3:] + \
+        ["bake", "tune", "held_out"]
     for kill in kills:
         done = subprocess.run([sys.executable, str(DRIVER), str(capture), str(out), kill], env=env,
                               capture_output=True, text=True, timeout=900)
         assert done.returncode == -9, (kill, done.returncode, done.stderr[-2000:])
         if kill.startswith("sfm"):
             assert _report(out)["stages"]["sfm"]["status"] == "running"
-            made = database.stat().st_mtime_ns
+            made = database.stat().st_ino  # made again: another file renamed onto it (COLMAP writes to it in place)
+        if kill.startswith("depth"):
+            swept = {p: p.stat().st_ino for p in (out / "mvs").glob("*.npy")}
+            assert len(swept) == 2, sorted(swept)  # one view's depth and confidence
     finished = subprocess.run([sys.executable, str(DRIVER), str(capture), str(out)], env=env,
                               capture_output=True, text=True, timeout=900)
     assert finished.returncode == 0, finished.stderr[-2000:]
-    assert database.stat().st_mtime_ns == made
+    assert database.stat().st_ino == made
+    assert all(p.stat().st_ino == ino for p, ino in swept.items())  # the view swept before the kill was kept
     resumed = json.loads((out / "report" / "report.json").read_text())
     assert _figures(resumed) == _figures(uninterrupted)
     stages = _report(out)["stages"]
@@ -166,7 +172,7 @@ def test_a_second_run_on_the_same_out_is_refused(tmp_path):
     try:
         assert holder.stdout.readline().strip() == "held"
         t0 = time.perf_counter()
-        with pytest.raises(CaptureError, match=rf"{tmp_path}: in use by photoimpostor run photos \(pid {holder.pid}\)"):
+        with pytest.raises(CaptureError, match=rf"{re.escape(str(tmp_path))}: in use by photoimpostor run photos \(pid {holder.pid}\)"):
             run(tmp_path / "photos", tmp_path, options(), progress=False)
         with pytest.raises(CaptureError, match="in use by"):
             with folder_lock(tmp_path):
