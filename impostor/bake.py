@@ -121,12 +121,14 @@ def conservative_shell(proxy: Mesh, source: Mesh, source_points: np.ndarray, rad
     along its vertex normals, each vertex as far as the source samples near it need (thin where the
     proxy is close, so refine marches little empty space); where normals cannot get there (thin parts
     the LOD lost, concavities), the iso-surface a few grid cells out of the union of the proxy and the
-    source; the band from `inner` below the proxy to the shell. Otherwise (open, or not consistently
-    wound) inside and outside mean nothing: a tube about the proxy (_tube_shell). `source_closed`:
+    source; the band from `inner` below the proxy to the shell. A source that is not closed (open, or not
+    consistently wound): inside and outside mean nothing, a tube about the proxy (_tube_shell). `source_closed`:
     closed(source), when the caller knows it. Checked: every source sample is inside, or this raises."""
     points = source_points.astype(np.float32)
     margin = _SHELL_MARGIN * radius
-    if not (closed(proxy) and (closed(source) if source_closed is None else source_closed)):
+    # the source decides: an open LOD of a closed source keeps the signed path (the bench's fused TSDF
+    # LODs, open: refine 23.86 dB interior there, 19.45 with a tube)
+    if not (closed(source) if source_closed is None else source_closed):
         return _tube_shell(proxy, points, margin, faces)
     proxy_scene = proxy.raycasting_scene()
     shell = _pushed_along_normals(proxy, points, margin)
@@ -151,7 +153,7 @@ def closed(mesh: Mesh) -> bool:
 
 
 def _tube_shell(proxy: Mesh, points: np.ndarray, margin: float, faces: int) -> Shell:
-    """For a proxy of an open source (or an open LOD: bake.closed): the band is every point within `reach` of
+    """For a proxy of an open source (bake.closed): the band is every point within `reach` of
     the proxy, both sides (the unsigned distance, which any mesh has), and the shell its boundary, a
     marching-cubes iso-surface (closed, and wound outward from the band). Rays that look into an open
     part (a scan's missing base) enter the band's inner side and find the inside walls there."""
