@@ -130,7 +130,7 @@ def test_a_run_killed_in_any_stage_resumes_to_the_same_figures(tiny, tmp_path):
             assert _report(out)["stages"]["sfm"]["status"] == "running"
             made = database.stat().st_ino  # made again: another file renamed onto it (COLMAP writes to it in place)
         if kill.startswith("depth"):
-            swept = {p: p.stat().st_ino for p in (out / "mvs").glob("*.npy")}
+            swept = {p: p.stat().st_ino for p in (out / "mvs").glob("view_*.npy")}  # not the next one's temp file
             assert len(swept) == 2, sorted(swept)  # one view's depth and confidence
     finished = subprocess.run([sys.executable, str(DRIVER), str(capture), str(out)], env=env,
                               capture_output=True, text=True, timeout=900)
