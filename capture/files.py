@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
@@ -71,6 +72,18 @@ def fsync(path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+_TEMPORARY = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp")  # atomic_path's names: .<target>.<mkstemp's 8>.tmp<suffix>
+
+
+def remove_stale_temporaries(folder) -> int:
+    """Delete what atomic_path left under `folder` when its process was killed mid-write; only safe
+    under folder_lock (no other writer). Returns how many."""
+    stale = [p for p in Path(folder).rglob(".*") if p.is_file() and _TEMPORARY.match(p.name)]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return len(stale)
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:

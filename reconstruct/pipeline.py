@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Callable
 
 from capture import CaptureError, SparseModel, artifact_path, digest, read_capture, read_model
-from capture.files import folder_lock, read_json, write_json
+from capture.files import folder_lock, read_json, remove_stale_temporaries, write_json
 from capture.runtime.measure import PeakMemory
 
 from .closure import MASK_MODES, ClosureOptions, close
@@ -200,6 +200,7 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
 
 def _reconstruct(src: Source, source: Path, work: Path, options: ReconstructOptions, poses: str, progress: bool,
                  executor) -> dict:
+    remove_stale_temporaries(work)  # a killed run's half-written files (the lock says no one else writes)
     report = _Report(work)
     t0 = time.perf_counter()
     report.data.update({"source": str(Path(source).resolve()), "poses": poses,

@@ -137,6 +137,7 @@ def test_a_run_killed_in_any_stage_resumes_to_the_same_figures(tiny, tmp_path):
     assert finished.returncode == 0, finished.stderr[-2000:]
     assert database.stat().st_ino == made
     assert all(p.stat().st_ino == ino for p, ino in swept.items())  # the view swept before the kill was kept
+    assert not [p for p in out.rglob("*.tmp*")], "half-written files of the killed runs left behind"
     resumed = json.loads((out / "report" / "report.json").read_text())
     assert _figures(resumed) == _figures(uninterrupted)
     stages = _report(out)["stages"]
