@@ -368,9 +368,9 @@ def read_bundle(root) -> Bundle:
 
 
 def manifest_digest(root) -> str:
-    import hashlib
+    from capture.digest import file_digest
 
-    return hashlib.sha256((Path(root) / MANIFEST).read_bytes()).hexdigest()
+    return file_digest(Path(root) / MANIFEST)
 
 
 def read_tuned(root, lods: list[int] | None = None) -> tuple[dict[str, dict], str | None]:
