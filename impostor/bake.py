@@ -461,6 +461,9 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
         "chosen_views": [all_views[i].name for i in chosen], "surface_coverage": covered,
         "timings_s": {**{k: round(v, 3) for k, v in timings.items()},
                       "total": round(time.perf_counter() - t0, 3)}})
+    if not dense_closed:  # a tube's rays miss grazing silhouettes a reference carves: perpixel fills them
+        # (docs/MEASUREMENTS.md, open sources: the character's union 28.52 -> 29.99 dB, IoU 0.986 -> 0.997)
+        bundle.provenance["render_defaults"] = {"refine": {"refine_fallback": True}}
     if check_refine:  # off for leave-one-out's bundles: they judge the bundle that was checked
         t = time.perf_counter()
         refine_check(bundle, out)

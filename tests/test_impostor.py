@@ -631,14 +631,16 @@ def test_refine_from_exact_depth_draws_open_and_self_intersecting_sources_as_wel
     union PSNR 10-13 dB, IoU 0.3-0.4 at 320x240)."""
     bundle, truth = open_source
     perpixel = _mean(bundle, truth, "perpixel")
-    refine = _mean(bundle, truth, "refine")
+    refine = _mean(bundle, truth, "refine", refine_fallback=False)
     print(f"perpixel {perpixel['psnr_interior']:.2f} / {perpixel['psnr_union']:.2f} dB IoU {perpixel['iou']:.3f}; "
           f"refine {refine['psnr_interior']:.2f} / {refine['psnr_union']:.2f} dB IoU {refine['iou']:.3f}")
     # measured at this size: union -2.2 / -1.4 dB, IoU -0.012 / -0.015, interior -0.6 / +1.2 dB (character /
     # bunny): refine's pixels at grazing silhouettes that a reference carves; with the fallback, none lost
     assert refine["psnr_union"] > perpixel["psnr_union"] - 3 and refine["iou"] > perpixel["iou"] - 0.03
     assert refine["psnr_interior"] > perpixel["psnr_interior"] - 1
-    filled = _mean(bundle, truth, "refine", refine_fallback=True)
+    # the bake turns the fallback on for an open source: refine by default loses nothing to perpixel
+    assert resolved(bundle, RenderOptions(), "refine").refine_fallback
+    filled = _mean(bundle, truth, "refine", refine_fallback=None)
     assert filled["psnr_union"] > perpixel["psnr_union"] - 0.5 and filled["iou"] >= perpixel["iou"]
 
 
