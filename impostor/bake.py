@@ -78,10 +78,10 @@ def refine_check(bundle: Bundle, name) -> dict:
              "worse": bool(mean["refine"]["psnr_union"] < mean["perpixel"]["psnr_union"] - REFINE_MARGIN_DB
                            or mean["refine"]["iou"] < mean["perpixel"]["iou"] - REFINE_MARGIN_IOU)}
     if check["worse"]:
-        fallback_on = resolved(bundle, RenderOptions(), "refine").refine_fallback
-        check["action"] = "refine not usable" if fallback_on else "refine_fallback on"
+        fallback_on = resolved(bundle, RenderOptions(), "refine").refine.fallback
+        check["action"] = "refine not usable" if fallback_on else "refine.fallback on"
         if not fallback_on:
-            bundle.provenance["render_defaults"] = {"refine": {"refine_fallback": True}}
+            bundle.provenance["render_defaults"] = {"refine": {"refine.fallback": True}}
         print(f"bake {name}: refine is worse than perpixel at {len(picks)} references left out (union PSNR "
               f"{mean['refine']['psnr_union']:.2f} against {mean['perpixel']['psnr_union']:.2f} dB, IoU "
               f"{mean['refine']['iou']:.3f} against {mean['perpixel']['iou']:.3f}): {check['action']}",
@@ -463,7 +463,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
                       "total": round(time.perf_counter() - t0, 3)}})
     if not dense_closed:  # a tube's rays miss grazing silhouettes a reference carves: perpixel fills them
         # (docs/MEASUREMENTS.md, open sources: the character's union 28.52 -> 29.99 dB, IoU 0.986 -> 0.997)
-        bundle.provenance["render_defaults"] = {"refine": {"refine_fallback": True}}
+        bundle.provenance["render_defaults"] = {"refine": {"refine.fallback": True}}
     if check_refine:  # off for leave-one-out's bundles: they judge the bundle that was checked
         t = time.perf_counter()
         refine_check(bundle, out)

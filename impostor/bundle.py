@@ -347,6 +347,7 @@ def read_bundle(root) -> Bundle:
     provenance = m.value.get("provenance", {})
     if not isinstance(provenance, dict) or not isinstance(provenance.get("shading") or {}, dict):
         raise CaptureError(f"{mpath}: field 'provenance' must be an object, its 'shading' too")
+    provenance = _render_defaults(provenance, mpath)
     views = [_view(root, e, relightable(provenance)) for e in m.entries("views")]
     if not views:
         raise CaptureError(f"{mpath}: no reference views")
@@ -367,6 +368,28 @@ def read_bundle(root) -> Bundle:
                   *read_tuned(root, [p.faces for p in proxies]))
 
 
+def _render_defaults(provenance: dict, mpath) -> dict:
+    """`provenance` with its render_defaults (impostor.bake: option paths per method, which
+    impostor.render.resolved reads) checked, the flat names a bundle baked before the options were
+    split per method holds (methods.LEGACY_PATHS) read as their paths: the same bundle format."""
+    from .methods import LEGACY_PATHS, METHODS, RenderOptions, option
+
+    defaults = provenance.get("render_defaults")
+    if defaults is None:
+        return provenance
+    where = f"{mpath}: provenance.render_defaults"
+    if not isinstance(defaults, dict) or not all(m in METHODS and isinstance(v, dict) for m, v in defaults.items()):
+        raise CaptureError(f"{where}: expected an object of options for each of some of {', '.join(METHODS)}")
+    paths = {m: {LEGACY_PATHS.get(k, k): v for k, v in values.items()} for m, values in defaults.items()}
+    for method, values in paths.items():
+        for path in values:
+            try:
+                option(RenderOptions(), path)
+            except ValueError as err:
+                raise CaptureError(f"{where}.{method}: {err}") from None
+    return {**provenance, "render_defaults": paths}
+
+
 def manifest_digest(root) -> str:
     from capture.digest import file_digest
 
@@ -378,7 +401,7 @@ def read_tuned(root, lods: list[int] | None = None) -> tuple[dict[str, dict], st
     on this very manifest (a bundle baked again since has other views or proxies: the file no longer
     applies); ({}, None) otherwise. `lods`: the bundle's proxy LODs (faces), which a tuned proxy_faces
     must name (None: not checked, for a caller that reads only the method)."""
-    from .methods import METHODS, TUNABLE, RenderOptions
+    from .methods import LEGACY_PATHS, METHODS, TUNABLE, RenderOptions, with_options
 
     path = Path(root) / TUNED
     if not path.is_file():
@@ -395,6 +418,10 @@ def read_tuned(root, lods: list[int] | None = None) -> tuple[dict[str, dict], st
         if method not in METHODS or not isinstance(values, dict):
             raise CaptureError(f"{where}: expected an object of options for one of {', '.join(METHODS)}")
         unknown = sorted(set(values) - set(TUNABLE))
+        old = [f"{k} (now {LEGACY_PATHS[k]})" for k in unknown if k in LEGACY_PATHS]
+        if old:  # photoimpostor run tunes again: its stamp keys the tuning by the code
+            raise CaptureError(f"{where}: {', '.join(old)}: option names of an older photoimpostor; tune the "
+                               f"bundle again (photoimpostor run) or delete {path.name}")
         if unknown:
             raise CaptureError(f"{where}: {', '.join(unknown)} cannot be tuned (only {', '.join(TUNABLE)})")
         for key, value in values.items():
@@ -406,7 +433,7 @@ def read_tuned(root, lods: list[int] | None = None) -> tuple[dict[str, dict], st
             raise CaptureError(f"{where}.proxy_faces: the bundle has no {values['proxy_faces']}-face proxy "
                                f"(it has {', '.join(map(str, lods))})")
         try:
-            RenderOptions(**values)
+            with_options(RenderOptions(), values)
         except ValueError as err:
             raise CaptureError(f"{where}: {err}") from None
         tuned[method] = dict(values)

@@ -168,7 +168,7 @@ def _store(out: RenderResult, hit, covered, color, z, weights, ids, source=None)
 def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weights, options: RenderOptions
                     ) -> RenderResult:
     """§4.3: per pixel, the reference point P_i closest to the proxy point P gives color and depth;
-    with options.perpixel_blend > 0, every candidate whose surface on the pixel's ray lies within that
+    with options.perpixel.blend > 0, every candidate whose surface on the pixel's ray lies within that
     fraction of the radius of the chosen one's adds its color by ULR weight (the shader's twin)."""
     out = _empty(camera, len(ids), ids)
     rays = PixelRays(camera, pose)
@@ -178,19 +178,19 @@ def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weigh
     P = rays.origin + t[hit, None] * rays.dirs[hit]
     pix = camera.pixel_centers().reshape(-1, 2)[hit]
     refs = _refs(bundle, ids)
-    blend = options.perpixel_blend * bundle.radius
+    blend = options.perpixel.blend * bundle.radius
     W, points, uvs, found = closest(P, pix, refs, camera, pose, options, proxy_normals(mesh, prim[hit], P, pose),
                                     blend > 0)
     best = np.argmax(W, axis=1)
     rows = np.arange(len(P))
     dirs = rays.dirs[hit]
-    slid = options.selection == "slid"
+    slid = options.perpixel.selection == "slid"
     if slid:  # every candidate slid onto its surface on the pixel's ray; the closest to the pixel wins
         error = np.full(found.shape, np.inf)
         for j, ref in enumerate(refs):
             sel = found[j]
             points[j][sel], uvs[j][sel] = slide(ref, rays.origin, dirs[sel], pose, points[j][sel], uvs[j][sel],
-                                                options.perpixel_iterations, options.early_out)
+                                                options.perpixel.iterations, options.perpixel.early_out)
             error[j][sel] = np.linalg.norm(project_points(camera, pose, points[j][sel])[0] - pix[sel], axis=1)
         best = np.where(found.any(axis=0), np.argmin(error, axis=0), best)
         W = np.zeros_like(W)
@@ -198,8 +198,8 @@ def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weigh
     Pbest, uv, covered = points[best, rows], uvs[best, rows], found[best, rows]
     for j, ref in enumerate([] if slid else refs):
         sel = np.flatnonzero(covered & (best == j))
-        Pbest[sel], uv[sel] = slide(ref, rays.origin, dirs[sel], pose, Pbest[sel], uv[sel], options.perpixel_iterations,
-                                    options.early_out)
+        Pbest[sel], uv[sel] = slide(ref, rays.origin, dirs[sel], pose, Pbest[sel], uv[sel], options.perpixel.iterations,
+                                    options.perpixel.early_out)
     color = np.zeros((len(P), 6))
     for j, ref in enumerate(refs):  # color and normal once, where the lookups ended
         sel = np.flatnonzero(covered & (best == j))
@@ -212,7 +212,7 @@ def render_perpixel(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weigh
             Pj, q = points[j].copy(), uvs[j].copy()
             if not slid:
                 Pj[found[j]], q[found[j]] = slide(ref, rays.origin, dirs[found[j]], pose, Pj[found[j]], q[found[j]],
-                                                   options.perpixel_iterations, options.early_out)
+                                                   options.perpixel.iterations, options.perpixel.early_out)
             agrees = found[j] & (np.abs((Pj @ pose.R.T + pose.t)[:, 2] - z) < blend) & (best != j)
             W[~agrees & (best != j), j] = 0
             color[agrees] += W[agrees, j, None] * ref.attributes(ref.taps(q[agrees]), options.bicubic)
@@ -258,8 +258,8 @@ def facing_away(C_ref, P, n):
 
 def closest(P, pix, refs, camera, pose, options, normals, blending):
     """The thesis's rule: per point, the candidate whose back-projected P_i is closest to P, among
-    those not facing away (options.skip_facing_away: the proxy face's `normals` (N, 3) decide). With
-    options.early_out, no `blending` and a selection other than 'slid', the first candidate within
+    those not facing away (options.perpixel.skip_facing_away: the proxy face's `normals` (N, 3) decide). With
+    options.perpixel.early_out, no `blending` and a selection other than 'slid', the first candidate within
     EARLY_OUT_PIXELS of the ideal wins.
     Returns one-hot weights (N, K), and every candidate's P_i (K, N, 3), its pixel (K, N, 2) and
     whether it was looked up with valid depth (K, N) (the candidates after an early out's are not used)."""
@@ -267,10 +267,10 @@ def closest(P, pix, refs, camera, pose, options, normals, blending):
     for ref in refs:
         uv, _ = ref.project(P)
         d = ref.depth_at(ref.taps(uv))
-        if options.skip_facing_away:
+        if options.perpixel.skip_facing_away:
             d[facing_away(ref.C, P, normals)] = np.nan
         Pi = ref.unproject(uv, np.nan_to_num(d, nan=1.0))
-        if options.selection == "3d":
+        if options.perpixel.selection == "3d":
             e = np.linalg.norm(Pi - P, axis=1)
         else:
             x = Pi @ pose.R.T + pose.t
@@ -283,8 +283,8 @@ def closest(P, pix, refs, camera, pose, options, normals, blending):
         uvs.append(uv)
     D = np.stack(dist, 1)
     best = np.argmin(D, axis=1)
-    if options.early_out and not blending and options.selection != "slid":  # as the shader returns
-        scale = 1.0 if options.selection == "screen" else (P @ pose.R.T + pose.t)[:, 2:] / camera.K[0, 0]
+    if options.perpixel.early_out and not blending and options.perpixel.selection != "slid":  # as the shader returns
+        scale = 1.0 if options.perpixel.selection == "screen" else (P @ pose.R.T + pose.t)[:, 2:] / camera.K[0, 0]
         near = D < EARLY_OUT_PIXELS * scale
         best = np.where(near.any(axis=1), np.argmax(near, axis=1), best)
     W = np.zeros((len(P), len(refs)))
@@ -315,7 +315,7 @@ def render_refine(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weights
     fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     ray_of = np.repeat(np.arange(len(rays.dirs)), np.diff(splits))
     front = np.einsum("nd,nd->n", fn, rays.dirs[ray_of]) < 0
-    step_t = march_step(shell, options.march_steps) / np.linalg.norm(rays.dirs, axis=1)
+    step_t = march_step(shell, options.refine.march_steps) / np.linalg.norm(rays.dirs, axis=1)
     refs = _refs(bundle, ids)
     all_refs = _refs(bundle, range(len(bundle.views)))
     eps = options.visibility_eps * bundle.radius
@@ -329,7 +329,7 @@ def render_refine(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weights
             break
         r = ray_of[front][sel]
         t_hit = _march(rays.origin, rays.dirs[r], t_all[front][sel], step_t[r], shell, refs,
-                       options.surface_eps * bundle.radius, options)
+                       options.refine.surface_eps * bundle.radius, options)
         found = np.isfinite(t_hit)
         r, t_hit = r[found], t_hit[found]
         X = rays.origin + t_hit[:, None] * rays.dirs[r]
@@ -410,7 +410,7 @@ def _march(origin, dirs, t0, dt, shell, refs, eps, options):
     found = np.full(n, np.inf)
     lo = t0.copy()
     active = np.ones(n, dtype=bool)
-    for s in range(options.march_steps * MAX_BAND_CROSSINGS + 1):
+    for s in range(options.refine.march_steps * MAX_BAND_CROSSINGS + 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
@@ -423,7 +423,7 @@ def _march(origin, dirs, t0, dt, shell, refs, eps, options):
         lo[idx[~occ]] = t[~occ]
     hit = np.isfinite(found) & (found > t0)  # occupied right at the entry: the shell touches the surface
     a, b = lo[hit], found[hit]
-    for _ in range(options.bisection_steps):
+    for _ in range(options.refine.bisection_steps):
         m = 0.5 * (a + b)
         occ = occupied(origin + m[:, None] * dirs[hit], refs, eps)
         b = np.where(occ, m, b)

@@ -12,8 +12,9 @@ The impostor's data rides in the top-level `extras.photoimpostor` (GLTF_EXTRAS b
 per reference view its exact pinhole camera (glTF cameras cannot hold a principal point), its pose in
 the bundle's world, its colour and depth (the bundle's 16-bit codes as the red and green bytes of an
 8-bit image, which browsers decode exactly) as lossless WebP glTF images (EXT_texture_webp); the render options each method uses on
-this bundle, the view sphere and the retakes among the views. A renderer that knows it can draw
-`perpixel` and `vdtm` from the file alone (the web export does).
+this bundle (impostor.methods.RenderOptions as an object: the shared options flat, each method's own
+nested under vdtm, perpixel, refine), the view sphere and the retakes among the views. A renderer that
+knows it can draw `perpixel` and `vdtm` from the file alone (the web export does).
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from .bundle import MANIFEST, Bundle
 from .frame import source_mesh, texmesh
 
 GLTF_EXTRAS = {
-    "format": "photoimpostor-gltf", "version": 1,
+    "format": "photoimpostor-gltf", "version": 2,  # 2: render_options nested per method (vdtm, perpixel, refine)
     "conventions": "world_to_gltf: 4x4 row-major, bundle world -> glTF; views[].K = fx, fy, cx, cy in "
                    "pixels with the image origin at the top-left corner (the first pixel's centre is (0.5, 0.5)); "
                    "views[].cam_from_world: R (3x3 row-major) and t, x_cam = R x + t, camera looking along +z, "

@@ -3,7 +3,7 @@ into the shaders as #defines, see `glsl_defines`), the march step, the ULR weigh
 that can anchor a Catmull-Rom lookup."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 
 import numpy as np
 
@@ -21,61 +21,122 @@ FACING_AWAY_COS = -0.5
 # stops when its next lookup would land this close (reference texels) to its last. 0.25 cost the
 # demo's exact-depth bundle 0.5 dB, 0.05 nothing measurable (`bench skips`)
 EARLY_OUT_PIXELS = 0.05
-# What RenderOptions left None takes: reconstructed reference depth disagrees between views by a pixel
-# or two, exact depth does not (measured on the 66-view torus and templeSparseRing leave-one-out, README)
-RECONSTRUCTION_DEFAULTS = {"selection": "slid", "perpixel_blend": 0.02, "visibility_eps": 0.02,
-                           "refine_candidates": 3, "refine_fallback": True}
-EXACT_DEPTH_DEFAULTS = {"selection": "screen", "perpixel_blend": 0.0, "visibility_eps": 0.01, "refine_candidates": 4,
-                        "refine_fallback": False}
+# What RenderOptions left None takes (option paths, as `option` and `with_options` read them):
+# reconstructed reference depth disagrees between views by a pixel or two, exact depth does not
+# (measured on the 66-view torus and templeSparseRing leave-one-out, README)
+RECONSTRUCTION_DEFAULTS = {"perpixel.selection": "slid", "perpixel.blend": 0.02, "visibility_eps": 0.02,
+                           "refine.candidates": 3, "refine.fallback": True}
+EXACT_DEPTH_DEFAULTS = {"perpixel.selection": "screen", "perpixel.blend": 0.0, "visibility_eps": 0.01,
+                        "refine.candidates": 4, "refine.fallback": False}
 # the options photoimpostor.tune may measure per bundle (tuned.json), and their types
 TUNABLE = {**{k: type(v) for k, v in RECONSTRUCTION_DEFAULTS.items()}, "proxy_faces": int}
+# the flat names an older photoimpostor wrote into tuned.json and provenance render_defaults
+LEGACY_PATHS = {"selection": "perpixel.selection", "perpixel_blend": "perpixel.blend",
+                "refine_candidates": "refine.candidates", "refine_fallback": "refine.fallback"}
 
 
 SELECTIONS = ("screen", "3d", "slid")
+VDTM_WEIGHTS = ("auto", "barycentric", "ulr")
 
 
 @dataclass(frozen=True)
-class RenderOptions:
-    """How to render a bundle.
+class VdtmOptions:
+    """vdtm's own settings (RenderOptions.vdtm).
 
-    proxy_faces: which proxy LOD; None: the one tuned for the bundle (the fewest faces its
-      leave-one-out measured within photoimpostor.tune.LOD_TOLERANCE_DB of the best), else the largest.
-    candidates: K reference views considered per frame (vdtm barycentric uses 3).
-    vdtm_weights: 'auto' (barycentric on an octahedral view sphere, else angle/ULR), 'barycentric', 'ulr'.
-    selection: perpixel's closest-point rule: 'screen' (distance of P_i's projection to the pixel, in
+    weights: 'auto' (barycentric on an octahedral view sphere, else angle/ULR), 'barycentric', 'ulr'.
+    """
+
+    weights: str = "auto"
+
+    def __post_init__(self):
+        if self.weights not in VDTM_WEIGHTS:
+            raise ValueError(f"vdtm.weights must be auto, barycentric or ulr, got {self.weights!r}")
+
+
+@dataclass(frozen=True)
+class PerpixelOptions:
+    """perpixel's own settings (RenderOptions.perpixel).
+
+    selection: the closest-point rule: 'screen' (distance of P_i's projection to the pixel, in
       the rendered image plane; §4.2.4.3 compares in 2D for precision), '3d' (|P - P_i|) or, beyond the
-      thesis, 'slid' (every candidate's P_i slid along the pixel's ray first, perpixel_iterations times,
+      thesis, 'slid' (every candidate's P_i slid along the pixel's ray first, `iterations` times,
       then compared in the image plane: the thesis's rule judges by the proxy point, which a proxy
       dilated to the masks' outline holds off the surface; leave-one-out of 4, interior / union PSNR:
       templeSparseRing 26.48 / 21.37 -> 26.69 / 21.44 dB, dinoSparseRing 25.20 / 20.76 -> 25.83 / 20.97).
       Default: 'slid' for reconstructions, where blending slides every candidate anyway, 'screen' for
       exact depth.
-    perpixel_iterations: beyond the thesis, slide P along the view ray to the chosen P_i's depth and
+    iterations: beyond the thesis, slide P along the view ray to the chosen P_i's depth and
       look it up again in the chosen view, this many times (0 = the thesis's rule as is).
-    perpixel_blend: beyond the thesis, blend by ULR weight every candidate whose surface on the pixel's
+    blend: beyond the thesis, blend by ULR weight every candidate whose surface on the pixel's
       ray (after its own slides) lies within this fraction of the bounding radius of the chosen one's
       (0 = the chosen view alone). Reconstructed depth maps disagree by a pixel or two, so the hard
       choice flips between views in a speckle of seams (66-view torus: 60 % of the error); blending the
       views that agree removes them (+1.0 dB there). Exact depth: 0, as blending only adds resampling
       blur (-1.4 dB).
-    early_out: perpixel stops looking up once a lookup cannot move the result by more than
+    early_out: stop looking up once a lookup cannot move the result by more than
       methods.EARLY_OUT_PIXELS: a slide stops when its next lookup would land that close to its last
       (reference texels), and without blending the search over candidates stops at the first that
       close to the ideal (its point's distance to the pixel, or to P in 3D, in pixels).
-    skip_facing_away: perpixel does not look up the candidates that see the proxy face from behind
+    skip_facing_away: do not look up the candidates that see the proxy face from behind
       (methods.FACING_AWAY_COS); their depth there is another side of the object.
-    visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
-      reference depth (vdtm, refine); reconstructions: 0.02 (refine +0.8 dB on the 66-view torus).
-    surface_eps: refine's inside/outside slack (fraction of the bounding radius); the surface is found
-      this far in front of the reference depth at most.
-    march_steps / bisection_steps: refine's ray march: steps per band thickness (the band below the
-      shell that holds the surface), then bisection steps on the crossing.
-    refine_fallback: refine's pixels where the march finds no surface (reconstructed references that
+    """
+
+    selection: str | None = None
+    iterations: int = 2
+    blend: float | None = None
+    early_out: bool = True
+    skip_facing_away: bool = True
+
+    def __post_init__(self):
+        if self.selection is not None and self.selection not in SELECTIONS:
+            raise ValueError(f"perpixel.selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
+        if self.blend is not None and not 0 <= self.blend < 1:
+            raise ValueError(f"perpixel.blend must be in [0, 1), got {self.blend}")
+        if not 0 <= self.iterations <= 8:
+            raise ValueError(f"perpixel.iterations must be in 0..8, got {self.iterations}")
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """refine's own settings (RenderOptions.refine).
+
+    candidates: K reference views refine considers per frame (RenderOptions.candidates is the others').
+    fallback: refine's pixels where the march finds no surface (reconstructed references that
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
       Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR
       on the bench torus).
-    Options left None (proxy_faces, selection, perpixel_blend, visibility_eps, refine_candidates, refine_fallback)
-    take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
+    surface_eps: the inside/outside slack (fraction of the bounding radius); the surface is found
+      this far in front of the reference depth at most.
+    march_steps / bisection_steps: the ray march: steps per band thickness (the band below the
+      shell that holds the surface), then bisection steps on the crossing.
+    """
+
+    candidates: int | None = None
+    fallback: bool | None = None
+    surface_eps: float = 0.001
+    march_steps: int = 8
+    bisection_steps: int = 6
+
+    def __post_init__(self):
+        if self.candidates is not None and not 1 <= self.candidates <= MAX_CANDIDATES:
+            raise ValueError(f"refine.candidates must be in 1..{MAX_CANDIDATES}, got {self.candidates}")
+        if self.march_steps < 1 or self.bisection_steps < 0:
+            raise ValueError("refine.march_steps must be >= 1 and refine.bisection_steps >= 0")
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """How to render a bundle: the settings every method shares, and each method's own (vdtm,
+    perpixel, refine: VdtmOptions, PerpixelOptions, RefineOptions). Read and set them by path
+    ('perpixel.blend') with `option` and `with_options`.
+
+    proxy_faces: which proxy LOD; None: the one tuned for the bundle (the fewest faces its
+      leave-one-out measured within photoimpostor.tune.LOD_TOLERANCE_DB of the best), else the largest.
+    candidates: K reference views considered per frame (vdtm barycentric uses 3; refine: refine.candidates).
+    visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
+      reference depth (vdtm, refine); reconstructions: 0.02 (refine +0.8 dB on the 66-view torus).
+    Options left None (proxy_faces, perpixel.selection, perpixel.blend, visibility_eps, refine.candidates,
+    refine.fallback) take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
     reconstruction, EXACT_DEPTH_DEFAULTS otherwise (proxy_faces: the largest LOD;
     impostor.render.resolved).
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
@@ -92,18 +153,7 @@ class RenderOptions:
 
     proxy_faces: int | None = None
     candidates: int = 3
-    vdtm_weights: str = "auto"
-    selection: str | None = None
-    perpixel_iterations: int = 2
-    perpixel_blend: float | None = None
-    early_out: bool = True
-    skip_facing_away: bool = True
     visibility_eps: float | None = None
-    surface_eps: float = 0.001
-    march_steps: int = 8
-    bisection_steps: int = 6
-    refine_candidates: int | None = None
-    refine_fallback: bool | None = None
     supersample: int = 1
     bicubic: bool = True
     light: tuple[float, float, float] | None = None
@@ -111,26 +161,55 @@ class RenderOptions:
     shadows: bool = True
     shadow_size: int = 512
     shadow_bias: float = 0.01
+    vdtm: VdtmOptions = VdtmOptions()
+    perpixel: PerpixelOptions = PerpixelOptions()
+    refine: RefineOptions = RefineOptions()
 
     def __post_init__(self):
         if not 1 <= self.candidates <= MAX_CANDIDATES:
             raise ValueError(f"candidates must be in 1..{MAX_CANDIDATES}, got {self.candidates}")
-        if self.refine_candidates is not None and not 1 <= self.refine_candidates <= MAX_CANDIDATES:
-            raise ValueError(f"refine_candidates must be in 1..{MAX_CANDIDATES}, got {self.refine_candidates}")
-        if self.vdtm_weights not in ("auto", "barycentric", "ulr"):
-            raise ValueError(f"vdtm_weights must be auto, barycentric or ulr, got {self.vdtm_weights!r}")
-        if self.selection is not None and self.selection not in SELECTIONS:
-            raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
         if self.light is not None and not np.linalg.norm(self.light) > 0:
             raise ValueError(f"light direction {self.light} has no length")
         if not 1 <= self.supersample <= 4:
             raise ValueError(f"supersample must be in 1..4, got {self.supersample}")
-        if self.perpixel_blend is not None and not 0 <= self.perpixel_blend < 1:
-            raise ValueError(f"perpixel_blend must be in [0, 1), got {self.perpixel_blend}")
-        if not 0 <= self.perpixel_iterations <= 8:
-            raise ValueError(f"perpixel_iterations must be in 0..8, got {self.perpixel_iterations}")
-        if self.march_steps < 1 or self.bisection_steps < 0:
-            raise ValueError("march_steps must be >= 1 and bisection_steps >= 0")
+        for name, kind in (("vdtm", VdtmOptions), ("perpixel", PerpixelOptions), ("refine", RefineOptions)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{name} must be a {kind.__name__}, got {getattr(self, name)!r}")
+
+
+def option(options, path: str):
+    """The value of the option at `path` ('candidates', 'perpixel.blend') of `options`; ValueError
+    naming an unknown path."""
+    value = options
+    for name in path.split("."):
+        if not is_dataclass(value) or name not in {f.name for f in fields(value)}:
+            raise ValueError(f"unknown render option {path!r}")
+        value = getattr(value, name)
+    return value
+
+
+def with_options(options, values: dict):
+    """A copy of `options` with each option path of `values` set ({'perpixel.blend': 0.02, 'proxy_faces':
+    300}), each level replaced and validated again; ValueError naming an unknown path."""
+    return _with(options, values, "")
+
+
+def _with(options, values: dict, prefix: str):
+    if not values:
+        return options
+    names = {f.name for f in fields(options)}
+    flat, nested = {}, {}
+    for path, value in values.items():
+        head, dot, rest = path.partition(".")
+        if head not in names or (dot and not is_dataclass(getattr(options, head))):
+            raise ValueError(f"unknown render option {prefix + path!r}")
+        if dot:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            flat[head] = value
+    for head, inner in nested.items():
+        flat[head] = _with(flat.get(head, getattr(options, head)), inner, f"{prefix}{head}.")
+    return replace(options, **flat)
 
 
 @dataclass

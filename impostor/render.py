@@ -21,7 +21,8 @@ from capture import Camera, Pose
 from . import cpu, gl, lighting
 from .bundle import Bundle
 from .frame import centred, is_centred, shifted
-from .methods import BASELINES, EXACT_DEPTH_DEFAULTS, METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions, RenderResult
+from .methods import (BASELINES, EXACT_DEPTH_DEFAULTS, METHODS, RECONSTRUCTION_DEFAULTS, RenderOptions, RenderResult,
+                      option, with_options)
 from .views import frame_views
 
 BACKENDS = {"gl": gl, "cpu": cpu}
@@ -60,7 +61,7 @@ def _draw(bundle, camera, pose, method, options, backend) -> RenderResult:
         return getattr(module, f"render_{method}")(bundle, camera, pose, options)
     ids, weights = frame_views(bundle, pose, method, options)
     result = getattr(module, f"render_{method}")(bundle, camera, pose, ids, weights, options)
-    if method == "refine" and options.refine_fallback:
+    if method == "refine" and options.refine.fallback:
         t0 = time.perf_counter()
         fallback = _draw(bundle, camera, pose, "perpixel", options, backend)
         fallback.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
@@ -79,8 +80,8 @@ def resolved(bundle: Bundle, options: RenderOptions, method: str | None = None) 
     defaults = RECONSTRUCTION_DEFAULTS if from_reconstruction(bundle) else EXACT_DEPTH_DEFAULTS
     defaults = {**defaults, **bundle.provenance.get("render_defaults", {}).get(method, {}),
                 **bundle.tuned.get(method, {})}
-    missing = {k: v for k, v in defaults.items() if getattr(options, k) is None}
-    return replace(options, **missing) if missing else options
+    missing = {k: v for k, v in defaults.items() if option(options, k) is None}
+    return with_options(options, missing) if missing else options
 
 
 def _fill_from(result: RenderResult, fallback: RenderResult) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -94,7 +94,7 @@ def render_cameras(bundle_dir, cameras, out, method: str = "perpixel", options: 
     views = [View(t.name, t.camera, t.pose, root=out) for t in tasks]
     write_capture(Capture(views, metadata={"generator": "photoimpostor render", "bundle": str(bundle_dir),
                                            "method": method}), out, kinds=())
-    report = {"method": method, "backend": backend, "options": vars(options),
+    report = {"method": method, "backend": backend, "options": asdict(options),
               "views": {task.name: entry for task, entry in zip(tasks, entries)}}
     write_json(out / "render_report.json", report)
     return report

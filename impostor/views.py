@@ -97,16 +97,16 @@ def coarsest_lod(bundle: Bundle, camera: Camera, pose: Pose, pixels: float) -> i
 
 def frame_views(bundle: Bundle, pose: Pose, method: str, options: RenderOptions) -> tuple[np.ndarray, np.ndarray]:
     """The candidate reference views of a frame of `method` and their per-frame weights."""
-    k = options.refine_candidates if method == "refine" else options.candidates
-    if method == "vdtm" and options.vdtm_weights == "barycentric":
+    k = options.refine.candidates if method == "refine" else options.candidates
+    if method == "vdtm" and options.vdtm.weights == "barycentric":
         if bundle.view_sphere_level is None:
-            raise ValueError("vdtm_weights='barycentric' needs an octahedral bundle (baked from an octa:K layout)")
+            raise ValueError("vdtm.weights='barycentric' needs an octahedral bundle (baked from an octa:K layout)")
         k = 3
     return candidate_views(bundle, pose, k)
 
 
 def uses_ulr(bundle: Bundle, options: RenderOptions) -> bool:
     """vdtm weighs per pixel by ULR (else by the frame's barycentric weights on the view sphere)."""
-    if options.vdtm_weights == "auto":
+    if options.vdtm.weights == "auto":
         return bundle.view_sphere_level is None or options.candidates != 3
-    return options.vdtm_weights == "ulr"
+    return options.vdtm.weights == "ulr"

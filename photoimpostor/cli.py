@@ -176,10 +176,11 @@ def cmd_bake(args) -> int:
 
 
 def _render_options(args):
-    from impostor.methods import RenderOptions
+    from impostor.methods import PerpixelOptions, RenderOptions, VdtmOptions
 
-    return RenderOptions(proxy_faces=args.proxy_faces, candidates=args.candidates, selection=args.selection,
-                         vdtm_weights=args.vdtm_weights)
+    return RenderOptions(proxy_faces=args.proxy_faces, candidates=args.candidates,
+                         vdtm=VdtmOptions(weights=args.vdtm_weights),
+                         perpixel=PerpixelOptions(selection=args.selection))
 
 
 def add_render(p: argparse.ArgumentParser) -> None:
@@ -188,7 +189,7 @@ def add_render(p: argparse.ArgumentParser) -> None:
     Render BUNDLE at every camera of a COLMAP text model; writes a capture folder (images/,
     depth/, masks/, sparse/) named after the model's images.
     """
-    from impostor.methods import METHODS, SELECTIONS, RenderOptions
+    from impostor.methods import METHODS, SELECTIONS, VDTM_WEIGHTS, RenderOptions
 
     defaults = RenderOptions()
     p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
@@ -205,9 +206,9 @@ def add_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--proxy-faces", type=int, help="proxy LOD to use (default: the one tuned for the bundle, else the largest)")
     p.add_argument("--candidates", type=int, default=defaults.candidates,
                    help="K reference views per frame (default: %(default)s)")
-    p.add_argument("--selection", choices=SELECTIONS, default=defaults.selection,
+    p.add_argument("--selection", choices=SELECTIONS, default=defaults.perpixel.selection,
                    help="perpixel closest-point rule (default: slid for reconstructions, screen for exact depth)")
-    p.add_argument("--vdtm-weights", choices=("auto", "barycentric", "ulr"), default=defaults.vdtm_weights,
+    p.add_argument("--vdtm-weights", choices=VDTM_WEIGHTS, default=defaults.vdtm.weights,
                    help="vdtm blending weights (default: %(default)s: barycentric on a view sphere, else ulr)")
     p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")
     p.add_argument("--debug", action="store_true", help="also write source-view colorings (and error heatmaps "

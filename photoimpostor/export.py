@@ -101,7 +101,7 @@ def fitting_bundle(bundle, exported: int, view_bytes: int, max_bytes: int, root:
     from capture.files import write_json
     from impostor.bake import bake
     from impostor.bundle import TEXMESH, TUNED, manifest_digest, read_bundle
-    from impostor.methods import RenderOptions
+    from impostor.methods import RenderOptions, with_options
 
     from .heldout import TooFewViews, _reference_photos, leave_one_out_cases, spread_order
     from .tune import FIRST_FOLD, FOLDS, MIN_REFERENCE_VIEWS, view_counts
@@ -127,7 +127,7 @@ def fitting_bundle(bundle, exported: int, view_bytes: int, max_bytes: int, root:
         raise CaptureError(f"--max-bytes {max_bytes}: even {min(counts)} reference views at {SCALES[-1]} of their size "
                            f"come to about {smallest} bytes (the textured mesh and proxies alone {int(fixed)})")
     method = bundle.method or "perpixel"
-    rows = [(method, RenderOptions(**bundle.tuned.get(method, {})))]
+    rows = [(method, with_options(RenderOptions(), bundle.tuned.get(method, {})))]
     full = {"views": len(order), "scale": 1.0, "estimated_bytes": exported}  # what the budget is judged against
     for fit in [full, *fits]:
         try:

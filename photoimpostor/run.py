@@ -46,9 +46,9 @@ class RunOptions:
 def render_rows(bundle, methods) -> list[tuple[str, object]]:
     """(method, RenderOptions) to judge a bundle by: the options tuned for the bundle, its LOD among them
     (the largest where untuned), stated (so that leave-one-out bundles, baked without them, use them)."""
-    from impostor.methods import RenderOptions
+    from impostor.methods import RenderOptions, with_options
 
-    return [(m, RenderOptions(**bundle.tuned.get(m, {}))) for m in methods]
+    return [(m, with_options(RenderOptions(), bundle.tuned.get(m, {}))) for m in methods]
 
 
 def _bake_if_stale(out: Path, progress: bool, with_texmesh: bool, tune_key: str | None):

@@ -44,7 +44,7 @@ from pathlib import Path
 
 from capture.files import write_json
 
-GRID = {"refine": [{"refine_candidates": c, "refine_fallback": f} for c in (3, 4) for f in (True, False)]}
+GRID = {"refine": [{"refine.candidates": c, "refine.fallback": f} for c in (3, 4) for f in (True, False)]}
 METHOD_CHOICES = ("vdtm", "perpixel", "refine")  # mesh needs a source mesh and is no impostor
 METHOD_TOLERANCE_DB = 0.3  # union PSNR a faster renderer may lose and still be chosen
 LOD_TOLERANCE_DB = 0.1     # union PSNR a coarser proxy may lose against the method's best and be chosen
@@ -65,6 +65,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
     measured and chosen, or {"skipped": reason} when the capture has too few reference views for folds
     unseen by the scoring."""
     from impostor.bundle import TUNED, manifest_digest
+    from impostor.methods import with_options
 
     from .heldout import TooFewViews, leave_one_out_cases, spread_order
     from .run import render_rows
@@ -75,7 +76,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
     trials = [(method, {**setting, "proxy_faces": faces}) for method in METHOD_CHOICES
               for setting in GRID.get(method, [{}]) for faces in lods]
     try:
-        cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, replace(base[m], **s)) for m, s in trials],
+        cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, with_options(base[m], s)) for m, s in trials],
                                                 progress, first=FIRST_FOLD, executor=executor)
     except TooFewViews as e:  # the defaults stay
         return {"skipped": str(e)}
@@ -89,7 +90,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
     record = {"render_options": chosen, "method": method, "folds": [c.name for c in cases], "measured": measured}
     if views_tolerance_db is not None:
         order = spread_order(work)
-        tuned_rows = [(m, replace(base[m], **chosen[m])) for m in METHOD_CHOICES]
+        tuned_rows = [(m, with_options(base[m], chosen[m])) for m in METHOD_CHOICES]
 
         def measure(count):
             try:

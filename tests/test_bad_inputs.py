@@ -308,7 +308,7 @@ MANIFEST_KEYS = ["format", "version", "views", "name", "camera", "model", "width
                  "qvec_wxyz", "t", "files", "color", "depth", "normals", "depth_code", "near", "step", "proxies",
                  "faces", "file", "error", "shell", "offset", "inner", "field_file", "field_origin", "field_clip",
                  "field_spacing", "field_shape", "view_sphere", "level", "bounding_sphere", "center", "radius",
-                 "provenance", "shading", "lit"]
+                 "provenance", "shading", "lit", "render_defaults", "refine", "refine.fallback", "refine_fallback"]
 EDGES = st.sampled_from([0, 1, -1, 9, 2 ** 32, 2 ** 64, 10 ** 400, -(10 ** 400), 0.5, 1e308, float("nan"),
                          float("inf"), "", "views/v0.color.webp", "views/v0.depth.png", "proxy/lod_4.ply",
                          "proxy/field_4.png", "../x", "/etc/passwd", "views", "manifest.json", "OPENCV"])
@@ -369,20 +369,47 @@ def test_a_tuned_selection_is_read_as_the_string_it_is(bundle_root):
     from impostor.bundle import TUNED, read_bundle
 
     try:
-        _tuned(bundle_root, {"perpixel": {"selection": "slid", "perpixel_blend": 0}}, "perpixel")
-        assert read_bundle(bundle_root).tuned == {"perpixel": {"selection": "slid", "perpixel_blend": 0}}
-        _tuned(bundle_root, {"perpixel": {"selection": 3}})
-        with pytest.raises(CaptureError, match=r"tuned.json: render_options.perpixel.selection: must be str"):
+        _tuned(bundle_root, {"perpixel": {"perpixel.selection": "slid", "perpixel.blend": 0}}, "perpixel")
+        assert read_bundle(bundle_root).tuned == {"perpixel": {"perpixel.selection": "slid", "perpixel.blend": 0}}
+        _tuned(bundle_root, {"perpixel": {"perpixel.selection": 3}})
+        with pytest.raises(CaptureError, match=r"tuned.json: render_options.perpixel.perpixel.selection: must be str"):
+            read_bundle(bundle_root)
+        _tuned(bundle_root, {"perpixel": {"selection": "slid"}})  # an older photoimpostor's name
+        with pytest.raises(CaptureError, match=r"selection \(now perpixel\.selection\): option names of an older"):
             read_bundle(bundle_root)
     finally:
         (bundle_root / TUNED).unlink()
+
+
+def test_render_defaults_of_an_older_bake_are_read_by_their_paths(bundle_root):
+    """provenance.render_defaults (the bake's refine check) of a bundle baked before the options were
+    split per method holds flat names: read as the paths they became; an unknown one is refused by name."""
+    from impostor.bundle import MANIFEST, read_bundle
+    from impostor.render import resolved
+    from impostor.methods import RenderOptions
+
+    original = json.loads((bundle_root / MANIFEST).read_text())
+    try:
+        for defaults in ({"refine": {"refine_fallback": True}}, {"refine": {"refine.fallback": True}}):
+            manifest = copy.deepcopy(original)
+            manifest.setdefault("provenance", {})["render_defaults"] = defaults
+            (bundle_root / MANIFEST).write_text(json.dumps(manifest))
+            bundle = read_bundle(bundle_root)
+            assert bundle.provenance["render_defaults"] == {"refine": {"refine.fallback": True}}
+            assert resolved(bundle, RenderOptions(), "refine").refine.fallback
+        manifest["provenance"]["render_defaults"] = {"refine": {"refine.fallbak": True}}
+        (bundle_root / MANIFEST).write_text(json.dumps(manifest))
+        with pytest.raises(CaptureError, match=r"provenance.render_defaults.refine: unknown render option 'refine.fallbak'"):
+            read_bundle(bundle_root)
+    finally:
+        (bundle_root / MANIFEST).write_text(json.dumps(original))
 
 
 def _tuned_options():
     from impostor.methods import METHODS, TUNABLE
 
     values = EDGES | JSON | st.sampled_from(["slid", "screen", "3d", True, False, 3, 0.02, 4])
-    per_method = st.dictionaries(st.sampled_from([*TUNABLE, "march_steps"]), values, max_size=3)
+    per_method = st.dictionaries(st.sampled_from([*TUNABLE, "refine.march_steps", "selection", "perpixel"]), values, max_size=3)
     return st.dictionaries(st.sampled_from([*METHODS, "warp"]), per_method | JSON, max_size=3) | JSON
 
 

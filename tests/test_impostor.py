@@ -13,7 +13,8 @@ from capture.coverage import choose_views
 from capture.mesh import surface_samples
 from impostor.bake import bake, visibility_matrix
 from impostor.bundle import bundle_bytes, read_bundle
-from impostor.methods import RECONSTRUCTION_DEFAULTS, RenderOptions
+from impostor.methods import (RECONSTRUCTION_DEFAULTS, PerpixelOptions, RefineOptions, RenderOptions, VdtmOptions,
+                              with_options)
 from impostor.metrics import compare
 from impostor.render import render, resolved
 from impostor.render_cameras import render_cameras
@@ -148,21 +149,23 @@ def test_a_view_subset_is_unstructured(work):
 # the option grid both backends must agree over: K 3-8, bilinear / Catmull-Rom, selection screen / 3d / slid,
 # frame or per-pixel weights, blending, supersampling (lit / unlit: tests/test_lighting.py)
 PARITY_GRID = [("mesh", {}),
-               ("vdtm", {}), ("vdtm", {"vdtm_weights": "ulr"}), ("vdtm", {"candidates": 5}),
+               ("vdtm", {}), ("vdtm", {"vdtm.weights": "ulr"}), ("vdtm", {"candidates": 5}),
                ("vdtm", {"candidates": 8, "bicubic": False}),
-               ("perpixel", {}), ("perpixel", {"perpixel_blend": 0.02}), ("perpixel", {"selection": "3d"}),
-               ("perpixel", {"selection": "slid"}), ("perpixel", {"selection": "slid", "perpixel_blend": 0.02}),
-               ("perpixel", {"candidates": 6, "bicubic": False}), ("perpixel", {"candidates": 8, "perpixel_blend": 0.02}),
-               ("perpixel", {"supersample": 2}), ("perpixel", {"early_out": False, "skip_facing_away": False}),
-               ("perpixel", {"perpixel_blend": 0.02, "early_out": False}),
-               ("refine", {}), ("refine", {"refine_candidates": 3, "bicubic": False}), ("refine", {"refine_candidates": 8}),
-               ("refine", {"supersample": 2, "refine_fallback": True})]
+               ("perpixel", {}), ("perpixel", {"perpixel.blend": 0.02}), ("perpixel", {"perpixel.selection": "3d"}),
+               ("perpixel", {"perpixel.selection": "slid"}),
+               ("perpixel", {"perpixel.selection": "slid", "perpixel.blend": 0.02}),
+               ("perpixel", {"candidates": 6, "bicubic": False}), ("perpixel", {"candidates": 8, "perpixel.blend": 0.02}),
+               ("perpixel", {"supersample": 2}),
+               ("perpixel", {"perpixel.early_out": False, "perpixel.skip_facing_away": False}),
+               ("perpixel", {"perpixel.blend": 0.02, "perpixel.early_out": False}),
+               ("refine", {}), ("refine", {"refine.candidates": 3, "bicubic": False}), ("refine", {"refine.candidates": 8}),
+               ("refine", {"supersample": 2, "refine.fallback": True})]
 
 
 @pytest.mark.parametrize("method, settings", PARITY_GRID, ids=[f"{m}-{s}" for m, s in PARITY_GRID])
 def test_gl_and_cpu_backends_agree(bundle, method, settings):
     camera, poses = held_out(bundle, 3)
-    options = RenderOptions(proxy_faces=300, **settings)
+    options = with_options(RenderOptions(proxy_faces=300), settings)
     for pose in poses:
         g = render(bundle, camera, pose, method, options, backend="gl")
         c = render(bundle, camera, pose, method, options, backend="cpu")
@@ -203,7 +206,7 @@ def _mean(bundle, truth, method, **kw):
 
 
 def test_refine_takes_relief_and_silhouettes_from_the_references(bundle, truth):
-    perpixel = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=0)  # the thesis's rule
+    perpixel = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel=PerpixelOptions(iterations=0))  # the thesis's rule
     refine = _mean(bundle, truth, "refine", proxy_faces=300)
     print(f"coarse proxy: perpixel {perpixel['psnr_interior']:.2f} dB IoU {perpixel['iou']:.3f}; "
           f"refine {refine['psnr_interior']:.2f} dB IoU {refine['iou']:.3f}")
@@ -213,8 +216,8 @@ def test_refine_takes_relief_and_silhouettes_from_the_references(bundle, truth):
 
 
 def test_finer_proxies_help_the_thesis_perpixel_rule(bundle, truth):
-    coarse = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=0)
-    fine = _mean(bundle, truth, "perpixel", proxy_faces=1500, perpixel_iterations=0)
+    coarse = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel=PerpixelOptions(iterations=0))
+    fine = _mean(bundle, truth, "perpixel", proxy_faces=1500, perpixel=PerpixelOptions(iterations=0))
     assert fine["psnr_interior"] > coarse["psnr_interior"] + 1
 
 
@@ -232,19 +235,20 @@ def test_blending_the_views_that_agree_removes_the_seams_of_noisy_depth(bundle, 
         wobble = 0.01 * np.sin(2 * np.pi * 3 * xx + phase[0]) * np.cos(2 * np.pi * 3 * yy + phase[1])
         views.append(replace(view, depth=(view.depth * (1 + wobble)).astype(np.float32)))
     noisy = replace(bundle, views=views)  # a new bundle: no textures cached from the exact one
-    hard = _mean(noisy, truth, "perpixel", proxy_faces=1500, perpixel_blend=0.0)
-    soft = _mean(noisy, truth, "perpixel", proxy_faces=1500, perpixel_blend=0.02)
+    hard = _mean(noisy, truth, "perpixel", proxy_faces=1500, perpixel=PerpixelOptions(blend=0.0))
+    soft = _mean(noisy, truth, "perpixel", proxy_faces=1500, perpixel=PerpixelOptions(blend=0.02))
     print(f"noisy depth: perpixel {hard['psnr_interior']:.2f} dB -> blended {soft['psnr_interior']:.2f} dB")
     assert soft["psnr_interior"] > hard["psnr_interior"] + 0.4
     exact = [render(bundle, v.camera, v.pose, "perpixel", RenderOptions(proxy_faces=1500)).color for v in truth]
-    chosen = [render(bundle, v.camera, v.pose, "perpixel", RenderOptions(proxy_faces=1500, perpixel_blend=0)).color
+    chosen = [render(bundle, v.camera, v.pose, "perpixel",
+                     RenderOptions(proxy_faces=1500, perpixel=PerpixelOptions(blend=0))).color
               for v in truth]
     assert all(np.array_equal(a, b) for a, b in zip(exact, chosen))
 
 
 def test_one_perpixel_iteration_corrects_depth(bundle, truth):
-    thesis = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=0)
-    iterated = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel_iterations=1)
+    thesis = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel=PerpixelOptions(iterations=0))
+    iterated = _mean(bundle, truth, "perpixel", proxy_faces=300, perpixel=PerpixelOptions(iterations=1))
     print(f"perpixel on 300 faces: {thesis['psnr_interior']:.2f} dB -> {iterated['psnr_interior']:.2f} dB, "
           f"depth {thesis['depth_median_rel_error']:.2e} -> {iterated['depth_median_rel_error']:.2e}")
     assert iterated["depth_median_rel_error"] < 0.7 * thesis["depth_median_rel_error"]
@@ -264,8 +268,8 @@ def test_on_a_proxy_off_the_surface_the_candidates_slid_onto_the_ray_choose_bett
         return replace(proxy, mesh=Mesh(m.vertices + 0.04 * bundle.radius * m.vertex_normals(), m.faces).with_normals())
 
     fat = replace(bundle, proxies=[pushed(p) for p in bundle.proxies])
-    screen = _mean(fat, truth, "perpixel", proxy_faces=1500, selection="screen")
-    slid = _mean(fat, truth, "perpixel", proxy_faces=1500, selection="slid")
+    screen = _mean(fat, truth, "perpixel", proxy_faces=1500, perpixel=PerpixelOptions(selection="screen"))
+    slid = _mean(fat, truth, "perpixel", proxy_faces=1500, perpixel=PerpixelOptions(selection="slid"))
     print(f"proxy 4 % out: screen {screen['psnr_interior']:.2f} dB, slid {slid['psnr_interior']:.2f} dB")
     assert slid["psnr_interior"] > screen["psnr_interior"] + 0.5
 
@@ -274,8 +278,8 @@ def test_perpixel_early_outs_change_the_result_by_less_than_their_tolerance(bund
     """A slide stops when its next lookup would land within EARLY_OUT_PIXELS texels of its last, and the
     selection at the first candidate that close to the ideal: the renders barely move."""
     for v in truth:
-        on, off = (render(bundle, v.camera, v.pose, "perpixel", RenderOptions(proxy_faces=300, early_out=e))
-                   for e in (True, False))
+        on, off = (render(bundle, v.camera, v.pose, "perpixel",
+                          RenderOptions(proxy_faces=300, perpixel=PerpixelOptions(early_out=e))) for e in (True, False))
         assert np.array_equal(on.mask, off.mask)
         moved = np.abs(on.color - off.color).max(-1)[on.mask]
         print(f"early out: mean |on - off| {255 * moved.mean():.3f}/255, {100 * np.mean(moved > 0):.1f}% of pixels moved")
@@ -300,8 +304,8 @@ def test_candidates_facing_away_are_not_looked_up(bundle):
     normals = cpu.proxy_normals(mesh, prim[hit], P, pose)
     refs = cpu._refs(bundle, [front, behind])
     pix = camera.pixel_centers().reshape(-1, 2)[hit]
-    found = {skip: cpu.closest(P, pix, refs, camera, pose, RenderOptions(skip_facing_away=skip), normals, False)[3]
-             for skip in (True, False)}
+    found = {skip: cpu.closest(P, pix, refs, camera, pose, RenderOptions(perpixel=PerpixelOptions(skip_facing_away=skip)),
+                               normals, False)[3] for skip in (True, False)}
     print(f"opposite view looked up on {found[False][1].mean():.2f} of the pixels, skipped on "
           f"{1 - found[True][1].mean():.2f}")
     assert found[False][1].mean() > 0.3 and found[True][1].mean() < 0.15
@@ -309,8 +313,8 @@ def test_candidates_facing_away_are_not_looked_up(bundle):
 
 
 def test_visibility_test_stops_hidden_surfaces_bleeding_in(bundle, truth):
-    plain = _mean(bundle, truth, "vdtm", proxy_faces=1500, vdtm_weights="ulr", candidates=4, visibility_eps=1e9)
-    tested = _mean(bundle, truth, "vdtm", proxy_faces=1500, vdtm_weights="ulr", candidates=4)
+    plain = _mean(bundle, truth, "vdtm", proxy_faces=1500, vdtm=VdtmOptions("ulr"), candidates=4, visibility_eps=1e9)
+    tested = _mean(bundle, truth, "vdtm", proxy_faces=1500, vdtm=VdtmOptions("ulr"), candidates=4)
     assert tested["psnr_interior"] > plain["psnr_interior"] + 0.5
 
 
@@ -446,10 +450,10 @@ def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
     # a reference whose depth map lost the object (a failed MVS view) carves every ray refine marches
     bundle = read_bundle(work / "bundle")
     camera, poses = held_out(bundle, 1)
-    ids, _ = candidate_views(bundle, poses[0], resolved(bundle, RenderOptions()).refine_candidates)
+    ids, _ = candidate_views(bundle, poses[0], resolved(bundle, RenderOptions()).refine.candidates)
     bundle.views[ids[0]].depth[:] = 0
-    holes = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_fallback=False), backend)
-    filled = render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_fallback=True), backend)
+    holes, filled = (render(bundle, camera, poses[0], "refine",
+                            RenderOptions(proxy_faces=300, refine=RefineOptions(fallback=f)), backend) for f in (False, True))
     assert np.array_equal(render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300), backend).mask,
                           holes.mask)  # exact depth: on by default only for bundles of reconstructions
     perpixel = render(bundle, camera, poses[0], "perpixel", RenderOptions(proxy_faces=300), backend)
@@ -458,10 +462,9 @@ def test_refine_fills_what_its_march_cannot_find_from_perpixel(work, backend):
     fill = filled.mask & ~holes.mask
     assert np.array_equal(filled.color[fill], perpixel.color[fill]) and not filled.weights[fill].any()
     bundle.provenance["shading"] = {"lit": True, "source": "photographs"}  # as bake marks a reconstruction's
-    assert resolved(bundle, RenderOptions()) == RenderOptions(**RECONSTRUCTION_DEFAULTS)
-    assert np.array_equal(render(bundle, camera, poses[0], "refine", RenderOptions(proxy_faces=300, refine_candidates=4,
-                                                                                     visibility_eps=0.01), backend).mask,
-                          filled.mask)
+    assert resolved(bundle, RenderOptions()) == with_options(RenderOptions(), RECONSTRUCTION_DEFAULTS)
+    exact = RenderOptions(proxy_faces=300, visibility_eps=0.01, refine=RefineOptions(candidates=4))
+    assert np.array_equal(render(bundle, camera, poses[0], "refine", exact, backend).mask, filled.mask)
 
 
 def test_options_tuned_for_a_bundle_fill_what_the_caller_leaves_unset(work, tmp_path):
@@ -477,13 +480,14 @@ def test_options_tuned_for_a_bundle_fill_what_the_caller_leaves_unset(work, tmp_
     def tuned_file(options, digest=None):
         write_json(root / TUNED, {"manifest_sha256": digest or manifest_digest(root), "render_options": options})
 
-    tuned_file({"refine": {"refine_candidates": 5, "refine_fallback": True}})
+    tuned_file({"refine": {"refine.candidates": 5, "refine.fallback": True}})
     bundle = read_bundle(root)
-    assert bundle.tuned == {"refine": {"refine_candidates": 5, "refine_fallback": True}} and bundle.method is None
+    assert bundle.tuned == {"refine": {"refine.candidates": 5, "refine.fallback": True}} and bundle.method is None
     picked = resolved(bundle, RenderOptions(), "refine")
-    assert picked.refine_candidates == 5 and picked.refine_fallback
+    assert picked.refine.candidates == 5 and picked.refine.fallback
     assert picked.visibility_eps == resolved(bundle, RenderOptions()).visibility_eps  # not tuned: the default
-    assert resolved(bundle, RenderOptions(refine_candidates=2), "refine").refine_candidates == 2  # the caller wins
+    caller = RenderOptions(refine=RefineOptions(candidates=2))
+    assert resolved(bundle, caller, "refine").refine.candidates == 2  # the caller wins
     assert resolved(bundle, RenderOptions(), "perpixel") == resolved(bundle, RenderOptions())
     tuned_file({"perpixel": {"proxy_faces": 300}})  # the LOD tuned is the one drawn unless asked otherwise
     bundle = read_bundle(root)
@@ -491,11 +495,13 @@ def test_options_tuned_for_a_bundle_fill_what_the_caller_leaves_unset(work, tmp_
     assert render(bundle, camera, poses[0], "perpixel").proxy_faces == 300
     assert render(bundle, camera, poses[0], "perpixel", RenderOptions(proxy_faces=1500)).proxy_faces == 1500
     assert render(bundle, camera, poses[0], "vdtm").proxy_faces == 1500  # untuned: the largest
-    tuned_file({"refine": {"refine_candidates": 5}}, digest="0" * 64)  # measured on another bake
+    tuned_file({"refine": {"refine.candidates": 5}}, digest="0" * 64)  # measured on another bake
     assert read_bundle(root).tuned == {}
-    for options, message in (({"refine": {"march_steps": 3}}, "march_steps cannot be tuned"),
-                             ({"refine": {"refine_candidates": 4.5}}, "refine_candidates: must be int"),
-                             ({"refine": {"refine_candidates": 99}}, "refine_candidates must be in"),
+    for options, message in (({"refine": {"refine.march_steps": 3}}, "refine.march_steps cannot be tuned"),
+                             ({"refine": {"refine.candidates": 4.5}}, "refine.candidates: must be int"),
+                             ({"refine": {"refine.candidates": 99}}, r"refine\.candidates must be in"),
+                             ({"refine": {"refine_candidates": 4}}, r"refine_candidates \(now refine\.candidates\): "
+                                                                    "option names of an older photoimpostor"),
                              ({"refine": {"proxy_faces": 123}}, "proxy_faces: the bundle has no 123-face proxy"),
                              ({"warp": {}}, "warp: expected an object")):
         tuned_file(options)
@@ -523,14 +529,13 @@ def test_the_renderer_chosen_is_the_fastest_within_the_tolerance_of_the_best():
 def test_the_coarsest_proxy_within_the_tolerance_of_the_best_is_tuned():
     from photoimpostor.tune import LOD_TOLERANCE_DB, fewest_faces
 
-    def row(faces, union, **setting):
-        return {"setting": {**setting, "proxy_faces": faces}, "psnr_union": union}
+    def row(faces, union, candidates):
+        return {"setting": {"refine.candidates": candidates, "proxy_faces": faces}, "psnr_union": union}
 
-    rows = [row(500, 20.0, refine_candidates=3), row(2000, 21.0 - LOD_TOLERANCE_DB / 2, refine_candidates=3),
-            row(8000, 21.0, refine_candidates=3), row(500, 20.95, refine_candidates=4)]
-    assert fewest_faces(rows)["setting"] == {"refine_candidates": 3, "proxy_faces": 2000}  # the best row's setting
+    rows = [row(500, 20.0, 3), row(2000, 21.0 - LOD_TOLERANCE_DB / 2, 3), row(8000, 21.0, 3), row(500, 20.95, 4)]
+    assert fewest_faces(rows)["setting"] == {"refine.candidates": 3, "proxy_faces": 2000}  # the best row's setting
     rows[1]["psnr_union"] = 21.0 - 2 * LOD_TOLERANCE_DB
-    assert fewest_faces(rows)["setting"] == {"refine_candidates": 3, "proxy_faces": 8000}
+    assert fewest_faces(rows)["setting"] == {"refine.candidates": 3, "proxy_faces": 8000}
 
 
 def test_the_fewest_reference_views_within_the_tolerance_for_every_renderer_are_kept():
@@ -631,7 +636,7 @@ def test_refine_from_exact_depth_draws_open_and_self_intersecting_sources_as_wel
     union PSNR 10-13 dB, IoU 0.3-0.4 at 320x240)."""
     bundle, truth = open_source
     perpixel = _mean(bundle, truth, "perpixel")
-    refine = _mean(bundle, truth, "refine", refine_fallback=False)
+    refine = _mean(bundle, truth, "refine", refine=RefineOptions(fallback=False))
     print(f"perpixel {perpixel['psnr_interior']:.2f} / {perpixel['psnr_union']:.2f} dB IoU {perpixel['iou']:.3f}; "
           f"refine {refine['psnr_interior']:.2f} / {refine['psnr_union']:.2f} dB IoU {refine['iou']:.3f}")
     # measured at this size: union -2.2 / -1.4 dB, IoU -0.012 / -0.015, interior -0.6 / +1.2 dB (character /
@@ -639,8 +644,8 @@ def test_refine_from_exact_depth_draws_open_and_self_intersecting_sources_as_wel
     assert refine["psnr_union"] > perpixel["psnr_union"] - 3 and refine["iou"] > perpixel["iou"] - 0.03
     assert refine["psnr_interior"] > perpixel["psnr_interior"] - 1
     # the bake turns the fallback on for an open source: refine by default loses nothing to perpixel
-    assert resolved(bundle, RenderOptions(), "refine").refine_fallback
-    filled = _mean(bundle, truth, "refine", refine_fallback=None)
+    assert resolved(bundle, RenderOptions(), "refine").refine.fallback
+    filled = _mean(bundle, truth, "refine")  # the fallback left None: the bake's
     assert filled["psnr_union"] > perpixel["psnr_union"] - 0.5 and filled["iou"] >= perpixel["iou"]
 
 
@@ -656,9 +661,9 @@ def test_the_bake_checks_refine_against_perpixel_and_turns_its_fallback_on_where
     check = refine_check(broken, "broken")
     assert check["worse"] and check["refine"]["iou"] < 0.05 < check["perpixel"]["iou"] - REFINE_MARGIN_IOU
     assert "bake broken: refine is worse than perpixel" in capsys.readouterr().err
-    assert check["action"] == "refine_fallback on" and broken.provenance["refine_check"] is check
-    assert resolved(broken, RenderOptions(), "refine").refine_fallback and not resolved(bundle, RenderOptions(),
-                                                                                        "refine").refine_fallback
+    assert check["action"] == "refine.fallback on" and broken.provenance["refine_check"] is check
+    assert resolved(broken, RenderOptions(), "refine").refine.fallback
+    assert not resolved(bundle, RenderOptions(), "refine").refine.fallback
     assert not refine_check(replace(broken, provenance=dict(broken.provenance)), "filled")["worse"]  # by perpixel
 
 

@@ -10,7 +10,7 @@ from capture.layouts import ViewSphere, poses_from_directions
 from capture.mesh import Mesh
 from impostor.bake import bake
 from impostor.bundle import read_bundle
-from impostor.methods import RenderOptions
+from impostor.methods import RenderOptions, VdtmOptions
 from impostor.render import render
 from sample_synthetic.synth import SynthSettings, frame_distance, synthesize
 
@@ -81,7 +81,7 @@ def test_degenerate_barycentrics_on_the_view_sphere(unit, where):
                  "on a face centre": a + b + c}[where]
     pose = poses_from_directions(direction[None] / np.linalg.norm(direction), frame_distance(bundle.radius, camera),
                                  bundle.center)[0]
-    bary = render(bundle, camera, pose, "vdtm", RenderOptions(proxy_faces=1500, vdtm_weights="barycentric"))
+    bary = render(bundle, camera, pose, "vdtm", RenderOptions(proxy_faces=1500, vdtm=VdtmOptions("barycentric")))
     chosen = render(bundle, camera, pose, "perpixel", RenderOptions(proxy_faces=1500))
     assert np.isfinite(bary.color).all() and np.isfinite(bary.weights).all()
     weights = bary.weights[bary.mask]
@@ -116,7 +116,7 @@ def test_duplicate_references_and_hostile_depth_values_stay_finite(unit):
     hostile_views[2].depth[hostile_views[2].depth > 0] *= np.float32(1e20)  # far beyond anything
     hostile = replace(bundle, views=hostile_views)
     for method in ("vdtm", "perpixel", "refine"):
-        options = RenderOptions(proxy_faces=1500, vdtm_weights="ulr")
+        options = RenderOptions(proxy_faces=1500, vdtm=VdtmOptions("ulr"))
         base = render(replace(bundle, view_sphere_level=None), camera, poses[0], method, options)
         dup = render(duplicated, camera, poses[0], method, options)
         assert np.array_equal(dup.color, base.color) and np.array_equal(dup.depth, base.depth), method
@@ -167,7 +167,7 @@ def test_a_near_duplicate_reference_changes_nothing(unit):
     base = replace(bundle, view_sphere_level=None)
     near_dup = replace(bundle, views=bundle.views + [retake], view_sphere_level=None)
     for method in ("vdtm", "perpixel", "refine"):
-        options = RenderOptions(proxy_faces=1500, vdtm_weights="ulr")
+        options = RenderOptions(proxy_faces=1500, vdtm=VdtmOptions("ulr"))
         a, b = render(base, camera, poses[0], method, options), render(near_dup, camera, poses[0], method, options)
         assert np.array_equal(a.color, b.color) and np.array_equal(a.depth, b.depth), method
 

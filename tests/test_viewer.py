@@ -11,7 +11,7 @@ import pytest
 
 from capture import Camera, CaptureError, Pose
 from impostor.bake import bake
-from impostor.methods import RenderOptions
+from impostor.methods import RefineOptions, RenderOptions
 from impostor.render import render
 from sample_synthetic.render import Shading
 from sample_synthetic.synth import SynthSettings, synthesize
@@ -229,8 +229,9 @@ def _headless(bundle, meta):
     camera = Camera("PINHOLE", meta["camera"]["width"], meta["camera"]["height"], np.array(meta["camera"]["params"]))
     pose = Pose(np.array(meta["pose"]["R"]), np.array(meta["pose"]["t"]))
     o = meta["options"]
-    options = RenderOptions(proxy_faces=o["proxy_faces"], candidates=o["candidates"], refine_candidates=o["candidates"],
-                            light=None if o["light"] is None else tuple(o["light"]), shadows=o["shadows"])
+    options = RenderOptions(proxy_faces=o["proxy_faces"], candidates=o["candidates"],
+                            light=None if o["light"] is None else tuple(o["light"]), shadows=o["shadows"],
+                            refine=RefineOptions(candidates=o["candidates"]))
     return render(bundle, camera, pose, meta["method"], options)
 
 

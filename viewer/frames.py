@@ -9,7 +9,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from capture import Camera, Pose
-from impostor.methods import BASELINES, MAX_CANDIDATES, RenderOptions
+from impostor.methods import BASELINES, MAX_CANDIDATES, RefineOptions, RenderOptions
 from impostor.render import render, resolved
 from impostor.views import coarsest_lod
 
@@ -126,8 +126,8 @@ def chosen_lod(scene: Scene, state: ViewState) -> int:
 def render_options(scene: Scene, state: ViewState, camera: Camera, pose: Pose) -> RenderOptions:
     k = min(state.k, len(scene.bundle.views), MAX_CANDIDATES)
     light = light_direction(state) if state.lit and relightable(scene) else None
-    return RenderOptions(proxy_faces=proxy_faces(scene, state, camera, pose), candidates=k, refine_candidates=k,
-                         light=light, shadows=state.shadows)
+    return RenderOptions(proxy_faces=proxy_faces(scene, state, camera, pose), candidates=k, light=light,
+                         shadows=state.shadows, refine=RefineOptions(candidates=k))
 
 
 def camera_and_pose(scene: Scene, state: ViewState, size) -> tuple[Camera, Pose, tuple[int, int]]:

@@ -21,7 +21,7 @@ from capture.layouts import poses_from_directions
 from capture.runtime import gl
 from impostor.bake import bake
 from impostor.bundle import read_bundle
-from impostor.methods import RenderOptions
+from impostor.methods import PerpixelOptions, RenderOptions, VdtmOptions
 from impostor.metrics import compare
 from impostor.render import render
 from impostor.texmesh import TexmeshOptions
@@ -79,12 +79,12 @@ def evaluate(bundle, truth, method, options, backend="gl") -> dict:
 
 def _configs(lods, quick: bool):
     for faces in lods:
-        yield "vdtm", faces, 3, RenderOptions(proxy_faces=faces, vdtm_weights="barycentric", visibility_eps=1e9), \
+        yield "vdtm", faces, 3, RenderOptions(proxy_faces=faces, vdtm=VdtmOptions("barycentric"), visibility_eps=1e9), \
             "barycentric (§2.2, no visibility)"
-        yield "vdtm", faces, 4, RenderOptions(proxy_faces=faces, vdtm_weights="ulr", candidates=4), "ulr + visibility"
+        yield "vdtm", faces, 4, RenderOptions(proxy_faces=faces, vdtm=VdtmOptions("ulr"), candidates=4), "ulr + visibility"
         for k in ((3,) if quick else (3, 4, 6)):
-            yield "perpixel", faces, k, RenderOptions(proxy_faces=faces, candidates=k, perpixel_iterations=0), \
-                "thesis rule (§4.3)"
+            yield "perpixel", faces, k, RenderOptions(proxy_faces=faces, candidates=k,
+                                                      perpixel=PerpixelOptions(iterations=0)), "thesis rule (§4.3)"
         yield "perpixel", faces, 3, RenderOptions(proxy_faces=faces), "+2 depth iterations (default)"
         yield "refine", faces, 4, RenderOptions(proxy_faces=faces), "shell march"
 
@@ -223,7 +223,8 @@ def _complexity_axis(out: Path, lods, progress) -> dict:
         bundles[scene] = _bundle(cap.root, out / "complexity" / f"bundle_{scene}", lods)
     pose = poses_from_directions(held_out_directions(1), frame_distance(bundles["torus"].radius, camera),
                                  bundles["torus"].center)[0]
-    methods = {"perpixel": RenderOptions(), "perpixel_thesis": RenderOptions(perpixel_iterations=0, bicubic=False),
+    methods = {"perpixel": RenderOptions(),
+               "perpixel_thesis": RenderOptions(perpixel=PerpixelOptions(iterations=0), bicubic=False),
                "refine": RenderOptions(proxy_faces=2000), "mesh": RenderOptions()}
     ms = interleaved_ms({(scene, m): (b, camera, pose, m.split("_")[0], o) for scene, b in bundles.items()
                          for m, o in methods.items()})

@@ -11,10 +11,10 @@ without in one run.
 - The renderers' skips, on the torus octa:1 at 320x240 baked twice, from its exact depth and from its
   reconstruction (given poses), judged at 4 held-out cameras midway between the references, frame
   times interleaved side by side (bench.impostor.interleaved_ms): perpixel's early outs
-  (RenderOptions.early_out), its candidates facing away skipped (skip_facing_away), and, on the
-  reconstruction (LODS) tuned by its own leave-one-out (photoimpostor.tune), the proxy LOD tuned for
-  perpixel and refine against the largest: held-out cameras the tuning never saw (--quick: the
-  exact-depth bundle alone).
+  (RenderOptions.perpixel.early_out), its candidates facing away skipped (perpixel.skip_facing_away),
+  and, on the reconstruction (LODS) tuned by its own leave-one-out (photoimpostor.tune), the proxy LOD
+  tuned for perpixel and refine against the largest: held-out cameras the tuning never saw (--quick:
+  the exact-depth bundle alone).
 - The fewest reference views (photoimpostor.tune), on a video-like hand-held walk of VIDEO_FRAMES
   frames around the torus (320x240, exact depth): the bundle with every view against the one tuning
   cuts at VIEWS_TARGET_DB, and what the default target keeps from the same measurements; bytes on
@@ -49,9 +49,9 @@ TIMING_ROUNDS = 20  # per held-out camera: the same options timed twice differed
 # the options `run` judges the method with (run.render_rows); LARGEST: the bundle's largest LOD
 LARGEST = "largest"
 RENDER_SKIPS = (
-    ("perpixel early out", "perpixel", ("on (default)", {}), ("off", {"early_out": False})),
+    ("perpixel early out", "perpixel", ("on (default)", {}), ("off", {"perpixel.early_out": False})),
     ("perpixel facing-away candidates", "perpixel", ("skipped (default)", {}),
-     ("looked up", {"skip_facing_away": False})),
+     ("looked up", {"perpixel.skip_facing_away": False})),
 )
 # on the reconstruction, tuned (photoimpostor.tune): the LOD its folds chose against the largest
 LOD_SKIPS = tuple(("proxy LOD tuned", m, ("tuned (default)", {}), ("largest", {"proxy_faces": LARGEST}))
@@ -143,6 +143,7 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
     each with its held-out figures and its frame time measured interleaved with its pair's."""
     from impostor.bake import bake
     from impostor.bundle import read_bundle
+    from impostor.methods import with_options
     from reconstruct.pipeline import ReconstructOptions, reconstruct
 
     from .impostor import interleaved_ms
@@ -166,7 +167,7 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
         usual = dict(render_rows(bundle, ("perpixel", "refine")))  # the options run judges each with
         largest = bundle.proxy().faces
         for decision, method, *settings in skips:
-            pair = [(name, replace(usual[method], **{k: largest if v == LARGEST else v for k, v in changed.items()}))
+            pair = [(name, with_options(usual[method], {k: largest if v == LARGEST else v for k, v in changed.items()}))
                     for name, changed in settings]
             figures = score(bundle, cases, [(method, options) for _, options in pair])[0]
             per_case = interleaved_ms({(name, c.name): (bundle, c.camera, c.pose, method, options)

@@ -271,17 +271,19 @@ export class ImpostorRenderer {
       this.set(p, name, "uniform1i", unit);
     });
     if (method === "vdtm") {
-      const ulr = options.vdtm_weights === "auto" ? (!this.data.view_sphere || options.candidates !== 3)
-        : options.vdtm_weights === "ulr";
+      // impostor.methods: the shared options flat, each method's own nested (vdtm.*, perpixel.*)
+      const rule = options.vdtm.weights;
+      const ulr = rule === "auto" ? (!this.data.view_sphere || options.candidates !== 3) : rule === "ulr";
       this.set(p, "u_ulr", "uniform1i", ulr ? 1 : 0);
       this.set(p, "u_visibility_eps", "uniform1f", options.visibility_eps * radius);
     } else {
-      this.set(p, "u_screen_selection", "uniform1i", options.selection !== "3d" ? 1 : 0);
-      this.set(p, "u_slid_selection", "uniform1i", options.selection === "slid" ? 1 : 0);
-      this.set(p, "u_iterations", "uniform1i", options.perpixel_iterations);
-      this.set(p, "u_blend", "uniform1f", options.perpixel_blend * radius);
-      this.set(p, "u_early_out", "uniform1i", options.early_out ? 1 : 0);
-      this.set(p, "u_skip_facing_away", "uniform1i", options.skip_facing_away ? 1 : 0);
+      const perpixel = options.perpixel;
+      this.set(p, "u_screen_selection", "uniform1i", perpixel.selection !== "3d" ? 1 : 0);
+      this.set(p, "u_slid_selection", "uniform1i", perpixel.selection === "slid" ? 1 : 0);
+      this.set(p, "u_iterations", "uniform1i", perpixel.iterations);
+      this.set(p, "u_blend", "uniform1f", perpixel.blend * radius);
+      this.set(p, "u_early_out", "uniform1i", perpixel.early_out ? 1 : 0);
+      this.set(p, "u_skip_facing_away", "uniform1i", perpixel.skip_facing_away ? 1 : 0);
     }
     this.bindPosition(p, proxy);
     gl.drawElements(gl.TRIANGLES, proxy.count, gl.UNSIGNED_INT, 0);
