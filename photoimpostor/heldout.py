@@ -7,6 +7,8 @@ every method at every case and compares inside the masks.
 """
 from __future__ import annotations
 
+import time
+
 from dataclasses import dataclass, replace
 from pathlib import Path, PurePosixPath
 
@@ -161,26 +163,28 @@ def write_cases(cases: list[Case], folder) -> Path:
 
 
 def score(bundle, cases: list[Case], rows: list[tuple[str, object]], backend: str = "gl") -> tuple[list[dict], dict]:
-    """Render each (method, RenderOptions) row at every case; per-row mean figures and per-case images."""
-    import time
-
+    """Render each (method, RenderOptions) row at every case; per-row mean figures (ms_per_frame: the
+    render alone, compare_ms: the scoring) and per-case images."""
     from impostor.metrics import compare
     from impostor.render import render
 
     results, images = [], {}
     for method, options in rows:
-        figures, lods, t0 = [], set(), time.perf_counter()
+        figures, lods, drawing, comparing = [], set(), 0.0, 0.0
         for case in cases:
+            t0 = time.perf_counter()
             r = render(bundle, case.camera, case.pose, method, options, backend)
+            t1 = time.perf_counter()
             lods.add(r.proxy_faces)
             truth_depth = np.where(case.mask, 1.0, 0.0)  # masks only: the truth's depth units do not matter here
             f = compare(case.image, truth_depth, r.color, np.where(r.depth > 0, 1.0, 0.0))
             figures.append({k: f[k] for k in ("psnr_interior", "ssim_interior", "psnr_union", "ssim_union", "iou")})
             images[(method, options.proxy_faces, case.name)] = (np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8)
-        ms = (time.perf_counter() - t0) * 1e3 / max(len(cases), 1)
+            drawing, comparing = drawing + t1 - t0, comparing + time.perf_counter() - t1
         mean = {k: float(np.mean([f[k] for f in figures])) for k in figures[0]}
         results.append({"method": method, "proxy_faces": options.proxy_faces, "lods": sorted(lods - {None}),
-                        **mean, "ms_per_frame": ms,
+                        **mean, "ms_per_frame": drawing * 1e3 / max(len(cases), 1),
+                        "compare_ms": comparing * 1e3 / max(len(cases), 1),
                         "per_view": {c.name: f for c, f in zip(cases, figures)}})
     return results, images
 
@@ -266,14 +270,18 @@ class _FoldTask:
     reference_scale: float = 1.0
 
 
-def _fold(task: _FoldTask) -> tuple[dict, tuple[list[dict], dict]]:
+def _fold(task: _FoldTask) -> tuple[dict, dict, tuple[list[dict], dict]]:
     """One leave-one-out fold, as an executor runs it: the bundle baked without the photo into its
-    fold folder, scored at the photo's pose; (selection ceiling, score()'s results and images)."""
+    fold folder, scored at the photo's pose; (selection ceiling, seconds spent in each step: bake,
+    upload, ceiling, render, compare; score()'s results and images)."""
     import shutil
 
     from impostor.bake import bake
     from impostor.texmesh import TexmeshOptions
 
+    from impostor.gl import gl_renderer
+
+    t0 = time.perf_counter()
     view = read_capture(task.work)[task.name]
     folder = fold_folder(task.work, task.name)
     shutil.rmtree(folder, ignore_errors=True)
@@ -281,8 +289,23 @@ def _fold(task: _FoldTask) -> tuple[dict, tuple[list[dict], dict]]:
     bundle = bake(task.work, folder, exclude=task.exclude, progress=False, reference_scale=task.reference_scale,
                   texmesh=TexmeshOptions() if with_texmesh else None, texmesh_exclude=task.held_out,
                   check_refine=False)
+    t1 = time.perf_counter()
+    gl_renderer(bundle)  # the uploads, timed apart from the frames
+    t2 = time.perf_counter()
     case = _photo_case(view)
-    return selection_ceiling(bundle, case, view.depth), score(bundle, [case], list(task.rows))
+    ceiling = selection_ceiling(bundle, case, view.depth)
+    t3 = time.perf_counter()
+    results, images = score(bundle, [case], list(task.rows))
+    seconds = {"bake": t1 - t0, "upload": t2 - t1, "ceiling": t3 - t2, "render": sum(r["ms_per_frame"] for r in results) / 1e3,
+               "compare": sum(r["compare_ms"] for r in results) / 1e3}
+    return ceiling, {k: round(v, 3) for k, v in seconds.items()}, (results, images)
+
+
+def fold_seconds(results: list[dict]) -> dict:
+    """leave_one_out_cases' seconds per step (bake, upload, ceiling, render, compare), summed over its
+    folds (the render and compare of every row)."""
+    folds = [f["fold_s"] for f in results[0]["per_view"].values()] if results else []
+    return {k: round(sum(f[k] for f in folds), 3) for k in (folds[0] if folds else {})}
 
 
 def _photo_case(view) -> Case:
@@ -320,7 +343,8 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
     surface, the proxies and the other views' depth were made with every photo, so geometry still owes
     it a little; colour does not.
     Returns the cases and score()'s (results, images) pooled over the folds; each result's per-view
-    figures carry that view's selection_ceiling. One task per fold on `executor` (capture.runtime.executor;
+    figures carry that view's selection_ceiling and its fold's seconds per step (fold_s: bake, upload,
+    ceiling, render, compare). One task per fold on `executor` (capture.runtime.executor;
     in process by default)."""
     from capture.runtime.executor import InProcess, Resources
 
@@ -351,8 +375,9 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
         tasks.append(_FoldTask(str(work.resolve()), view.name, exclude + left_out, exclude, tuple(rows),
                                reference_scale))
     done = executor.map(_fold, tasks, Resources(cpus=1), "leave-one-out", progress)
-    ceilings = {c.name: ceiling for c, (ceiling, _) in zip(cases, done)}
-    per_fold = [scored for _, scored in done]
+    ceilings = {c.name: ceiling for c, (ceiling, _, _) in zip(cases, done)}
+    seconds = {c.name: fold_s for c, (_, fold_s, _) in zip(cases, done)}
+    per_fold = [scored for _, _, scored in done]
     images = {k: v for _, fold_images in per_fold for k, v in fold_images.items()}
     results = []
     for i, (method, options) in enumerate(rows):
@@ -363,6 +388,6 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
                         **{k: float(np.mean([r[k] for r in fold_rows])) for k in keys},
                         "ceiling_psnr_interior": float(np.mean([ceilings[c.name]["psnr_interior"] for c in cases])),
                         "per_view": {c.name: {**r["per_view"][c.name], "near_duplicates_left_out": also_left_out[c.name],
-                                              "selection_ceiling": ceilings[c.name]}
+                                              "selection_ceiling": ceilings[c.name], "fold_s": seconds[c.name]}
                                      for c, r in zip(cases, fold_rows)}})
     return cases, results, images

@@ -169,12 +169,14 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
                "bundle": {"views": len(bundle.views), "proxies": [p.faces for p in bundle.proxies],
                           "reused": baked == "up to date", "why": baked, "exposure_gains": bundle.provenance.get("exposure_gains"),
                           "left_out_for_image_size": bundle.provenance.get("left_out_for_image_size", []),
-                          "texmesh": {k: v for k, v in (bundle.texmesh_entry() or {}).items() if k != "photos"}},
+                          "texmesh": {k: v for k, v in (bundle.texmesh_entry() or {}).items() if k != "photos"},
+                          "timings_s": bundle.provenance.get("timings_s", {}) if baked != "up to date" else {}},
                "stages_s": {k: v.get("wall_s") for k, v in recon["stages"].items()},
                "bake_s": round(bake_s, 3), "tune_s": round(tune_s, 3), "tuning": tuning,
                "held_out_s": round(held_s, 3),
                "wall_s": round(time.perf_counter() - t0, 3),
                "held_out": {name: results for name, results, _, _ in sections}}
+    summary["time"] = where_the_time_goes(summary, recon)
     write_report(out / "report", summary, recon, sections)
     return summary
 
@@ -214,6 +216,44 @@ def _calibration_line(recon: dict) -> list[str]:
     from capture.calibration import summarize
 
     return [f"- calibration: {summarize(recon['calibration'])}"] if recon.get("calibration") else []
+
+
+def where_the_time_goes(summary: dict, recon: dict) -> list[dict]:
+    """This run's seconds per step, with what took them inside the slow ones: {"step", "seconds",
+    "inside": {part: seconds}}, in run order (a stage found up to date: 0 s)."""
+    def rounded(parts):
+        return {k: round(v, 3) for k, v in parts.items() if v}
+
+    rows = []
+    for name, entry in recon["stages"].items():
+        stats, inside = entry.get("statistics") or {}, {}
+        if name == "depth":
+            swept = [v["seconds"] for v in stats.get("views", {}).values() if "seconds" in v]
+            inside = {f"sweep ({len(swept)} views)": sum(swept)} if swept else {}
+        elif name == "reference":
+            for i, snap in enumerate(stats.get("snaps", [])):
+                inside.update({f"pass {i + 1} sweep": snap.get("sweep_s", 0), f"pass {i + 1} snap": snap.get("snap_s", 0)})
+        rows.append({"step": name, "seconds": 0.0 if entry.get("skipped") else entry.get("wall_s") or 0.0,
+                     "inside": rounded(inside) if not entry.get("skipped") else {}})
+    baked = summary["bundle"].get("timings_s") or {}
+    rows.append({"step": "bake", "seconds": summary["bake_s"],
+                 "inside": rounded({k: v for k, v in baked.items() if k != "total"})})
+    tuned = (summary.get("tuning") or {}).get("seconds", {})
+    inside = {f"{what}: {k}": v for what, parts in tuned.items() for k, v in parts.items()}
+    rows.append({"step": "tuning", "seconds": summary["tune_s"], "inside": rounded(inside)})
+    rows.append({"step": "held-out renders", "seconds": summary["held_out_s"], "inside": {}})
+    return rows
+
+
+def _time_table(rows: list[dict], wall_s: float) -> list[str]:
+    """report.md's table of where_the_time_goes: each step's seconds and share, and its three largest parts."""
+    lines = ["", f"## Where the time goes ({wall_s:.1f} s this run)", "",
+             "| step | seconds | share | the most inside it |", "|---|---|---|---|"]
+    for r in rows:
+        most = sorted(r["inside"].items(), key=lambda kv: -kv[1])[:3]
+        lines.append(f"| {r['step']} | {r['seconds']:.1f} | {100 * r['seconds'] / max(wall_s, 1e-9):.0f} % | "
+                     + (", ".join(f"{k} {v:.1f} s" for k, v in most) or "-") + " |")
+    return lines
 
 
 def _tuning_table(tuning: dict) -> list[str]:
@@ -318,14 +358,11 @@ def write_report(folder: Path, summary: dict, recon: dict, sections) -> None:
             lines.append(f"- renderer chosen for this bundle (render, view and turntable draw with it unless told "
                          f"otherwise): {tuning['method']}, the fastest within {METHOD_TOLERANCE_DB} dB of the best "
                          f"union PSNR in those folds")
-    lines.append("- time: " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["stages_s"].items() if v is not None)
-                 + f", bake {summary['bake_s']:.1f} s, tuning {summary['tune_s']:.1f} s, "
-                   f"held-out renders {summary['held_out_s']:.1f} s; "
-                   f"total this run {summary['wall_s']:.1f} s")
     lines.append("- stages: " + ", ".join(f"{name} {entry.get('why', 'up to date')}" for name, entry in
                                           recon["stages"].items())
                  + f", bake {summary['bundle']['why']}")
     lines += tuning_table
+    lines += _time_table(summary["time"], summary["wall_s"])
     fig, ax = plt.subplots(figsize=(7, 4))
     order = list(dict.fromkeys(r["method"] for _, results, _, _ in sections for r in results))
     for index, (name, results, images, cases) in enumerate(sections):

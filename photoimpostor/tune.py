@@ -39,6 +39,7 @@ llvmpipe perpixel drew the demo's folds faster than vdtm (344 against 408 ms).
 """
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -66,7 +67,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
     unseen by the scoring."""
     from impostor.bundle import TUNED, manifest_digest
 
-    from .heldout import TooFewViews, leave_one_out_cases, spread_order
+    from .heldout import TooFewViews, fold_seconds, leave_one_out_cases, spread_order
     from .run import render_rows
 
     work, root = Path(work), Path(bundle.root)
@@ -86,24 +87,29 @@ def tune(work, bundle, progress: bool = True, executor=None,
     best = {method: fewest_faces([m for m in measured if m["method"] == method]) for method in METHOD_CHOICES}
     chosen = {method: best[method]["setting"] for method in METHOD_CHOICES}
     method = choose_method(best)
-    record = {"render_options": chosen, "method": method, "folds": [c.name for c in cases], "measured": measured}
+    record = {"render_options": chosen, "method": method, "folds": [c.name for c in cases], "measured": measured,
+              "seconds": {"settings": fold_seconds(results)}}
     if views_tolerance_db is not None:
         order = spread_order(work)
         tuned_rows = [(m, replace(base[m], **chosen[m])) for m in METHOD_CHOICES]
 
         def measure(count):
             try:
-                return leave_one_out_cases(work, FOLDS, tuned_rows, progress, first=FIRST_FOLD, executor=executor,
-                                           views=order[:count])[1]
+                scored = leave_one_out_cases(work, FOLDS, tuned_rows, progress, first=FIRST_FOLD, executor=executor,
+                                             views=order[:count])[1]
             except TooFewViews:  # near-duplicates leave a fold too few views: not measurable, so not taken
                 return None
+            record["seconds"][f"{count} views"] = fold_seconds(scored)
+            return scored
 
         kept, trials = fewest_reference_views(len(order), best, measure, views_tolerance_db)
         record["reference_views"] = {"kept": kept, "offered": len(order), "left_out": order[kept:],
                                      "tolerance_db": views_tolerance_db, "measured": trials}
         size_left_out = len(bundle.provenance.get("left_out_for_image_size", []))
         if kept < len(order) or len(bundle.views) + size_left_out < len(order):  # fewer, or all again
+            t = time.perf_counter()
             bake_in_place(work, root, exclude=tuple(order[kept:]), progress=progress)
+            record["seconds"]["bake again"] = {"bake": round(time.perf_counter() - t, 3)}
     write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), **record})
     return record
 

@@ -21,6 +21,7 @@ passes, 25.79 dB with three.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -199,7 +200,7 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
     settings = MvsOptions(**{**asdict(mvs), "min_ncc": options.min_ncc})
     per_view, snaps, neighbour_names = {}, [], {}
     for sweep in range(options.passes):
-        depths = {}
+        depths, t_sweep = {}, time.perf_counter()
         label = "reference depth" + (f" (pass {sweep + 1}/{options.passes})" if options.passes > 1 else "")
         for name in tqdm(names, desc=label, unit="view", disable=not progress):
             depth, normals = surface_depth(surface, capture[name].camera, capture[name].pose)
@@ -218,10 +219,12 @@ def reference_depth(work, names: list[str], options: ReferenceOptions | None = N
             write_npy(artifact_path(work, "normals", name), normals)
             depths[name] = depth
             per_view[name] = {"object_pixels": int((depth > 0).sum()), "photometric": refined_fraction}
+        t_snap = time.perf_counter()
         surface, figures = snap_to_depth(surface, [(capture[n].camera, capture[n].pose, depths[n]) for n in names],
                                          options.snap_tolerance, options.snap_min_cos, options.snap_reach,
                                          options.snap_views)
-        snaps.append(figures)
+        snaps.append({**figures, "sweep_s": round(t_snap - t_sweep, 3),
+                      "snap_s": round(time.perf_counter() - t_snap, 3)})
     surface.write_ply(work / SURFACE)
     return {"views": per_view, "photometric_mean": float(np.mean([v["photometric"] for v in per_view.values()])),
             "snaps": snaps, "options": asdict(options)}

@@ -125,6 +125,13 @@ def test_demo_runs_the_whole_pipeline_and_leave_one_out_judges_it(tmp_path):
     assert sorted(v.name for v in bundle.views) == sorted(set(spread_order(tmp_path / "run")) - set(views["left_out"]))
     # and the renderer drawn by default: measured in the same folds, stated in the report
     assert tuning["method"] in METHOD_CHOICES and bundle.method == tuning["method"] and "renderer chosen" in md
+    # where the time went: every step of the run, the slow ones taken apart, adding up to the run's time
+    steps = {t["step"]: t for t in report["time"]}
+    assert list(steps)[-3:] == ["bake", "tuning", "held-out renders"] and "reference" in steps and "## Where the time goes" in md
+    assert 0.8 * report["wall_s"] <= sum(t["seconds"] for t in report["time"]) <= report["wall_s"]
+    assert {"pass 1 sweep", "pass 1 snap"} <= set(steps["reference"]["inside"]) and "proxies" in steps["bake"]["inside"]
+    assert {"settings: bake", "settings: render"} <= set(steps["tuning"]["inside"])
+    assert sum(steps["tuning"]["inside"].values()) <= steps["tuning"]["seconds"]
     # leave-one-out on the run's output: bundles without each photo, judged against it
     out = run("evaluate", str(tmp_path / "run"), "--leave-one-out", "1", "--json", str(tmp_path / "loo.json")).stdout
     loo = json.loads((tmp_path / "loo.json").read_text())

@@ -211,7 +211,12 @@ def test_leave_one_out_folds_on_ray_score_as_in_process(torus_work, cluster, tmp
     rows = [("perpixel", RenderOptions(proxy_faces=1200))]
     _, mine, my_images = leave_one_out_cases(tmp_path / "work", 2, rows)
     _, theirs, their_images = leave_one_out_cases(tmp_path / "work", 2, rows, executor=cluster)
-    untimed = lambda results: [{k: v for k, v in r.items() if k != "ms_per_frame"} for r in results]
+    def untimed(results):
+        timed = ("ms_per_frame", "compare_ms")
+        return [{**{k: v for k, v in r.items() if k not in timed},
+                 "per_view": {n: {k: v for k, v in f.items() if k != "fold_s"} for n, f in r["per_view"].items()}}
+                for r in results]
+
     assert untimed(mine) == untimed(theirs) and len(mine[0]["per_view"]) == 2
     assert my_images.keys() == their_images.keys()
     assert all(np.array_equal(my_images[k], their_images[k]) for k in my_images)

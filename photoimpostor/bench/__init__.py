@@ -147,7 +147,7 @@ def _run_end_to_end(out: Path, quick: bool, progress: bool) -> dict:
             summary = run(capture.root, out / name, options, progress=progress)
         held = summary["held_out"]["reconstruction"]
         rows.append({"variant": name, "layout": layout, "size": list(size), "wall_s": summary["wall_s"],
-                     "stages_s": summary["stages_s"], "peak_rss_mb": memory.peak / 2 ** 20,
+                     "stages_s": summary["stages_s"], "time": summary["time"], "peak_rss_mb": memory.peak / 2 ** 20,
                      "registered": summary["registered"], "views": len(capture), "depth_views": depth_views,
                      "reference_passes": reference_passes, "tuning": summary.get("tuning"),
                      "held_out": {r["method"]: {k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}

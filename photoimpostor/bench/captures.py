@@ -69,7 +69,7 @@ def bench_captures(out: Path, quick: bool = False, progress: bool = True) -> dic
             continue
         results = summary["held_out"].get("leave-one-out", [])
         row.update({"registered": summary["registered"], "images": summary["images"],
-                    "seconds": summary["wall_s"],
+                    "seconds": summary["wall_s"], "time": summary["time"],
                     "ceiling_psnr_interior": results[0]["ceiling_psnr_interior"] if results else None,
                     "methods": {r["method"]: {k: r[k] for k in ("psnr_interior", "psnr_union", "ssim_interior",
                                                                 "iou", "ms_per_frame", "proxy_faces")}
@@ -86,6 +86,7 @@ def bench_captures(out: Path, quick: bool = False, progress: bool = True) -> dic
     write_json(out / "captures.json", results)
     write_text(out / "captures.md", table(results) + "\n")
     _plot(results, out / "captures_union_psnr.png")
+    _plot_time(results, out / "captures_time.png")
     return results
 
 
@@ -128,6 +129,32 @@ def _plot(results: dict, path: Path) -> None:
     ax.set_xticks(np.arange(len(rows)), [r["capture"] for r in rows])
     ax.set_ylabel("leave-one-out union PSNR (dB)")
     ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_time(results: dict, path: Path) -> None:
+    """Each capture's run as stacked seconds per step (photoimpostor.run.where_the_time_goes)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in results["rows"] if "time" in r]
+    if not rows:
+        return
+    steps = list(dict.fromkeys(step["step"] for r in rows for step in r["time"]))
+    fig, ax = plt.subplots(figsize=(max(5, 1.5 * len(rows) + 3), 3.5))
+    bottom = [0.0] * len(rows)
+    for step in steps:
+        seconds = [next((t["seconds"] for t in r["time"] if t["step"] == step), 0.0) for r in rows]
+        ax.bar(range(len(rows)), seconds, 0.6, bottom=bottom, label=step)
+        bottom = [b + v for b, v in zip(bottom, seconds)]
+    ax.set_xticks(range(len(rows)), [r["capture"] for r in rows])
+    ax.set_ylabel("seconds (run, 2 cores here)")
+    ax.legend(fontsize=7, ncol=2)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
