@@ -309,22 +309,46 @@ def exposure_gains(views: list[ReferenceView], points: np.ndarray, visibility: n
     return np.exp(gains)
 
 
-_decimated_cache: dict = {}  # (mesh digest, faces) -> LODs: leave-one-out folds bake one source many times
+_made: dict = {}  # (what, key) -> result: leave-one-out folds bake one source many times
+_MADE_PER_KIND = 8  # a few sources at a time (a bench's, a test module's), each with a few LODs
+
+
+def _once(what: str, key: tuple, make):
+    """make(), computed once per process for `key` (the oldest of its kind dropped past _MADE_PER_KIND)."""
+    if (what, key) not in _made:
+        same = [k for k in _made if k[0] == what]
+        if len(same) >= _MADE_PER_KIND:
+            del _made[same[0]]
+        _made[(what, key)] = make()
+    return _made[(what, key)]
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _copied(mesh: Mesh) -> Mesh:  # a bundle's meshes are its own (and their cached ray-casting scenes)
+    return replace(mesh, vertices=mesh.vertices.copy(), faces=mesh.faces.copy(),
+                   normals=None if mesh.normals is None else mesh.normals.copy())
 
 
 def _decimated(dense: Mesh, faces: tuple[int, ...]) -> list[Mesh]:
-    """simplify_lods(dense, faces), decimated once per process for each mesh (copies of the LODs: the
-    bundle's proxies are its own)."""
-    import hashlib
+    """simplify_lods(dense, faces), decimated once per process for each mesh."""
+    key = (_digest(dense.vertices, dense.faces), tuple(sorted(int(n) for n in faces)))
+    return [_copied(m) for m in _once("lods", key, lambda: simplify_lods(dense, key[1]))]
 
-    digest = hashlib.sha256(dense.vertices.tobytes() + dense.faces.tobytes()).hexdigest()
-    key = (digest, tuple(sorted(int(n) for n in faces)))
-    if key not in _decimated_cache:
-        if len(_decimated_cache) >= 4:  # a few sources at a time: a bench's, a test module's
-            _decimated_cache.pop(next(iter(_decimated_cache)))
-        _decimated_cache[key] = simplify_lods(dense, key[1])
-    return [replace(m, vertices=m.vertices.copy(), faces=m.faces.copy(),
-                    normals=None if m.normals is None else m.normals.copy()) for m in _decimated_cache[key]]
+
+def _shell(lod: Mesh, dense: Mesh, points: np.ndarray, radius: float, faces: int, dense_closed: bool) -> Shell:
+    """conservative_shell, made once per process for each LOD of each source: what the folds of
+    leave-one-out bake again is the same (80 % of a fold's bake on templeSparseRing's three LODs)."""
+    key = (_digest(lod.vertices, lod.faces, dense.vertices, dense.faces, points), float(radius), faces, dense_closed)
+    shell = _once("shells", key, lambda: conservative_shell(lod, dense, points, radius, faces, dense_closed))
+    return replace(shell, mesh=_copied(shell.mesh), field=shell.field.copy(), field_origin=shell.field_origin.copy())
 
 
 def _resized(view: ReferenceView, scale: float) -> ReferenceView:
@@ -438,7 +462,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     keys = [len(m.faces) for m in given] if given else sorted(int(n) for n in proxy_faces)
     dense_closed = closed(dense)
     proxies = [Proxy(n, lod, f"proxy/lod_{n}.ply", surface_error(lod, points, dense, dense.diagonal),
-                     conservative_shell(lod, dense, points, radius, n, dense_closed))
+                     _shell(lod, dense, points, radius, n, dense_closed))
                for n, lod in tqdm(list(zip(keys, lods)), desc="bake: proxies", disable=not progress)]
     timings["proxies"] = time.perf_counter() - t
 

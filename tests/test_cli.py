@@ -288,8 +288,11 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     assert {r["decision"] for r in renders} == {"perpixel early out", "perpixel facing-away candidates"}
     assert all(r["frame_ms"] > 0 and abs(a["psnr_interior"] - b["psnr_interior"]) < 0.1
                for a, b in skip_pairs(renders) for r in (a, b))
+    # fold bakes with the source's shells made once: faster, the same figures
+    once, every = raw["fold_rows"]
+    assert once["seconds"] < every["seconds"] and once["methods"] == every["methods"]
     ratios = json.loads((tmp_path / "bench.json").read_text())["ratios"]
-    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 2  # one per decision measured
+    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 3  # one per decision measured
     assert sum(k.startswith("skip ") and k.endswith(", frame time") for k in ratios) == 2
 
 

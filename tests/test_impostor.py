@@ -102,6 +102,26 @@ def test_a_source_is_decimated_once_and_each_bake_gets_its_own_copy(work):
     assert np.abs(_decimated(source, (300, 1500))[0].vertices).max() > 0
 
 
+def test_a_shell_is_made_once_per_lod_and_each_bake_gets_its_own_copy(work):
+    from capture.mesh import surface_samples
+    from impostor.bake import _decimated, _shell, closed, conservative_shell
+
+    source = read_mesh(work / "capture" / "gt" / "mesh.ply")
+    lod = _decimated(source, (300,))[0]
+    points, _ = surface_samples(source, 2000)
+    center, radius = source.bounding_sphere()
+    first = _shell(lod, source, points, radius, 300, closed(source))
+    made = conservative_shell(lod, source, points, radius, 300, closed(source))  # what making it again gives
+    np.testing.assert_array_equal(first.field, made.field)
+    np.testing.assert_array_equal(first.mesh.vertices, made.mesh.vertices)
+    assert (first.offset, first.inner) == (made.offset, made.inner)
+    first.field[:] = 0
+    first.mesh.vertices[:] = 0
+    again = _shell(lod, source, points, radius, 300, closed(source))
+    np.testing.assert_array_equal(again.field, made.field)
+    np.testing.assert_array_equal(again.mesh.vertices, made.mesh.vertices)
+
+
 def test_shells_enclose_the_source_surface(bundle, work):
     points, _ = surface_samples(read_mesh(work / "capture" / "gt" / "mesh.ply"), 5000, seed=7)
     for p in bundle.proxies:

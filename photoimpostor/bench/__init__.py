@@ -214,7 +214,10 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
                 "frames, exact depth", r["load_s"], peak,
                 {f"{m}_{k}": f[k] for m, f in r["methods"].items() for k in ("psnr_interior", "psnr_union")},
                 views=r["views"], disk_bytes=r["disk_bytes"], gpu_bytes=r["gpu_bytes"], size=raw["size"])
-        for r in (raw.get("views") or {}).get("rows", [])]
+        for r in (raw.get("views") or {}).get("rows", [])] + [
+        _record("skip", f"{r['decision']}: {r['setting']}", f"torus octa:1, {r['source']}, tuning's folds", r["seconds"],
+                peak, {f"{m}_psnr_union": v for m, v in r["methods"].items()}, size=raw["size"])
+        for r in raw.get("fold_rows", [])]
 
 
 def _skips_ratios(raw: dict) -> dict:
@@ -232,6 +235,11 @@ def _skips_ratios(raw: dict) -> dict:
                  f"({with_skip['setting']} / {without['setting']})")
         ratios[f"{label}, frame time"] = with_skip["frame_ms"] / without["frame_ms"]
         ratios[f"{label}, interior dB change"] = with_skip["psnr_interior"] - without["psnr_interior"]
+    for with_skip, without in skip_pairs(raw.get("fold_rows", [])):
+        label = f"skip {with_skip['decision']} on {with_skip['source']} ({with_skip['setting']} / {without['setting']})"
+        ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
+        ratios[f"{label}, largest union dB change"] = max(
+            abs(v - without["methods"][m]) for m, v in with_skip["methods"].items())
     if raw.get("views"):
         every, cut = raw["views"]["rows"]
         label = (f"skip fewest reference views ({cut['views']} / {every['views']}, "

@@ -20,6 +20,9 @@ without in one run.
   cuts at VIEWS_TARGET_DB, and what the default target keeps from the same measurements; bytes on
   disk and on the GPU, the time to load and upload the bundle, and the error at held-out cameras
   midway between the cut bundle's neighbouring views (the hardest places for it; --full only).
+- Leave-one-out's fold bakes taking each source's LODs and shells made once per process (tuning bakes
+  ten bundles of one source) against made again in every fold, on the exact-depth capture and (--full)
+  the reconstruction: time, and union PSNR, which must not move.
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
 passes by the end-to-end benchmark, the wide-baseline retry and fewer MVS planes where the sparse points
 bound the depth by the reconstruct one.
@@ -129,7 +132,10 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
              out / "exhaustive", SfmOptions(matcher="exhaustive")),
     ]
     render_rows = _render_skips(out / "render", quick, progress)
-    results = {"rows": rows, "render_rows": render_rows, "size": list(SIZE)}
+    fold_rows = _fold_skips(out / "render" / "capture", out / "folds")
+    if not quick:
+        fold_rows += _fold_skips(out / "render" / "work", out / "folds_reconstructed")
+    results = {"rows": rows, "render_rows": render_rows, "fold_rows": fold_rows, "size": list(SIZE)}
     if not quick:
         results["views"] = _views_skip(out / "views", progress)
     results["wall_s"] = time.perf_counter() - t0
@@ -184,6 +190,35 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
                   f"{a['frame_ms'] / b['frame_ms']:.3f}x the time, {a['psnr_interior'] - b['psnr_interior']:+.3f} dB",
                   flush=True)
     return rows
+
+
+def _fold_skips(source: Path, out: Path) -> list[dict]:
+    """Tuning's leave-one-out folds of `source` (its folds, its rows) with each source's LODs and shells
+    made once per process (impostor.bake._once: what run's bake before tuning made, the folds take)
+    against made again in every fold: the time, and the figures, which must not move."""
+    from impostor import bake as baking
+
+    from ..heldout import leave_one_out_cases
+    from ..run import render_rows
+    from ..tune import FIRST_FOLD, FOLDS, METHOD_CHOICES
+
+    rows = render_rows(baking.bake(source, out / "bundle", progress=False), METHOD_CHOICES)
+    measured = []
+    for setting in ("made once (default)", "made in every fold"):
+        t, figures = time.perf_counter(), []
+        for k in range(FOLDS):  # fold by fold, as leave_one_out_cases picks them, so the memo can be emptied between
+            if setting == "made in every fold":
+                baking._made.clear()
+            figures.append(leave_one_out_cases(source, 1, rows, first=FIRST_FOLD + k)[1])
+        measured.append({"decision": "fold bakes: LODs and shells", "setting": setting, "source": source.name,
+                         "seconds": time.perf_counter() - t,
+                         "methods": {m: float(np.mean([f[i]["psnr_union"] for f in figures]))
+                                     for i, (m, _) in enumerate(rows)}})
+    a, b = measured
+    print(f"  fold bakes of {source.name}, LODs and shells {a['setting']} {a['seconds']:.1f} s, {b['setting']} "
+          f"{b['seconds']:.1f} s: {a['seconds'] / b['seconds']:.3f}x the time, union PSNR change "
+          + ", ".join(f"{m} {a['methods'][m] - b['methods'][m]:+.3f} dB" for m in a["methods"]), flush=True)
+    return measured
 
 
 def _views_skip(out: Path, progress: bool) -> dict:
