@@ -23,6 +23,7 @@ from tqdm import tqdm
 from capture import CaptureError, read_capture
 from capture.files import write_bytes, write_json
 from capture.geometry import sample_bilinear
+from capture.runtime.memo import digest, once
 from capture.coverage import choose_views
 from capture.mesh import (Mesh, clipped_signed_distance, outward, read_mesh, simplify_lods, surface_error,
                           surface_samples)
@@ -309,29 +310,6 @@ def exposure_gains(views: list[ReferenceView], points: np.ndarray, visibility: n
     return np.exp(gains)
 
 
-_made: dict = {}  # (what, key) -> result: leave-one-out folds bake one source many times
-_MADE_PER_KIND = 8  # a few sources at a time (a bench's, a test module's), each with a few LODs
-
-
-def _once(what: str, key: tuple, make):
-    """make(), computed once per process for `key` (the oldest of its kind dropped past _MADE_PER_KIND)."""
-    if (what, key) not in _made:
-        same = [k for k in _made if k[0] == what]
-        if len(same) >= _MADE_PER_KIND:
-            del _made[same[0]]
-        _made[(what, key)] = make()
-    return _made[(what, key)]
-
-
-def _digest(*arrays: np.ndarray) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    for a in arrays:
-        h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
-
-
 def _copied(mesh: Mesh) -> Mesh:  # a bundle's meshes are its own (and their cached ray-casting scenes)
     return replace(mesh, vertices=mesh.vertices.copy(), faces=mesh.faces.copy(),
                    normals=None if mesh.normals is None else mesh.normals.copy())
@@ -339,15 +317,15 @@ def _copied(mesh: Mesh) -> Mesh:  # a bundle's meshes are its own (and their cac
 
 def _decimated(dense: Mesh, faces: tuple[int, ...]) -> list[Mesh]:
     """simplify_lods(dense, faces), decimated once per process for each mesh."""
-    key = (_digest(dense.vertices, dense.faces), tuple(sorted(int(n) for n in faces)))
-    return [_copied(m) for m in _once("lods", key, lambda: simplify_lods(dense, key[1]))]
+    key = (digest(dense.vertices, dense.faces), tuple(sorted(int(n) for n in faces)))
+    return [_copied(m) for m in once("lods", key, lambda: simplify_lods(dense, key[1]))]
 
 
 def _shell(lod: Mesh, dense: Mesh, points: np.ndarray, radius: float, faces: int, dense_closed: bool) -> Shell:
     """conservative_shell, made once per process for each LOD of each source: what the folds of
     leave-one-out bake again is the same (80 % of a fold's bake on templeSparseRing's three LODs)."""
-    key = (_digest(lod.vertices, lod.faces, dense.vertices, dense.faces, points), float(radius), faces, dense_closed)
-    shell = _once("shells", key, lambda: conservative_shell(lod, dense, points, radius, faces, dense_closed))
+    key = (digest(lod.vertices, lod.faces, dense.vertices, dense.faces, points), float(radius), faces, dense_closed)
+    shell = once("shells", key, lambda: conservative_shell(lod, dense, points, radius, faces, dense_closed))
     return replace(shell, mesh=_copied(shell.mesh), field=shell.field.copy(), field_origin=shell.field_origin.copy())
 
 

@@ -25,6 +25,7 @@ from capture import CaptureError
 from capture.files import contained, read_image, write_image, write_text
 from capture.geometry import PixelRays, bilinear_taps, gather_bilinear, project_points
 from capture.mesh import Mesh, outward, simplify_lods
+from capture.runtime.memo import digest, once
 
 TEXMESH_MODES = ("best", "blend", "open3d")
 _MIN_SIZE, _MAX_SIZE = 256, 4096
@@ -257,11 +258,16 @@ def _open3d_albedo(mesh: Mesh, uvs: np.ndarray, size: int, views) -> np.ndarray:
 
 def make_texmesh(surface: Mesh, views, radius: float, options: TexmeshOptions = TexmeshOptions()) -> TexturedMesh:
     """The textured-mesh baseline of `surface` from `views` (module docstring)."""
-    mesh = surface if len(surface.faces) <= options.faces else simplify_lods(surface, (options.faces,))[0]
-    mesh = outward(mesh).with_normals()
+    if len(surface.faces) > options.faces:  # decimated once per process, a copy each time
+        fewer = once("texmesh surface", (digest(surface.vertices, surface.faces), options.faces),
+                     lambda: simplify_lods(surface, (options.faces,))[0])
+        surface = Mesh(fewer.vertices.copy(), fewer.faces.copy())
+    mesh = outward(surface).with_normals()
     zbufs = zbuffers(mesh, views)
     size = options.texture_size or photo_resolution_size(mesh, views, zbufs, radius)
-    uvs = uv_atlas(mesh, size)  # the charts' gutters are packed for the texture size
+    # the charts' gutters are packed for the texture size; UVAtlas is most of the time (52 of 76 s on the
+    # temple) and no photo goes into it: made once per process for leave-one-out's folds
+    uvs = once("uv atlas", (digest(mesh.vertices, mesh.faces), size), lambda: uv_atlas(mesh, size)).copy()
     texture = texture_from_views(mesh, uvs, size, views, radius, options.mode, zbufs)
     return TexturedMesh(mesh.vertices, mesh.faces, uvs, texture, mesh.normals)
 

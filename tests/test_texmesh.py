@@ -86,6 +86,25 @@ def test_the_bundle_carries_a_textured_mesh_made_from_every_photo(work):
     assert tm.texture.shape == (entry["texture_size"],) * 2 + (3,)
 
 
+def test_a_fold_without_a_photo_reuses_the_atlas_and_textures_from_the_rest(work):
+    """The surface's decimation and UV atlas take no photo: a leave-one-out fold's texmesh reuses them
+    (UVAtlas varies from call to call, so the reuse shows as equal uvs), its texture is its photos' own."""
+    from capture.mesh import read_mesh
+    from impostor.bundle import ReferenceView
+    from impostor.texmesh import make_texmesh
+
+    capture = read_capture(work / "capture")
+    surface = read_mesh(work / "capture" / "gt" / "mesh.ply")
+    views = [ReferenceView(v.name, v.camera, v.pose, v.image, v.depth, v.normals) for v in capture]
+    options = TexmeshOptions(faces=3000, texture_size=256)
+    every = make_texmesh(surface, views, 1.0, options)
+    fewer = make_texmesh(surface, views[1:], 1.0, options)
+    np.testing.assert_array_equal(every.uvs, fewer.uvs)
+    assert not np.array_equal(every.texture, fewer.texture)  # the first photo's colour is gone from it
+    every.uvs[:] = 0
+    assert make_texmesh(surface, views, 1.0, options).uvs.max() > 0  # each call gets its own copy
+
+
 def _held_out(bundle, count=3):
     camera = Camera.from_fov(SIZE, SIZE, 50)
     mids = ViewSphere.octahedron(2).vertices[18:]

@@ -20,7 +20,7 @@ without in one run.
   cuts at VIEWS_TARGET_DB, and what the default target keeps from the same measurements; bytes on
   disk and on the GPU, the time to load and upload the bundle, and the error at held-out cameras
   midway between the cut bundle's neighbouring views (the hardest places for it; --full only).
-- Leave-one-out's fold bakes taking each source's LODs and shells made once per process (tuning bakes
+- Leave-one-out's fold bakes taking each source's LODs and shells made once per process (capture.runtime.memo; tuning bakes
   ten bundles of one source) against made again in every fold, on the exact-depth capture and (--full)
   the reconstruction: time, and union PSNR, which must not move.
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
@@ -194,21 +194,22 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
 
 def _fold_skips(source: Path, out: Path) -> list[dict]:
     """Tuning's leave-one-out folds of `source` (its folds, its rows) with each source's LODs and shells
-    made once per process (impostor.bake._once: what run's bake before tuning made, the folds take)
+    made once per process (capture.runtime.memo: what run's bake before tuning made, the folds take)
     against made again in every fold: the time, and the figures, which must not move."""
-    from impostor import bake as baking
+    from capture.runtime import memo
+    from impostor.bake import bake
 
     from ..heldout import leave_one_out_cases
     from ..run import render_rows
     from ..tune import FIRST_FOLD, FOLDS, METHOD_CHOICES
 
-    rows = render_rows(baking.bake(source, out / "bundle", progress=False), METHOD_CHOICES)
+    rows = render_rows(bake(source, out / "bundle", progress=False), METHOD_CHOICES)
     measured = []
     for setting in ("made once (default)", "made in every fold"):
         t, figures = time.perf_counter(), []
         for k in range(FOLDS):  # fold by fold, as leave_one_out_cases picks them, so the memo can be emptied between
             if setting == "made in every fold":
-                baking._made.clear()
+                memo.forget()
             figures.append(leave_one_out_cases(source, 1, rows, first=FIRST_FOLD + k)[1])
         measured.append({"decision": "fold bakes: LODs and shells", "setting": setting, "source": source.name,
                          "seconds": time.perf_counter() - t,
