@@ -428,9 +428,9 @@ def read_tuned(root, lods: list[int] | None = None) -> tuple[dict[str, dict], st
             want = TUNABLE[key]
             kinds = (int, float) if want is float else (want,)  # a whole number is a float too
             if not isinstance(value, kinds) or (isinstance(value, bool) and want is not bool):
-                raise CaptureError(f"{where}.{key}: must be {want.__name__}, got {value!r}")
+                raise CaptureError(f"{where}: {key} must be {want.__name__}, got {value!r}")
         if lods is not None and "proxy_faces" in values and values["proxy_faces"] not in lods:
-            raise CaptureError(f"{where}.proxy_faces: the bundle has no {values['proxy_faces']}-face proxy "
+            raise CaptureError(f"{where}: proxy_faces: the bundle has no {values['proxy_faces']}-face proxy "
                                f"(it has {', '.join(map(str, lods))})")
         try:
             with_options(RenderOptions(), values)

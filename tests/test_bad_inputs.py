@@ -372,7 +372,7 @@ def test_a_tuned_selection_is_read_as_the_string_it_is(bundle_root):
         _tuned(bundle_root, {"perpixel": {"perpixel.selection": "slid", "perpixel.blend": 0}}, "perpixel")
         assert read_bundle(bundle_root).tuned == {"perpixel": {"perpixel.selection": "slid", "perpixel.blend": 0}}
         _tuned(bundle_root, {"perpixel": {"perpixel.selection": 3}})
-        with pytest.raises(CaptureError, match=r"tuned.json: render_options.perpixel.perpixel.selection: must be str"):
+        with pytest.raises(CaptureError, match=r"tuned.json: render_options.perpixel: perpixel.selection must be str"):
             read_bundle(bundle_root)
         _tuned(bundle_root, {"perpixel": {"selection": "slid"}})  # an older photoimpostor's name
         with pytest.raises(CaptureError, match=r"selection \(now perpixel\.selection\): option names of an older"):

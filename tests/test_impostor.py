@@ -518,7 +518,7 @@ def test_options_tuned_for_a_bundle_fill_what_the_caller_leaves_unset(work, tmp_
     tuned_file({"refine": {"refine.candidates": 5}}, digest="0" * 64)  # measured on another bake
     assert read_bundle(root).tuned == {}
     for options, message in (({"refine": {"refine.march_steps": 3}}, "refine.march_steps cannot be tuned"),
-                             ({"refine": {"refine.candidates": 4.5}}, "refine.candidates: must be int"),
+                             ({"refine": {"refine.candidates": 4.5}}, "refine.candidates must be int"),
                              ({"refine": {"refine.candidates": 99}}, r"refine\.candidates must be in"),
                              ({"refine": {"refine_candidates": 4}}, r"refine_candidates \(now refine\.candidates\): "
                                                                     "option names of an older photoimpostor"),
