@@ -21,8 +21,8 @@ without in one run.
   disk and on the GPU, the time to load and upload the bundle, and the error at held-out cameras
   midway between the cut bundle's neighbouring views (the hardest places for it; --full only).
 - Leave-one-out's fold bakes taking each source's LODs and shells made once per process (capture.runtime.memo; tuning bakes
-  ten bundles of one source) against made again in every fold, on the exact-depth capture and (--full)
-  the reconstruction: time, and union PSNR, which must not move.
+  ten bundles of one source) against made again in every fold, on the exact-depth capture (--quick: one
+  fold) and (--full) the reconstruction: time, and union PSNR, which must not move.
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
 passes by the end-to-end benchmark, the wide-baseline retry and fewer MVS planes where the sparse points
 bound the depth by the reconstruct one.
@@ -132,9 +132,11 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
              out / "exhaustive", SfmOptions(matcher="exhaustive")),
     ]
     render_rows = _render_skips(out / "render", quick, progress)
-    fold_rows = _fold_skips(out / "render" / "capture", out / "folds")
+    from ..tune import FOLDS
+
+    fold_rows = _fold_skips(out / "render" / "capture", out / "folds", 1 if quick else FOLDS)
     if not quick:
-        fold_rows += _fold_skips(out / "render" / "work", out / "folds_reconstructed")
+        fold_rows += _fold_skips(out / "render" / "work", out / "folds_reconstructed", FOLDS)
     results = {"rows": rows, "render_rows": render_rows, "fold_rows": fold_rows, "size": list(SIZE)}
     if not quick:
         results["views"] = _views_skip(out / "views", progress)
@@ -192,8 +194,8 @@ def _render_skips(out: Path, quick: bool, progress: bool) -> list[dict]:
     return rows
 
 
-def _fold_skips(source: Path, out: Path) -> list[dict]:
-    """Tuning's leave-one-out folds of `source` (its folds, its rows) with each source's LODs and shells
+def _fold_skips(source: Path, out: Path, folds: int) -> list[dict]:
+    """The first `folds` of tuning's leave-one-out folds of `source` (its rows) with each source's LODs and shells
     made once per process (capture.runtime.memo: what run's bake before tuning made, the folds take)
     against made again in every fold: the time, and the figures, which must not move."""
     from capture.runtime import memo
@@ -201,17 +203,18 @@ def _fold_skips(source: Path, out: Path) -> list[dict]:
 
     from ..heldout import leave_one_out_cases
     from ..run import render_rows
-    from ..tune import FIRST_FOLD, FOLDS, METHOD_CHOICES
+    from ..tune import FIRST_FOLD, METHOD_CHOICES
 
     rows = render_rows(bake(source, out / "bundle", progress=False), METHOD_CHOICES)
     measured = []
     for setting in ("made once (default)", "made in every fold"):
         t, figures = time.perf_counter(), []
-        for k in range(FOLDS):  # fold by fold, as leave_one_out_cases picks them, so the memo can be emptied between
+        for k in range(folds):  # fold by fold, as leave_one_out_cases picks them, so the memo can be emptied between
             if setting == "made in every fold":
                 memo.forget()
             figures.append(leave_one_out_cases(source, 1, rows, first=FIRST_FOLD + k)[1])
         measured.append({"decision": "fold bakes: LODs and shells", "setting": setting, "source": source.name,
+                         "folds": folds,
                          "seconds": time.perf_counter() - t,
                          "methods": {m: float(np.mean([f[i]["psnr_union"] for f in figures]))
                                      for i, (m, _) in enumerate(rows)}})
