@@ -41,15 +41,22 @@ _BLEND_POWER = 4              # 'blend': cos^k of the viewing angle (k = 1 blurr
 class TexmeshOptions:
     """faces: the face budget (50k: on the demo 8k faces scored 2 dB under it, leave-one-out; bench texmesh);
     texture_size: texels per side, a power of two; None = the photos' resolution on the surface;
-    mode: one of TEXMESH_MODES (module docstring)."""
+    mode: one of TEXMESH_MODES (module docstring);
+    atlas_partitions: pieces UVAtlas charts the surface in, in parallel. Faster, and a little worse: on the
+    demo's reconstructed surface (50k faces) 4 took 6.8 s where 1 took 52 at the same fill, and its
+    texmesh scored 0.23 dB under at leave-one-out (2 to 8 pieces: 0.2-0.4 dB; one piece twice: 0.2 dB
+    apart). The baseline is kept at its best: 1 (docs/MEASUREMENTS.md)."""
 
     faces: int = 50_000
     texture_size: int | None = None
     mode: str = "blend"
+    atlas_partitions: int = 1
 
     def __post_init__(self):
         if self.faces < 4:
             raise ValueError(f"texmesh faces must be at least 4, got {self.faces}")
+        if not 1 <= self.atlas_partitions <= 64:
+            raise ValueError(f"texmesh atlas_partitions must be in 1..64, got {self.atlas_partitions}")
         if self.mode not in TEXMESH_MODES:
             raise ValueError(f"texmesh mode must be one of {', '.join(TEXMESH_MODES)}, got {self.mode!r}")
         s = self.texture_size
@@ -73,15 +80,16 @@ class TexturedMesh:
         return Mesh(self.vertices, self.faces, self.normals)
 
 
-def uv_atlas(mesh: Mesh, size: int) -> np.ndarray:
-    """(M, 3, 2) uv per face corner from Open3D's UVAtlas (charts packed for a `size`² texture)."""
+def uv_atlas(mesh: Mesh, size: int, partitions: int = 1) -> np.ndarray:
+    """(M, 3, 2) uv per face corner from Open3D's UVAtlas (charts packed for a `size`² texture), the
+    mesh charted in `partitions` pieces at once (UVAtlas's time grows faster than its faces)."""
     import open3d as o3d
 
     t = o3d.t.geometry.TriangleMesh()
     t.vertex.positions = o3d.core.Tensor(mesh.vertices.astype(np.float32))
-    t.triangle.indices = o3d.core.Tensor(mesh.faces.astype(np.int32))
+    t.triangle.indices = o3d.core.Tensor(mesh.faces.astype(np.int64))  # int64: partitioning indexes by it
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Warning):  # no INFO line per call
-        t.compute_uvatlas(size=int(size), gutter=2.0 + _GUTTER_TEXELS, parallel_partitions=1)
+        t.compute_uvatlas(size=int(size), gutter=2.0 + _GUTTER_TEXELS, parallel_partitions=int(partitions))
     return t.triangle.texture_uvs.numpy().astype(np.float64)
 
 
@@ -265,9 +273,10 @@ def make_texmesh(surface: Mesh, views, radius: float, options: TexmeshOptions = 
     mesh = outward(surface).with_normals()
     zbufs = zbuffers(mesh, views)
     size = options.texture_size or photo_resolution_size(mesh, views, zbufs, radius)
-    # the charts' gutters are packed for the texture size; UVAtlas is most of the time (52 of 76 s on the
-    # temple) and no photo goes into it: made once per process for leave-one-out's folds
-    uvs = once("uv atlas", (digest(mesh.vertices, mesh.faces), size), lambda: uv_atlas(mesh, size)).copy()
+    # the charts' gutters are packed for the texture size; UVAtlas is the slowest step and no photo goes
+    # into it: made once per process for leave-one-out's folds
+    uvs = once("uv atlas", (digest(mesh.vertices, mesh.faces), size, options.atlas_partitions),
+               lambda: uv_atlas(mesh, size, options.atlas_partitions)).copy()
     texture = texture_from_views(mesh, uvs, size, views, radius, options.mode, zbufs)
     return TexturedMesh(mesh.vertices, mesh.faces, uvs, texture, mesh.normals)
 

@@ -147,6 +147,9 @@ def add_bake(p: argparse.ArgumentParser) -> None:
                    help="its face budget (default: %(default)s)")
     p.add_argument("--texmesh-mode", choices=TEXMESH_MODES, default=TexmeshOptions.mode,
                    help="how texels are coloured from the photos (default: %(default)s)")
+    p.add_argument("--texmesh-atlas-partitions", type=int, default=TexmeshOptions.atlas_partitions,
+                   help="pieces the UV atlas is charted in, in parallel: 4 is about 7x faster on a 50k-face "
+                        "reconstructed surface, and scored 0.2 dB under (default: %(default)s)")
 
 
 def cmd_bake(args) -> int:
@@ -160,7 +163,8 @@ def cmd_bake(args) -> int:
         raise ValueError(f"--views must be >= 1, got {args.views}")
     from impostor.texmesh import TexmeshOptions
 
-    texmesh = TexmeshOptions(args.texmesh_faces, mode=args.texmesh_mode) if args.texmesh else None
+    texmesh = TexmeshOptions(args.texmesh_faces, mode=args.texmesh_mode,
+                             atlas_partitions=args.texmesh_atlas_partitions) if args.texmesh else None
     bundle = bake(args.source, args.out, tuple(args.proxy_faces), args.views, args.coverage,
                   keep_source_mesh=not args.no_source_mesh, texmesh=texmesh, progress=not args.quiet)
     lods = ", ".join(f"{p.faces} faces (Chamfer {100 * p.error['chamfer']:.3f}% of the diagonal)"

@@ -5,6 +5,36 @@ import numpy as np
 import pytest
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+# Files whose tests share what is costly to make (a module fixture, the temple's reconstruction, a Ray
+# cluster, an X display) run on one xdist worker each; the CLI's end-to-end tests, which share nothing
+# costly, are dealt out one by one.
+_ONE_WORKER = {"test_export": "temple", "test_real_and_hard_captures": "temple", "test_reconstruct": "temple"}
+_DEALT_OUT = {"test_cli"}
+
+
+def _module(item) -> str:
+    return item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+def pytest_collection_modifyitems(config, items):
+    """Each file's tests on one worker but the CLI's, and the slow ones handed out first (xdist deals
+    work in this order: the long runs last left one worker idle for minutes); a file's tests stay
+    together, so that its module fixtures are made once."""
+    slow_modules = {_module(i) for i in items if i.get_closest_marker("slow")}
+    position = {}
+    for i, item in enumerate(items):
+        module = _module(item)
+        position.setdefault(module, i)
+        if module not in _DEALT_OUT:
+            item.add_marker(pytest.mark.xdist_group(_ONE_WORKER.get(module, module)))
+
+    def order(item):
+        module = _module(item)
+        dealt_slow = module in _DEALT_OUT and item.get_closest_marker("slow") is not None
+        return (not dealt_slow, module not in slow_modules, position[module])
+
+    items.sort(key=order)  # stable: a file's tests keep their order
 
 
 @pytest.fixture(scope="session")

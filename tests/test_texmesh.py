@@ -105,6 +105,36 @@ def test_a_fold_without_a_photo_reuses_the_atlas_and_textures_from_the_rest(work
     assert make_texmesh(surface, views, 1.0, options).uvs.max() > 0  # each call gets its own copy
 
 
+def _texel_claims(uvs, size):
+    """(size, size) int: the faces whose uv triangle holds each texel's centre (strictly inside)."""
+    claims = np.zeros((size, size), np.int64)
+    for tri in uvs * size:
+        lo, hi = np.floor(tri.min(0)).astype(int), np.ceil(tri.max(0)).astype(int)
+        cols, rows = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]))
+        p = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], 1)
+        (a, b), c = tri[1:] - tri[0], p - tri[0]
+        det = a[0] * b[1] - a[1] * b[0]
+        u, v = (c[:, 0] * b[1] - c[:, 1] * b[0]) / det, (a[0] * c[:, 1] - a[1] * c[:, 0]) / det
+        inside = (u > 0) & (v > 0) & (u + v < 1)
+        np.add.at(claims, (rows.ravel()[inside].clip(0, size - 1), cols.ravel()[inside].clip(0, size - 1)), 1)
+    return claims
+
+
+def test_an_atlas_made_in_pieces_is_an_atlas_of_the_whole_surface(work):
+    """UVAtlas run on partitions of the surface: every corner in the texture, each face a uv triangle of
+    its own that no other face's overlaps, and the texture at least as full as one piece fills it."""
+    from capture.mesh import read_mesh, simplify_lods
+    from impostor.texmesh import atlas_fill, uv_atlas
+
+    surface = simplify_lods(read_mesh(work / "capture" / "gt" / "mesh.ply"), (3000,))[0]
+    whole, pieces = uv_atlas(surface, 512), uv_atlas(surface, 512, partitions=4)
+    assert pieces.shape == whole.shape == (len(surface.faces), 3, 2)
+    assert pieces.min() >= 0 and pieces.max() <= 1
+    claims = _texel_claims(pieces, 512)
+    assert (claims > 1).sum() <= 0.001 * (claims > 0).sum()  # charts do not overlap
+    assert atlas_fill(pieces) > 0.9 * atlas_fill(whole)
+
+
 def _held_out(bundle, count=3):
     camera = Camera.from_fov(SIZE, SIZE, 50)
     mids = ViewSphere.octahedron(2).vertices[18:]
@@ -169,3 +199,5 @@ def test_options_are_checked():
         TexmeshOptions(texture_size=1000)
     with pytest.raises(ValueError, match="mode"):
         TexmeshOptions(mode="nearest")
+    with pytest.raises(ValueError, match="atlas_partitions"):
+        TexmeshOptions(atlas_partitions=0)
