@@ -214,9 +214,13 @@ def _figures(mesh: Mesh, points: np.ndarray, closed: Mesh) -> dict:
     return {**surface_error(mesh, points, closed, closed.diagonal), **manifold_check(mesh, self_intersection=True)}
 
 
-def smallest_within(closed: Mesh, points: np.ndarray, error_budget: float) -> tuple[Mesh, dict] | None:
+def smallest_within(closed: Mesh, points: np.ndarray, error_budget: float, from_best: bool = True
+                    ) -> tuple[Mesh, dict] | None:
     """Bisection on log(triangle count) for the fewest triangles of a closed decimation of `closed`
-    whose Chamfer error to it (sampled at `points`) is within the budget."""
+    whose Chamfer error to it (sampled at `points`) is within the budget. `from_best`: each candidate
+    decimated from the smallest level within the budget found so far (every later candidate has fewer
+    triangles than it), as the LODs are from the level above, rather than from `closed` each time
+    (templeSparseRing-sized surfaces: 6 s a step; `bench skips`)."""
     if error_budget <= 0:
         raise ValueError(f"proxy error budget must be positive, got {error_budget}")
     lo, hi = 4.0, float(len(closed.faces))
@@ -225,7 +229,7 @@ def smallest_within(closed: Mesh, points: np.ndarray, error_budget: float) -> tu
         mid = int(round(np.sqrt(lo * hi)))
         if mid >= hi or mid <= lo:
             break
-        candidate, _ = decimate_closed(closed, mid)
+        candidate, _ = decimate_closed(closed, mid, best[0] if from_best and best is not None else None)
         error = _figures(candidate, points, closed) if candidate is not None else None
         if error is not None and error["chamfer"] <= error_budget:
             best, hi = (candidate, error), float(mid)

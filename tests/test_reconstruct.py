@@ -123,7 +123,8 @@ def test_a_reconstruction_bakes_into_an_impostor(given, capture_dir, tmp_path):
 
 def test_the_proxy_error_budget_adds_the_smallest_level_within_it(given, capture_dir, tmp_path):
     """--proxy-error through the pipeline: only the proxy stage runs again, and lod_budget.ply is the
-    fewest triangles within the Chamfer budget (742 for 0.003; the 300 and 1200 levels: 0.0038, 0.0021)."""
+    fewest triangles within the Chamfer budget (432 for 0.003, searched from the best level found; 742 from the
+    whole surface every step; the 300 and 1200 levels: 0.0038, 0.0021)."""
     work = tmp_path / "work"
     shutil.copytree(given[0], work)
     budget = reconstruct(capture_dir, work, ReconstructOptions(proxy_faces=(300, 1200), proxy_error=0.003),

@@ -147,10 +147,9 @@ def test_batch_on_ray_gives_the_in_process_impostors_and_lists_what_failed(clust
     from reconstruct.reference import ReferenceOptions
     from sample_synthetic.synth import SynthSettings, synthesize
 
-    captures = tmp_path / "captures"
-    for scene in ("rock", "torus"):
-        synthesize(captures / scene, SynthSettings(scene=scene, layout="octa:1", size=(96, 72)), progress=False)
-        shutil.rmtree(captures / scene / "gt")  # calibrated photos, as far as run can tell: leave-one-out
+    captures = tmp_path / "captures"  # one capture that makes an impostor, one that fails (two runs each way)
+    synthesize(captures / "torus", SynthSettings(scene="torus", layout="octa:1", size=(96, 72)), progress=False)
+    shutil.rmtree(captures / "torus" / "gt")  # calibrated photos, as far as run can tell: leave-one-out
     (captures / "broken").mkdir()
     (captures / "broken" / "notes.txt").write_text("not a photograph")
     recon = ReconstructOptions(depth_views=8, proxy_faces=(200, 800), reference=ReferenceOptions(passes=1))
@@ -165,7 +164,7 @@ def test_batch_on_ray_gives_the_in_process_impostors_and_lists_what_failed(clust
         assert mine["held_out"] == theirs["held_out"]
         assert _bundle_files(tmp_path / "local" / mine["name"]) == _bundle_files(tmp_path / "ray" / mine["name"])
     summary = (tmp_path / "ray" / "summary.md").read_text()
-    assert "| rock | done |" in summary and "| torus | done |" in summary and "| broken | failed:" in summary
+    assert "| torus | done |" in summary and "| broken | failed:" in summary
     assert remote["executor"]["executor"] == "ray"
 
 

@@ -217,7 +217,11 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
         for r in (raw.get("views") or {}).get("rows", [])] + [
         _record("skip", f"{r['decision']}: {r['setting']}", f"torus octa:1, {r['source']}, tuning's folds", r["seconds"],
                 peak, {f"{m}_psnr_union": v for m, v in r["methods"].items()}, size=raw["size"])
-        for r in raw.get("fold_rows", [])]
+        for r in raw.get("fold_rows", [])] + [
+        _record("skip", f"{r['decision']} {r['budget']}: {r['setting']}", f"torus octa:1, {r['source']} surface",
+                r["seconds"], peak, {"chamfer": r["chamfer"]}, triangles=r["triangles"],
+                source_triangles=r["source_triangles"])
+        for r in raw.get("proxy_rows", [])]
 
 
 def _skips_ratios(raw: dict) -> dict:
@@ -240,6 +244,12 @@ def _skips_ratios(raw: dict) -> dict:
         ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
         ratios[f"{label}, largest union dB change"] = max(
             abs(v - without["methods"][m]) for m, v in with_skip["methods"].items())
+    for with_skip, without in skip_pairs(raw.get("proxy_rows", [])):
+        label = (f"skip {with_skip['decision']} {with_skip['budget']} on {with_skip['source']} "
+                 f"({with_skip['setting']} / {without['setting']})")
+        ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
+        if with_skip["triangles"] and without["triangles"]:
+            ratios[f"{label}, triangles"] = with_skip["triangles"] / without["triangles"]
     if raw.get("views"):
         every, cut = raw["views"]["rows"]
         label = (f"skip fewest reference views ({cut['views']} / {every['views']}, "

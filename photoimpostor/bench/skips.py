@@ -23,6 +23,10 @@ without in one run.
 - Leave-one-out's fold bakes taking each source's LODs and shells made once per process (capture.runtime.memo; tuning bakes
   ten bundles of one source) against made again in every fold, on the exact-depth capture (--quick: one
   fold) and (--full) the reconstruction: time, and union PSNR, which must not move.
+- The proxy stage's error-budget search (reconstruct.proxy.smallest_within) decimating each candidate from the
+  smallest level within the budget found so far, against from the whole surface every step: time, and
+  the level found (triangles, Chamfer), on the exact-depth capture's surface and (--full) the
+  reconstruction's, at PROXY_BUDGETS (--quick: the first, on the scene's mesh).
 The other decisions are measured where their stage is: depth for fewer views and fewer reference
 passes by the end-to-end benchmark, the wide-baseline retry and fewer MVS planes where the sparse points
 bound the depth by the reconstruct one.
@@ -47,6 +51,7 @@ HELD_OUT = 4
 LODS = (2000, 8000, 32000)
 VIDEO_FRAMES = 120
 VIEWS_TARGET_DB = 0.5  # a looser target than tune's default, for the smaller bundle it buys
+PROXY_BUDGETS = (0.003, 0.0015)  # Chamfer, of the bounding-box diagonal: about 400 and 1300 triangles on the demo
 TIMING_ROUNDS = 20  # per held-out camera: the same options timed twice differed by 10 % over 10 rounds of one
 # (decision, method, (setting, options changed) with the skip, the same without it), changed from
 # the options `run` judges the method with (run.render_rows); LARGEST: the bundle's largest LOD
@@ -137,7 +142,12 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
     fold_rows = _fold_skips(out / "render" / "capture", out / "folds", 1 if quick else FOLDS)
     if not quick:
         fold_rows += _fold_skips(out / "render" / "work", out / "folds_reconstructed", FOLDS)
-    results = {"rows": rows, "render_rows": render_rows, "fold_rows": fold_rows, "size": list(SIZE)}
+    budgets = PROXY_BUDGETS[:1] if quick else PROXY_BUDGETS
+    proxy_rows = _budget_skips(out / "render" / "capture" / "gt" / "mesh.ply", "the scene's mesh", budgets)
+    if not quick:
+        proxy_rows += _budget_skips(out / "render" / "work" / "mesh" / "surface.ply", "the reconstruction", budgets)
+    results = {"rows": rows, "render_rows": render_rows, "fold_rows": fold_rows, "proxy_rows": proxy_rows,
+               "size": list(SIZE)}
     if not quick:
         results["views"] = _views_skip(out / "views", progress)
     results["wall_s"] = time.perf_counter() - t0
@@ -223,6 +233,30 @@ def _fold_skips(source: Path, out: Path, folds: int) -> list[dict]:
           f"{b['seconds']:.1f} s: {a['seconds'] / b['seconds']:.3f}x the time, union PSNR change "
           + ", ".join(f"{m} {a['methods'][m] - b['methods'][m]:+.3f} dB" for m in a["methods"]), flush=True)
     return measured
+
+
+def _budget_skips(surface: Path, source: str, budgets) -> list[dict]:
+    """The error-budget search on the closed `surface` (of `source`) at each of `budgets`, each candidate
+    decimated from the best level found so far (the default) and from the surface every step: rows in pairs."""
+    from capture.mesh import read_mesh, surface_samples
+    from reconstruct.proxy import _SAMPLES, smallest_within
+
+    closed = read_mesh(surface)
+    points, _ = surface_samples(closed, _SAMPLES)
+    rows = []
+    for budget in budgets:
+        for setting, from_best in (("from the best level found (default)", True), ("from the surface every step", False)):
+            t = time.perf_counter()
+            found = smallest_within(closed, points, budget, from_best)
+            rows.append({"decision": "proxy budget search", "setting": setting, "source": source,
+                         "source_triangles": len(closed.faces), "budget": budget, "seconds": time.perf_counter() - t,
+                         "triangles": len(found[0].faces) if found else None,
+                         "chamfer": found[1]["chamfer"] if found else None})
+        a, b = rows[-2:]
+        print(f"  proxy budget {budget} on {a['source']} ({a['source_triangles']} triangles): {a['setting']} "
+              f"{a['seconds']:.1f} s, {a['triangles']} triangles; {b['setting']} {b['seconds']:.1f} s, "
+              f"{b['triangles']} triangles: {a['seconds'] / b['seconds']:.3f}x the time", flush=True)
+    return rows
 
 
 def _views_skip(out: Path, progress: bool) -> dict:
