@@ -185,3 +185,26 @@ def test_a_second_run_on_the_same_out_is_refused(tmp_path):
     with folder_lock(tmp_path):  # the holder was killed: free again
         with folder_lock(tmp_path):  # and re-entrant within a process
             pass
+
+
+def test_a_stage_is_made_again_when_a_helper_it_imports_changes(tmp_path, monkeypatch):
+    """code_version follows the imports of a stage's module through its source tree (a helper called
+    from inside a function counts) and stops at installed packages and the standard library."""
+    from capture.digest import code_version
+
+    package = tmp_path / "pkg_code_version"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "stage.py").write_text("def run():\n    from .helper import f\n    return f()\n")
+    (package / "helper.py").write_text("import json\nimport numpy\n\ndef f():\n    return 1\n")
+    (package / "other.py").write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = code_version("pkg_code_version.stage")
+    (package / "other.py").write_text("X = 2\n")  # not imported by the stage
+    assert code_version("pkg_code_version.stage") == before
+    (package / "helper.py").write_text("import json\nimport numpy\n\ndef f():\n    return 2\n")
+    assert code_version("pkg_code_version.stage") != before
+    # a package named whole counts every file in it
+    whole = code_version("pkg_code_version")
+    (package / "other.py").write_text("X = 3\n")
+    assert code_version("pkg_code_version") != whole
