@@ -399,6 +399,7 @@ def _reconstruct_options(args):
     return ReconstructOptions(
         poses=args.poses, calibration=args.calibration, depth_views=args.depth_views, proxy_faces=tuple(args.proxy_faces),
         proxy_error=args.proxy_error, masks=args.masks, dense_max_size=args.dense_max_size,
+        min_registered=args.min_registered,
         sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, hierarchical_piece_images=args.piece_images,
                        wide_baseline=args.wide_baseline,
                        camera_model=args.camera_model,
@@ -467,6 +468,9 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                    help="proxy LOD triangle counts (default: %(default)s)")
     p.add_argument("--proxy-error", type=float, help="also the smallest proxy within this Chamfer distance "
                                                      "(fraction of the bounding-box diagonal)")
+    p.add_argument("--min-registered", type=float, default=defaults.min_registered,
+                   help="fewer registered photos than this fraction of those given stops the reconstruction "
+                        "at SfM with what to try (default: %(default)s; 0 goes on with any two)")
     p.add_argument("--masks", choices=MASK_MODES, default=defaults.masks,
                    help="object masks: given (the capture's masks/), estimate (carved from depth and a uniform "
                         "backdrop), auto: given when the capture has them (default: %(default)s)")

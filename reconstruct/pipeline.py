@@ -49,6 +49,9 @@ class ReconstructOptions:
     proxy_error: float | None = None  # also the smallest proxy within this Chamfer (fraction of the diagonal)
     masks: str = "auto"               # auto | given (the capture's masks/) | estimate
     dense_max_size: int | None = 1024 # longest side of the undistorted images (depth, reference views)
+    min_registered: float = 0.5       # of the photos SfM was given (screened ones aside): fewer registered
+                                      # stops the reconstruction with what to try (the dino without its
+                                      # intrinsics: 3 of 16, an 8 dB impostor of one side); 0: go on
     sfm: SfmOptions = field(default_factory=SfmOptions)
     mvs: MvsOptions = field(default_factory=MvsOptions)
     closure: ClosureOptions = field(default_factory=ClosureOptions)
@@ -64,6 +67,8 @@ class ReconstructOptions:
             raise ValueError(f"--proxy-error must be a positive fraction of the diagonal, got {self.proxy_error}")
         if self.masks not in MASK_MODES:
             raise ValueError(f"masks must be one of {', '.join(MASK_MODES)}, got {self.masks!r}")
+        if not 0 <= self.min_registered <= 1:
+            raise ValueError(f"--min-registered must be a fraction in [0, 1], got {self.min_registered}")
 
 
 @dataclass
@@ -272,8 +277,18 @@ def _photos(r: _Run) -> dict:
 
 
 def _registered(r: _Run, stats: dict) -> None:
-    r.report.data["registered"] = stats.get("registered")
-    r.report.data["unregistered"] = {**r.src.uncalibrated, **(stats.get("unregistered") or {})}
+    """The registration in the report; a CaptureFailure where SfM registered fewer than
+    options.min_registered of the photos it was given (an impostor of part of the object, judged on
+    that part only, would read as a success)."""
+    registered = stats.get("registered") or 0
+    r.report.data["registered"] = registered
+    r.report.data["unregistered"] = unregistered = {**r.src.uncalibrated, **(stats.get("unregistered") or {})}
+    given = stats.get("images", registered) - len(stats.get("screened") or []) - len(stats.get("skipped") or [])
+    if registered < r.options.min_registered * given:
+        raise CaptureFailure("sfm", f"only {registered} of {given} photos registered, fewer than "
+                             f"{r.options.min_registered:.0%} of them (`--min-registered 0` goes on with these)",
+                             {n: why for n, why in unregistered.items() if not why.startswith("skipped")},
+                             (["calibration"] if r.prior is None else []) + ["texture", "overlap"])
 
 
 STAGES = (

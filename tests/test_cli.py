@@ -189,6 +189,32 @@ def test_photos_that_do_not_overlap_stop_at_sfm_with_a_report(tmp_path):
     assert set(failure["photos"]) == {"p0.png", "p1.png", "p2.png"}
 
 
+@pytest.mark.slow
+def test_a_minority_of_photos_registered_stops_at_sfm_with_a_report(tmp_path):
+    """12 photos of a hand-held walk around the torus and 13 of noise: fewer than --min-registered's
+    half of the 25 register, so the run stops at SfM naming the photos left out, rather than judging
+    an impostor of part of what was photographed; --min-registered 0 goes on from the same SfM."""
+    run_here("synth", "--scene", "torus", "--layout", "handheld:12", "--size", "320x240", "--out", str(tmp_path / "c"))
+    photos = tmp_path / "photos"
+    shutil.copytree(tmp_path / "c" / "images", photos)
+    rng = np.random.default_rng(0)
+    for i in range(13):
+        cv2.imwrite(str(photos / f"noise_{i}.png"), rng.integers(0, 256, (240, 320, 3), dtype=np.uint8))
+    # (all kept: beside noise, screening would set the walk's photos aside as the blurry ones)
+    stderr, failure = failed_run(tmp_path / "out", str(photos), "--keep-all-photos")
+    registered = json.loads((tmp_path / "out" / "report.json").read_text())["registered"]
+    assert failure["stage"] == "sfm" and 2 <= registered <= 12
+    assert f"only {registered} of 25 photos registered" in failure["reason"] and "--min-registered 0" in stderr
+    assert {f"noise_{i}.png" for i in range(13)} <= set(failure["photos"]) and len(failure["photos"]) == 25 - registered
+    assert "calibration" in failure["next_steps"][0]  # no intrinsics were given
+    p = run_here("reconstruct", str(photos), "--out", str(tmp_path / "out"), "--min-registered", "0",
+                 "--keep-all-photos", "--depth-views", "4", "--proxy-faces", "300", "--reference-passes", "1",
+                 check=False)
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["stages"]["sfm"]["skipped"] and report["registered"] == registered  # the same SfM, gone on from
+    assert report["failure"] is None or report["failure"]["stage"] != "sfm", p.stderr
+
+
 def test_views_without_neighbours_stop_at_depth_with_a_report(tmp_path):
     run_here("synth", "--scene", "torus", "--layout", "ring:2@20", "--size", "128x96", "--out", str(tmp_path / "c"))
     stderr, failure = failed_run(tmp_path / "out", str(tmp_path / "c"))
