@@ -314,9 +314,10 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     assert {r["decision"] for r in renders} == {"perpixel early out", "perpixel facing-away candidates"}
     assert all(r["frame_ms"] > 0 and abs(a["psnr_interior"] - b["psnr_interior"]) < 0.1
                for a, b in skip_pairs(renders) for r in (a, b))
-    # fold bakes with the source's shells made once: faster, the same figures
+    # fold bakes with the source's shells made once: the same figures (that they are made once is
+    # tests/test_memo.py's and test_impostor's to show; the time saved is the benchmark's to report)
     once, every = raw["fold_rows"]
-    assert once["seconds"] < every["seconds"] and once["methods"] == every["methods"]
+    assert once["methods"] == every["methods"] and once["seconds"] > 0 and every["seconds"] > 0
     # the proxy budget search from the best level found: within the budget with no more triangles (its
     # time, 0.13x measured, is the benchmark's figure to report, not this test's to bound)
     best, every_step = raw["proxy_rows"]
