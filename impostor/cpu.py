@@ -18,7 +18,8 @@ from capture.geometry import BilinearTaps, PixelRays, bilinear_taps, gather_bili
 from .bundle import Bundle
 from .frame import source_mesh, texmesh
 from .lighting import mesh_shading
-from .methods import (EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, RenderOptions, RenderResult, cubic_support,
+from .methods import (EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, SLID_TIE_PIXELS, RenderOptions, RenderResult,
+                      cubic_support,
                       march_step, ulr_weights)
 from .views import uses_ulr
 
@@ -320,6 +321,7 @@ def render_refine(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weights
     all_refs = _refs(bundle, range(len(bundle.views)))
     eps = options.visibility_eps * bundle.radius
     n = len(rays.dirs)
+    pix = camera.pixel_centers().reshape(-1, 2)
     best_t = np.full(n, np.inf)
     color, W, source = np.zeros((n, 6)), np.zeros((n, len(ids))), np.full(n, -1)
     rank = _rank_within(ray_of[front], t_all[front])
@@ -333,7 +335,7 @@ def render_refine(bundle: Bundle, camera: Camera, pose: Pose, ids, frame_weights
         found = np.isfinite(t_hit)
         r, t_hit = r[found], t_hit[found]
         X = rays.origin + t_hit[:, None] * rays.dirs[r]
-        c, w, seen = _shade_visible(X, refs, pose, eps, options.bicubic)
+        c, w, seen = _shade(X, rays.origin, rays.dirs[r], pix[r], refs, camera, pose, eps, options)
         src = np.asarray(ids)[np.argmax(w, axis=1)]
         # surface no candidate sees (disocclusions): the best-aligned view of the whole bundle that does
         lost = np.flatnonzero(~seen)
@@ -432,17 +434,38 @@ def _march(origin, dirs, t0, dt, shell, refs, eps, options):
     return found
 
 
-def _shade_visible(X, refs, pose, eps, bicubic):
-    """Blend the references that see X (|z - d| < eps) with per-pixel angle weights."""
-    colors, vis = [], []
+def _shade(X, origin, dirs, pix, refs, camera, pose, eps, options):
+    """Color the marched surface points X (N, 3) on the rays `dirs` (camera z = 1) of pixels `pix` from the
+    candidates that see them (|z - d| < eps), each looked up where the ray meets its own depth (slid
+    refine.slides times); refine.selection 'blend': their ULR mean, 'slid': the one whose slid point
+    projects closest to the pixel. Returns (color (N, 6), normalized weights (N, K), seen (N,))."""
+    z_virtual = (X @ pose.R.T + pose.t)[:, 2]
+    colors, vis, error = [], [], []
     for ref in refs:
         uv, z = ref.project(X)
-        taps = ref.taps(uv)
-        d = ref.depth_at(taps)
-        vis.append(np.isfinite(d) & (np.abs(z - d) < eps))
-        colors.append(ref.attributes(taps, bicubic))
+        d = ref.depth_at(ref.taps(uv))
+        seen = np.flatnonzero(np.isfinite(d) & (np.abs(z - d) < eps))
+        # in full, no early out: it cost 1 dB on the character of RefineOptions
+        P, q = slide(ref, origin, dirs[seen], pose, ref.unproject(uv[seen], d[seen]), uv[seen], options.refine.slides)
+        on = np.abs((P @ pose.R.T + pose.t)[:, 2] - z_virtual[seen]) < eps  # still the surface refine found
+        visible = np.zeros(len(X), dtype=bool)
+        visible[seen[on]] = True
+        uv[seen] = q
+        e = np.full(len(X), np.inf)
+        e[seen[on]] = np.linalg.norm(project_points(camera, pose, P[on])[0] - pix[seen[on]], axis=1)
+        vis.append(visible)
+        error.append(e)
+        colors.append(ref.attributes(ref.taps(uv), options.bicubic))
+    vis = np.stack(vis, 1)
     angles = np.stack([view_angle(X, r.C, pose.center) for r in refs], 1)
-    W = ulr_weights(angles) * np.stack(vis, 1)
+    if options.refine.selection == "slid":  # of the closest within SLID_TIE_PIXELS, the best-aligned
+        error = np.stack(error, 1)
+        ties = vis & (error <= error.min(axis=1, keepdims=True) + SLID_TIE_PIXELS)
+        W = np.zeros(vis.shape)
+        W[np.arange(len(X)), np.argmin(np.where(ties, angles, np.inf), axis=1)] = 1.0
+        W *= vis
+    else:
+        W = ulr_weights(angles) * vis
     total = W.sum(1)
     covered = total > 0
     Wn = np.where(covered[:, None], W / np.where(covered, total, 1)[:, None], 0)

@@ -21,13 +21,18 @@ FACING_AWAY_COS = -0.5
 # stops when its next lookup would land this close (reference texels) to its last. 0.25 cost the
 # demo's exact-depth bundle 0.5 dB, 0.05 nothing measurable (`bench skips`)
 EARLY_OUT_PIXELS = 0.05
+# refine's slid selection: candidates whose slid points land within this (pixels) of the closest one's
+# tie, and the best-aligned of them colours the pixel. Two slides leave residuals of hundredths of a pixel,
+# and at 0 float32 against float64 flipped 1-2 % of the choices (GL/CPU parity). The open character of
+# RefineOptions, interior / union dB: 0: 32.54 / 30.44, 0.001: 32.49 / 30.41, 0.01: 32.23 / 30.27
+SLID_TIE_PIXELS = 0.001
 # What RenderOptions left None takes (option paths, as `option` and `with_options` read them):
 # reconstructed reference depth disagrees between views by a pixel or two, exact depth does not
 # (measured on the 66-view torus and templeSparseRing leave-one-out, README)
 RECONSTRUCTION_DEFAULTS = {"perpixel.selection": "slid", "perpixel.blend": 0.02, "visibility_eps": 0.02,
-                           "refine.candidates": 3, "refine.fallback": True}
+                           "refine.candidates": 3, "refine.fallback": True, "refine.selection": "blend"}
 EXACT_DEPTH_DEFAULTS = {"perpixel.selection": "screen", "perpixel.blend": 0.0, "visibility_eps": 0.01,
-                        "refine.candidates": 4, "refine.fallback": False}
+                        "refine.candidates": 4, "refine.fallback": False, "refine.selection": "slid"}
 # the options photoimpostor.tune may measure per bundle (tuned.json), and their types
 TUNABLE = {**{k: type(v) for k, v in RECONSTRUCTION_DEFAULTS.items()}, "proxy_faces": int}
 # the flat names an older photoimpostor wrote into tuned.json and provenance render_defaults
@@ -36,6 +41,7 @@ LEGACY_PATHS = {"selection": "perpixel.selection", "perpixel_blend": "perpixel.b
 
 
 SELECTIONS = ("screen", "3d", "slid")
+REFINE_SELECTIONS = ("blend", "slid")
 VDTM_WEIGHTS = ("auto", "barycentric", "ulr")
 
 
@@ -101,6 +107,17 @@ class RefineOptions:
     """refine's own settings (RenderOptions.refine).
 
     candidates: K reference views refine considers per frame (RenderOptions.candidates is the others').
+    selection: how the candidates that see the marched surface point colour it: 'blend' (their ULR
+      mean) or 'slid' (perpixel's slid rule at that point: the one whose surface on the pixel's ray,
+      after its slides, projects closest to the pixel). Default: 'blend' for reconstructions, whose
+      depth maps disagree by a pixel or two, 'slid' for exact depth, where blending only adds resampling
+      blur (open, self-intersecting character, references at 320x240, 8 held-out views at 320x320, interior / union dB:
+      blend 32.01 / 30.16, slid 32.49 / 30.41; perpixel 32.30 / 30.35).
+    slides: each candidate's colour is looked up where the pixel's ray meets its own depth (the marched
+      point slid onto it this many times, as perpixel slides) rather than at the marched point, which
+      lies up to surface_eps, and a bisection step, off the surface (0 = at the marched point; the
+      character above, blending: 31.56 / 29.86 dB at 0, 32.01 / 30.16 at 2). The slides run in full:
+      stopping them at EARLY_OUT_PIXELS, as perpixel does, cost the slid selection 1 dB there.
     fallback: refine's pixels where the march finds no surface (reconstructed references that
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
       Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR
@@ -112,6 +129,8 @@ class RefineOptions:
     """
 
     candidates: int | None = None
+    selection: str | None = None
+    slides: int = 2
     fallback: bool | None = None
     surface_eps: float = 0.001
     march_steps: int = 8
@@ -120,6 +139,10 @@ class RefineOptions:
     def __post_init__(self):
         if self.candidates is not None and not 1 <= self.candidates <= MAX_CANDIDATES:
             raise ValueError(f"refine.candidates must be in 1..{MAX_CANDIDATES}, got {self.candidates}")
+        if self.selection is not None and self.selection not in REFINE_SELECTIONS:
+            raise ValueError(f"refine.selection must be one of {', '.join(REFINE_SELECTIONS)}, got {self.selection!r}")
+        if not 0 <= self.slides <= 8:
+            raise ValueError(f"refine.slides must be in 0..8, got {self.slides}")
         if self.march_steps < 1 or self.bisection_steps < 0:
             raise ValueError("refine.march_steps must be >= 1 and refine.bisection_steps >= 0")
 
@@ -136,7 +159,7 @@ class RenderOptions:
     visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
       reference depth (vdtm, refine); reconstructions: 0.02 (refine +0.8 dB on the 66-view torus).
     Options left None (proxy_faces, perpixel.selection, perpixel.blend, visibility_eps, refine.candidates,
-    refine.fallback) take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
+    refine.selection, refine.fallback) take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
     reconstruction, EXACT_DEPTH_DEFAULTS otherwise (proxy_faces: the largest LOD;
     impostor.render.resolved).
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
@@ -237,7 +260,8 @@ def glsl_defines() -> str:
     """The constants above as GLSL #defines, prepended to every impostor shader."""
     return (f"#define MAX_CANDIDATES {MAX_CANDIDATES}\n#define MAX_BAND_CROSSINGS {MAX_BAND_CROSSINGS}\n"
             f"#define ULR_THRESHOLD {ULR_THRESHOLD:.6f}\n#define ANGLE_FLOOR {_ANGLE_FLOOR:.1e}\n"
-            f"#define FACING_AWAY_COS {FACING_AWAY_COS:.6f}\n#define EARLY_OUT_PIXELS {EARLY_OUT_PIXELS:.6f}\n")
+            f"#define FACING_AWAY_COS {FACING_AWAY_COS:.6f}\n#define EARLY_OUT_PIXELS {EARLY_OUT_PIXELS:.6f}\n"
+            f"#define SLID_TIE_PIXELS {SLID_TIE_PIXELS:.6f}\n")
 
 
 def ulr_weights(angles: np.ndarray, threshold: np.ndarray | float | None = None) -> np.ndarray:

@@ -9,12 +9,6 @@ uniform bool u_skip_facing_away;  // candidates that see the proxy face from beh
 in vec3 v_world;
 in float v_z;
 
-// Distance in the rendered image from X's projection to this pixel.
-float pixel_distance(vec3 X) {
-    vec3 x = u_R * X + u_t;
-    return length(vec2(u_K.x * x.x / x.z + u_K.z, u_K.y * x.y / x.z + u_K.w) - gl_FragCoord.xy);
-}
-
 // A candidate's view of the proxy face (normal n, any length, facing the viewer) is from behind it.
 bool facing_away(int i, vec3 P, vec3 n) {
     vec3 a = u_ref_C[i] - P;
@@ -52,19 +46,6 @@ int closest(vec3 P, vec3 n, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CA
     return best;
 }
 
-// Slide P along the view ray `dir` to the depth of view i's point, and look again in view i; with
-// u_early_out, stop once the next lookup would land within EARLY_OUT_PIXELS texels of the last.
-void slide(int i, vec3 dir, inout vec3 point, inout vec2 uv) {
-    for (int k = 0; k < u_iterations; ++k) {
-        vec3 q = ref_project(i, u_camera_center + virtual_z(point) * dir);
-        if (u_early_out && length(q.xy - uv) < EARLY_OUT_PIXELS) break;
-        float d = ref_depth(i, ref_taps(q.xy));
-        if (d <= 0.0) break;
-        point = ref_unproject(i, q.xy, d);
-        uv = q.xy;
-    }
-}
-
 void main() {
     vec3 points[MAX_CANDIDATES];
     vec2 uvs[MAX_CANDIDATES];
@@ -78,12 +59,12 @@ void main() {
         float best_e = 1e30;
         for (int i = 0; i < u_count; ++i) {
             if (!found[i]) continue;
-            slide(i, dir, points[i], uvs[i]);
+            slide(i, dir, u_iterations, u_early_out, points[i], uvs[i]);
             float e = pixel_distance(points[i]);
             if (e < best_e) { best_e = e; best = i; }
         }
     } else {
-        slide(best, dir, points[best], uvs[best]);
+        slide(best, dir, u_iterations, u_early_out, points[best], uvs[best]);
     }
     vec3 point = points[best];
     vec2 uv = uvs[best];
@@ -102,7 +83,7 @@ void main() {
             if (!found[i]) { w[i] = 0.0; continue; }
             vec3 Pi = points[i];
             vec2 uvi = uvs[i];
-            if (!u_slid_selection) slide(i, dir, Pi, uvi);
+            if (!u_slid_selection) slide(i, dir, u_iterations, u_early_out, Pi, uvi);
             if (abs(virtual_z(Pi) - z) >= u_blend) { w[i] = 0.0; continue; }
             Taps ti = ref_taps(uvi);
             color += w[i] * ref_color(i, ti);

@@ -134,6 +134,26 @@ void write_empty() {
 
 float virtual_z(vec3 X) { return dot(vec3(u_R[0][2], u_R[1][2], u_R[2][2]), X) + u_t.z; }
 
+// Distance in the rendered image from X's projection to this pixel.
+float pixel_distance(vec3 X) {
+    vec3 x = u_R * X + u_t;
+    return length(vec2(u_K.x * x.x / x.z + u_K.z, u_K.y * x.y / x.z + u_K.w) - gl_FragCoord.xy);
+}
+
+// Slide a point along the view ray `dir` (camera z = 1) to the depth of view i's point, and look again
+// in view i, `iterations` times (impostor.cpu.slide); with `early_out`, stop once the next lookup would
+// land within EARLY_OUT_PIXELS texels of the last.
+void slide(int i, vec3 dir, int iterations, bool early_out, inout vec3 point, inout vec2 uv) {
+    for (int k = 0; k < iterations; ++k) {
+        vec3 q = ref_project(i, u_camera_center + virtual_z(point) * dir);
+        if (early_out && length(q.xy - uv) < EARLY_OUT_PIXELS) break;
+        float d = ref_depth(i, ref_taps(q.xy));
+        if (d <= 0.0) break;
+        point = ref_unproject(i, q.xy, d);
+        uv = q.xy;
+    }
+}
+
 // Any bundle view j from the table (for fallbacks beyond this frame's candidates).
 vec3 table_project(int j, vec3 X, out vec3 center) {
     vec4 r0 = texelFetch(u_view_table, ivec2(0, j), 0), r1 = texelFetch(u_view_table, ivec2(1, j), 0);

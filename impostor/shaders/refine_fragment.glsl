@@ -11,6 +11,8 @@ uniform int u_steps_per_band;    // march steps per band thickness
 uniform int u_bisections;
 uniform float u_surface_eps;
 uniform float u_visibility_eps;
+uniform bool u_slid_selection;   // refine.selection 'slid': one candidate, perpixel's slid rule; else the ULR blend
+uniform int u_slides;            // refine.slides
 uniform vec2 u_near_far;
 in vec3 v_world;
 in float v_z;
@@ -69,18 +71,44 @@ void main() {
     float n = u_near_far.x, f = u_near_far.y;
     gl_FragDepth = 0.5 * ((f + n) / (f - n) - 2.0 * f * n / ((f - n) * found)) + 0.5;
     vec3 X = C + found * dir;
+    float z = virtual_z(X);
     float w[MAX_CANDIDATES];
     ulr_weights(X, w);
     vec3 color = vec3(0.0), normal = vec3(0.0);
-    float total = 0.0;
-    for (int i = 0; i < u_count; ++i) {
+    float total = 0.0, best_e = 1e30;
+    float e[MAX_CANDIDATES];
+    vec2 uvs[MAX_CANDIDATES];
+    for (int i = 0; i < u_count; ++i) {  // each candidate that sees X, looked up where the ray meets its depth
         vec3 q = ref_project(i, X);
-        Taps t = ref_taps(q.xy);
-        float d = ref_depth(i, t);
-        if (!(d > 0.0 && abs(q.z - d) < u_visibility_eps)) w[i] = 0.0;
+        float d = ref_depth(i, ref_taps(q.xy));
+        vec3 P = ref_unproject(i, q.xy, d);
+        vec2 uv = q.xy;
+        bool seen = d > 0.0 && abs(q.z - d) < u_visibility_eps;
+        if (seen) slide(i, dir, u_slides, false, P, uv);  // in full: an early out cost 1 dB (RefineOptions)
+        e[i] = 1e30;
+        if (!(seen && abs(virtual_z(P) - z) < u_visibility_eps)) { w[i] = 0.0; continue; }
+        uvs[i] = uv;
+        e[i] = pixel_distance(P);
+        best_e = min(best_e, e[i]);
+        if (u_slid_selection) continue;
+        Taps t = ref_taps(uv);
         color += w[i] * ref_color(i, t);
         normal += w[i] * ref_normal(i, t);
         total += w[i];
+    }
+    if (u_slid_selection && best_e < 1e30) {  // of the closest within SLID_TIE_PIXELS, the best-aligned
+        int best = -1;
+        float best_angle = 1e30;
+        for (int i = 0; i < u_count; ++i) {
+            if (e[i] > best_e + SLID_TIE_PIXELS) continue;
+            float a = view_angle(i, X);
+            if (a < best_angle) { best_angle = a; best = i; }
+        }
+        Taps t = ref_taps(uvs[best]);
+        color = ref_color(best, t);
+        normal = ref_normal(best, t);
+        for (int i = 0; i < u_count; ++i) w[i] = i == best ? 1.0 : 0.0;
+        total = 1.0;
     }
     if (total == 0.0) {  // no candidate sees this surface (a disocclusion): any view that does
         int j = fallback_view(X, u_visibility_eps, color, normal);
