@@ -30,9 +30,9 @@ SLID_TIE_PIXELS = 0.001
 # reconstructed reference depth disagrees between views by a pixel or two, exact depth does not
 # (measured on the 66-view torus and templeSparseRing leave-one-out, README)
 RECONSTRUCTION_DEFAULTS = {"perpixel.selection": "slid", "perpixel.blend": 0.02, "visibility_eps": 0.02,
-                           "refine.candidates": 3, "refine.fallback": True, "refine.selection": "blend"}
+                           "refine.candidates": 3, "refine.fallback": True}
 EXACT_DEPTH_DEFAULTS = {"perpixel.selection": "screen", "perpixel.blend": 0.0, "visibility_eps": 0.01,
-                        "refine.candidates": 4, "refine.fallback": False, "refine.selection": "slid"}
+                        "refine.candidates": 4, "refine.fallback": False}
 # the options photoimpostor.tune may measure per bundle (tuned.json), and their types
 TUNABLE = {**{k: type(v) for k, v in RECONSTRUCTION_DEFAULTS.items()}, "proxy_faces": int}
 # the flat names an older photoimpostor wrote into tuned.json and provenance render_defaults
@@ -109,10 +109,12 @@ class RefineOptions:
     candidates: K reference views refine considers per frame (RenderOptions.candidates is the others').
     selection: how the candidates that see the marched surface point colour it: 'blend' (their ULR
       mean) or 'slid' (perpixel's slid rule at that point: the one whose surface on the pixel's ray,
-      after its slides, projects closest to the pixel). Default: 'blend' for reconstructions, whose
-      depth maps disagree by a pixel or two, 'slid' for exact depth, where blending only adds resampling
-      blur (open, self-intersecting character, references at 320x240, 8 held-out views at 320x320, interior / union dB:
-      blend 32.01 / 30.16, slid 32.49 / 30.41; perpixel 32.30 / 30.35).
+      after its slides, projects closest to the pixel). Which wins depends on the texel size, so 'blend'
+      is the default. Exact depth, interior / union dB, 8 held-out views at 320x320 from references at
+      320x240: the rock-and-ring character of docs/MEASUREMENTS.md blend 32.01 / 30.16, slid 32.49 / 30.41
+      (perpixel 32.30 / 30.35); tests/test_impostor.py's character blend 32.08 / 29.96, slid 32.66 / 30.26.
+      At that test's 96x96 the slid rule loses 0.25 / 0.16 dB to the blend, 1.5 dB union at the bake's
+      refine_check size; on the temple's reconstruction 0.9 dB interior (leave-one-out of 4).
     slides: each candidate's colour is looked up where the pixel's ray meets its own depth (the marched
       point slid onto it this many times, as perpixel slides) rather than at the marched point, which
       lies up to surface_eps, and a bisection step, off the surface (0 = at the marched point; the
@@ -129,7 +131,7 @@ class RefineOptions:
     """
 
     candidates: int | None = None
-    selection: str | None = None
+    selection: str = "blend"
     slides: int = 2
     fallback: bool | None = None
     surface_eps: float = 0.001
@@ -139,7 +141,7 @@ class RefineOptions:
     def __post_init__(self):
         if self.candidates is not None and not 1 <= self.candidates <= MAX_CANDIDATES:
             raise ValueError(f"refine.candidates must be in 1..{MAX_CANDIDATES}, got {self.candidates}")
-        if self.selection is not None and self.selection not in REFINE_SELECTIONS:
+        if self.selection not in REFINE_SELECTIONS:
             raise ValueError(f"refine.selection must be one of {', '.join(REFINE_SELECTIONS)}, got {self.selection!r}")
         if not 0 <= self.slides <= 8:
             raise ValueError(f"refine.slides must be in 0..8, got {self.slides}")
@@ -159,7 +161,7 @@ class RenderOptions:
     visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
       reference depth (vdtm, refine); reconstructions: 0.02 (refine +0.8 dB on the 66-view torus).
     Options left None (proxy_faces, perpixel.selection, perpixel.blend, visibility_eps, refine.candidates,
-    refine.selection, refine.fallback) take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
+    refine.fallback) take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
     reconstruction, EXACT_DEPTH_DEFAULTS otherwise (proxy_faces: the largest LOD;
     impostor.render.resolved).
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,

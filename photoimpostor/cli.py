@@ -215,7 +215,7 @@ def add_render(p: argparse.ArgumentParser) -> None:
                    help="perpixel closest-point rule (default: slid for reconstructions, screen for exact depth)")
     p.add_argument("--refine-selection", choices=REFINE_SELECTIONS, default=defaults.refine.selection,
                    help="how refine colours its surface: blend (ULR mean) or slid (one view, perpixel's slid rule) "
-                        "(default: blend for reconstructions, slid for exact depth)")
+                        "(default: %(default)s)")
     p.add_argument("--vdtm-weights", choices=VDTM_WEIGHTS, default=defaults.vdtm.weights,
                    help="vdtm blending weights (default: %(default)s: barycentric on a view sphere, else ulr)")
     p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")
