@@ -19,8 +19,7 @@ from .bundle import Bundle
 from .frame import source_mesh, texmesh
 from .lighting import mesh_shading
 from .methods import (EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, SLID_TIE_PIXELS, RenderOptions, RenderResult,
-                      cubic_support,
-                      march_step, ulr_weights)
+                      cubic_support, march_step, ulr_weights)
 from .views import uses_ulr
 
 _MAX_LAYERS = 6  # shell layers a refine ray may enter
@@ -445,7 +444,7 @@ def _shade(X, origin, dirs, pix, refs, camera, pose, eps, options):
         uv, z = ref.project(X)
         d = ref.depth_at(ref.taps(uv))
         seen = np.flatnonzero(np.isfinite(d) & (np.abs(z - d) < eps))
-        # in full, no early out: it cost 1 dB on the character of RefineOptions
+        # in full: an early out cost the slid selection 1 dB, the blend 0.4 dB (the character of RefineOptions)
         P, q = slide(ref, origin, dirs[seen], pose, ref.unproject(uv[seen], d[seen]), uv[seen], options.refine.slides)
         on = np.abs((P @ pose.R.T + pose.t)[:, 2] - z_virtual[seen]) < eps  # still the surface refine found
         visible = np.zeros(len(X), dtype=bool)

@@ -119,7 +119,7 @@ class RefineOptions:
       point slid onto it this many times, as perpixel slides) rather than at the marched point, which
       lies up to surface_eps, and a bisection step, off the surface (0 = at the marched point; the
       character above, blending: 31.56 / 29.86 dB at 0, 32.01 / 30.16 at 2). The slides run in full:
-      stopping them at EARLY_OUT_PIXELS, as perpixel does, cost the slid selection 1 dB there.
+      stopping them at EARLY_OUT_PIXELS, as perpixel does, cost the slid selection 1 dB there, the blend 0.4.
     fallback: refine's pixels where the march finds no surface (reconstructed references that
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
       Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR

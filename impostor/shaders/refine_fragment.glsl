@@ -84,7 +84,7 @@ void main() {
         vec3 P = ref_unproject(i, q.xy, d);
         vec2 uv = q.xy;
         bool seen = d > 0.0 && abs(q.z - d) < u_visibility_eps;
-        if (seen) slide(i, dir, u_slides, false, P, uv);  // in full: an early out cost 1 dB (RefineOptions)
+        if (seen) slide(i, dir, u_slides, false, P, uv);  // in full, no early out (RefineOptions.slides)
         e[i] = 1e30;
         if (!(seen && abs(virtual_z(P) - z) < u_visibility_eps)) { w[i] = 0.0; continue; }
         uvs[i] = uv;
