@@ -18,8 +18,8 @@ from capture.geometry import BilinearTaps, PixelRays, bilinear_taps, gather_bili
 from .bundle import Bundle
 from .frame import source_mesh, texmesh
 from .lighting import mesh_shading
-from .methods import (EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, SLID_TIE_PIXELS, RenderOptions, RenderResult,
-                      cubic_support, march_step, ulr_weights)
+from .methods import (EARLY_OUT_PIXELS, FACING_AWAY_COS, MAX_BAND_CROSSINGS, RenderOptions, RenderResult, cubic_support,
+                      march_step, ulr_weights)
 from .views import uses_ulr
 
 _MAX_LAYERS = 6  # shell layers a refine ray may enter
@@ -436,15 +436,15 @@ def _march(origin, dirs, t0, dt, shell, refs, eps, options):
 def _shade(X, origin, dirs, pix, refs, camera, pose, eps, options):
     """Color the marched surface points X (N, 3) on the rays `dirs` (camera z = 1) of pixels `pix` from the
     candidates that see them (|z - d| < eps), each looked up where the ray meets its own depth (slid
-    refine.slides times); refine.selection 'blend': their ULR mean, 'slid': the one whose slid point
-    projects closest to the pixel. Returns (color (N, 6), normalized weights (N, K), seen (N,))."""
+    refine.slides times) and weighted by ULR times its agreement with the ray (refine.agreement).
+    Returns (color (N, 6), normalized weights (N, K), seen (N,))."""
     z_virtual = (X @ pose.R.T + pose.t)[:, 2]
     colors, vis, error = [], [], []
     for ref in refs:
         uv, z = ref.project(X)
         d = ref.depth_at(ref.taps(uv))
         seen = np.flatnonzero(np.isfinite(d) & (np.abs(z - d) < eps))
-        # in full: an early out cost the slid selection 1 dB, the blend 0.4 dB (the character of RefineOptions)
+        # in full, no early out (RefineOptions.slides)
         P, q = slide(ref, origin, dirs[seen], pose, ref.unproject(uv[seen], d[seen]), uv[seen], options.refine.slides)
         on = np.abs((P @ pose.R.T + pose.t)[:, 2] - z_virtual[seen]) < eps  # still the surface refine found
         visible = np.zeros(len(X), dtype=bool)
@@ -456,15 +456,12 @@ def _shade(X, origin, dirs, pix, refs, camera, pose, eps, options):
         error.append(e)
         colors.append(ref.attributes(ref.taps(uv), options.bicubic))
     vis = np.stack(vis, 1)
-    angles = np.stack([view_angle(X, r.C, pose.center) for r in refs], 1)
-    if options.refine.selection == "slid":  # of the closest within SLID_TIE_PIXELS, the best-aligned
+    W = ulr_weights(np.stack([view_angle(X, r.C, pose.center) for r in refs], 1)) * vis
+    if options.refine.agreement > 0:  # the views whose surface agrees best with the ray
         error = np.stack(error, 1)
-        ties = vis & (error <= error.min(axis=1, keepdims=True) + SLID_TIE_PIXELS)
-        W = np.zeros(vis.shape)
-        W[np.arange(len(X)), np.argmin(np.where(ties, angles, np.inf), axis=1)] = 1.0
-        W *= vis
-    else:
-        W = ulr_weights(angles) * vis
+        closest = error.min(axis=1, keepdims=True)  # inf where no view sees the point: its weights are 0
+        beyond = np.where(vis, error - np.where(np.isfinite(closest), closest, 0), 0)
+        W *= np.exp(-(beyond / options.refine.agreement) ** 2)
     total = W.sum(1)
     covered = total > 0
     Wn = np.where(covered[:, None], W / np.where(covered, total, 1)[:, None], 0)

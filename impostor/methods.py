@@ -21,18 +21,13 @@ FACING_AWAY_COS = -0.5
 # stops when its next lookup would land this close (reference texels) to its last. 0.25 cost the
 # demo's exact-depth bundle 0.5 dB, 0.05 nothing measurable (`bench skips`)
 EARLY_OUT_PIXELS = 0.05
-# refine's slid selection: candidates whose slid points land within this (pixels) of the closest one's
-# tie, and the best-aligned of them colours the pixel. Two slides leave residuals of hundredths of a pixel,
-# and at 0 float32 against float64 flipped 1-2 % of the choices (GL/CPU parity). The open character of
-# RefineOptions, interior / union dB: 0: 32.54 / 30.44, 0.001: 32.49 / 30.41, 0.01: 32.23 / 30.27
-SLID_TIE_PIXELS = 0.001
 # What RenderOptions left None takes (option paths, as `option` and `with_options` read them):
 # reconstructed reference depth disagrees between views by a pixel or two, exact depth does not
 # (measured on the 66-view torus and templeSparseRing leave-one-out, README)
 RECONSTRUCTION_DEFAULTS = {"perpixel.selection": "slid", "perpixel.blend": 0.02, "visibility_eps": 0.02,
-                           "refine.candidates": 3, "refine.fallback": True}
+                           "refine.candidates": 3, "refine.fallback": True, "refine.agreement": 1.0}
 EXACT_DEPTH_DEFAULTS = {"perpixel.selection": "screen", "perpixel.blend": 0.0, "visibility_eps": 0.01,
-                        "refine.candidates": 4, "refine.fallback": False}
+                        "refine.candidates": 4, "refine.fallback": False, "refine.agreement": 0.02}
 # the options photoimpostor.tune may measure per bundle (tuned.json), and their types
 TUNABLE = {**{k: type(v) for k, v in RECONSTRUCTION_DEFAULTS.items()}, "proxy_faces": int}
 # the flat names an older photoimpostor wrote into tuned.json and provenance render_defaults
@@ -41,7 +36,6 @@ LEGACY_PATHS = {"selection": "perpixel.selection", "perpixel_blend": "perpixel.b
 
 
 SELECTIONS = ("screen", "3d", "slid")
-REFINE_SELECTIONS = ("blend", "slid")
 VDTM_WEIGHTS = ("auto", "barycentric", "ulr")
 
 
@@ -107,19 +101,20 @@ class RefineOptions:
     """refine's own settings (RenderOptions.refine).
 
     candidates: K reference views refine considers per frame (RenderOptions.candidates is the others').
-    selection: how the candidates that see the marched surface point colour it: 'blend' (their ULR
-      mean) or 'slid' (perpixel's slid rule at that point: the one whose surface on the pixel's ray,
-      after its slides, projects closest to the pixel). Which wins depends on the texel size, so 'blend'
-      is the default. Exact depth, interior / union dB, 8 held-out views at 320x320 from references at
-      320x240: the rock-and-ring character of docs/MEASUREMENTS.md blend 32.01 / 30.16, slid 32.49 / 30.41
-      (perpixel 32.30 / 30.35); tests/test_impostor.py's character blend 32.08 / 29.96, slid 32.66 / 30.26.
-      At that test's 96x96 the slid rule loses 0.25 / 0.16 dB to the blend, 1.5 dB union at the bake's
-      refine_check size; on the temple's reconstruction 0.9 dB interior (leave-one-out of 4).
-    slides: each candidate's colour is looked up where the pixel's ray meets its own depth (the marched
-      point slid onto it this many times, as perpixel slides) rather than at the marched point, which
-      lies up to surface_eps, and a bisection step, off the surface (0 = at the marched point; the
-      character above, blending: 31.56 / 29.86 dB at 0, 32.01 / 30.16 at 2). The slides run in full:
-      stopping them at EARLY_OUT_PIXELS, as perpixel does, cost the slid selection 1 dB there, the blend 0.4.
+    slides: each candidate that sees the marched surface point is looked up where the pixel's ray meets
+      its own depth (the point slid onto it this many times, as perpixel slides) rather than at the
+      marched point, which lies up to surface_eps, and a bisection step, off the surface (0 = at the
+      marched point). The slides run in full: stopping them at EARLY_OUT_PIXELS, as perpixel does, cost
+      0.4 dB on the character below.
+    agreement: the candidates are blended by their ULR weight times exp(-(r / agreement)^2), r the
+      distance (pixels) from a candidate's slid point to the pixel beyond the closest candidate's: the
+      views whose surface agrees best with the ray colour it (0 = the ULR weight alone; very small, the
+      closest view alone, perpixel's slid rule). Default: 1 for reconstructions, whose depth maps
+      disagree by a pixel or two, 0.02 for exact depth, where two slides leave hundredths of a pixel.
+      Interior / union dB, exact depth of the rock-and-ring character of docs/MEASUREMENTS.md (references
+      at 320x240, 8 held-out views at 320x320): slides 0 and agreement 0 (before) 31.56 / 29.86,
+      slides 2: 32.01 / 30.16, agreement 0.02: 32.95 / 30.69 (perpixel 32.30 / 30.35); the temple's
+      reconstruction, leave-one-out of 4: agreement 0: 23.69 / 20.15, 0.03: 23.43 / 20.05, 1: 23.74 / 20.17.
     fallback: refine's pixels where the march finds no surface (reconstructed references that
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
       Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR
@@ -131,8 +126,8 @@ class RefineOptions:
     """
 
     candidates: int | None = None
-    selection: str = "blend"
     slides: int = 2
+    agreement: float | None = None
     fallback: bool | None = None
     surface_eps: float = 0.001
     march_steps: int = 8
@@ -141,8 +136,8 @@ class RefineOptions:
     def __post_init__(self):
         if self.candidates is not None and not 1 <= self.candidates <= MAX_CANDIDATES:
             raise ValueError(f"refine.candidates must be in 1..{MAX_CANDIDATES}, got {self.candidates}")
-        if self.selection not in REFINE_SELECTIONS:
-            raise ValueError(f"refine.selection must be one of {', '.join(REFINE_SELECTIONS)}, got {self.selection!r}")
+        if self.agreement is not None and not 0 <= self.agreement < np.inf:
+            raise ValueError(f"refine.agreement must be a distance in pixels >= 0, got {self.agreement}")
         if not 0 <= self.slides <= 8:
             raise ValueError(f"refine.slides must be in 0..8, got {self.slides}")
         if self.march_steps < 1 or self.bisection_steps < 0:
@@ -161,7 +156,7 @@ class RenderOptions:
     visibility_eps: depth slack (fraction of the bounding radius) of the visibility test against
       reference depth (vdtm, refine); reconstructions: 0.02 (refine +0.8 dB on the 66-view torus).
     Options left None (proxy_faces, perpixel.selection, perpixel.blend, visibility_eps, refine.candidates,
-    refine.fallback) take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
+    refine.agreement, refine.fallback) take those tuned for the bundle, else RECONSTRUCTION_DEFAULTS for bundles baked from a
     reconstruction, EXACT_DEPTH_DEFAULTS otherwise (proxy_faces: the largest LOD;
     impostor.render.resolved).
     supersample: render s x s samples per pixel and box-filter color (anti-aliased silhouettes,
@@ -262,8 +257,7 @@ def glsl_defines() -> str:
     """The constants above as GLSL #defines, prepended to every impostor shader."""
     return (f"#define MAX_CANDIDATES {MAX_CANDIDATES}\n#define MAX_BAND_CROSSINGS {MAX_BAND_CROSSINGS}\n"
             f"#define ULR_THRESHOLD {ULR_THRESHOLD:.6f}\n#define ANGLE_FLOOR {_ANGLE_FLOOR:.1e}\n"
-            f"#define FACING_AWAY_COS {FACING_AWAY_COS:.6f}\n#define EARLY_OUT_PIXELS {EARLY_OUT_PIXELS:.6f}\n"
-            f"#define SLID_TIE_PIXELS {SLID_TIE_PIXELS:.6f}\n")
+            f"#define FACING_AWAY_COS {FACING_AWAY_COS:.6f}\n#define EARLY_OUT_PIXELS {EARLY_OUT_PIXELS:.6f}\n")
 
 
 def ulr_weights(angles: np.ndarray, threshold: np.ndarray | float | None = None) -> np.ndarray:

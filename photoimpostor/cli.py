@@ -180,12 +180,11 @@ def cmd_bake(args) -> int:
 
 
 def _render_options(args):
-    from impostor.methods import PerpixelOptions, RefineOptions, RenderOptions, VdtmOptions
+    from impostor.methods import PerpixelOptions, RenderOptions, VdtmOptions
 
     return RenderOptions(proxy_faces=args.proxy_faces, candidates=args.candidates,
                          vdtm=VdtmOptions(weights=args.vdtm_weights),
-                         perpixel=PerpixelOptions(selection=args.selection),
-                         refine=RefineOptions(selection=args.refine_selection))
+                         perpixel=PerpixelOptions(selection=args.selection))
 
 
 def add_render(p: argparse.ArgumentParser) -> None:
@@ -194,7 +193,7 @@ def add_render(p: argparse.ArgumentParser) -> None:
     Render BUNDLE at every camera of a COLMAP text model; writes a capture folder (images/,
     depth/, masks/, sparse/) named after the model's images.
     """
-    from impostor.methods import METHODS, REFINE_SELECTIONS, SELECTIONS, VDTM_WEIGHTS, RenderOptions
+    from impostor.methods import METHODS, SELECTIONS, VDTM_WEIGHTS, RenderOptions
 
     defaults = RenderOptions()
     p.add_argument("bundle", help="bundle folder (from `photoimpostor bake`)")
@@ -213,9 +212,6 @@ def add_render(p: argparse.ArgumentParser) -> None:
                    help="K reference views per frame (default: %(default)s)")
     p.add_argument("--selection", choices=SELECTIONS, default=defaults.perpixel.selection,
                    help="perpixel closest-point rule (default: slid for reconstructions, screen for exact depth)")
-    p.add_argument("--refine-selection", choices=REFINE_SELECTIONS, default=defaults.refine.selection,
-                   help="how refine colours its surface: blend (ULR mean) or slid (one view, perpixel's slid rule) "
-                        "(default: %(default)s)")
     p.add_argument("--vdtm-weights", choices=VDTM_WEIGHTS, default=defaults.vdtm.weights,
                    help="vdtm blending weights (default: %(default)s: barycentric on a view sphere, else ulr)")
     p.add_argument("--gt", metavar="CAPTURE", help="ground-truth capture at the same cameras: adds metrics")

@@ -180,7 +180,7 @@ PARITY_GRID = [("mesh", {}),
                ("perpixel", {"perpixel.blend": 0.02, "perpixel.early_out": False}),
                ("refine", {}), ("refine", {"refine.candidates": 3, "bicubic": False}), ("refine", {"refine.candidates": 8}),
                ("refine", {"supersample": 2, "refine.fallback": True}),
-               ("refine", {"refine.selection": "slid"}), ("refine", {"refine.slides": 0})]
+               ("refine", {"refine.agreement": 0.0}), ("refine", {"refine.agreement": 1.0, "refine.slides": 0})]
 
 
 @pytest.mark.parametrize("method, settings", PARITY_GRID, ids=[f"{m}-{s}" for m, s in PARITY_GRID])
@@ -660,14 +660,16 @@ def test_refine_from_exact_depth_draws_open_and_self_intersecting_sources_as_wel
     refine = _mean(bundle, truth, "refine", refine=RefineOptions(fallback=False))
     print(f"perpixel {perpixel['psnr_interior']:.2f} / {perpixel['psnr_union']:.2f} dB IoU {perpixel['iou']:.3f}; "
           f"refine {refine['psnr_interior']:.2f} / {refine['psnr_union']:.2f} dB IoU {refine['iou']:.3f}")
-    # measured at this size: union -2.2 / -1.5 dB, IoU -0.012 / -0.015, interior -0.5 / +1.2 dB (character /
-    # bunny): refine's pixels at grazing silhouettes that a reference carves; with the fallback, none lost
+    # measured at this size: union -2.1 / -1.5 dB, IoU -0.012 / -0.015 (character / bunny): refine's pixels at
+    # grazing silhouettes that a reference carves; with the fallback, none lost
     assert refine["psnr_union"] > perpixel["psnr_union"] - 3 and refine["iou"] > perpixel["iou"] - 0.03
-    assert refine["psnr_interior"] > perpixel["psnr_interior"] - 1
+    # where it draws, as good as perpixel: +0.07 / +1.48 dB (at 6c31ec4, which looked each view up at the
+    # marched point and blended them by ULR alone, -0.51 dB for the character; RefineOptions.agreement)
+    assert refine["psnr_interior"] >= perpixel["psnr_interior"]
     # the bake turns the fallback on for an open source: refine by default is as good as perpixel over
-    # every pixel either draws, and covers more of the object (measured: union +0.27 / +0.23 dB, IoU
-    # +0.009 / +0.011; the interior, 1.5 / 0.4 dB under perpixel's at these 96^2 references, is above it at
-    # 320x240: docs/MEASUREMENTS.md)
+    # every pixel either draws, and covers more of the object (measured: union +0.45 / +0.27 dB, IoU
+    # +0.009 / +0.011; the interior, 1.0 / 0.3 dB under perpixel's as it now holds the silhouette pixels
+    # perpixel leaves empty, is above it at 320x240: docs/MEASUREMENTS.md)
     assert resolved(bundle, RenderOptions(), "refine").refine.fallback
     filled = _mean(bundle, truth, "refine")  # the fallback left None: the bake's
     assert filled["psnr_union"] >= perpixel["psnr_union"] and filled["iou"] > perpixel["iou"]

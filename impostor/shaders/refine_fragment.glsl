@@ -11,8 +11,8 @@ uniform int u_steps_per_band;    // march steps per band thickness
 uniform int u_bisections;
 uniform float u_surface_eps;
 uniform float u_visibility_eps;
-uniform bool u_slid_selection;   // refine.selection 'slid': one candidate, perpixel's slid rule; else the ULR blend
 uniform int u_slides;            // refine.slides
+uniform float u_agreement;       // refine.agreement (pixels; 0 = ULR weights alone)
 uniform vec2 u_near_far;
 in vec3 v_world;
 in float v_z;
@@ -85,30 +85,19 @@ void main() {
         vec2 uv = q.xy;
         bool seen = d > 0.0 && abs(q.z - d) < u_visibility_eps;
         if (seen) slide(i, dir, u_slides, false, P, uv);  // in full, no early out (RefineOptions.slides)
-        e[i] = 1e30;
         if (!(seen && abs(virtual_z(P) - z) < u_visibility_eps)) { w[i] = 0.0; continue; }
         uvs[i] = uv;
         e[i] = pixel_distance(P);
         best_e = min(best_e, e[i]);
-        if (u_slid_selection) continue;
-        Taps t = ref_taps(uv);
+    }
+    for (int i = 0; i < u_count; ++i) {  // weighted by how well each one's surface agrees with the ray
+        if (w[i] == 0.0) continue;
+        float r = (e[i] - best_e) / max(u_agreement, 1e-30);
+        if (u_agreement > 0.0) w[i] *= exp(-r * r);
+        Taps t = ref_taps(uvs[i]);
         color += w[i] * ref_color(i, t);
         normal += w[i] * ref_normal(i, t);
         total += w[i];
-    }
-    if (u_slid_selection && best_e < 1e30) {  // of the closest within SLID_TIE_PIXELS, the best-aligned
-        int best = -1;
-        float best_angle = 1e30;
-        for (int i = 0; i < u_count; ++i) {
-            if (e[i] > best_e + SLID_TIE_PIXELS) continue;
-            float a = view_angle(i, X);
-            if (a < best_angle) { best_angle = a; best = i; }
-        }
-        Taps t = ref_taps(uvs[best]);
-        color = ref_color(best, t);
-        normal = ref_normal(best, t);
-        for (int i = 0; i < u_count; ++i) w[i] = i == best ? 1.0 : 0.0;
-        total = 1.0;
     }
     if (total == 0.0) {  // no candidate sees this surface (a disocclusion): any view that does
         int j = fallback_view(X, u_visibility_eps, color, normal);
