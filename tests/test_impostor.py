@@ -663,13 +663,14 @@ def test_refine_from_exact_depth_draws_open_and_self_intersecting_sources_as_wel
     # measured at this size: union -2.1 / -1.5 dB, IoU -0.012 / -0.015 (character / bunny): refine's pixels at
     # grazing silhouettes that a reference carves; with the fallback, none lost
     assert refine["psnr_union"] > perpixel["psnr_union"] - 3 and refine["iou"] > perpixel["iou"] - 0.03
-    # where it draws, as good as perpixel: +0.07 / +1.48 dB (at 6c31ec4, which looked each view up at the
-    # marched point and blended them by ULR alone, -0.51 dB for the character; RefineOptions.agreement)
+    # each on its own interior, +0.07 / +1.48 dB (at 6c31ec4, which looked each view up at the marched point
+    # and blended them by ULR alone, -0.51 dB for the character; RefineOptions.agreement). On the pixels
+    # inside both interiors refine is still 1.2 / 0.3 dB under perpixel at these 96^2 references, and 0.7 to
+    # 2.2 dB above it at 320x240 (docs/MEASUREMENTS.md)
     assert refine["psnr_interior"] >= perpixel["psnr_interior"]
     # the bake turns the fallback on for an open source: refine by default is as good as perpixel over
     # every pixel either draws, and covers more of the object (measured: union +0.45 / +0.27 dB, IoU
-    # +0.009 / +0.011; the interior, 1.0 / 0.3 dB under perpixel's as it now holds the silhouette pixels
-    # perpixel leaves empty, is above it at 320x240: docs/MEASUREMENTS.md)
+    # +0.009 / +0.011; the interior 1.0 / 0.3 dB under perpixel's, above it at 320x240)
     assert resolved(bundle, RenderOptions(), "refine").refine.fallback
     filled = _mean(bundle, truth, "refine")  # the fallback left None: the bake's
     assert filled["psnr_union"] >= perpixel["psnr_union"] and filled["iou"] > perpixel["iou"]
