@@ -1,7 +1,7 @@
 """CPU reference backend (numpy, float64): the same per-pixel math as the GL shaders, the twin of
 impostor/gl.py function by function (render_<method>(bundle, camera, pose, ids, weights, options),
 render_mesh / render_texmesh(bundle, camera, pose, options)); helpers are named after their shader twins
-(view_angle and fallback_view in shaders/references.glsl, closest and slide in perpixel_fragment.glsl,
+(view_angle, fallback_view and slide in shaders/references.glsl, closest in perpixel_fragment.glsl,
 field_distance, in_band and occupied in refine_fragment.glsl).
 
 Rasterization is ray casting through pixel centers (capture.geometry.PixelRays), which samples exactly

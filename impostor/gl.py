@@ -314,7 +314,7 @@ class GLRenderer:
                 _set(prog, "u_bisections", options.refine.bisection_steps)
                 _set(prog, "u_surface_eps", options.refine.surface_eps * radius)
                 _set(prog, "u_visibility_eps", options.visibility_eps * radius)
-                _set(prog, "u_agreement", options.refine.agreement)
+                _set(prog, "u_agreement", float(options.refine.agreement))
                 _set(prog, "u_slides", options.refine.slides)
                 _set(prog, "u_near_far", (near, far))
                 ctx.enable(moderngl.CULL_FACE)

@@ -112,9 +112,12 @@ class RefineOptions:
       closest view alone, perpixel's slid rule). Default: 1 for reconstructions, whose depth maps
       disagree by a pixel or two, 0.02 for exact depth, where two slides leave hundredths of a pixel.
       Interior / union dB, exact depth of the rock-and-ring character of docs/MEASUREMENTS.md (references
-      at 320x240, 8 held-out views at 320x320): slides 0 and agreement 0 (before) 31.56 / 29.86,
-      slides 2: 32.01 / 30.16, agreement 0.02: 32.95 / 30.69 (perpixel 32.30 / 30.35); the temple's
-      reconstruction, leave-one-out of 4: agreement 0: 23.69 / 20.15, 0.03: 23.43 / 20.05, 1: 23.74 / 20.17.
+      at 320x240, 8 held-out views at 320x320): slides 0 and agreement 0 (as at 6c31ec4) 31.56 / 29.86,
+      slides 2: 32.01 / 30.16, agreement 0.02: 32.96 / 30.71 (perpixel 32.30 / 30.35); the temple's
+      reconstruction, leave-one-out of 4: agreement 0: 23.69 / 20.15, 0.03: 23.43 / 20.05, 1: 23.74 / 20.18.
+      A view whose slid point leaves visibility_eps of the marched point is not blended; where no view is
+      left, the disocclusion fallback colours the pixel. Pixels are those drawn (supersample s: 1/s of an
+      output pixel).
     fallback: refine's pixels where the march finds no surface (reconstructed references that
       disagree, or surface no reference sees) take perpixel's pixel, so that noisy depth leaves no holes.
       Exact depth: off, the pixels refine leaves empty are empty (filling them costs 1.7 dB union PSNR
@@ -136,8 +139,8 @@ class RefineOptions:
     def __post_init__(self):
         if self.candidates is not None and not 1 <= self.candidates <= MAX_CANDIDATES:
             raise ValueError(f"refine.candidates must be in 1..{MAX_CANDIDATES}, got {self.candidates}")
-        if self.agreement is not None and not 0 <= self.agreement < np.inf:
-            raise ValueError(f"refine.agreement must be a distance in pixels >= 0, got {self.agreement}")
+        if self.agreement is not None and not (self.agreement == 0 or 1e-6 <= self.agreement <= 1e3):
+            raise ValueError(f"refine.agreement must be 0 or a distance in pixels in [1e-6, 1000], got {self.agreement}")
         if not 0 <= self.slides <= 8:
             raise ValueError(f"refine.slides must be in 0..8, got {self.slides}")
         if self.march_steps < 1 or self.bisection_steps < 0:

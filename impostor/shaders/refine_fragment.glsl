@@ -92,8 +92,10 @@ void main() {
     }
     for (int i = 0; i < u_count; ++i) {  // weighted by how well each one's surface agrees with the ray
         if (w[i] == 0.0) continue;
-        float r = (e[i] - best_e) / max(u_agreement, 1e-30);
-        if (u_agreement > 0.0) w[i] *= exp(-r * r);
+        if (u_agreement > 0.0) {
+            float r = (e[i] - best_e) / u_agreement;
+            w[i] *= exp(-r * r);
+        }
         Taps t = ref_taps(uvs[i]);
         color += w[i] * ref_color(i, t);
         normal += w[i] * ref_normal(i, t);
