@@ -333,11 +333,17 @@ def add_view(p: argparse.ArgumentParser) -> None:
                                                          "sparse/, in the bundle's frame) with b / n")
     p.add_argument("--record", metavar="FILE", help="keyframes added with space are saved to this camera path file")
     p.add_argument("--path", metavar="FILE", help="a camera path to play with enter")
+    p.add_argument("--preview-ms", type=float, default=None, metavar="MS",
+                   help="while the camera moves, draw smaller (then enlarged) when a full frame's render would "
+                        "cost more than this; 0: full frames always (default: 60, 10 frames a second with the rest)")
 
 
 def cmd_view(args) -> int:
+    from viewer import frames as F
     from viewer.window import Viewer, read_script
 
+    if args.preview_ms is not None and not 0 <= args.preview_ms <= 1e6:
+        raise ValueError(f"--preview-ms must be 0 or a time in ms up to 1e6, got {args.preview_ms}")
     script = read_script(args.script) if args.script else None
     scene = _load_scene(args.source, args.quiet)  # a folder that fails to load fails here, before any window
     if args.held_out:
@@ -345,7 +351,8 @@ def cmd_view(args) -> int:
 
         scene.held_out = held_out_shots(Path(args.held_out))
     size = tuple((script or {}).get("size") or args.size)
-    viewer = Viewer(scene, size, args.method, title=f"photoimpostor: {Path(args.source).resolve().name}")
+    viewer = Viewer(scene, size, args.method, title=f"photoimpostor: {Path(args.source).resolve().name}",
+                    preview_ms=F.PREVIEW_MS if args.preview_ms is None else args.preview_ms)
     viewer.record_to = Path(args.record) if args.record else None
     if args.path:
         from dataclasses import replace

@@ -9,9 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from capture import Camera, CaptureError, Pose
+from capture import CaptureError, Pose
 from impostor.bake import bake
-from impostor.methods import RefineOptions, RenderOptions
 from impostor.render import render
 from sample_synthetic.render import Shading
 from sample_synthetic.synth import SynthSettings, synthesize
@@ -19,6 +18,7 @@ from viewer import frames as F
 from viewer.camera import CameraPath, Keyframe, Orbit, orbit_path, world_up
 from viewer.scene import folder_kind, load_scene
 from viewer.turntable import render_turntable
+from viewer.window import rendered_as_saved
 
 pytestmark = pytest.mark.slow  # end-to-end work: outside the fast tier (-m "not slow")
 
@@ -125,6 +125,27 @@ def test_a_frame_without_overlays_is_the_renderers_image(scene):
     assert r.mask.mean() > 0.1  # the object fills the default view
 
 
+def test_while_moving_a_frame_dearer_than_the_budget_is_drawn_smaller_or_cheaper(scene):
+    s = replace(F.initial_state(scene, SIZE, "refine"), overlay=False)
+    camera = F.view_camera(SIZE)
+    assert F.preview(s, camera) == ("refine", 1.0)  # no frame drawn yet: no cost known
+    F.draw(scene, s, SIZE)
+    cost = s.ms_per_pixel["refine"] * SIZE[0] * SIZE[1]
+    assert F.preview(s, camera, cost * 1.01) == ("refine", 1.0) and F.preview(s, camera, 0) == ("refine", 1.0)
+    method, scale = F.preview(s, camera, cost / 8)  # perpixel not drawn yet: bounded by refine's cost
+    assert method == "perpixel" and scale == 1 / 3
+    assert F.preview(s, camera, 1e-9) == ("perpixel", F.PREVIEW_SCALES[-1])
+    frame = F.draw(scene, s, SIZE, moving=("perpixel", 0.5))
+    assert frame.image.shape == (SIZE[1], SIZE[0], 3) and frame.method == "perpixel" and frame.scale == 0.5
+    pose = F.camera_and_pose(scene, s, SIZE)[1]
+    full = render(scene.bundle, camera, pose, "perpixel", frame.options)
+    small = render(scene.bundle, camera.scaled(0.5), pose, "perpixel", frame.options)
+    import cv2
+    enlarged = cv2.resize((np.clip(small.color, 0, 1) * 255 + 0.5).astype(np.uint8), SIZE, interpolation=cv2.INTER_LINEAR)
+    assert np.array_equal(frame.image, enlarged)  # the small render, enlarged
+    assert np.abs(frame.image.astype(float) - np.clip(full.color, 0, 1) * 255)[full.mask].mean() < 25  # the same view
+
+
 def test_keys_change_what_they_name_and_nothing_else(scene):
     s = F.initial_state(scene, SIZE)
     assert F.handle_key(scene, s, "m", SIZE).method == "refine"
@@ -225,16 +246,6 @@ def _shot(folder, name):
     return iio.imread(folder / f"{name}.png")[..., :3], json.loads((folder / f"{name}.json").read_text())
 
 
-def _headless(bundle, meta):
-    camera = Camera("PINHOLE", meta["camera"]["width"], meta["camera"]["height"], np.array(meta["camera"]["params"]))
-    pose = Pose(np.array(meta["pose"]["R"]), np.array(meta["pose"]["t"]))
-    o = meta["options"]
-    options = RenderOptions(proxy_faces=o["proxy_faces"], candidates=o["candidates"],
-                            light=None if o["light"] is None else tuple(o["light"]), shadows=o["shadows"],
-                            refine=RefineOptions(candidates=o["candidates"]))
-    return render(bundle, camera, pose, meta["method"], options)
-
-
 def test_the_window_shows_what_the_headless_renderer_renders(unlit, scene, tmp_path):
     script = _script(tmp_path, [{"key": "o"}, {"drag": [30, -12]}, {"save": "perpixel"}, {"key": "m"},
                                 {"save": "refine"}, {"key": "l"}, {"scroll": 1}, {"save": "lit"},
@@ -243,7 +254,7 @@ def test_the_window_shows_what_the_headless_renderer_renders(unlit, scene, tmp_p
     assert p.returncode == 0, p.stderr
     for name in ("perpixel", "refine", "lit", "resized"):
         shot, meta = _shot(tmp_path / "shots", name)
-        r = _headless(scene.bundle, meta)
+        r = rendered_as_saved(scene.bundle, meta)
         covered = r.mask
         expected = (np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8)
         mad = np.abs(shot.astype(float) - expected)[covered].mean()
@@ -251,6 +262,27 @@ def test_the_window_shows_what_the_headless_renderer_renders(unlit, scene, tmp_p
         assert covered.mean() > 0.1 and mad <= 1.0
         assert not shot[~covered].any()  # and nothing where the object is not
     assert _shot(tmp_path / "shots", "resized")[0].shape[:2] == (150, 200)  # it renders at the window's new size
+
+
+def test_the_window_draws_previews_while_the_camera_moves_and_the_full_frame_once_still(unlit, scene, tmp_path):
+    steps = [{"key": "o"}, {"key": "m"}] + [{"drag": [8, 0]}] * 4 + [{"save": "still"}]
+    p = view(unlit / "bundle", "--script", _script(tmp_path, steps), "--save", tmp_path / "a", "--preview-ms", "1e-6")
+    assert p.returncode == 0, p.stderr
+    frames = json.loads((tmp_path / "a" / "frames.json").read_text())["frames"]
+    assert [f["moving"] for f in frames] == [False, False, True, True, True, True, False]
+    assert all(f["method"] == "perpixel" and f["scale"] == F.PREVIEW_SCALES[-1] for f in frames if f["moving"])
+    assert frames[-1]["method"] == "refine" and frames[-1]["scale"] == 1.0
+    shot, meta = _shot(tmp_path / "a", "still")
+    r = rendered_as_saved(scene.bundle, meta)
+    assert meta["method"] == "refine" and r.mask.mean() > 0.1
+    assert np.array_equal(shot, (np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8))  # the still frame is render's
+    p = view(unlit / "bundle", "--script", _script(tmp_path, steps), "--save", tmp_path / "b", "--preview-ms", "0")
+    assert p.returncode == 0, p.stderr
+    frames = json.loads((tmp_path / "b" / "frames.json").read_text())["frames"]
+    assert all(f["scale"] == 1.0 and f["method"] == "refine" for f in frames[1:])
+    assert np.array_equal(_shot(tmp_path / "b", "still")[0], shot)
+    p = view(unlit / "bundle", "--preview-ms", "-1")
+    assert p.returncode == 2 and "--preview-ms must be 0 or a time in ms" in p.stderr
 
 
 def test_keys_in_the_window_switch_method_and_move_the_light(unlit, tmp_path):

@@ -20,6 +20,12 @@ VERTICAL_FOV_DEG = 40.0
 LIGHT_STEP = np.radians(15.0)
 AUTO_LOD_PIXELS = 1.0  # auto LOD: the coarsest proxy whose mean error projects under this many pixels
 COMPARE_MODES = ("off", "split", "blend", "reference")
+PREVIEW_MS = 60.0     # while the camera moves, what a frame's render may cost: 10 frames a second with the rest
+                      # of the frame (overlays, upload, events)
+PREVIEW_SCALES = (1.0, 1 / 2, 1 / 3, 1 / 4, 1 / 6, 1 / 8)  # a few sizes: the renderer keeps a target per size
+# refine's march does not get cheaper with fewer pixels as perpixel does (960x720 on llvmpipe, a quarter
+# of the pixels: refine 0.50x the time, perpixel 0.32x): while moving, its own fallback stands in for it
+PREVIEW_METHODS = {"refine": "perpixel"}
 
 KEY_MAP = (
     ("drag left", "orbit"), ("drag right / shift+drag", "pan"), ("scroll", "zoom"),
@@ -90,6 +96,7 @@ class ViewState:
     path: CameraPath | None = None      # ... along the keyframes' path, built once when play starts
     draw_ms: deque = field(default_factory=lambda: deque(maxlen=30))   # the renderer's, per frame
     frame_ms: deque = field(default_factory=lambda: deque(maxlen=30))  # frame to frame, in the window
+    ms_per_pixel: dict = field(default_factory=dict)  # by method: its last frame's render and read-back
 
 
 def initial_state(scene: Scene, size, method: str | None = None) -> ViewState:
@@ -142,29 +149,54 @@ def camera_and_pose(scene: Scene, state: ViewState, size) -> tuple[Camera, Pose,
 @dataclass
 class Frame:
     image: np.ndarray        # (H, W, 3) uint8, what the window shows
-    camera: Camera           # the render camera (inside the image at `offset`)
+    camera: Camera           # the camera of the image's view (inside the image at `offset`)
     pose: Pose
     offset: tuple[int, int]
     options: RenderOptions
     draw_ms: float           # the renderer's own time (`bench impostor` reports the same figure)
     triangles: int
+    method: str              # the one drawn: the state's, or while moving, its preview's
+    scale: float = 1.0       # the render's size against `camera`'s: below 1, a preview drawn while moving
 
 
-def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose | None = None) -> Frame:
+def preview(state: ViewState, camera: Camera, budget_ms: float = PREVIEW_MS) -> tuple[str, float]:
+    """What to draw while the camera moves: (method, scale). The state's method at full size when its last
+    frame's cost per pixel fits `budget_ms` there (or no budget: 0), else PREVIEW_METHODS' cheaper one if
+    it has one, at the largest of PREVIEW_SCALES that fits (the smallest where none does)."""
+    full = state.ms_per_pixel.get(state.method)
+    pixels = camera.width * camera.height
+    if budget_ms <= 0 or full is None or full * pixels <= budget_ms:
+        return state.method, 1.0
+    method = PREVIEW_METHODS.get(state.method, state.method)
+    cost = state.ms_per_pixel.get(method, full)  # not drawn yet: the dearer one's cost bounds it
+    return method, next((s for s in PREVIEW_SCALES if cost * pixels * s * s <= budget_ms), PREVIEW_SCALES[-1])
+
+
+def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose | None = None,
+         moving: tuple[str, float] | None = None) -> Frame:
     """The frame at window `size` (w, h): render, then the overlays the state asks for; `pose`, when
-    given, replaces the state's camera (turntables, `render --path`)."""
+    given, replaces the state's camera (turntables, `render --path`). `moving`: the (method, scale) of
+    `preview`, drawn instead of the state's method, `scale` times smaller and enlarged (bilinear)."""
     camera, pose, offset = camera_and_pose(scene, state, size) if pose is None else (view_camera(size), pose, (0, 0))
-    options = render_options(scene, state, camera, pose)
-    result = render(scene.bundle, camera, pose, state.method, options, backend)
+    method, scale = moving or (state.method, 1.0)
+    drawn = camera.scaled(scale) if scale != 1.0 else camera
+    options = render_options(scene, state, camera, pose)  # the LOD of the full frame: a preview only blurs it
+    result = render(scene.bundle, drawn, pose, method, options, backend)
     proxy = scene.bundle.proxy(options.proxy_faces).mesh
     key = "total" if options.light is not None else "draw"
     draw_ms = result.timings_ms.get(key, result.timings_ms.get("total", 0.0))
-    rgb = np.clip(result.color, 0, 1)
-    if state.source_colors and state.method not in BASELINES:
-        rgb = np.where(result.mask[..., None], source_palette(len(scene.bundle.views))[result.source], 0)
-    image = np.zeros((size[1], size[0], 3), np.float32)
+    state.ms_per_pixel[method] = result.timings_ms.get("total", draw_ms) / (drawn.width * drawn.height)
+    if state.source_colors and method not in BASELINES:
+        rgb = (np.where(result.mask[..., None], source_palette(len(scene.bundle.views))[result.source], 0) * 255
+               + 0.5).astype(np.uint8)
+    else:
+        rgb = (np.clip(result.color, 0, 1) * 255 + 0.5).astype(np.uint8)
+    if drawn is not camera:
+        import cv2
+
+        rgb = cv2.resize(rgb, (camera.width, camera.height), interpolation=cv2.INTER_LINEAR)
+    image = np.zeros((size[1], size[0], 3), np.uint8)
     image[offset[1]:offset[1] + camera.height, offset[0]:offset[0] + camera.width] = rgb
-    image = (image * 255 + 0.5).astype(np.uint8)
     if state.compare != "off" and state.pinned is not None:
         image = _compared(image, state, offset, camera)
     view = image[offset[1]:offset[1] + camera.height, offset[0]:offset[0] + camera.width]
@@ -177,7 +209,7 @@ def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose |
 
         draw_frusta(view, scene.bundle, camera, pose)
     state.draw_ms.append(draw_ms)
-    frame = Frame(image, camera, pose, offset, options, draw_ms, len(proxy.faces))
+    frame = Frame(image, camera, pose, offset, options, draw_ms, len(proxy.faces), method, drawn.width / camera.width)
     if state.overlay or state.help:
         from .overlays import draw_text
 
@@ -220,10 +252,12 @@ def overlay_lines(scene: Scene, state: ViewState, frame: Frame) -> list[str]:
     light = ("light on" + (", shadows" if state.shadows else "")) if frame.options.light is not None else \
         ("baked lighting" if not relightable(scene) else "unlit albedo (l: relight)")
     lod = f"{frame.options.proxy_faces}{' (auto)' if state.auto_lod else ''}"
-    return [f"{state.method}  K={frame.options.candidates}  proxy {lod}: {frame.triangles} triangles",
+    drawn = state.method if frame.method == state.method else f"{state.method} (moving: {frame.method})"
+    return [f"{drawn}  K={frame.options.candidates}  proxy {lod}: {frame.triangles} triangles",
             f"render {np.mean(state.draw_ms):.1f} ms"
             + (f"  frame {np.mean(state.frame_ms):.1f} ms" if state.frame_ms else "")
-            + f"  {frame.camera.width}x{frame.camera.height}",
+            + f"  {frame.camera.width}x{frame.camera.height}"
+            + (f" (moving: drawn at {frame.scale:.2g}x)" if frame.scale < 1 else ""),
             f"{len(b.views)} reference views, {len(scene.held_out)} held-out; {light}{at}",
             f"compare: {state.compare}" + ("" if state.pinned is not None or state.compare == "off"
                                             else " (snap to a camera: [ ] b n)") + "   h: keys"]

@@ -10,7 +10,13 @@ Script (JSON): {"size": [w, h], "steps": [step, ...]}, each step one of
   {"resize": [w, h]}
   {"frames": n}                            draw n frames
   {"save": "name.png"}                     screenshot of the window (and name.json: its camera, pose, options)
-Every step is followed by one frame."""
+Every step is followed by one frame. The frame after a drag, scroll or orbit step is drawn as the window
+draws while the camera moves: smaller when the full frame would cost more than the preview budget
+(frames.preview), enlarged; any other step's frame is the full one. With --save, frames.json
+logs every frame (moving or not, its scale, the renderer's ms and the ms since the frame before).
+
+Interactive, the window draws previews while the mouse moves the camera (or a path plays), the full
+frame once it has been still for STILL_SECONDS, and nothing new while nothing changes."""
 from __future__ import annotations
 
 import json
@@ -31,6 +37,8 @@ PATH_SECONDS = 8.0           # a camera path plays in this long in the window
 SCRIPT_PATH_FRAMES = 60      # ... and in this many frames under a script
 ORBIT_RADIANS_PER_PIXEL = 0.01
 SCROLL_ZOOM = 0.9
+STILL_SECONDS = 0.25         # the camera this long untouched: the full frame replaces the preview
+IDLE_SECONDS = 0.01          # nothing to draw: the loop waits this long for events
 
 _KEY_NAMES = {"COMMA": ",", "PERIOD": ".", "MINUS": "-", "EQUAL": "=", "BRACKETLEFT": "[", "BRACKETRIGHT": "]",
               "SPACE": "space", "ENTER": "enter", "RETURN": "enter", "LEFT": "left", "RIGHT": "right",
@@ -69,10 +77,12 @@ def key_symbol(name: str) -> int:
 class Viewer:
     """One window on one scene; `run` loops until the window closes or the script ends."""
 
-    def __init__(self, scene: Scene, size=(960, 720), method: str | None = None, title: str = "photoimpostor"):
+    def __init__(self, scene: Scene, size=(960, 720), method: str | None = None, title: str = "photoimpostor",
+                 preview_ms: float = F.PREVIEW_MS):
         from moderngl_window.context.pyglet import Window
 
         self.scene = scene
+        self.preview_ms = preview_ms   # the render budget of a frame while moving (0: always full frames)
         self.window = Window(title=title, size=tuple(size), gl_version=(3, 3), vsync=False, resizable=True)
         gl.adopt_context(self.window.ctx)  # the impostor renderer draws in this context: one per process
         self.state = F.initial_state(scene, self.window.buffer_size, method)
@@ -85,17 +95,24 @@ class Viewer:
         self.last_start: float | None = None
         self.path_started: float | None = None
         self.record_to: Path | None = None
+        self.moved_at = -np.inf       # when the camera (or light) last moved
+        self.changed = True           # something changed since the last full frame
+        self.log: list[dict] = []     # scripted frames: moving, scale, the renderer's ms, ms since the frame before
         w = self.window
         w.key_event_func = self._on_key
         w.mouse_drag_event_func = self._on_drag
         w.mouse_scroll_event_func = self._on_scroll
-        w.resize_func = lambda width, height: None  # the next frame renders at the new size
+        w.resize_func = self._on_resize  # the next frame renders at the new size
 
     # --- events: the window's handlers, which the script also goes through ---
+
+    def _on_resize(self, width, height):
+        self.changed = True
 
     def _on_key(self, symbol, action, modifiers):
         if action != self.window.keys.ACTION_PRESS:
             return
+        self.changed = True
         name = key_name(symbol)
         if name == "escape":
             self.window.close()
@@ -109,6 +126,7 @@ class Viewer:
             print(f"view: {len(self.state.keyframes)} keyframes saved to {self.record_to}", flush=True)
 
     def _on_drag(self, x, y, dx, dy):
+        self.moved_at, self.changed = time.perf_counter(), True
         buttons, mods = self.window.mouse_states, self.window.modifiers
         s = self.state
         if mods.ctrl:
@@ -121,14 +139,21 @@ class Viewer:
             self.state = F.moved(s, s.orbit.rotated(-ORBIT_RADIANS_PER_PIXEL * dx, ORBIT_RADIANS_PER_PIXEL * dy))
 
     def _on_scroll(self, x_offset, y_offset):
+        self.moved_at, self.changed = time.perf_counter(), True
         self.state = F.moved(self.state, self.state.orbit.zoomed(SCROLL_ZOOM ** y_offset))
 
     # --- frames ---
 
-    def frame(self, script_time: float | None = None) -> F.Frame:
+    def moving(self) -> bool:
+        """Interactive: the camera moved under STILL_SECONDS ago, or a path plays."""
+        return time.perf_counter() - self.moved_at < STILL_SECONDS or self.state.playing is not None
+
+    def frame(self, script_time: float | None = None, moving: bool = False) -> F.Frame:
+        """Draw and show one frame: while `moving`, a preview within the budget."""
         now = time.perf_counter()
-        if self.last_start is not None:
-            self.state.frame_ms.append((now - self.last_start) * 1e3)
+        since = None if self.last_start is None else (now - self.last_start) * 1e3
+        if since is not None:
+            self.state.frame_ms.append(since)
         self.last_start = now
         s = self.state
         if s.playing is not None:
@@ -138,14 +163,27 @@ class Viewer:
                 fraction = (time.perf_counter() - (self.path_started or time.perf_counter())) / PATH_SECONDS
             self.state = replace(s, playing=None) if fraction > 1 else replace(s, playing=fraction)
         size = self.window.buffer_size
-        frame = F.draw(self.scene, self.state, size)
+        preview = F.preview(self.state, F.camera_and_pose(self.scene, self.state, size)[0],
+                            self.preview_ms) if moving else None
+        frame = F.draw(self.scene, self.state, size, moving=preview)
+        self.changed = self.changed and moving
+        if script_time is not None:
+            self.log.append({"moving": moving, "method": frame.method, "scale": frame.scale, "draw_ms": frame.draw_ms,
+                             "since_last_ms": since})
+        self._show(frame)
+        return frame
+
+    def _show(self, frame: F.Frame) -> None:
+        size = self.window.buffer_size
         ctx = self.window.ctx
-        if self.texture is None or self.texture.size != tuple(size):
+        fresh = self.texture is None or self.texture.size != tuple(size)
+        if fresh:
             if self.texture is not None:
                 self.texture.release()
             self.texture = ctx.texture(tuple(size), 3, dtype="f1")
             self.texture.filter = (ctx.NEAREST, ctx.NEAREST)
-        self.texture.write(np.ascontiguousarray(frame.image[::-1]).tobytes())  # GL rows go bottom up
+        if fresh or frame is not self.last_frame:
+            self.texture.write(np.ascontiguousarray(frame.image[::-1]).tobytes())  # GL rows go bottom up
         self.window.use()
         ctx.disable(ctx.DEPTH_TEST | ctx.CULL_FACE)
         ctx.screen.viewport = (0, 0, *size)
@@ -153,7 +191,6 @@ class Viewer:
         self.quad_program["u_image"].value = 0
         self.quad.render(mode=ctx.TRIANGLE_STRIP)
         self.last_frame = frame
-        return frame
 
     def screenshot(self) -> np.ndarray:
         """(H, W, 3) uint8 of what the window's framebuffer holds now."""
@@ -177,7 +214,13 @@ class Viewer:
         """Interactive until closed; with a script (or `frames`), its steps then exit."""
         if script is None and frames is None:
             while not self.window.is_closing:
-                self.frame()
+                moving = self.moving()
+                if moving or self.changed:  # after previews, changed holds until the full frame
+                    self.frame(moving=moving)
+                else:  # still and unchanged: show the same frame again, and wait for events
+                    self._show(self.last_frame)
+                    self.last_start = None  # frame-to-frame times count drawn frames only
+                    time.sleep(IDLE_SECONDS)
                 self.window.swap_buffers()
             return
         steps = list((script or {}).get("steps", []))
@@ -186,20 +229,24 @@ class Viewer:
             raise CaptureError("the script saves screenshots: give --save DIR")
         drawn = 0
         for i, step in enumerate(steps):
+            moving = isinstance(step, dict) and any(k in step for k in ("drag", "scroll", "orbit"))
             for _ in range(self._apply(step, i)):
-                self.frame(script_time=drawn)
+                self.frame(script_time=drawn, moving=moving)
                 drawn += 1
                 if "save" in step:
                     self.save(Path(save) / _contained_name(step["save"], i))
                 self.window.swap_buffers()
             if self.window.is_closing:
-                return
-        for n in range(frames or 0):
+                break
+        for n in range(0 if self.window.is_closing else frames or 0):
             self.frame(script_time=drawn)
             drawn += 1
             if not saved_any and save is not None:
                 self.save(Path(save) / f"frame_{n:04d}.png")
             self.window.swap_buffers()
+        if save is not None:
+            write_json(Path(save) / "frames.json", {"preview_ms": self.preview_ms, "size": list(self.window.buffer_size),
+                                                    "frames": self.log})
 
     def _apply(self, step: dict, index: int) -> int:
         """Send one script step through the window's event handlers; the frames to draw after it."""
@@ -236,7 +283,23 @@ class Viewer:
             return max(int(step["frames"]), 0)
         elif "save" not in step:
             raise CaptureError(f"script step {index}: unknown step {sorted(step)}")
+        win.dispatch_pending_events()  # pyglet queues what is dispatched outside its loop: handled before the frame
         return 1
+
+
+def rendered_as_saved(bundle, meta: dict):
+    """What `impostor.render.render` draws for a screenshot's JSON (Viewer.save): its method, camera, pose
+    and options; the window showed this, pixel for pixel, when the frame was still."""
+    from capture import Camera, Pose
+    from impostor.methods import RefineOptions, RenderOptions
+    from impostor.render import render
+
+    c, o = meta["camera"], meta["options"]
+    camera = Camera("PINHOLE", c["width"], c["height"], np.array(c["params"]))
+    options = RenderOptions(proxy_faces=o["proxy_faces"], candidates=o["candidates"],
+                            light=None if o["light"] is None else tuple(o["light"]), shadows=o["shadows"],
+                            refine=RefineOptions(candidates=o["candidates"]))
+    return render(bundle, camera, Pose(np.array(meta["pose"]["R"]), np.array(meta["pose"]["t"])), meta["method"], options)
 
 
 def _contained_name(name: str, index: int) -> str:

@@ -104,6 +104,10 @@ def _impostor_records(raw: dict, peak: float) -> list[dict]:
             rows.append(_record("storage", f"bundle format 2, {method}", scene, None, peak,
                                 {"disk_mb": s["disk_bytes"] / 1e6, "gpu_mb": s["gpu_bytes"] / 1e6,
                                  "encoding_loss_db": m["encoding_loss_db"]}, views=s["views"], size=s["size"]))
+    for r in raw["axes"].get("viewer", []):
+        rows.append(_record("viewer", f"{r['method']}, scripted orbit under Xvfb", Path(r["source"]).parent.name, None,
+                            peak, {"moving_fps": r["moving_fps"], "still_vs_render_mad": r["still_vs_render_mad"]},
+                            size=r["size"], preview=r["preview"], still_draw_ms=r["still_draw_ms"]))
     return rows
 
 

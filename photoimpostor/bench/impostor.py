@@ -122,6 +122,8 @@ def bench_impostor(out: Path, quick: bool = False, progress: bool = True) -> dic
         _print_row(row)
         results["axes"].setdefault("storage", {})[scene] = _storage(bundle, cap, truth, lods[-1])
     results["axes"]["relighting"] = _relighting(out, size, held, progress)
+    results["axes"]["viewer"] = [viewer_orbit(out / scenes[0] / "bundle", out / scenes[0] / f"viewer_{m}", m)
+                                 for m in ("perpixel", "refine")]
     if not quick:
         results["axes"]["reference_views"] = _views_axis(out, size, held, lods, progress)
         results["axes"]["source_complexity"] = _complexity_axis(out, lods, progress)
@@ -137,6 +139,51 @@ def _print_row(row):
           f"interior {row['psnr_interior']:6.2f} dB / SSIM {row['ssim_interior']:.3f}, union "
           f"{row['psnr_union']:6.2f} dB, IoU {row['iou']:.3f}, {row['frame_ms']:7.1f} ms  ({row['note']})",
           flush=True)
+
+
+def viewer_orbit(source: Path, out: Path, method: str, size=(960, 720), drags: int = 30,
+                 preview_ms: float | None = None) -> dict:
+    """`view SOURCE` under Xvfb, driven by a scripted orbit (`drags` drags of 12 pixels, each followed by
+    the frame the window draws while moving) and then held still: frames a second while moving (from
+    the frame-to-frame times, the first moving frame left out), what the previews drew, and the still
+    frame against `render`'s at its camera (mean |difference| /255 over the whole window)."""
+    import subprocess
+    import sys
+
+    from viewer.scene import load_scene
+    from viewer.window import rendered_as_saved
+
+    xvfb = shutil.which("xvfb-run")
+    if xvfb is None:
+        raise RuntimeError("bench impostor's viewer rows need xvfb-run: `bash setup.sh test` installs it")
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    steps = [{"key": "o"}, {"frames": 1}] + [{"drag": [12, 0]}] * drags + [{"save": "still"}]
+    write_json(out / "orbit.json", {"size": list(size), "steps": steps})
+    command = [xvfb, "-a", "-s", f"-screen 0 {size[0] + 64}x{size[1] + 64}x24", sys.executable, "-m", "photoimpostor",
+               "view", str(source), "--method", method, "--script", str(out / "orbit.json"), "--save", str(out), "-q"]
+    if preview_ms is not None:
+        command += ["--preview-ms", str(preview_ms)]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"view under Xvfb failed ({done.returncode}): {done.stderr[-2000:]}")
+    frames = json.loads((out / "frames.json").read_text())["frames"]
+    moving = [f for f in frames if f["moving"]]
+    between = [f["since_last_ms"] for f in moving[1:]]
+    meta = json.loads((out / "still.json").read_text())
+    import imageio.v3 as iio
+
+    shot = iio.imread(out / "still.png")[..., :3].astype(np.float64)
+    r = rendered_as_saved(load_scene(source, progress=False).bundle, meta)
+    expected = (np.clip(r.color, 0, 1) * 255 + 0.5).astype(np.uint8)
+    row = {"source": str(source), "method": method, "size": list(size), "moving_frames": len(moving),
+           "moving_fps": 1e3 / float(np.median(between)), "moving_frame_ms_p90": float(np.percentile(between, 90)),
+           "preview": sorted({f"{f['method']} at {f['scale']:.3g}x" for f in moving}),
+           "still_draw_ms": frames[-1]["draw_ms"], "still_vs_render_mad": float(np.abs(shot - expected).mean())}
+    print(f"viewer {method} at {size[0]}x{size[1]}: {row['moving_fps']:.1f} frames/s while moving "
+          f"({', '.join(row['preview'])}), still frame {row['still_draw_ms']:.0f} ms, "
+          f"{row['still_vs_render_mad']:.3f}/255 from render's", flush=True)
+    return row
 
 
 def _storage(bundle, capture, truth, faces: int) -> dict:
