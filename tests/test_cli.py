@@ -339,6 +339,9 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     assert storage["disk_bytes"] < storage["format1_view_and_field_bytes"] / 5
     assert all(abs(m["encoding_loss_db"]) < 0.2 for m in storage["methods"].values())
     assert (tmp_path / "impostor" / "time_vs_psnr.png").stat().st_size > 10_000
+    viewer = impostor["axes"]["viewer"]  # the scripted orbit: its moving frames logged, the still one render's
+    assert [r["method"] for r in viewer] == ["perpixel", "refine"] and all(r["moving_frames"] == 6 for r in viewer)
+    assert all(r["still_vs_render_mad"] == 0.0 for r in viewer)
 
     results = json.loads((tmp_path / "reconstruct" / "bench_reconstruct.json").read_text())
     # views 45 degrees apart (octa:1 at 640x480): plain SIFT registers 5, the wide-baseline retry (affine
@@ -375,7 +378,7 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
 
     table = json.loads((tmp_path / "bench.json").read_text())
     stages = {r["stage"] for r in table["records"]}
-    assert stages == {"sfm", "mvs", "fusion", "proxy", "render", "storage"}
+    assert stages == {"sfm", "mvs", "fusion", "proxy", "render", "storage", "viewer"}
     assert all(r["peak_rss_mb"] > 50 for r in table["records"])
     assert any(k.startswith("mvs: ours per VGA view") for k in table["ratios"])
     assert any(k.startswith("render torus: perpixel / mesh") for k in table["ratios"])

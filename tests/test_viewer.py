@@ -1,10 +1,12 @@
 """The viewer: its camera and paths, its frames without a window, turntables, and the real window
-under Xvfb driven by script, checked against the headless renderer."""
+under Xvfb driven by script (and its interactive loop by tests/interactive_driver.py), checked against
+the headless renderer."""
 import json
 import shutil
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -283,6 +285,21 @@ def test_the_window_draws_previews_while_the_camera_moves_and_the_full_frame_onc
     assert np.array_equal(_shot(tmp_path / "b", "still")[0], shot)
     p = view(unlit / "bundle", "--preview-ms", "-1")
     assert p.returncode == 2 and "--preview-ms must be 0 or a time in ms" in p.stderr
+
+
+def test_the_interactive_window_previews_while_dragged_then_draws_one_full_frame_and_rests(unlit):
+    driver = Path(__file__).with_name("interactive_driver.py")
+    p = subprocess.run([_xvfb_run(), "-a", "-s", "-screen 0 1024x768x24", sys.executable, str(driver), str(unlit / "bundle")],
+                       capture_output=True, text=True, timeout=300, cwd=driver.parent.parent)
+    assert p.returncode == 0, p.stderr
+    frames = json.loads(p.stdout.strip().splitlines()[-1])
+    still = [f for f in frames if f[0] < 5]
+    dragged = [f for f in frames if 5 <= f[0] <= 14]
+    after = [f for f in frames if f[0] > 14]
+    assert still and all(f[1:] == [False, "refine", 1.0] for f in still)  # the first frame (and a resize's)
+    assert [f[0] for f in dragged] == list(range(5, 15))  # one frame per turn the mouse moved it ...
+    assert all(f[1:] == [True, "perpixel", F.PREVIEW_SCALES[-1]] for f in dragged)  # ... each a preview
+    assert len(after) == 1 and after[0][1:] == [False, "refine", 1.0]  # once still: the full frame, then rest
 
 
 def test_keys_in_the_window_switch_method_and_move_the_light(unlit, tmp_path):

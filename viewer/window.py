@@ -96,7 +96,8 @@ class Viewer:
         self.path_started: float | None = None
         self.record_to: Path | None = None
         self.moved_at = -np.inf       # when the camera (or light) last moved
-        self.changed = True           # something changed since the last full frame
+        self.changed = True           # something changed since the last frame
+        self.owes_full = False        # the last frame was a preview: the full one is due once still
         self.log: list[dict] = []     # scripted frames: moving, scale, the renderer's ms, ms since the frame before
         w = self.window
         w.key_event_func = self._on_key
@@ -166,7 +167,7 @@ class Viewer:
         preview = F.preview(self.state, F.camera_and_pose(self.scene, self.state, size)[0],
                             self.preview_ms) if moving else None
         frame = F.draw(self.scene, self.state, size, moving=preview)
-        self.changed = self.changed and moving
+        self.changed, self.owes_full = False, (frame.method, frame.scale) != (self.state.method, 1.0)
         if script_time is not None:
             self.log.append({"moving": moving, "method": frame.method, "scale": frame.scale, "draw_ms": frame.draw_ms,
                              "since_last_ms": since})
@@ -215,9 +216,11 @@ class Viewer:
         if script is None and frames is None:
             while not self.window.is_closing:
                 moving = self.moving()
-                if moving or self.changed:  # after previews, changed holds until the full frame
+                if self.changed or self.state.playing is not None:
                     self.frame(moving=moving)
-                else:  # still and unchanged: show the same frame again, and wait for events
+                elif self.owes_full and not moving:
+                    self.frame()
+                else:  # nothing new: show the same frame again, and wait for events
                     self._show(self.last_frame)
                     self.last_start = None  # frame-to-frame times count drawn frames only
                     time.sleep(IDLE_SECONDS)

@@ -122,7 +122,8 @@ def bench_impostor(out: Path, quick: bool = False, progress: bool = True) -> dic
         _print_row(row)
         results["axes"].setdefault("storage", {})[scene] = _storage(bundle, cap, truth, lods[-1])
     results["axes"]["relighting"] = _relighting(out, size, held, progress)
-    results["axes"]["viewer"] = [viewer_orbit(out / scenes[0] / "bundle", out / scenes[0] / f"viewer_{m}", m)
+    results["axes"]["viewer"] = [viewer_orbit(out / scenes[0] / "bundle", out / scenes[0] / f"viewer_{m}", m,
+                                              (320, 240) if quick else (960, 720), 6 if quick else 30)
                                  for m in ("perpixel", "refine")]
     if not quick:
         results["axes"]["reference_views"] = _views_axis(out, size, held, lods, progress)
