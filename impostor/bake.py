@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import sys
 import time
-import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -294,15 +293,14 @@ def exposure_gains(views: list[ReferenceView], points: np.ndarray, visibility: n
         logs[i, rows] = np.log(c[usable])
     shared = np.sum(np.isfinite(logs[..., 0]), axis=0) >= 2
     logs = logs[:, shared]
+    samples = [np.flatnonzero(np.isfinite(row[:, 0])) for row in logs]  # the same in every round
     gains = np.zeros((len(views), 3))
     for _ in range(_GAIN_MAX_ROUNDS):  # alternate: the points' mean colour, then each view's offset to it
         corrected = logs + gains[:, None]
         residual = corrected - np.nanmean(corrected, axis=0)
-        counts = np.isfinite(residual[..., 0]).sum(axis=1)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # views that share no sample: all-NaN rows
-            offset = np.nanmedian(residual, axis=1)
-        offset[counts < _GAIN_MIN_SAMPLES] = 0
+        # each view's median over its own samples: np.nanmedian's, without its NaN removal per channel
+        offset = np.array([np.median(r[i], axis=0) if len(i) >= _GAIN_MIN_SAMPLES else np.zeros(3)
+                           for r, i in zip(residual, samples)])
         gains -= offset
         gains -= gains.mean(axis=0)
         if np.abs(offset).max() < _GAIN_TOLERANCE:  # gains spread from view to view through the overlaps

@@ -6,6 +6,7 @@ import numpy as np
 from skimage.metrics import structural_similarity
 
 INTERIOR_EROSION_PX = 2
+_SSIM_WINDOW = 7  # scikit-image's default window (gaussian_weights off)
 
 
 def interior_mask(gt_mask: np.ndarray, mask: np.ndarray, erosion: int = INTERIOR_EROSION_PX) -> np.ndarray:
@@ -23,6 +24,25 @@ def psnr(gt: np.ndarray, image: np.ndarray, mask: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10 * np.log10(1.0 / mse)
 
 
+def ssim_map(gt: np.ndarray, image: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """(H, W) scikit-image SSIM map (channels averaged) of [0, 1] images that are both 0 outside `region`,
+    valid on `region`: computed on its bounding box padded by two windows, where the zeros around it
+    make the box's border handling (reflection) see what the whole image would."""
+    rows, cols = np.flatnonzero(region.any(axis=1)), np.flatnonzero(region.any(axis=0))
+    smap = np.ones(region.shape)
+    if not rows.size:
+        return smap
+    pad = 2 * _SSIM_WINDOW
+    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, region.shape[0])
+    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, region.shape[1])
+    if min(r1 - r0, c1 - c0) < _SSIM_WINDOW:  # a box smaller than the window: the whole image
+        r0, r1, c0, c1 = 0, region.shape[0], 0, region.shape[1]
+    _, box = structural_similarity(gt[r0:r1, c0:c1].astype(np.float64), image[r0:r1, c0:c1].astype(np.float64),
+                                   channel_axis=-1, data_range=1.0, full=True, win_size=_SSIM_WINDOW)
+    smap[r0:r1, c0:c1] = box.mean(axis=-1)
+    return smap
+
+
 def ssim(gt: np.ndarray, image: np.ndarray, mask: np.ndarray) -> float:
     """Mean of scikit-image's SSIM map over mask pixels."""
     if not mask.any():
@@ -30,6 +50,10 @@ def ssim(gt: np.ndarray, image: np.ndarray, mask: np.ndarray) -> float:
     _, smap = structural_similarity(gt.astype(np.float64), image.astype(np.float64), channel_axis=-1,
                                     data_range=1.0, full=True)
     return float(smap.mean(axis=-1)[mask].mean())
+
+
+def _mean_on(values: np.ndarray, mask: np.ndarray) -> float:
+    return float(values[mask].mean()) if mask.any() else float("nan")
 
 
 def compare(gt_color, gt_depth, color, depth) -> dict:
@@ -40,8 +64,9 @@ def compare(gt_color, gt_depth, color, depth) -> dict:
     gtc = np.where(gm[..., None], gt_color, 0.0)
     c = np.where(m[..., None], color, 0.0)
     rel = np.abs(depth[inner] - gt_depth[inner]) / gt_depth[inner]
-    return {"psnr_interior": psnr(gtc, c, inner), "ssim_interior": ssim(gtc, c, inner),
-            "psnr_union": psnr(gtc, c, union), "ssim_union": ssim(gtc, c, union),
+    smap = ssim_map(gtc, c, union)  # one map for both means: both images are 0 outside the union
+    return {"psnr_interior": psnr(gtc, c, inner), "ssim_interior": _mean_on(smap, inner),
+            "psnr_union": psnr(gtc, c, union), "ssim_union": _mean_on(smap, union),
             "iou": float((gm & m).sum() / max(union.sum(), 1)),
             "depth_median_rel_error": float(np.median(rel)) if rel.size else float("nan")}
 

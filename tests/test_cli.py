@@ -317,14 +317,17 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     # fold bakes with the source's shells made once: the same figures (that they are made once is
     # tests/test_memo.py's and test_impostor's to show; the time saved is the benchmark's to report)
     once, every = raw["fold_rows"]
-    assert once["methods"] == every["methods"] and once["seconds"] > 0 and every["seconds"] > 0
+    assert once["methods"] == every["methods"]
     # the proxy budget search from the best level found: within the budget with no more triangles (its
     # time, 0.13x measured, is the benchmark's figure to report, not this test's to bound)
     best, every_step = raw["proxy_rows"]
     assert best["chamfer"] <= best["budget"] and every_step["chamfer"] <= every_step["budget"]
-    assert best["triangles"] <= every_step["triangles"] and best["seconds"] > 0 and every_step["seconds"] > 0
+    assert best["triangles"] <= every_step["triangles"]
+    # SSIM from one map on the union's box: the same figures as a map per mask on the whole image
+    box, whole = raw["scoring_rows"]
+    assert box["ssim_union"] == whole["ssim_union"] and box["ssim_interior"] == whole["ssim_interior"]
     ratios = json.loads((tmp_path / "bench.json").read_text())["ratios"]
-    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 4  # one per decision measured
+    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 5  # one per decision measured
     assert sum(k.startswith("skip ") and k.endswith(", frame time") for k in ratios) == 2
 
 

@@ -44,6 +44,25 @@ def held_out(bundle, count=3, size=SIZE):
     return camera, poses_from_directions(dirs, frame_distance(bundle.radius, camera), bundle.center)
 
 
+@pytest.mark.parametrize("box", [(50, 430, 100, 540), (0, 480, 0, 640), (0, 4, 630, 640), (200, 202, 300, 301)],
+                         ids=["inside", "whole image", "a corner", "under a window"])
+def test_compare_takes_its_ssim_from_one_map_on_the_union_box_and_gets_the_whole_images(box):
+    from impostor.metrics import interior_mask, ssim
+
+    rng = np.random.default_rng(3)
+    truth = rng.random((480, 640, 3))
+    color = np.clip(truth + 0.05 * rng.standard_normal(truth.shape), 0, 1)
+    truth_depth, depth = np.zeros((480, 640)), np.zeros((480, 640))
+    truth_depth[box[0]:box[1], box[2]:box[3]] = 1
+    depth[box[0] + 3:box[1] + 2, box[2] - 1:box[3]] = 1  # a little off: union, interior and IoU differ
+    f = compare(truth, truth_depth, color, depth)
+    gm, m = truth_depth > 0, depth > 0
+    gtc, c = np.where(gm[..., None], truth, 0.0), np.where(m[..., None], color, 0.0)
+    assert f["ssim_union"] == ssim(gtc, c, gm | m)
+    inner = interior_mask(gm, m)
+    assert f["ssim_interior"] == ssim(gtc, c, inner) if inner.any() else np.isnan(f["ssim_interior"])
+
+
 def test_bundle_holds_views_proxies_and_the_view_sphere(bundle):
     assert len(bundle.views) == 18 and bundle.view_sphere_level == 1
     assert [p.faces for p in bundle.proxies] == [300, 1500]

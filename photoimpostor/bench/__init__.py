@@ -225,7 +225,11 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
         _record("skip", f"{r['decision']} {r['budget']}: {r['setting']}", f"torus octa:1, {r['source']} surface",
                 r["seconds"], peak, {"chamfer": r["chamfer"]}, triangles=r["triangles"],
                 source_triangles=r["source_triangles"])
-        for r in raw.get("proxy_rows", [])]
+        for r in raw.get("proxy_rows", [])] + [
+        _record("skip", f"{r['decision']}: {r['setting']}", "torus octa:1, exact depth, perpixel at its held-out cameras",
+                r["seconds"], peak, {"ssim_union": r["ssim_union"], "ssim_interior": r["ssim_interior"]},
+                size=raw["size"])
+        for r in raw.get("scoring_rows", [])]
 
 
 def _skips_ratios(raw: dict) -> dict:
@@ -254,6 +258,10 @@ def _skips_ratios(raw: dict) -> dict:
         ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
         if with_skip["triangles"] and without["triangles"]:
             ratios[f"{label}, triangles"] = with_skip["triangles"] / without["triangles"]
+    for with_skip, without in skip_pairs(raw.get("scoring_rows", [])):
+        label = f"skip {with_skip['decision']} ({with_skip['setting']} / {without['setting']})"
+        ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
+        ratios[f"{label}, largest SSIM change"] = max(abs(with_skip[k] - without[k]) for k in ("ssim_union", "ssim_interior"))
     if raw.get("views"):
         every, cut = raw["views"]["rows"]
         label = (f"skip fewest reference views ({cut['views']} / {every['views']}, "

@@ -23,6 +23,9 @@ without in one run.
 - Leave-one-out's fold bakes taking each source's LODs and shells made once per process (capture.runtime.memo; tuning bakes
   ten bundles of one source) against made again in every fold, on the exact-depth capture (--quick: one
   fold) and (--full) the reconstruction: time, and union PSNR, which must not move.
+- Scoring a render (impostor.metrics.compare, for every row of every tuning and leave-one-out fold): SSIM
+  from one map on the union's padded bounding box against a map per mask on the whole image, as it was:
+  seconds a compare, and the SSIMs, which must be equal.
 - The proxy stage's error-budget search (reconstruct.proxy.smallest_within) decimating each candidate from the
   smallest level within the budget found so far, against from the whole surface every step: time, and
   the level found (triangles, Chamfer), on the exact-depth capture's surface and (--full) the
@@ -146,8 +149,9 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
     proxy_rows = _budget_skips(out / "render" / "capture" / "gt" / "mesh.ply", "the scene's mesh", budgets)
     if not quick:
         proxy_rows += _budget_skips(out / "render" / "work" / "mesh" / "surface.ply", "the reconstruction", budgets)
+    scoring_rows = _scoring_skips(out / "render", out / "scoring")
     results = {"rows": rows, "render_rows": render_rows, "fold_rows": fold_rows, "proxy_rows": proxy_rows,
-               "size": list(SIZE)}
+               "scoring_rows": scoring_rows, "size": list(SIZE)}
     if not quick:
         results["views"] = _views_skip(out / "views", progress)
     results["wall_s"] = time.perf_counter() - t0
@@ -233,6 +237,49 @@ def _fold_skips(source: Path, out: Path, folds: int) -> list[dict]:
           f"{b['seconds']:.1f} s: {a['seconds'] / b['seconds']:.3f}x the time, union PSNR change "
           + ", ".join(f"{m} {a['methods'][m] - b['methods'][m]:+.3f} dB" for m in a["methods"]), flush=True)
     return measured
+
+
+def _scoring_skips(render_dir: Path, out: Path, repeats: int = 5) -> list[dict]:
+    """Scoring a render (impostor.metrics.compare, what tuning and leave-one-out do for every row of every
+    fold): SSIM from one map on the union's padded box against a map per mask on the whole image (as it
+    was), on _render_skips' exact-depth bundle's perpixel renders at its held-out cameras; seconds a
+    compare (best of `repeats`), and the SSIMs, which must be equal."""
+    from impostor.bundle import read_bundle
+    from impostor.methods import RenderOptions
+    from impostor.metrics import compare, interior_mask, ssim
+    from impostor.render import render
+
+    from ..heldout import synthetic_cases
+
+    bundle = read_bundle(render_dir / "exact_bundle")
+    cases = synthetic_cases(render_dir / "capture", None, out, HELD_OUT, [v.name for v in bundle.views])
+    pairs = []
+    for case in cases:
+        r = render(bundle, case.camera, case.pose, "perpixel", RenderOptions())
+        pairs.append((case.image, np.where(case.mask, 1.0, 0.0), r.color, np.where(r.depth > 0, 1.0, 0.0)))
+
+    def by_mask(gt_color, gt_depth, color, depth):
+        gm, m = gt_depth > 0, depth > 0
+        gtc, c = np.where(gm[..., None], gt_color, 0.0), np.where(m[..., None], color, 0.0)
+        return {"ssim_interior": ssim(gtc, c, interior_mask(gm, m)), "ssim_union": ssim(gtc, c, gm | m)}
+
+    rows = []
+    for setting, scoring in (("one map on the union's box (default)", compare),
+                             ("a map per mask, whole image (before)", by_mask)):
+        best, figures = np.inf, None
+        for _ in range(repeats):
+            t = time.perf_counter()
+            figures = [scoring(*pair) for pair in pairs]
+            best = min(best, (time.perf_counter() - t) / len(pairs))
+        rows.append({"decision": "scoring: SSIM", "setting": setting, "seconds": best,
+                     "ssim_union": float(np.mean([f["ssim_union"] for f in figures])),
+                     "ssim_interior": float(np.mean([f["ssim_interior"] for f in figures]))})
+    a, b = rows
+    print(f"  scoring a {SIZE[0]}x{SIZE[1]} render: {a['setting']} {a['seconds'] * 1e3:.1f} ms (compare's every "
+          f"figure), {b['setting']} {b['seconds'] * 1e3:.1f} ms (its SSIMs alone); SSIM change "
+          f"{a['ssim_union'] - b['ssim_union']:+.2e} union, {a['ssim_interior'] - b['ssim_interior']:+.2e} interior",
+          flush=True)
+    return rows
 
 
 def _budget_skips(surface: Path, source: str, budgets) -> list[dict]:
