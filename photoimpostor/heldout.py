@@ -268,12 +268,14 @@ class _FoldTask:
     held_out: tuple[str, ...]  # the photo and its near-duplicates: the texmesh baseline has every other photo
     rows: tuple                # (method, RenderOptions) pairs
     reference_scale: float = 1.0
+    case_scale: float = 1.0    # the photo (and its render) at this much of its size
+    ceiling: bool = True       # the selection ceiling measured too
 
 
 def _fold(task: _FoldTask) -> tuple[dict, dict, tuple[list[dict], dict]]:
     """One leave-one-out fold, as an executor runs it: the bundle baked without the photo into its
-    fold folder, scored at the photo's pose; (selection ceiling, seconds spent in each step: bake,
-    upload, ceiling, render, compare; score()'s results and images)."""
+    fold folder, scored at the photo's pose; (selection ceiling or None, seconds spent in each step:
+    bake, upload, ceiling, render, compare; score()'s results and images)."""
     import shutil
 
     from impostor.bake import bake
@@ -292,8 +294,8 @@ def _fold(task: _FoldTask) -> tuple[dict, dict, tuple[list[dict], dict]]:
     t1 = time.perf_counter()
     gl_renderer(bundle)  # the uploads, timed apart from the frames
     t2 = time.perf_counter()
-    case = _photo_case(view)
-    ceiling = selection_ceiling(bundle, case, view.depth)
+    case = _photo_case(view, task.case_scale)
+    ceiling = selection_ceiling(bundle, _photo_case(view), view.depth) if task.ceiling else None
     t3 = time.perf_counter()
     results, images = score(bundle, [case], list(task.rows))
     seconds = {"bake": t1 - t0, "upload": t2 - t1, "ceiling": t3 - t2, "render": sum(r["ms_per_frame"] for r in results) / 1e3,
@@ -308,9 +310,18 @@ def fold_seconds(results: list[dict]) -> dict:
     return {k: round(sum(f[k] for f in folds), 3) for k in (folds[0] if folds else {})}
 
 
-def _photo_case(view) -> Case:
-    """A photo as the truth at its calibrated pose: its undistorted colours inside its mask."""
-    return Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
+def _photo_case(view, scale: float = 1.0) -> Case:
+    """A photo as the truth at its calibrated pose: its undistorted colours inside its mask; at `scale` < 1,
+    the photo resized (colours averaged over the pixels each covers, the mask where most of them are in)."""
+    if scale == 1:
+        return Case(view.name, view.camera, view.pose, view.image[..., :3] / 255.0, view.mask)
+    import cv2
+
+    camera = view.camera.scaled(scale)
+    image = cv2.resize(view.image[..., :3].astype(np.float32) / 255.0, camera.size, interpolation=cv2.INTER_AREA)
+    mask = None if view.mask is None else \
+        cv2.resize(view.mask.astype(np.float32), camera.size, interpolation=cv2.INTER_AREA) > 0.5
+    return Case(view.name, camera, view.pose, image.astype(np.float64), mask)
 
 
 class TooFewViews(ValueError):
@@ -332,14 +343,15 @@ def spread_order(work) -> list[str]:
 
 
 def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: int = 0, executor=None,
-                        views: list[str] | None = None, reference_scale: float = 1.0
-                        ) -> tuple[list[Case], list[dict], dict]:
+                        views: list[str] | None = None, reference_scale: float = 1.0, case_scale: float = 1.0,
+                        ceiling: bool = True) -> tuple[list[Case], list[dict], dict]:
     """Virtual rephotography: for each of `folds` reference photos spread over the capture (from the
     `first`-th on in the spread order), a bundle baked from `work` without it and without its
     near-duplicates (no depth map, no colour of them) is rendered at its calibrated pose and compared
     with the undistorted photo inside its mask. `views`: the reference photos the bundles are made of
     (a bundle's own views; None: every photo with depth), the folds picked among them, stored at
-    `reference_scale` of their size (impostor.bake). The closed
+    `reference_scale` of their size (impostor.bake); the photos judged (and the renders) at `case_scale`
+    of theirs; `ceiling`: each fold's selection_ceiling measured too (at the photo's full size). The closed
     surface, the proxies and the other views' depth were made with every photo, so geometry still owes
     it a little; colour does not.
     Returns the cases and score()'s (results, images) pooled over the folds; each result's per-view
@@ -370,10 +382,10 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
         exclude = (view.name,) + tuple(references[j].name for j in near_duplicates(poses, i))
         if len(exclude) >= len(references) - 1:
             raise TooFewViews(f"--leave-one-out: {view.name} and its near-duplicates leave too few reference views")
-        cases.append(_photo_case(view))
+        cases.append(_photo_case(view, case_scale))
         also_left_out[view.name] = list(exclude[1:])
         tasks.append(_FoldTask(str(work.resolve()), view.name, exclude + left_out, exclude, tuple(rows),
-                               reference_scale))
+                               reference_scale, case_scale, ceiling))
     done = executor.map(_fold, tasks, Resources(cpus=1), "leave-one-out", progress)
     ceilings = {c.name: ceiling for c, (ceiling, _, _) in zip(cases, done)}
     seconds = {c.name: fold_s for c, (_, fold_s, _) in zip(cases, done)}
@@ -386,8 +398,10 @@ def leave_one_out_cases(work, folds: int, rows, progress: bool = False, first: i
         results.append({"method": method, "proxy_faces": options.proxy_faces,
                         "lods": sorted({f for r in fold_rows for f in r["lods"]}),
                         **{k: float(np.mean([r[k] for r in fold_rows])) for k in keys},
-                        "ceiling_psnr_interior": float(np.mean([ceilings[c.name]["psnr_interior"] for c in cases])),
+                        **({"ceiling_psnr_interior": float(np.mean([ceilings[c.name]["psnr_interior"] for c in cases]))}
+                           if ceiling else {}),
                         "per_view": {c.name: {**r["per_view"][c.name], "near_duplicates_left_out": also_left_out[c.name],
-                                              "selection_ceiling": ceilings[c.name], "fold_s": seconds[c.name]}
+                                              **({"selection_ceiling": ceilings[c.name]} if ceiling else {}),
+                                              "fold_s": seconds[c.name]}
                                      for c, r in zip(cases, fold_rows)}})
     return cases, results, images

@@ -54,6 +54,9 @@ VIEWS_TOLERANCE_DB = 0.1   # union PSNR fewer reference views may cost each meth
 VIEW_FRACTIONS = (2 / 3, 1 / 2, 1 / 3)  # of the bundle's views: the counts tried, in turn, until one costs more
 FOLDS = 2
 FIRST_FOLD = 4   # the spread order's first four photos are the scored ones
+CASE_SCALE = 0.5     # the folds' photos and renders at half their size: the same choices on the temple, the
+                     # demo and monstree at 0.60-0.62x the time of the settings' folds (docs/MEASUREMENTS.md) ...
+MIN_CASE_ROWS = 240  # ... but no smaller than this: the 320x240 torus judged at 160x120 chose vdtm, not refine
 MIN_REFERENCE_VIEWS = FIRST_FOLD + FOLDS + 2  # the folds, the photos before them, and two left in a fold's bundle
 
 
@@ -69,25 +72,16 @@ def tune(work, bundle, progress: bool = True, executor=None,
     from impostor.methods import with_options
 
     from .heldout import TooFewViews, fold_seconds, leave_one_out_cases, spread_order
-    from .run import render_rows
 
     work, root = Path(work), Path(bundle.root)
-    base = dict(render_rows(replace(bundle, tuned={}), METHOD_CHOICES))
-    lods = sorted(p.faces for p in bundle.proxies)
-    trials = [(method, {**setting, "proxy_faces": faces}) for method in METHOD_CHOICES
-              for setting in GRID.get(method, [{}]) for faces in lods]
+    base, trials = settings_trials(bundle)
     try:
         cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, with_options(base[m], s)) for m, s in trials],
-                                                progress, first=FIRST_FOLD, executor=executor)
+                                                progress, first=FIRST_FOLD, executor=executor,
+                                                case_scale=case_scale(bundle), ceiling=False)
     except TooFewViews as e:  # the defaults stay
         return {"skipped": str(e)}
-    measured = [{"method": method, "setting": setting, **{k: r[k] for k in ("psnr_interior", "psnr_union", "iou")}}
-                for (method, setting), r in zip(trials, results)]
-    for m, r in zip(measured, results):
-        m["ms_per_frame"] = r["ms_per_frame"]
-    best = {method: fewest_faces([m for m in measured if m["method"] == method]) for method in METHOD_CHOICES}
-    chosen = {method: best[method]["setting"] for method in METHOD_CHOICES}
-    method = choose_method(best)
+    measured, best, chosen, method = choices(trials, results)
     record = {"render_options": chosen, "method": method, "folds": [c.name for c in cases], "measured": measured,
               "seconds": {"settings": fold_seconds(results)}}
     if views_tolerance_db is not None:
@@ -97,7 +91,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
         def measure(count):
             try:
                 scored = leave_one_out_cases(work, FOLDS, tuned_rows, progress, first=FIRST_FOLD, executor=executor,
-                                             views=order[:count])[1]
+                                             views=order[:count], case_scale=case_scale(bundle), ceiling=False)[1]
             except TooFewViews:  # near-duplicates leave a fold too few views: not measurable, so not taken
                 return None
             record["seconds"][f"{count} views"] = fold_seconds(scored)
@@ -113,6 +107,33 @@ def tune(work, bundle, progress: bool = True, executor=None,
             record["seconds"]["bake again"] = {"bake": round(time.perf_counter() - t, 3)}
     write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), **record})
     return record
+
+
+def case_scale(bundle) -> float:
+    """The size tuning judges the bundle's photos at: CASE_SCALE, or more where that would leave fewer
+    than MIN_CASE_ROWS rows (1: photos that small are judged as they are)."""
+    return min(1.0, max(CASE_SCALE, MIN_CASE_ROWS / bundle.image_size[1]))
+
+
+def settings_trials(bundle) -> tuple[dict, list[tuple[str, dict]]]:
+    """The render options run judges each of METHOD_CHOICES with, untuned (by method), and the
+    (method, setting) pairs tuning measures: GRID on each proxy LOD."""
+    from .run import render_rows
+
+    base = dict(render_rows(replace(bundle, tuned={}), METHOD_CHOICES))
+    lods = sorted(p.faces for p in bundle.proxies)
+    return base, [(method, {**setting, "proxy_faces": faces}) for method in METHOD_CHOICES
+                  for setting in GRID.get(method, [{}]) for faces in lods]
+
+
+def choices(trials: list[tuple[str, dict]], results: list[dict]) -> tuple[list[dict], dict, dict, str]:
+    """From leave_one_out_cases' results for `trials`: the rows measured, each method's best row
+    (fewest_faces), its setting, and the method chosen (choose_method)."""
+    measured = [{"method": method, "setting": setting,
+                 **{k: r[k] for k in ("psnr_interior", "psnr_union", "iou", "ms_per_frame")}}
+                for (method, setting), r in zip(trials, results)]
+    best = {method: fewest_faces([m for m in measured if m["method"] == method]) for method in METHOD_CHOICES}
+    return measured, best, {method: best[method]["setting"] for method in METHOD_CHOICES}, choose_method(best)
 
 
 def bake_in_place(work, root, **options):

@@ -229,7 +229,11 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
         _record("skip", f"{r['decision']}: {r['setting']}", "torus octa:1, exact depth, perpixel at its held-out cameras",
                 r["seconds"], peak, {"ssim_union": r["ssim_union"], "ssim_interior": r["ssim_interior"]},
                 size=raw["size"])
-        for r in raw.get("scoring_rows", [])]
+        for r in raw.get("scoring_rows", [])] + [
+        _record("skip", f"{r['decision']}: {r['setting']}", f"torus octa:1, {r['source']}, tuning's folds", r["seconds"],
+                peak, {f"{m}_psnr_union_full_size": v for m, v in r["methods"].items()}, chosen_method=r["method"],
+                chosen=r["chosen"], size=raw["size"])
+        for r in raw.get("tuning_rows", [])]
 
 
 def _skips_ratios(raw: dict) -> dict:
@@ -262,6 +266,11 @@ def _skips_ratios(raw: dict) -> dict:
         label = f"skip {with_skip['decision']} ({with_skip['setting']} / {without['setting']})"
         ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
         ratios[f"{label}, largest SSIM change"] = max(abs(with_skip[k] - without[k]) for k in ("ssim_union", "ssim_interior"))
+    for with_skip, without in skip_pairs(raw.get("tuning_rows", [])):
+        label = f"skip {with_skip['decision']} on {with_skip['source']} ({with_skip['setting']} / {without['setting']})"
+        ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
+        ratios[f"{label}, largest union dB change"] = max(
+            abs(v - without["methods"][m]) for m, v in with_skip["methods"].items())
     if raw.get("views"):
         every, cut = raw["views"]["rows"]
         label = (f"skip fewest reference views ({cut['views']} / {every['views']}, "

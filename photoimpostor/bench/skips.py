@@ -26,6 +26,10 @@ without in one run.
 - Scoring a render (impostor.metrics.compare, for every row of every tuning and leave-one-out fold): SSIM
   from one map on the union's padded bounding box against a map per mask on the whole image, as it was:
   seconds a compare, and the SSIMs, which must be equal.
+- Tuning's folds (photoimpostor.tune) with the photos and renders at the size tune.case_scale picks against
+  at full size, on the exact-depth capture (320x240: the rule keeps it whole) and (--full) one at 640x480
+  (halved): time, the choices, and the first's choices' union PSNR in the full-size folds against the
+  full-size choices'.
 - The proxy stage's error-budget search (reconstruct.proxy.smallest_within) decimating each candidate from the
   smallest level within the budget found so far, against from the whole surface every step: time, and
   the level found (triangles, Chamfer), on the exact-depth capture's surface and (--full) the
@@ -36,6 +40,7 @@ bound the depth by the reconstruct one.
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -150,8 +155,13 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
     if not quick:
         proxy_rows += _budget_skips(out / "render" / "work" / "mesh" / "surface.ply", "the reconstruction", budgets)
     scoring_rows = _scoring_skips(out / "render", out / "scoring")
+    tuning_rows = _tuning_scale_skips(out / "render" / "capture", out / "tuning_scale")
+    if not quick:  # photos the size the rule halves (at 320x240 it keeps them whole)
+        big = synthesize(out / "tuning_scale_640", SynthSettings(scene="torus", layout="octa:1", size=(640, 480)),
+                         progress=progress)
+        tuning_rows += _tuning_scale_skips(big.root, out / "tuning_scale_640" / "folds")
     results = {"rows": rows, "render_rows": render_rows, "fold_rows": fold_rows, "proxy_rows": proxy_rows,
-               "scoring_rows": scoring_rows, "size": list(SIZE)}
+               "scoring_rows": scoring_rows, "tuning_rows": tuning_rows, "size": list(SIZE)}
     if not quick:
         results["views"] = _views_skip(out / "views", progress)
     results["wall_s"] = time.perf_counter() - t0
@@ -280,6 +290,40 @@ def _scoring_skips(render_dir: Path, out: Path, repeats: int = 5) -> list[dict]:
           f"{a['ssim_union'] - b['ssim_union']:+.2e} union, {a['ssim_interior'] - b['ssim_interior']:+.2e} interior",
           flush=True)
     return rows
+
+
+def _tuning_scale_skips(source: Path, out: Path) -> list[dict]:
+    """Tuning's settings folds (photoimpostor.tune: GRID on every LOD, its two folds) with the photos and
+    renders at the size tune.case_scale picks against at their full size, on an exact-depth capture: the
+    time, the settings and method each chooses, and what the first's choices score in the full-size
+    folds against the full-size choices (union dB, per method: 0 where they choose alike)."""
+    from impostor.bake import bake
+    from impostor.methods import with_options
+
+    from ..heldout import leave_one_out_cases
+    from ..tune import FIRST_FOLD, FOLDS, METHOD_CHOICES, case_scale, choices, settings_trials
+
+    bundle = bake(source, out / "bundle", progress=False)
+    base, trials = settings_trials(bundle)
+    rows = [(m, with_options(base[m], s)) for m, s in trials]
+    measured, rule = [], case_scale(bundle)
+    for setting, scale in ((f"photos at {rule:g} of their size (default)", rule), ("full size", 1.0)):
+        t = time.perf_counter()
+        results = leave_one_out_cases(source, FOLDS, rows, first=FIRST_FOLD, case_scale=scale, ceiling=False)[1]
+        seconds = time.perf_counter() - t
+        table, _, chosen, method = choices(trials, results)
+        measured.append({"decision": "tuning: the folds' size", "setting": setting, "source": source.name,
+                         "photo_size": list(bundle.image_size), "scale": scale,
+                         "seconds": seconds, "chosen": chosen, "method": method, "table": table})
+    full = {(r["method"], json.dumps(r["setting"], sort_keys=True)): r["psnr_union"] for r in measured[1]["table"]}
+    for row in measured:  # each choice's union PSNR in the full-size folds
+        row["methods"] = {m: full[(m, json.dumps(row["chosen"][m], sort_keys=True))] for m in METHOD_CHOICES}
+    a, b = measured
+    print(f"  tuning's folds of {source.name}, {a['setting']} {a['seconds']:.1f} s, {b['setting']} {b['seconds']:.1f} s: "
+          f"{a['seconds'] / b['seconds']:.3f}x the time; method {a['method']} / {b['method']}, full-size union PSNR "
+          f"of the choices " + ", ".join(f"{m} {a['methods'][m] - b['methods'][m]:+.3f} dB" for m in METHOD_CHOICES),
+          flush=True)
+    return measured
 
 
 def _budget_skips(surface: Path, source: str, budgets) -> list[dict]:
