@@ -54,9 +54,9 @@ VIEWS_TOLERANCE_DB = 0.1   # union PSNR fewer reference views may cost each meth
 VIEW_FRACTIONS = (2 / 3, 1 / 2, 1 / 3)  # of the bundle's views: the counts tried, in turn, until one costs more
 FOLDS = 2
 FIRST_FOLD = 4   # the spread order's first four photos are the scored ones
-CASE_SCALE = 0.5     # the folds' photos and renders at half their size: the same choices on the temple, the
-                     # demo and monstree at 0.60-0.62x the time of the settings' folds (docs/MEASUREMENTS.md) ...
-MIN_CASE_ROWS = 240  # ... but no smaller than this: the 320x240 torus judged at 160x120 chose vdtm, not refine
+# the folds judge the photos at full size: at half size (bench skips, not taken) the temple, the demo and
+# monstree chose alike at 0.60-0.62x the time, but the 640x480 torus chose refine on 500 faces, not 2000
+# (-0.33 dB union at full size), and the 320x240 one vdtm over refine
 MIN_REFERENCE_VIEWS = FIRST_FOLD + FOLDS + 2  # the folds, the photos before them, and two left in a fold's bundle
 
 
@@ -77,8 +77,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
     base, trials = settings_trials(bundle)
     try:
         cases, results, _ = leave_one_out_cases(work, FOLDS, [(m, with_options(base[m], s)) for m, s in trials],
-                                                progress, first=FIRST_FOLD, executor=executor,
-                                                case_scale=case_scale(bundle), ceiling=False)
+                                                progress, first=FIRST_FOLD, executor=executor, ceiling=False)
     except TooFewViews as e:  # the defaults stay
         return {"skipped": str(e)}
     measured, best, chosen, method = choices(trials, results)
@@ -91,7 +90,7 @@ def tune(work, bundle, progress: bool = True, executor=None,
         def measure(count):
             try:
                 scored = leave_one_out_cases(work, FOLDS, tuned_rows, progress, first=FIRST_FOLD, executor=executor,
-                                             views=order[:count], case_scale=case_scale(bundle), ceiling=False)[1]
+                                             views=order[:count], ceiling=False)[1]
             except TooFewViews:  # near-duplicates leave a fold too few views: not measurable, so not taken
                 return None
             record["seconds"][f"{count} views"] = fold_seconds(scored)
@@ -107,12 +106,6 @@ def tune(work, bundle, progress: bool = True, executor=None,
             record["seconds"]["bake again"] = {"bake": round(time.perf_counter() - t, 3)}
     write_json(root / TUNED, {"manifest_sha256": manifest_digest(root), **record})
     return record
-
-
-def case_scale(bundle) -> float:
-    """The size tuning judges the bundle's photos at: CASE_SCALE, or more where that would leave fewer
-    than MIN_CASE_ROWS rows (1: photos that small are judged as they are)."""
-    return min(1.0, max(CASE_SCALE, MIN_CASE_ROWS / bundle.image_size[1]))
 
 
 def settings_trials(bundle) -> tuple[dict, list[tuple[str, dict]]]:

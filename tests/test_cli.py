@@ -326,10 +326,12 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     # SSIM from one map on the union's box: the same figures as a map per mask on the whole image
     box, whole = raw["scoring_rows"]
     assert box["ssim_union"] == whole["ssim_union"] and box["ssim_interior"] == whole["ssim_interior"]
-    # tuning's folds: 320x240 photos are judged whole (halved, this torus chose vdtm over refine), so alike
-    rule, full = raw["tuning_rows"]
-    assert rule["scale"] == 1.0 and rule["chosen"] == full["chosen"] and rule["method"] == full["method"]
-    assert rule["methods"] == full["methods"] and set(full["methods"]) == {"vdtm", "perpixel", "refine"}
+    # tuning's folds at half size: each choice scored in the full-size folds (equal where they choose alike)
+    half, full = raw["tuning_rows"]
+    assert half["scale"] == 0.5 and full["scale"] == 1.0
+    assert set(half["methods"]) == set(full["methods"]) == {"vdtm", "perpixel", "refine"}
+    for m in half["methods"]:
+        assert half["chosen"][m] != full["chosen"][m] or half["methods"][m] == full["methods"][m]
     ratios = json.loads((tmp_path / "bench.json").read_text())["ratios"]
     assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 6  # one per decision measured
     assert sum(k.startswith("skip ") and k.endswith(", frame time") for k in ratios) == 2

@@ -26,10 +26,9 @@ without in one run.
 - Scoring a render (impostor.metrics.compare, for every row of every tuning and leave-one-out fold): SSIM
   from one map on the union's padded bounding box against a map per mask on the whole image, as it was:
   seconds a compare, and the SSIMs, which must be equal.
-- Tuning's folds (photoimpostor.tune) with the photos and renders at the size tune.case_scale picks against
-  at full size, on the exact-depth capture (320x240: the rule keeps it whole) and (--full) one at 640x480
-  (halved): time, the choices, and the first's choices' union PSNR in the full-size folds against the
-  full-size choices'.
+- Tuning's folds (photoimpostor.tune) with the photos and renders at half their size against at full size
+  (tuning's), on the exact-depth capture and (--full) one at 640x480: time, the choices, and the half-size
+  choices' union PSNR in the full-size folds against the full-size choices'. Not taken: it changed them.
 - The proxy stage's error-budget search (reconstruct.proxy.smallest_within) decimating each candidate from the
   smallest level within the budget found so far, against from the whole surface every step: time, and
   the level found (triangles, Chamfer), on the exact-depth capture's surface and (--full) the
@@ -60,6 +59,7 @@ LODS = (2000, 8000, 32000)
 VIDEO_FRAMES = 120
 VIEWS_TARGET_DB = 0.5  # a looser target than tune's default, for the smaller bundle it buys
 PROXY_BUDGETS = (0.003, 0.0015)  # Chamfer, of the bounding-box diagonal: about 400 and 1300 triangles on the demo
+TUNING_HALF_SIZE = 0.5  # tuning's folds judged at this much of the photos' size: the skip measured, not taken
 TIMING_ROUNDS = 20  # per held-out camera: the same options timed twice differed by 10 % over 10 rounds of one
 # (decision, method, (setting, options changed) with the skip, the same without it), changed from
 # the options `run` judges the method with (run.render_rows); LARGEST: the bundle's largest LOD
@@ -156,7 +156,7 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
         proxy_rows += _budget_skips(out / "render" / "work" / "mesh" / "surface.ply", "the reconstruction", budgets)
     scoring_rows = _scoring_skips(out / "render", out / "scoring")
     tuning_rows = _tuning_scale_skips(out / "render" / "capture", out / "tuning_scale")
-    if not quick:  # photos the size the rule halves (at 320x240 it keeps them whole)
+    if not quick:  # photos twice as large
         big = synthesize(out / "tuning_scale_640", SynthSettings(scene="torus", layout="octa:1", size=(640, 480)),
                          progress=progress)
         tuning_rows += _tuning_scale_skips(big.root, out / "tuning_scale_640" / "folds")
@@ -294,20 +294,21 @@ def _scoring_skips(render_dir: Path, out: Path, repeats: int = 5) -> list[dict]:
 
 def _tuning_scale_skips(source: Path, out: Path) -> list[dict]:
     """Tuning's settings folds (photoimpostor.tune: GRID on every LOD, its two folds) with the photos and
-    renders at the size tune.case_scale picks against at their full size, on an exact-depth capture: the
-    time, the settings and method each chooses, and what the first's choices score in the full-size
-    folds against the full-size choices (union dB, per method: 0 where they choose alike)."""
+    renders at TUNING_HALF_SIZE of their size against at their full size (tuning's), on an exact-depth
+    capture: the time, the settings and method each chooses, and what the half-size choices score in
+    the full-size folds against the full-size ones (union dB, per method: 0 where they choose alike)."""
     from impostor.bake import bake
     from impostor.methods import with_options
 
     from ..heldout import leave_one_out_cases
-    from ..tune import FIRST_FOLD, FOLDS, METHOD_CHOICES, case_scale, choices, settings_trials
+    from ..tune import FIRST_FOLD, FOLDS, METHOD_CHOICES, choices, settings_trials
 
     bundle = bake(source, out / "bundle", progress=False)
     base, trials = settings_trials(bundle)
     rows = [(m, with_options(base[m], s)) for m, s in trials]
-    measured, rule = [], case_scale(bundle)
-    for setting, scale in ((f"photos at {rule:g} of their size (default)", rule), ("full size", 1.0)):
+    measured = []
+    for setting, scale in ((f"photos at {TUNING_HALF_SIZE:g} of their size (not taken)", TUNING_HALF_SIZE),
+                           ("full size (default)", 1.0)):
         t = time.perf_counter()
         results = leave_one_out_cases(source, FOLDS, rows, first=FIRST_FOLD, case_scale=scale, ceiling=False)[1]
         seconds = time.perf_counter() - t
