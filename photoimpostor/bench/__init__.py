@@ -232,7 +232,7 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
         for r in raw.get("scoring_rows", [])] + [
         _record("skip", f"{r['decision']}: {r['setting']}", f"torus octa:1, {r['source']}, tuning's folds", r["seconds"],
                 peak, {f"{m}_psnr_union_full_size": v for m, v in r["methods"].items()}, chosen_method=r["method"],
-                chosen=r["chosen"], size=raw["size"])
+                chosen=r["chosen"], size=r["photo_size"])
         for r in raw.get("tuning_rows", [])]
 
 
