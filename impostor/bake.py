@@ -300,7 +300,7 @@ def exposure_gains(views: list[ReferenceView], points: np.ndarray, visibility: n
         residual = corrected - np.nanmean(corrected, axis=0)
         # each view's median over its own samples: np.nanmedian's, without its NaN removal per channel
         offset = np.array([np.median(r[i], axis=0) if len(i) >= _GAIN_MIN_SAMPLES else np.zeros(3)
-                           for r, i in zip(residual, samples)])
+                           for r, i in zip(residual, samples)]).reshape(len(views), 3)
         gains -= offset
         gains -= gains.mean(axis=0)
         if np.abs(offset).max() < _GAIN_TOLERANCE:  # gains spread from view to view through the overlaps

@@ -35,8 +35,6 @@ def ssim_map(gt: np.ndarray, image: np.ndarray, region: np.ndarray) -> np.ndarra
     pad = 2 * _SSIM_WINDOW
     r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, region.shape[0])
     c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, region.shape[1])
-    if min(r1 - r0, c1 - c0) < _SSIM_WINDOW:  # a box smaller than the window: the whole image
-        r0, r1, c0, c1 = 0, region.shape[0], 0, region.shape[1]
     _, box = structural_similarity(gt[r0:r1, c0:c1].astype(np.float64), image[r0:r1, c0:c1].astype(np.float64),
                                    channel_axis=-1, data_range=1.0, full=True, win_size=_SSIM_WINDOW)
     smap[r0:r1, c0:c1] = box.mean(axis=-1)

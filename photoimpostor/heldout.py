@@ -285,6 +285,7 @@ def _fold(task: _FoldTask) -> tuple[dict, dict, tuple[list[dict], dict]]:
 
     t0 = time.perf_counter()
     view = read_capture(task.work)[task.name]
+    case = _photo_case(view, task.case_scale)
     folder = fold_folder(task.work, task.name)
     shutil.rmtree(folder, ignore_errors=True)
     with_texmesh = any(method == "texmesh" for method, _ in task.rows)
@@ -294,7 +295,6 @@ def _fold(task: _FoldTask) -> tuple[dict, dict, tuple[list[dict], dict]]:
     t1 = time.perf_counter()
     gl_renderer(bundle)  # the uploads, timed apart from the frames
     t2 = time.perf_counter()
-    case = _photo_case(view, task.case_scale)
     ceiling = selection_ceiling(bundle, _photo_case(view), view.depth) if task.ceiling else None
     t3 = time.perf_counter()
     results, images = score(bundle, [case], list(task.rows))

@@ -326,12 +326,14 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     # SSIM from one map on the union's box: the same figures as a map per mask on the whole image
     box, whole = raw["scoring_rows"]
     assert box["ssim_union"] == whole["ssim_union"] and box["ssim_interior"] == whole["ssim_interior"]
-    # tuning's folds at half size: each choice scored in the full-size folds (equal where they choose alike)
+    # tuning's folds at half size, each choice scored in the full-size folds: no better than what full size
+    # chose there, give or take the coarser LOD full size may take (tune.LOD_TOLERANCE_DB)
+    from photoimpostor.tune import LOD_TOLERANCE_DB
+
     half, full = raw["tuning_rows"]
     assert half["scale"] == 0.5 and full["scale"] == 1.0
     assert set(half["methods"]) == set(full["methods"]) == {"vdtm", "perpixel", "refine"}
-    for m in half["methods"]:
-        assert half["chosen"][m] != full["chosen"][m] or half["methods"][m] == full["methods"][m]
+    assert all(full["methods"][m] >= half["methods"][m] - LOD_TOLERANCE_DB - 1e-9 for m in full["methods"])
     ratios = json.loads((tmp_path / "bench.json").read_text())["ratios"]
     assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 6  # one per decision measured
     assert sum(k.startswith("skip ") and k.endswith(", frame time") for k in ratios) == 2

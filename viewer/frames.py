@@ -23,8 +23,8 @@ COMPARE_MODES = ("off", "split", "blend", "reference")
 PREVIEW_MS = 60.0     # while the camera moves, what a frame's render may cost: 10 frames a second with the rest
                       # of the frame (overlays, upload, events)
 PREVIEW_SCALES = (1.0, 1 / 2, 1 / 3, 1 / 4, 1 / 6, 1 / 8)  # a few sizes: the renderer keeps a target per size
-# refine's march does not get cheaper with fewer pixels as perpixel does (960x720 on llvmpipe, a quarter
-# of the pixels: refine 0.50x the time, perpixel 0.32x): while moving, its own fallback stands in for it
+# refine's march gets cheaper with fewer pixels more slowly than perpixel (960x720 on llvmpipe, a quarter
+# of the pixels: refine 0.50x the time, perpixel 0.33x): while moving, its own fallback stands in for it
 PREVIEW_METHODS = {"refine": "perpixel"}
 
 KEY_MAP = (
@@ -96,7 +96,7 @@ class ViewState:
     path: CameraPath | None = None      # ... along the keyframes' path, built once when play starts
     draw_ms: deque = field(default_factory=lambda: deque(maxlen=30))   # the renderer's, per frame
     frame_ms: deque = field(default_factory=lambda: deque(maxlen=30))  # frame to frame, in the window
-    ms_per_pixel: dict = field(default_factory=dict)  # by method: its last frame's render and read-back
+    frame_cost: dict = field(default_factory=dict)  # by (method, scale): its last frame's render and read-back, ms
 
 
 def initial_state(scene: Scene, size, method: str | None = None) -> ViewState:
@@ -161,15 +161,26 @@ class Frame:
 
 def preview(state: ViewState, camera: Camera, budget_ms: float = PREVIEW_MS) -> tuple[str, float]:
     """What to draw while the camera moves: (method, scale). The state's method at full size when its last
-    frame's cost per pixel fits `budget_ms` there (or no budget: 0), else PREVIEW_METHODS' cheaper one if
-    it has one, at the largest of PREVIEW_SCALES that fits (the smallest where none does)."""
-    full = state.ms_per_pixel.get(state.method)
+    full frame fits `budget_ms` (or no budget: 0), else PREVIEW_METHODS' cheaper one if it has one, at the
+    largest of PREVIEW_SCALES whose last frame fits, or, not drawn at that scale yet, whose estimate does
+    (the cost per pixel of the nearest larger scale drawn; the smallest scale where none fits). Costs of
+    the scales drawn, not one per pixel for all: a small frame's cost is mostly what does not shrink with
+    it (perpixel at 1/8 of 960x720: 14 ms, not 230 / 64), and one figure for all would swing the scale."""
     pixels = camera.width * camera.height
-    if budget_ms <= 0 or full is None or full * pixels <= budget_ms:
+    full = state.frame_cost.get((state.method, 1.0))
+    if budget_ms <= 0 or full is None or full <= budget_ms:
         return state.method, 1.0
     method = PREVIEW_METHODS.get(state.method, state.method)
-    cost = state.ms_per_pixel.get(method, full)  # not drawn yet: the dearer one's cost bounds it
-    return method, next((s for s in PREVIEW_SCALES if cost * pixels * s * s <= budget_ms), PREVIEW_SCALES[-1])
+    per_pixel = full / pixels  # bounds the cheaper one's until it is drawn
+    for scale in PREVIEW_SCALES:
+        cost = state.frame_cost.get((method, scale))
+        if cost is None:
+            cost = per_pixel * pixels * scale * scale
+        else:
+            per_pixel = cost / (pixels * scale * scale)
+        if cost <= budget_ms:
+            return method, scale
+    return method, PREVIEW_SCALES[-1]
 
 
 def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose | None = None,
@@ -185,7 +196,7 @@ def draw(scene: Scene, state: ViewState, size, backend: str = "gl", pose: Pose |
     proxy = scene.bundle.proxy(options.proxy_faces).mesh
     key = "total" if options.light is not None else "draw"
     draw_ms = result.timings_ms.get(key, result.timings_ms.get("total", 0.0))
-    state.ms_per_pixel[method] = result.timings_ms.get("total", draw_ms) / (drawn.width * drawn.height)
+    state.frame_cost[(method, scale)] = result.timings_ms.get("total", draw_ms)
     if state.source_colors and method not in BASELINES:
         rgb = (np.where(result.mask[..., None], source_palette(len(scene.bundle.views))[result.source], 0) * 255
                + 0.5).astype(np.uint8)

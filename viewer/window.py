@@ -203,7 +203,7 @@ class Viewer:
         write_image(path, self.screenshot())
         f = self.last_frame
         write_json(path.with_suffix(".json"), {
-            "method": self.state.method, "size": list(self.window.buffer_size), "offset": list(f.offset),
+            "method": f.method, "scale": f.scale, "size": list(self.window.buffer_size), "offset": list(f.offset),
             "camera": {"width": f.camera.width, "height": f.camera.height, "params": f.camera.params.tolist()},
             "pose": {"R": f.pose.R.tolist(), "t": f.pose.t.tolist()},
             "options": {"proxy_faces": f.options.proxy_faces, "candidates": f.options.candidates,
@@ -297,6 +297,9 @@ def rendered_as_saved(bundle, meta: dict):
     from impostor.methods import RefineOptions, RenderOptions
     from impostor.render import render
 
+    if meta.get("scale", 1.0) != 1.0:
+        raise ValueError("this screenshot is a preview drawn while moving (scale "
+                         f"{meta['scale']:.3g}), not a frame `render` draws")
     c, o = meta["camera"], meta["options"]
     camera = Camera("PINHOLE", c["width"], c["height"], np.array(c["params"]))
     options = RenderOptions(proxy_faces=o["proxy_faces"], candidates=o["candidates"],

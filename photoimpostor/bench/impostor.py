@@ -154,6 +154,8 @@ def viewer_orbit(source: Path, out: Path, method: str, size=(960, 720), drags: i
     from viewer.scene import load_scene
     from viewer.window import rendered_as_saved
 
+    if drags < 2:
+        raise ValueError(f"viewer_orbit: drags must be at least 2 (frame-to-frame times), got {drags}")
     xvfb = shutil.which("xvfb-run")
     if xvfb is None:
         raise RuntimeError("bench impostor's viewer rows need xvfb-run: `bash setup.sh test` installs it")
