@@ -137,11 +137,14 @@ def test_while_moving_a_frame_dearer_than_the_budget_is_drawn_smaller_or_cheaper
     method, scale = F.preview(s, camera, cost / 8)  # perpixel not drawn yet: bounded by refine's cost
     assert method == "perpixel" and scale == 1 / 3
     assert F.preview(s, camera, 1e-9) == ("perpixel", F.PREVIEW_SCALES[-1])
-    # a scale drawn is judged by its own last cost, a larger one not drawn by the cost per pixel below it
+    # a scale drawn is judged by its own last cost, one not drawn by the cost per pixel of the nearest drawn
     s.frame_cost.update({("refine", 1.0): 100.0, ("perpixel", 1.0): 40.0, ("perpixel", 1 / 2): 25.0})
     assert F.preview(s, camera, 30.0) == ("perpixel", 1 / 2)      # 25 ms: fits, though 40 / 4 would say 10
     s.frame_cost[("perpixel", 1 / 2)] = 35.0
     assert F.preview(s, camera, 30.0) == ("perpixel", 1 / 3)      # 35 * 4 / 9 = 15.6 ms estimated
+    s.frame_cost.clear()
+    s.frame_cost.update({("refine", 1.0): 100.0, ("perpixel", 1 / 4): 8.0})
+    assert F.preview(s, camera, 20.0) == ("perpixel", 1 / 3)      # 8 * 16 / 9 = 14.2 ms: up from 1/4
     frame = F.draw(scene, s, SIZE, moving=("perpixel", 0.5))
     assert frame.image.shape == (SIZE[1], SIZE[0], 3) and frame.method == "perpixel" and frame.scale == 0.5
     pose = F.camera_and_pose(scene, s, SIZE)[1]

@@ -163,21 +163,24 @@ def preview(state: ViewState, camera: Camera, budget_ms: float = PREVIEW_MS) -> 
     """What to draw while the camera moves: (method, scale). The state's method at full size when its last
     full frame fits `budget_ms` (or no budget: 0), else PREVIEW_METHODS' cheaper one if it has one, at the
     largest of PREVIEW_SCALES whose last frame fits, or, not drawn at that scale yet, whose estimate does
-    (the cost per pixel of the nearest larger scale drawn; the smallest scale where none fits). Costs of
-    the scales drawn, not one per pixel for all: a small frame's cost is mostly what does not shrink with
-    it (perpixel at 1/8 of 960x720: 14 ms, not 230 / 64), and one figure for all would swing the scale."""
+    (the cost per pixel of the nearest scale drawn, else of the state's method at full size, which bounds
+    it); the smallest scale where none fits. Each scale by its own cost, not one cost per pixel for all: a
+    small frame's is mostly what does not shrink with it (perpixel at 1/8 of 960x720: 14 ms, not 230 / 64),
+    and one figure for all would swing the scale from frame to frame."""
     pixels = camera.width * camera.height
     full = state.frame_cost.get((state.method, 1.0))
     if budget_ms <= 0 or full is None or full <= budget_ms:
         return state.method, 1.0
     method = PREVIEW_METHODS.get(state.method, state.method)
-    per_pixel = full / pixels  # bounds the cheaper one's until it is drawn
+    drawn = {s: state.frame_cost[(method, s)] for s in PREVIEW_SCALES if (method, s) in state.frame_cost}
     for scale in PREVIEW_SCALES:
-        cost = state.frame_cost.get((method, scale))
-        if cost is None:
-            cost = per_pixel * pixels * scale * scale
+        if scale in drawn:
+            cost = drawn[scale]
+        elif drawn:
+            nearest = min(drawn, key=lambda s: abs(np.log(s / scale)))
+            cost = drawn[nearest] * (scale / nearest) ** 2
         else:
-            per_pixel = cost / (pixels * scale * scale)
+            cost = full * scale * scale
         if cost <= budget_ms:
             return method, scale
     return method, PREVIEW_SCALES[-1]
