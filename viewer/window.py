@@ -97,7 +97,6 @@ class Viewer:
         self.record_to: Path | None = None
         self.moved_at = -np.inf       # when the camera (or light) last moved
         self.changed = True           # something changed since the last frame
-        self.owes_full = False        # the last frame was a preview: the full one is due once still
         self.log: list[dict] = []     # scripted frames: moving, scale, the renderer's ms, ms since the frame before
         w = self.window
         w.key_event_func = self._on_key
@@ -149,6 +148,11 @@ class Viewer:
         """Interactive: the camera moved under STILL_SECONDS ago, or a path plays."""
         return time.perf_counter() - self.moved_at < STILL_SECONDS or self.state.playing is not None
 
+    def showing_preview(self) -> bool:
+        """The frame shown is a preview: the full one is due once still."""
+        f = self.last_frame
+        return f is not None and (f.method, f.scale) != (self.state.method, 1.0)
+
     def frame(self, script_time: float | None = None, moving: bool = False) -> F.Frame:
         """Draw and show one frame: while `moving`, a preview within the budget."""
         now = time.perf_counter()
@@ -167,7 +171,7 @@ class Viewer:
         preview = F.preview(self.state, F.camera_and_pose(self.scene, self.state, size)[0],
                             self.preview_ms) if moving else None
         frame = F.draw(self.scene, self.state, size, moving=preview)
-        self.changed, self.owes_full = False, (frame.method, frame.scale) != (self.state.method, 1.0)
+        self.changed = False
         if script_time is not None:
             self.log.append({"moving": moving, "method": frame.method, "scale": frame.scale, "draw_ms": frame.draw_ms,
                              "since_last_ms": since})
@@ -218,7 +222,7 @@ class Viewer:
                 moving = self.moving()
                 if self.changed or self.state.playing is not None:
                     self.frame(moving=moving)
-                elif self.owes_full and not moving:
+                elif self.showing_preview() and not moving:
                     self.frame()
                 else:  # nothing new: show the same frame again, and wait for events
                     self._show(self.last_frame)
