@@ -23,10 +23,12 @@ from capture.runtime import gl as glcontext
 from .bundle import Bundle
 from .frame import source_mesh, texmesh
 from .lighting import mesh_shading
-from .methods import BASELINES, MAX_CANDIDATES, RenderOptions, RenderResult, cubic_support, glsl_defines, march_step
+from .methods import (BASELINES, MAX_CANDIDATES, RenderOptions, RenderResult, cubic_support, glsl_defines, march_step,
+                      option_defines)
 from .views import uses_ulr
 
 _CLIP_MARGIN = 1.05
+_SCREEN_PASS = ("vdtm", "perpixel")  # shaded once per pixel the proxy's first pass covers
 _TARGET_SIZES = 3  # a frame's own, its supersampled and its shadow map's: sizes beyond are released
 
 
@@ -67,13 +69,7 @@ class GLRenderer:
         self.view_table = self._own(ctx.texture((5, n), 4, table.tobytes(), dtype="f4"))
         for tex in (self.ref_color, self.ref_depth, self.view_table):
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)  # lookups are texelFetch, bilinear by hand
-        vertex = _src("proxy_vertex")
-        common = "#version 330\n" + glsl_defines() + _src("outputs") + _src("references")
-        self.programs = {
-            name: self._own(ctx.program(vertex_shader=vertex, fragment_shader=common + _src(f"{name}_fragment")))
-            for name in ("vdtm", "perpixel", "refine")}
-        self.programs["depth_only"] = self._own(ctx.program(vertex_shader=vertex,
-                                                            fragment_shader="#version 330\nvoid main() {}\n"))
+        self.programs: dict = {}  # by (name, option defines): options are compiled in (methods.option_defines)
         self._cache: dict = {}
         self._targets: OrderedDict = OrderedDict()  # by size, least recently drawn first
 
@@ -101,25 +97,51 @@ class GLRenderer:
         self._cache.clear()
         self.programs.clear()
 
-    def _vao(self, key, mesh, program_name: str):
-        if (key, program_name) not in self._cache:
+    def _program(self, name: str, defines: str = "") -> moderngl.Program:
+        """The program of shaders/{name}_fragment.glsl with these option #defines, compiled on first use:
+        proxy_surface is the proxy's first pass; vdtm and perpixel shade the pixels it covers (a screen
+        triangle reading its targets); refine marches from its shell."""
+        key = (name, defines)
+        if key not in self.programs:
+            if name == "proxy_surface":
+                vertex, fragment = _src("proxy_vertex"), _src("proxy_surface_fragment")
+            else:
+                front = _src("proxy_gbuffer") if name in _SCREEN_PASS else ""
+                vertex = _src("screen_vertex") if name in _SCREEN_PASS else _src("proxy_vertex")
+                fragment = ("#version 330\n" + glsl_defines() + defines + _src("outputs") + _src("references")
+                            + front + _src(f"{name}_fragment"))
+            self.programs[key] = self._own(self.ctx.program(vertex_shader=vertex, fragment_shader=fragment))
+        return self.programs[key]
+
+    def _vao(self, key, mesh, program: moderngl.Program):
+        if (key, program.glo) not in self._cache:
             if key not in self._cache:
                 self._cache[key] = (self._own(self.ctx.buffer(mesh.vertices.astype("f4").tobytes())),
                                    self._own(self.ctx.buffer(mesh.faces.astype("u4").tobytes())))
             vbo, ibo = self._cache[key]
-            self._cache[(key, program_name)] = self._own(self.ctx.vertex_array(
-                self.programs[program_name], [(vbo, "3f", "in_position")], ibo, index_element_size=4))
-        return self._cache[(key, program_name)]
+            self._cache[(key, program.glo)] = self._own(self.ctx.vertex_array(
+                program, [(vbo, "3f", "in_position")], ibo, index_element_size=4))
+        return self._cache[(key, program.glo)]
 
-    def _depth_prepass(self, fbo, camera, pose, near, far, proxy):
-        """Lay down the proxy's depth first so the costly shader runs once per pixel, not per layer."""
-        prog = self.programs["depth_only"]
+    def _screen_vao(self, program: moderngl.Program):
+        if ("screen", program.glo) not in self._cache:
+            self._cache[("screen", program.glo)] = self._own(self.ctx.vertex_array(program, []))
+        return self._cache[("screen", program.glo)]
+
+    def _proxy_surface(self, camera, pose, near, far, proxy, target) -> None:
+        """The proxy's first pass: its depth, and the world point, camera z and face normal each pixel
+        sees, for the shading pass to read. The costly shader then runs once per covered pixel: drawn over
+        the proxy's small triangles, llvmpipe shaded each pixel several times (a 4x4 block per triangle
+        that touches it) and every layer behind."""
+        prog = self._program("proxy_surface")
         self._set_frame(prog, camera, pose, near, far)
-        n = len(fbo.color_attachments)
-        fbo.color_mask = [(False, False, False, False)] * n
-        self._vao(("lod", proxy.faces), proxy.mesh, "depth_only").render()
-        fbo.color_mask = [(True, True, True, True)] * n
-        self.ctx.depth_func = "<="
+        _set(prog, "u_camera_center", tuple(pose.center))
+        target["surface"].use()
+        self.ctx.depth_func = "<"
+        self._vao(("lod", proxy.faces), proxy.mesh, prog).render()
+        point, normal = target["surface"].color_attachments
+        point.use(5)
+        normal.use(6)
 
     def _normals(self):
         """The reference normal maps, uploaded on the first lit frame (unlit frames never need them)."""
@@ -145,7 +167,7 @@ class GLRenderer:
             mesh = source_mesh(self.bundle)
             colors = (mesh.colors / 255.0 if mesh.colors is not None else np.full((len(mesh.vertices), 3), 0.7))
             normals = mesh.normals if mesh.normals is not None else mesh.vertex_normals()
-            prog = self.programs["mesh"] = self._own(self.ctx.program(
+            prog = self._own(self.ctx.program(
                 vertex_shader=_src("mesh_vertex"), fragment_shader="#version 330\n" + _src("outputs") + _src("mesh_fragment")))
             vbo = self._own(self.ctx.buffer(np.hstack([mesh.vertices, normals, colors]).astype("f4").tobytes()))
             ibo = self._own(self.ctx.buffer(mesh.faces.astype("u4").tobytes()))
@@ -162,7 +184,7 @@ class GLRenderer:
         """The textured mesh as unindexed triangles (a uv per face corner: charts meet at seams)."""
         if "texmesh" not in self._cache:
             tm = texmesh(self.bundle)
-            prog = self.programs["texmesh"] = self._own(self.ctx.program(
+            prog = self._own(self.ctx.program(
                 vertex_shader=_src("mesh_vertex").replace("#version 330\n", "#version 330\n#define TEXTURED\n", 1),
                 fragment_shader="#version 330\n" + _src("outputs") + _src("texmesh_fragment")))
             corners = np.hstack([tm.vertices[tm.faces].reshape(-1, 3), tm.normals[tm.faces].reshape(-1, 3),
@@ -203,18 +225,24 @@ class GLRenderer:
             depth = ctx.depth_renderbuffer(size)
             # unlit frames write no normals: a framebuffer without that attachment saves the bandwidth
             self._targets[size] = {True: (ctx.framebuffer(textures, depth), textures),
-                                   False: (ctx.framebuffer(textures[:5], depth), textures)}
+                                   False: (ctx.framebuffer(textures[:5], depth), textures),
+                                   # the proxy's first pass: world point and camera z, face normal
+                                   "surface": ctx.framebuffer([ctx.texture(size, 4, dtype="f4") for _ in range(2)],
+                                                              depth)}
         return self._targets[size]
 
     def _release_target(self, size):
         target = self._targets.pop(size)
         target[False][0].release()
-        glcontext.release_target(target[True][0])  # the lit framebuffer has every texture attached
+        surface = target["surface"]
+        for texture in surface.color_attachments:
+            texture.release()
+        surface.release()
+        glcontext.release_target(target[True][0])  # the lit framebuffer has every texture attached, and the depth
 
     # --- frame ---
 
-    def _set_frame(self, prog, camera: Camera, pose: Pose, near, far, ids=None, weights=None, need_normals=False,
-                   bicubic=True):
+    def _set_frame(self, prog, camera: Camera, pose: Pose, near, far, ids=None, weights=None, need_normals=False):
         _set(prog, "u_R", pose.R.T)
         _set(prog, "u_t", tuple(pose.t))
         _set(prog, "u_proj", gl_projection(camera.K, camera.width, camera.height, near, far).T)
@@ -241,8 +269,6 @@ class GLRenderer:
         _set(prog, "u_ref_depth", 1)
         _set(prog, "u_view_table", 3)
         _set(prog, "u_view_count", len(self.bundle.views))
-        _set(prog, "u_need_normals", need_normals)
-        _set(prog, "u_bicubic", bicubic)
         if need_normals:
             self._normals().use(4)
             _set(prog, "u_ref_normal", 4)
@@ -257,7 +283,8 @@ class GLRenderer:
         the baselines); normals are written when `options.light` is set (the caller relights)."""
         ctx = self.ctx
         t0 = time.perf_counter()
-        fbo, textures = self._target(camera.size)[options.light is not None]
+        target = self._target(camera.size)
+        fbo, textures = target[options.light is not None]
         near, far = self.clip_range(pose)
         if method in BASELINES:
             ids, weights = np.array([-1]), np.array([1.0])
@@ -272,54 +299,55 @@ class GLRenderer:
         if method == "mesh":
             ctx.disable(moderngl.CULL_FACE)
             vao = self._mesh_vao()
-            self._set_frame(self.programs["mesh"], camera, pose, near, far)
-            _set(self.programs["mesh"], "u_lit", self._mesh_lit and not need_normals)  # relit later
-            _set(self.programs["mesh"], "u_camera_center", tuple(pose.center))
+            self._set_frame(vao.program, camera, pose, near, far)
+            _set(vao.program, "u_lit", self._mesh_lit and not need_normals)  # relit later
+            _set(vao.program, "u_camera_center", tuple(pose.center))
             vao.render()
         elif method == "texmesh":
             ctx.disable(moderngl.CULL_FACE)
             vao, texture = self._texmesh_vao()
-            self._set_frame(self.programs["texmesh"], camera, pose, near, far)
+            self._set_frame(vao.program, camera, pose, near, far)
             texture.use(0)
-            _set(self.programs["texmesh"], "u_texture", 0)
+            _set(vao.program, "u_texture", 0)
             vao.render()
-        else:
-            prog = self.programs[method]
-            self._set_frame(prog, camera, pose, near, far, ids, weights, need_normals, options.bicubic)
-            if method in ("vdtm", "perpixel"):
-                if method == "vdtm":
-                    _set(prog, "u_ulr", uses_ulr(self.bundle, options))
-                    _set(prog, "u_visibility_eps", options.visibility_eps * radius)
-                else:
-                    _set(prog, "u_screen_selection", options.perpixel.selection != "3d")
-                    _set(prog, "u_slid_selection", options.perpixel.selection == "slid")
-                    _set(prog, "u_iterations", options.perpixel.iterations)
-                    _set(prog, "u_blend", options.perpixel.blend * radius)
-                    _set(prog, "u_early_out", options.perpixel.early_out)
-                    _set(prog, "u_skip_facing_away", options.perpixel.skip_facing_away)
-                ctx.disable(moderngl.CULL_FACE)
-                self._depth_prepass(fbo, camera, pose, near, far, proxy)
-                self._vao(("lod", proxy.faces), proxy.mesh, method).render()
-                ctx.depth_func = "<"
-            else:
-                shell = proxy.shell
-                self._field(proxy).use(2)
-                _set(prog, "u_field", 2)
-                _set(prog, "u_field_origin", tuple(shell.field_origin))
-                _set(prog, "u_field_spacing", shell.field_spacing)
-                _set(prog, "u_offset", shell.offset)
-                _set(prog, "u_inner", shell.inner)
-                _set(prog, "u_step", march_step(shell, options.refine.march_steps))
-                _set(prog, "u_steps_per_band", options.refine.march_steps)
-                _set(prog, "u_bisections", options.refine.bisection_steps)
-                _set(prog, "u_surface_eps", options.refine.surface_eps * radius)
+        elif method in _SCREEN_PASS:
+            ctx.disable(moderngl.CULL_FACE)
+            self._proxy_surface(camera, pose, near, far, proxy, target)
+            prog = self._program(method, option_defines(method, options, ulr=uses_ulr(self.bundle, options)))
+            self._set_frame(prog, camera, pose, near, far, ids, weights, need_normals)
+            _set(prog, "u_proxy_point", 5)
+            _set(prog, "u_proxy_normal", 6)
+            if method == "vdtm":
                 _set(prog, "u_visibility_eps", options.visibility_eps * radius)
-                _set(prog, "u_agreement", float(options.refine.agreement))
-                _set(prog, "u_slides", options.refine.slides)
-                _set(prog, "u_near_far", (near, far))
-                ctx.enable(moderngl.CULL_FACE)
-                ctx.cull_face = "back"
-                self._vao(("shell", proxy.faces), shell.mesh, method).render()
+            else:
+                _set(prog, "u_blend", options.perpixel.blend * radius)
+            fbo.depth_mask = False  # the proxy's depth stays; only the pixels it covers pass GREATER
+            fbo.use()
+            ctx.depth_func = ">"
+            self._screen_vao(prog).render(vertices=3)
+            ctx.depth_func = "<"
+            fbo.depth_mask = True
+        else:
+            prog = self._program(method, option_defines(method, options))
+            self._set_frame(prog, camera, pose, near, far, ids, weights, need_normals)
+            shell = proxy.shell
+            self._field(proxy).use(2)
+            _set(prog, "u_field", 2)
+            _set(prog, "u_field_origin", tuple(shell.field_origin))
+            _set(prog, "u_field_spacing", shell.field_spacing)
+            _set(prog, "u_offset", shell.offset)
+            _set(prog, "u_inner", shell.inner)
+            _set(prog, "u_step", march_step(shell, options.refine.march_steps))
+            _set(prog, "u_steps_per_band", options.refine.march_steps)
+            _set(prog, "u_bisections", options.refine.bisection_steps)
+            _set(prog, "u_surface_eps", options.refine.surface_eps * radius)
+            _set(prog, "u_visibility_eps", options.visibility_eps * radius)
+            _set(prog, "u_agreement", float(options.refine.agreement))
+            _set(prog, "u_slides", options.refine.slides)
+            _set(prog, "u_near_far", (near, far))
+            ctx.enable(moderngl.CULL_FACE)
+            ctx.cull_face = "back"
+            self._vao(("shell", proxy.faces), shell.mesh, prog).render()
         ctx.disable(moderngl.CULL_FACE)
         ctx.finish()
         t_draw = time.perf_counter()

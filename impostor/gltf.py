@@ -13,7 +13,8 @@ per reference view its exact pinhole camera (glTF cameras cannot hold a principa
 the bundle's world, its colour and depth (the bundle's 16-bit codes as the red and green bytes of an
 8-bit image, which browsers decode exactly) as lossless WebP glTF images (EXT_texture_webp); the render options each method uses on
 this bundle (impostor.methods.RenderOptions as an object: the shared options flat, each method's own
-nested under vdtm, perpixel, refine), the view sphere and the retakes among the views. A renderer that
+nested under vdtm, perpixel, refine) and the GLSL #defines they compile into
+(impostor.methods.option_defines), the view sphere and the retakes among the views. A renderer that
 knows it can draw `perpixel` and `vdtm` from the file alone (the web export does).
 """
 from __future__ import annotations
@@ -32,7 +33,8 @@ from .bundle import MANIFEST, Bundle
 from .frame import source_mesh, texmesh
 
 GLTF_EXTRAS = {
-    "format": "photoimpostor-gltf", "version": 2,  # 2: render_options nested per method (vdtm, perpixel, refine)
+    # 2: render_options nested per method (vdtm, perpixel, refine); 3: shader_defines beside them
+    "format": "photoimpostor-gltf", "version": 3,
     "conventions": "world_to_gltf: 4x4 row-major, bundle world -> glTF; views[].K = fx, fy, cx, cy in "
                    "pixels with the image origin at the top-left corner (the first pixel's centre is (0.5, 0.5)); "
                    "views[].cam_from_world: R (3x3 row-major) and t, x_cam = R x + t, camera looking along +z, "
@@ -132,11 +134,12 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
     from dataclasses import asdict
 
     from .frame import centred
-    from .methods import RenderOptions
+    from .methods import RenderOptions, option_defines
     from .render import resolved
-    from .views import _retakes
+    from .views import _retakes, uses_ulr
 
     world = bundle
+    web_options = {m: resolved(world, RenderOptions(), m) for m in ("vdtm", "perpixel")}
     bundle = centred(bundle)  # positions and poses minus the centre (float32 keeps its precision)
     b = _Builder()
     frame = gltf_frame(np.zeros(3), up)
@@ -231,7 +234,8 @@ def write_glb(bundle: Bundle, path, up: np.ndarray) -> dict:
             **GLTF_EXTRAS, "world_to_gltf": gltf_frame(world.center, up).reshape(-1).tolist(),
             "center": np.asarray(world.center).tolist(), "radius": bundle.radius,
             "views": views, "proxies": proxies, "shown_node": shown_node,
-            "render_options": {m: asdict(resolved(world, RenderOptions(), m)) for m in ("vdtm", "perpixel")},
+            "render_options": {m: asdict(o) for m, o in web_options.items()},
+            "shader_defines": {m: option_defines(m, o, ulr=uses_ulr(world, o)) for m, o in web_options.items()},
             "method": bundle.method, "relightable": bundle.relightable,
             "view_sphere": None if bundle.view_sphere_level is None else {
                 "level": bundle.view_sphere_level, "faces": bundle.view_sphere().faces.tolist(),

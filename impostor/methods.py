@@ -263,6 +263,25 @@ def glsl_defines() -> str:
             f"#define FACING_AWAY_COS {FACING_AWAY_COS:.6f}\n#define EARLY_OUT_PIXELS {EARLY_OUT_PIXELS:.6f}\n")
 
 
+def option_defines(method: str, options: RenderOptions, ulr: bool = False) -> str:
+    """The options `method`'s shader compiles in, as GLSL #defines (impostor/gl.py keeps a program per
+    set; the web viewer compiles the ones the glb carries). On llvmpipe a branch on a uniform costs both
+    sides, so an option that is off has to be compiled out to cost nothing. ulr: vdtm weighs by angle
+    (impostor.views.uses_ulr, which needs the bundle)."""
+    def define(name, value) -> str:
+        return f"#define {name} {str(value).lower() if isinstance(value, bool) else value}\n"
+
+    defines = define("NEED_NORMALS", options.light is not None) + define("BICUBIC", options.bicubic)
+    if method == "perpixel":
+        p = options.perpixel
+        defines += (define("SCREEN_SELECTION", p.selection != "3d") + define("SLID_SELECTION", p.selection == "slid")
+                    + define("ITERATIONS", p.iterations) + define("BLEND", p.blend > 0)
+                    + define("EARLY_OUT", p.early_out) + define("SKIP_FACING_AWAY", p.skip_facing_away))
+    elif method == "vdtm":
+        defines += define("ULR", ulr)
+    return defines
+
+
 def ulr_weights(angles: np.ndarray, threshold: np.ndarray | float | None = None) -> np.ndarray:
     """Unstructured-Lumigraph weights (1 - a / a_th)_+ / a of angles (..., K), unnormalized: a_th is
     `threshold`, or ULR_THRESHOLD times the largest of the K (per pixel, where no (K+1)-th view is

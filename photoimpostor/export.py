@@ -22,7 +22,7 @@ THREE_FILES = {"build/three.module.js": "three.module.js", "build/three.core.js"
                **{f"examples/jsm/{p}": f"addons/{p}" for p in (
                    "controls/OrbitControls.js", "loaders/GLTFLoader.js", "utils/BufferGeometryUtils.js",
                    "utils/SkeletonUtils.js")}}
-WEB_SHADERS = ("references", "proxy_vertex", "perpixel_fragment", "vdtm_fragment")
+WEB_SHADERS = ("references", "proxy_forward", "proxy_vertex", "perpixel_fragment", "vdtm_fragment")
 
 
 @dataclass(frozen=True)

@@ -1,13 +1,11 @@
 // Per-pixel viewpoint interpolation (§4.3): the reference point P_i closest to the proxy point P.
-uniform bool u_screen_selection;  // compare in the rendered image plane (§4.2.4.3) instead of 3D
-uniform bool u_slid_selection;    // beyond the thesis: compare every candidate's point after its slides
-uniform int u_iterations;         // beyond the thesis: slide P to the chosen P_i's depth, look again
-uniform float u_blend;            // beyond the thesis: blend the candidates whose surface on this ray lies
-                                  // within this (world units) of the chosen one's; 0 = the chosen alone
-uniform bool u_early_out;         // stop looking once a lookup cannot move the result (impostor.methods)
-uniform bool u_skip_facing_away;  // candidates that see the proxy face from behind are not looked up
-in vec3 v_world;
-in float v_z;
+// Options compiled in (impostor.methods.option_defines): SCREEN_SELECTION (compare in the rendered image
+// plane, §4.2.4.3, instead of 3D), SLID_SELECTION (beyond the thesis: compare every candidate's point after
+// its slides), ITERATIONS (beyond the thesis: slide P to the chosen P_i's depth, look again), BLEND,
+// EARLY_OUT (stop looking once a lookup cannot move the result), SKIP_FACING_AWAY (candidates that see
+// the proxy face from behind are not looked up).
+uniform float u_blend;  // with BLEND, blend the candidates whose surface on this ray lies within this
+                        // (world units) of the chosen one's
 
 // A candidate's view of the proxy face (normal n, any length, facing the viewer) is from behind it.
 bool facing_away(int i, vec3 P, vec3 n) {
@@ -17,15 +15,16 @@ bool facing_away(int i, vec3 P, vec3 n) {
 
 // The candidate whose back-projected point is closest to P; every candidate's point and pixel are
 // kept (found[i] false where its depth is invalid or the candidate is skipped) for the blend. With
-// u_early_out, no blend and no slid selection, the first candidate within EARLY_OUT_PIXELS of the ideal
-// ends the search.
-int closest(vec3 P, vec3 n, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CANDIDATES], out bool found[MAX_CANDIDATES]) {
+// EARLY_OUT, no blend and no slid selection, the first candidate within EARLY_OUT_PIXELS of the ideal
+// ends the search. z: P's camera z.
+int closest(vec3 P, float z, vec3 n, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CANDIDATES],
+            out bool found[MAX_CANDIDATES]) {
     float best_e = 1e30;
     int best = -1;
-    float early_out_e = EARLY_OUT_PIXELS * (u_screen_selection ? 1.0 : v_z / u_K.x);  // pixels, or world
+    float early_out_e = EARLY_OUT_PIXELS * (SCREEN_SELECTION ? 1.0 : z / u_K.x);  // pixels, or world
     for (int i = 0; i < u_count; ++i) found[i] = false;
     for (int i = 0; i < u_count; ++i) {
-        if (u_skip_facing_away && facing_away(i, P, n)) continue;
+        if (SKIP_FACING_AWAY && facing_away(i, P, n)) continue;
         vec3 q = ref_project(i, P);
         float d = ref_depth(i, ref_taps(q.xy));
         found[i] = d > 0.0;
@@ -34,14 +33,14 @@ int closest(vec3 P, vec3 n, out vec3 points[MAX_CANDIDATES], out vec2 uvs[MAX_CA
         points[i] = Pi;
         uvs[i] = q.xy;
         float e;
-        if (u_screen_selection) {
+        if (SCREEN_SELECTION) {
             e = pixel_distance(Pi);
         } else {
             e = length(Pi - P);
         }
         if (e < best_e) { best_e = e; best = i; }
         // no candidate can do better than this one by more than EARLY_OUT_PIXELS
-        if (u_early_out && u_blend == 0.0 && !u_slid_selection && e < early_out_e) return i;
+        if (EARLY_OUT && !BLEND && !SLID_SELECTION && e < early_out_e) return i;
     }
     return best;
 }
@@ -50,21 +49,20 @@ void main() {
     vec3 points[MAX_CANDIDATES];
     vec2 uvs[MAX_CANDIDATES];
     bool found[MAX_CANDIDATES];
-    vec3 n = cross(dFdx(v_world), dFdy(v_world));  // the proxy face's plane (derivatives in uniform flow)
-    n *= sign(dot(n, u_camera_center - v_world));
-    int best = closest(v_world, n, points, uvs, found);
+    ProxySurface s = proxy_surface();
+    int best = closest(s.point, s.z, s.normal, points, uvs, found);
     if (best < 0) { write_empty(); return; }
     vec3 dir = transpose(u_R) * vec3((gl_FragCoord.xy - u_K.zw) / u_K.xy, 1.0);  // camera z = 1
-    if (u_slid_selection) {  // every candidate slid onto its surface on this ray; the closest to the pixel
+    if (SLID_SELECTION) {  // every candidate slid onto its surface on this ray; the closest to the pixel
         float best_e = 1e30;
         for (int i = 0; i < u_count; ++i) {
             if (!found[i]) continue;
-            slide(i, dir, u_iterations, u_early_out, points[i], uvs[i]);
+            slide(i, dir, ITERATIONS, EARLY_OUT, points[i], uvs[i]);
             float e = pixel_distance(points[i]);
             if (e < best_e) { best_e = e; best = i; }
         }
     } else {
-        slide(best, dir, u_iterations, u_early_out, points[best], uvs[best]);
+        slide(best, dir, ITERATIONS, EARLY_OUT, points[best], uvs[best]);
     }
     vec3 point = points[best];
     vec2 uv = uvs[best];
@@ -72,9 +70,9 @@ void main() {
     for (int i = 0; i < u_count; ++i) w[i] = i == best ? 1.0 : 0.0;
     Taps t = ref_taps(uv);  // color and normal once, where the lookups ended
     vec3 color = ref_color(best, t), normal = ref_normal(best, t);
-    if (u_blend > 0.0) {  // every candidate that agrees on the surface, by ULR weight
+    if (BLEND) {  // every candidate that agrees on the surface, by ULR weight
         float z = virtual_z(point);
-        ulr_weights(v_world, w);
+        ulr_weights(s.point, w);
         float total = w[best];
         color *= w[best];
         normal *= w[best];
@@ -83,7 +81,7 @@ void main() {
             if (!found[i]) { w[i] = 0.0; continue; }
             vec3 Pi = points[i];
             vec2 uvi = uvs[i];
-            if (!u_slid_selection) slide(i, dir, u_iterations, u_early_out, Pi, uvi);
+            if (!SLID_SELECTION) slide(i, dir, ITERATIONS, EARLY_OUT, Pi, uvi);
             if (abs(virtual_z(Pi) - z) >= u_blend) { w[i] = 0.0; continue; }
             Taps ti = ref_taps(uvi);
             color += w[i] * ref_color(i, ti);

@@ -1,8 +1,8 @@
 // Reference views as texture arrays, and the lookups both backends share (impostor/cpu.py).
+// Compiled in (impostor.methods.option_defines): NEED_NORMALS (lighting reads the normal maps), BICUBIC.
 uniform sampler2DArray u_ref_color;   // RGBA8; alpha = 1 where the 4x4 texels from (-1, -1) all have depth
 uniform sampler2DArray u_ref_depth;   // R32F camera z, 0 = invalid
-uniform sampler2DArray u_ref_normal;  // RGB32F world normals (bound only when lighting needs them)
-uniform bool u_need_normals;
+uniform sampler2DArray u_ref_normal;  // RGB32F world normals (bound only when NEED_NORMALS: lighting needs them)
 uniform ivec2 u_ref_size;
 uniform int u_count;                  // candidates this frame
 uniform int u_layer[MAX_CANDIDATES];  // texture layer = bundle view index
@@ -56,8 +56,6 @@ float ref_occupancy_depth(int i, Taps t) {
     return depth_tap(i, t.p0 + ivec2(greaterThanEqual(t.f, vec2(0.5))));
 }
 
-uniform bool u_bicubic;
-
 vec4 catmull_rom(float t) {  // weights of the taps at -1, 0, 1, 2
     float t2 = t * t, t3 = t2 * t;
     return vec4(-0.5 * t3 + t2 - 0.5 * t, 1.5 * t3 - 2.5 * t2 + 1.0, -1.5 * t3 + 2.0 * t2 + 0.5 * t,
@@ -67,7 +65,7 @@ vec4 catmull_rom(float t) {  // weights of the taps at -1, 0, 1, 2
 // Catmull-Rom needs all 4x4 texels around the taps to have depth (no background bleeding):
 // precomputed per texel at upload (impostor.methods.cubic_support), one fetch here.
 bool cubic_ok(int layer, Taps t) {
-    return u_bicubic && texelFetch(u_ref_color, ivec3(t.p0, layer), 0).a > 0.5;
+    return BICUBIC && texelFetch(u_ref_color, ivec3(t.p0, layer), 0).a > 0.5;
 }
 
 vec3 sample_attr(sampler2DArray tex, int layer, Taps t, bool cubic) {
@@ -92,7 +90,7 @@ vec3 layer_color(int layer, Taps t) { return sample_attr(u_ref_color, layer, t, 
 
 // Normal maps are blended like colors (§2.2.4.2); only fetched when lighting needs them.
 vec3 layer_normal(int layer, Taps t) {
-    if (!u_need_normals) return vec3(0.0);
+    if (!NEED_NORMALS) return vec3(0.0);
     return sample_attr(u_ref_normal, layer, t, cubic_ok(layer, t));
 }
 

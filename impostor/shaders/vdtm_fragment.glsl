@@ -1,14 +1,14 @@
 // VDTM (§2.2): projective texturing of the proxy into the candidate views, no parametrization.
-uniform bool u_ulr;           // per-pixel angle weights instead of the frame's barycentric ones
+// Compiled in (impostor.methods.option_defines): ULR, per-pixel angle weights instead of the frame's
+// barycentric ones.
 uniform float u_visibility_eps;
-in vec3 v_world;
-in float v_z;
 void main() {
-    vec3 P = v_world;
+    ProxySurface s = proxy_surface();
+    vec3 P = s.point;
     float base[MAX_CANDIDATES], w[MAX_CANDIDATES];
     bool valid[MAX_CANDIDATES];
     vec3 c[MAX_CANDIDATES], nrm[MAX_CANDIDATES];
-    if (u_ulr) ulr_weights(P, base);
+    if (ULR) ulr_weights(P, base);
     else for (int i = 0; i < u_count; ++i) base[i] = u_frame_w[i];
     float total = 0.0;
     for (int i = 0; i < u_count; ++i) {
@@ -27,5 +27,5 @@ void main() {
     if (total == 0.0) { write_empty(); return; }
     vec3 color = vec3(0.0), normal = vec3(0.0);
     for (int i = 0; i < u_count; ++i) { w[i] /= total; color += w[i] * c[i]; normal += w[i] * nrm[i]; }
-    write_result(color, normal, v_z, w);
+    write_result(color, normal, s.z, w);
 }

@@ -10,7 +10,7 @@ import { ImpostorRenderer, METHODS, center } from "./impostor.js";
 const status = document.getElementById("status");
 const report = (text) => { status.textContent = text; };
 const params = new URLSearchParams(location.search);
-const SHADERS = ["references", "proxy_vertex", "perpixel_fragment", "vdtm_fragment"];
+const SHADERS = ["references", "proxy_forward", "proxy_vertex", "perpixel_fragment", "vdtm_fragment"];
 
 async function decodeImage(bytes, type) {  // exact 8-bit values: no colour management, no premultiplication
   const bitmap = await createImageBitmap(new Blob([bytes], { type }),

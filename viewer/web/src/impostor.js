@@ -1,7 +1,10 @@
 // The impostor in WebGL2: the project's own GLSL (impostor/shaders, GLSL 3.30 made ES 3.00 by a header)
-// on the reference views of a photoimpostor glb (extras.photoimpostor, impostor/gltf.py), drawn as
-// impostor/gl.py draws it: candidate views chosen per frame as impostor/views.py chooses them, the
-// proxy's depth laid down first, one pass of the method's shader into an RGBA8 target.
+// on the reference views of a photoimpostor glb (extras.photoimpostor, impostor/gltf.py): candidate views
+// chosen per frame as impostor/views.py chooses them, each method's options compiled in as the glb's
+// shader_defines say. impostor/gl.py shades the pixels its first pass over the proxy covers
+// (proxy_gbuffer.glsl: llvmpipe shades each small triangle's pixels many times over); here the proxy's
+// depth is laid down first and the method's shader drawn over the proxy (proxy_forward.glsl), which a
+// GPU's early depth test runs once per pixel, into an RGBA8 target.
 // Frames are in the bundle's centred frame (world minus its centre), as impostor.render draws them.
 
 const HEADER = "#version 300 es\nprecision highp float;\nprecision highp int;\n" +
@@ -71,7 +74,7 @@ function cubicSupport(depth, w, h) {
 export class ImpostorRenderer {
   // data: extras.photoimpostor; colors: per view Uint8Array RGBA (w*h*4); depthCodes: per view Uint16Array;
   // proxies: {faces: {positions: Float32Array, indices: Uint32Array}}; shaders: {defines, references,
-  // proxy_vertex, perpixel_fragment, vdtm_fragment} GLSL sources
+  // proxy_forward, proxy_vertex, perpixel_fragment, vdtm_fragment} GLSL sources
   constructor(gl, data, colors, depthCodes, proxies, shaders) {
     this.gl = gl;
     this.data = data;
@@ -111,10 +114,13 @@ export class ImpostorRenderer {
     gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, 5, n, 0, gl.RGBA, gl.FLOAT, table);
     this.nearest(gl.TEXTURE_2D);
 
-    const common = HEADER + shaders.defines + OUTPUTS + shaders.references;
     const vertex = shaders.proxy_vertex.replace("#version 330", HEADER);
     this.programs = {};
-    for (const m of METHODS) this.programs[m] = program(gl, vertex, common + shaders[`${m}_fragment`], m);
+    for (const m of METHODS) {
+      const fragment = HEADER + shaders.defines + data.shader_defines[m] + OUTPUTS + shaders.references +
+        shaders.proxy_forward + shaders[`${m}_fragment`];
+      this.programs[m] = program(gl, vertex, fragment, m);
+    }
     this.programs.depth_only = program(gl, vertex, HEADER + "out vec4 c;\nvoid main() { c = vec4(0.0); }\n", "depth_only");
 
     this.proxies = {};
@@ -233,7 +239,7 @@ export class ImpostorRenderer {
       this.set(p, "u_t", "uniform3fv", new Float32Array(camera.t));
       this.set(p, "u_proj", "uniformMatrix4fv", false, glProjection(camera.K, camera.width, camera.height, near, far));
     };
-    // depth first (impostor/gl.py _depth_prepass): the method's shader runs once per pixel
+    // depth first: the method's shader then runs once per pixel
     const depthOnly = this.programs.depth_only;
     gl.useProgram(depthOnly);
     frame(depthOnly);
@@ -261,8 +267,6 @@ export class ImpostorRenderer {
     this.set(p, "u_ref_C", "uniform3fv", new Float32Array([...views.flatMap((v) => v.C), ...Array(3 * pad).fill(0)]));
     this.set(p, "u_frame_w", "uniform1fv", new Float32Array([...weights, ...Array(pad).fill(0)]));
     this.set(p, "u_view_count", "uniform1i", this.views.length);
-    this.set(p, "u_need_normals", "uniform1i", 0);
-    this.set(p, "u_bicubic", "uniform1i", options.bicubic ? 1 : 0);
     const units = [["u_ref_color", this.refColor, gl.TEXTURE_2D_ARRAY], ["u_ref_depth", this.refDepth, gl.TEXTURE_2D_ARRAY],
       ["u_view_table", this.viewTable, gl.TEXTURE_2D], ["u_ref_normal", this.refNormal, gl.TEXTURE_2D_ARRAY]];
     units.forEach(([name, tex, kind], unit) => {
@@ -271,19 +275,9 @@ export class ImpostorRenderer {
       this.set(p, name, "uniform1i", unit);
     });
     if (method === "vdtm") {
-      // impostor.methods: the shared options flat, each method's own nested (vdtm.*, perpixel.*)
-      const rule = options.vdtm.weights;
-      const ulr = rule === "auto" ? (!this.data.view_sphere || options.candidates !== 3) : rule === "ulr";
-      this.set(p, "u_ulr", "uniform1i", ulr ? 1 : 0);
       this.set(p, "u_visibility_eps", "uniform1f", options.visibility_eps * radius);
     } else {
-      const perpixel = options.perpixel;
-      this.set(p, "u_screen_selection", "uniform1i", perpixel.selection !== "3d" ? 1 : 0);
-      this.set(p, "u_slid_selection", "uniform1i", perpixel.selection === "slid" ? 1 : 0);
-      this.set(p, "u_iterations", "uniform1i", perpixel.iterations);
-      this.set(p, "u_blend", "uniform1f", perpixel.blend * radius);
-      this.set(p, "u_early_out", "uniform1i", perpixel.early_out ? 1 : 0);
-      this.set(p, "u_skip_facing_away", "uniform1i", perpixel.skip_facing_away ? 1 : 0);
+      this.set(p, "u_blend", "uniform1f", options.perpixel.blend * radius);
     }
     this.bindPosition(p, proxy);
     gl.drawElements(gl.TRIANGLES, proxy.count, gl.UNSIGNED_INT, 0);
