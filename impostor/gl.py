@@ -351,15 +351,17 @@ class GLRenderer:
         ctx.disable(moderngl.CULL_FACE)
         ctx.finish()
         t_draw = time.perf_counter()
-        color, z, source, w0, w1 = (glcontext.read_texture(t) for t in textures[:5])
+        # read as stored and convert only the channels kept (half to float is most of a read-back's time);
+        # pixels nothing covers hold the clear's zeros (write_empty writes them too), so only source is masked
+        color, z, source, w0, w1 = (glcontext.read_texture(t, native=True) for t in textures[:5])
         k = len(ids)
         covered = color[..., 3] > 0.5
-        depth = np.where(covered, z[..., 0], 0.0).astype(np.float32)
-        result = RenderResult(np.where(covered[..., None], color[..., :3], 0).astype(np.float32), depth,
-                              np.where(covered, source[..., 0], -1).astype(np.int16),
-                              np.concatenate([w0, w1], -1)[..., :k] * covered[..., None], np.asarray(ids))
+        weights = w0[..., :k] if k <= 4 else np.concatenate([w0, w1[..., :k - 4]], -1)
+        result = RenderResult(color[..., :3].astype(np.float32), z[..., 0].copy(),
+                              np.where(covered, source[..., 0].astype(np.int16), np.int16(-1)),
+                              weights.astype(np.float32), np.asarray(ids))
         if need_normals:
-            result.normals = glcontext.read_texture(textures[5])[..., :3] * covered[..., None]
+            result.normals = glcontext.read_texture(textures[5], native=True)[..., :3].astype(np.float32)
         result.timings_ms = {"draw": (t_draw - t0) * 1e3, "readback": (time.perf_counter() - t_draw) * 1e3}
         return result
 

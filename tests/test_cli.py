@@ -353,6 +353,9 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     viewer = impostor["axes"]["viewer"]  # the scripted orbit: its moving frames logged, the still one render's
     assert [r["method"] for r in viewer] == ["perpixel", "refine"] and all(r["moving_frames"] == 6 for r in viewer)
     assert all(r["still_vs_render_mad"] == 0.0 for r in viewer)
+    frames = {r["method"]: r for r in impostor["axes"]["frames"]}  # every method's frame beside the mesh's
+    assert set(frames) == {"perpixel", "perpixel_thesis", "vdtm", "refine", "mesh"} and frames["mesh"]["over_mesh"] == 1
+    assert all(r["frame_ms"] > 0 and r["psnr_interior"] > 25 for r in frames.values())
 
     results = json.loads((tmp_path / "reconstruct" / "bench_reconstruct.json").read_text())
     # views 45 degrees apart (octa:1 at 640x480): plain SIFT registers 5, the wide-baseline retry (affine

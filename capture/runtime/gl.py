@@ -56,12 +56,13 @@ def release_target(fbo: moderngl.Framebuffer) -> None:
             obj.release()
 
 
-def read_texture(texture: moderngl.Texture) -> np.ndarray:
+def read_texture(texture: moderngl.Texture, native: bool = False) -> np.ndarray:
     """(H, W, C) float32 (from f4 or f2 textures), first row = first GL row (our projections put the
-    image top there)."""
+    image top there); native: in the texture's own dtype (float16 from f2), unconverted and read-only."""
     w, h = texture.size
     dtype = {"f4": np.float32, "f2": np.float16}[texture.dtype]
-    return np.frombuffer(texture.read(), dtype=dtype).reshape(h, w, texture.components).astype(np.float32)
+    pixels = np.frombuffer(texture.read(), dtype=dtype).reshape(h, w, texture.components)
+    return pixels if native else pixels.astype(np.float32)
 
 
 def load_shader(package_file: str, name: str) -> str:

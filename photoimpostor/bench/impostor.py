@@ -3,7 +3,8 @@
 Setup (the Impostor issue's acceptance): torus and rock, octa:1 reference views (18) with GT
 depth, 8 held-out cameras midway between neighbouring reference views (new vertices of the
 level-2 sphere), GT = the source mesh rendered there with the same shading. Axes: method,
-proxy LOD, K candidates, number of reference views, resolution, source complexity.
+proxy LOD, K candidates, number of reference views, resolution, source complexity, frame time
+against the mesh's at window sizes (frames), the viewer's scripted orbit.
 Writes bench_impostor.json and plots next to it.
 """
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from capture import Camera, read_capture, write_model
+from capture import Camera, Points3D, SparseModel, read_capture, write_model
 from capture.files import write_json
 from capture.layouts import poses_from_directions
 from capture.runtime import gl
@@ -121,6 +122,8 @@ def bench_impostor(out: Path, quick: bool = False, progress: bool = True) -> dic
         results["rows"].append(row)
         _print_row(row)
         results["axes"].setdefault("storage", {})[scene] = _storage(bundle, cap, truth, lods[-1])
+    results["axes"]["frames"] = _frames_axis(out / scenes[0], read_bundle(out / scenes[0] / "bundle"), scenes[0],
+                                             ((320, 240),) if quick else ((640, 480), (1024, 1024)), held)
     results["axes"]["relighting"] = _relighting(out, size, held, progress)
     results["axes"]["viewer"] = [viewer_orbit(out / scenes[0] / "bundle", out / scenes[0] / f"viewer_{m}", m,
                                               (320, 240) if quick else (960, 720), 6 if quick else 30)
@@ -263,6 +266,34 @@ def _views_axis(out: Path, size: int, held: int, lods, progress) -> list[dict]:
     return rows
 
 
+def _frames_axis(out: Path, bundle, scene: str, sizes, held: int) -> list[dict]:
+    """Frame time against the source mesh's at window sizes, every method at its default (perpixel also
+    by the thesis's rule, refine on the 2000-face proxy), timed in turn at the first held-out camera;
+    PSNR against the GT rendered at the same `held` cameras."""
+    methods = {"perpixel": ("perpixel", RenderOptions()),
+               "perpixel_thesis": ("perpixel", RenderOptions(perpixel=PerpixelOptions(iterations=0), bicubic=False)),
+               "vdtm": ("vdtm", RenderOptions(vdtm=VdtmOptions("ulr"), candidates=4)),
+               "refine": ("refine", RenderOptions(proxy_faces=2000)), "mesh": ("mesh", RenderOptions())}
+    rows = []
+    for w, h in sizes:
+        camera = Camera.from_fov(w, h, FOV_DEG)
+        poses = poses_from_directions(held_out_directions(held), frame_distance(bundle.radius, camera), bundle.center)
+        cameras = out / f"frames_{w}x{h}" / "cameras"
+        write_model(cameras, SparseModel({1: camera}, [(i + 1, f"held_{i:02d}.png", 1, p) for i, p in enumerate(poses)],
+                                         Points3D()))
+        truth = synthesize(out / f"frames_{w}x{h}" / "gt", SynthSettings(scene=scene, cameras=str(cameras)), progress=False)
+        ms = interleaved_ms({name: (bundle, camera, poses[0], m, o) for name, (m, o) in methods.items()})
+        for name, (method, options) in methods.items():
+            quality = [compare(v.image / 255.0, v.depth, r.color, r.depth) for v in truth
+                       for r in [render(bundle, v.camera, v.pose, method, options)]]
+            row = {"size": [w, h], "method": name, "frame_ms": ms[name], "over_mesh": ms[name] / ms["mesh"],
+                   **{k: float(np.mean([q[k] for q in quality])) for k in ("psnr_interior", "psnr_union", "iou")}}
+            rows.append(row)
+            print(f"  {w}x{h} {name:>15}: {row['frame_ms']:7.1f} ms = {row['over_mesh']:.3f}x the mesh's, "
+                  f"interior {row['psnr_interior']:.2f} dB, union {row['psnr_union']:.2f} dB", flush=True)
+    return rows
+
+
 def _complexity_axis(out: Path, lods, progress) -> dict:
     """The same bundle layout from a 262k and a 2.56M triangle torus; frame times at 1024^2 side by side."""
     camera = Camera.from_fov(1024, 1024, FOV_DEG)
@@ -316,6 +347,24 @@ def _plot(results: dict, out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out / "time_vs_psnr.png", dpi=110)
     plt.close(fig)
+    frames = results["axes"].get("frames")
+    if frames:
+        sizes = [tuple(s) for s in dict.fromkeys(tuple(r["size"]) for r in frames)]
+        names = list(dict.fromkeys(r["method"] for r in frames))
+        fig, ax = plt.subplots(figsize=(7, 4))
+        width = 0.8 / len(sizes)
+        for j, size in enumerate(sizes):
+            ms = [next(r["frame_ms"] for r in frames if r["method"] == n and tuple(r["size"]) == size) for n in names]
+            ax.bar(np.arange(len(names)) + j * width, ms, width, label=f"{size[0]}x{size[1]}")
+        ax.set_xticks(np.arange(len(names)) + width * (len(sizes) - 1) / 2, names)
+        ax.set_yscale("log")
+        ax.set_ylabel(f"GL frame time, ms ({results['gl_renderer'][:24]})")
+        ax.set_title("frame time at window sizes, the source mesh's beside")
+        ax.legend()
+        ax.grid(alpha=0.3, axis="y")
+        fig.tight_layout()
+        fig.savefig(out / "frames_vs_mesh.png", dpi=110)
+        plt.close(fig)
     views = results["axes"].get("reference_views")
     if views:
         fig, ax = plt.subplots(figsize=(6, 4))
