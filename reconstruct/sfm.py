@@ -56,6 +56,12 @@ GLOBAL_AGREEMENT_DEG = 1.0
 # a global model agreeing with those 5 had the others 8 deg median, 72 deg max off)
 GLOBAL_MIN_SHARE = 0.5
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
+# a field of view this narrow cannot fit radial distortion beside the focal length: at the image's edge
+# a telephoto ray is a tenth of the focal length off the axis, so k r^2 trades against f (dinoSparseRing,
+# 11.5 deg, no intrinsics given: SIMPLE_RADIAL self-calibrated k = -1.7 and registered 3/16, SIMPLE_PINHOLE
+# 16/16 at 0.41 deg median rotation error, f within 0.6 % of the measured one)
+NARROW_VIEW_DEG = 15.0
+PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 # SIFT on the 2x-upsampled image helps small images (templeSparseRing and the torus at 640x480);
 # beyond this longest side it runs on the image itself, with fewer features
 UPSAMPLED_MAX_SIZE = 1000
@@ -623,6 +629,21 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     masks = working.masks_dir
     attempt = _calibrate(database, working, plans, prior, poses, matcher, guided, options, wide, out_dir, steps,
                          masks)
+    # a narrow view self-calibrated with distortion: again without it (NARROW_VIEW_DEG), kept if it registers more
+    narrow_view = {"tried": False, "field_of_view_deg": _field_of_view_deg(attempt.model)}
+    if (prior is None and attempt.registered < len(working.names) and options.camera_model not in PINHOLE_MODELS
+            and narrow_view["field_of_view_deg"] is not None and narrow_view["field_of_view_deg"] < NARROW_VIEW_DEG):
+        steps.reset(total=7)
+        steps.update(3)
+        steps.set_description("sfm, narrow view")
+        pinhole = replace(options, camera_model="SIMPLE_PINHOLE")
+        pinhole_plans = camera_plans(working, prior, pinhole.camera_model)
+        retry = _calibrate(out_dir / "database.pinhole.db", working, pinhole_plans, prior, poses, matcher, guided,
+                           pinhole, wide, out_dir, steps, masks)
+        narrow_view.update(tried=True, kept=retry.registered > attempt.registered, registered_plain=attempt.registered,
+                           registered_pinhole=retry.registered)
+        if narrow_view["kept"]:
+            attempt, options, plans = retry, pinhole, pinhole_plans
     # weak texture: a lower DoG threshold, only where features can be kept off the background (on a
     # backdrop's image noise it finds thousands); the backdrop's own features help the plain attempt
     # where the backdrop stands still in the world (dinoSparseRing: 7/16 with them, 3/16 without)
@@ -680,7 +701,8 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     unregistered.update({s["name"]: f"screened out: {s['reason']}" for s in working.screened})
     unregistered.update(unregistered_reasons(working.names, registered, features, links))
     return {
-        "matcher": matcher, "guided_matching": guided, "mapper": mapper_used, "weak_texture": weak_texture,
+        "matcher": matcher, "guided_matching": guided, "mapper": mapper_used, "narrow_view": narrow_view,
+        "weak_texture": weak_texture,
         "wide_baseline": wide_baseline, "global_fallback": attempt.global_fallback,
         "backdrop_masked": working.backdrop_masked,
         "options": asdict(options), "images": len(names), "registered": len(registered),
@@ -701,13 +723,20 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     }
 
 
+def _field_of_view_deg(model) -> float | None:
+    """The widest horizontal field of view among a pycolmap model's cameras, None without a model."""
+    if model is None or not model.cameras:
+        return None
+    return max(float(np.degrees(2 * np.arctan(c.width / (2 * c.focal_length_x)))) for c in model.cameras.values())
+
+
 def _keep_database(kept: Path, database: Path) -> None:
     """The kept attempt's database (and its key) as `database`; the other attempts' removed."""
     if kept != database:  # the key last: a crash between leaves a database without one, made again
         database.with_suffix(".key").unlink(missing_ok=True)
         os.replace(kept, database)
         os.replace(kept.with_suffix(".key"), database.with_suffix(".key"))
-    for other in ("database.weak", "database.wide"):
+    for other in ("database.pinhole", "database.weak", "database.wide"):
         for suffix in (".db", ".key"):
             (database.parent / (other + suffix)).unlink(missing_ok=True)
 

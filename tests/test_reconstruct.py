@@ -203,6 +203,31 @@ def test_sfm_registers_the_weakly_textured_dino_with_its_intrinsics(shared_data,
     assert e["registered"] >= 14 and e["relative_rotation_deg"]["median"] < 1.5
 
 
+@pytest.mark.slow
+def test_sfm_registers_the_dino_without_intrinsics_as_a_narrow_view(shared_data, tmp_path):
+    """The same photos with nothing known of the camera: the first attempt self-calibrates a narrow view
+    with radial distortion (registering 3/16, k = -1.7); again without distortion, all register and the
+    focal length comes out within 2 % of the measured one."""
+    from capture import read_model
+    from capture.calibration import read_calibration
+    from reconstruct.sfm import NARROW_VIEW_DEG, run_sfm
+
+    folder = shared_data / "middlebury" / "dinoSparseRing"
+    calibration = read_calibration(folder / "dinoSR_par.txt")
+    names = sorted(p.name for p in folder.glob("*.png"))
+    stats = run_sfm(folder, names, tmp_path / "sfm", progress=False)
+    model = read_model(tmp_path / "sfm" / "model")
+    e = pose_errors(model, calibration.model())
+    print(stats["narrow_view"], stats["weak_texture"], stats["cameras"], e["relative_rotation_deg"])
+    narrow = stats["narrow_view"]
+    assert narrow["tried"] and narrow["kept"] and narrow["field_of_view_deg"] < NARROW_VIEW_DEG
+    assert narrow["registered_pinhole"] > narrow["registered_plain"]
+    assert e["registered"] >= 14 and e["relative_rotation_deg"]["median"] < 0.5
+    focal = np.mean(calibration.model().cameras[1].focal)  # fx 3310.4, fy 3325.5 px
+    assert [c.model for c in model.cameras.values()] == ["SIMPLE_PINHOLE"]
+    assert all(abs(c.focal[0] / focal - 1) < 0.02 for c in model.cameras.values())
+
+
 def _images(folder, pictures):
     folder.mkdir(parents=True, exist_ok=True)
     for i, picture in enumerate(pictures):
