@@ -4,7 +4,9 @@ render_mesh / render_texmesh(bundle, camera, pose, options), in the bundle's cen
 (impostor.frame).
 
 Everything per bundle (reference texture arrays, proxy buffers, programs) is uploaded once;
-a frame only sets the candidate views' uniforms and draws. moderngl's gc_mode is None here: a GL
+a frame only sets the candidate views' uniforms and draws. vdtm and perpixel draw in two passes: the
+proxy into a surface buffer, then the method's shader on a screen triangle, once per pixel it covers;
+every method's options are compiled in (methods.option_defines, a program per set). moderngl's gc_mode is None here: a GL
 object lives in the context until released, so the renderer owns all it makes and releases them when
 its bundle is dropped (gl_renderer); render targets are kept for the last few sizes drawn.
 """

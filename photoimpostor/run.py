@@ -19,8 +19,8 @@ from capture import CaptureError, digest, read_capture
 from capture.files import folder_lock, read_json, write_image, write_json, write_text
 from reconstruct.failure import CaptureFailure
 
-from .heldout import (Case, TooFewViews, leave_one_out_cases, proxy_label, score, synthetic_cases, synthetic_truth,
-                      write_cases)
+from .heldout import (Case, TooFewViews, fold_seconds, leave_one_out_cases, proxy_label, score, synthetic_cases,
+                      synthetic_truth, write_cases)
 from .tune import VIEWS_TOLERANCE_DB
 
 RUN_STAMP = "run_key.json"  # in OUT/bundle: the keys of the bake and of the tuning it holds
@@ -241,7 +241,10 @@ def where_the_time_goes(summary: dict, recon: dict) -> list[dict]:
     tuned = (summary.get("tuning") or {}).get("seconds", {})
     inside = {f"{what}: {k}": v for what, parts in tuned.items() for k, v in parts.items()}
     rows.append({"step": "tuning", "seconds": summary["tune_s"], "inside": rounded(inside)})
-    rows.append({"step": "held-out renders", "seconds": summary["held_out_s"], "inside": {}})
+    folds = (summary.get("held_out") or {}).get("leave-one-out")
+    rows.append({"step": "held-out renders", "seconds": summary["held_out_s"],
+                 "inside": rounded({f"{len(folds[0]['per_view'])} folds: {k}": v for k, v in fold_seconds(folds).items()})
+                 if folds else {}})
     return rows
 
 

@@ -425,6 +425,21 @@ def test_end_to_end_ratios_pair_each_variant_with_its_baseline():
     assert ratios[f"{label}, frame time"] == pytest.approx(0.25) and ratios[f"{label}, union dB"] == pytest.approx(-0.2)
 
 
+def test_the_held_out_step_is_taken_apart_by_its_folds():
+    from photoimpostor.run import where_the_time_goes
+
+    def fold(bake, render):
+        return {"fold_s": {"bake": bake, "upload": 0.1, "ceiling": 0.0, "render": render, "compare": 0.2}}
+
+    results = [{"method": "perpixel", "per_view": {"a.png": fold(3.0, 1.0), "b.png": fold(4.0, 2.0)}}]
+    summary = {"bundle": {}, "bake_s": 1.0, "tune_s": 0.0, "held_out_s": 11.0, "held_out": {"leave-one-out": results}}
+    held = where_the_time_goes(summary, {"stages": {}})[-1]
+    assert held["step"] == "held-out renders" and held["seconds"] == 11.0
+    assert held["inside"] == {"2 folds: bake": 7.0, "2 folds: upload": 0.2, "2 folds: render": 3.0, "2 folds: compare": 0.4}
+    summary["held_out"] = {"reconstruction": results}  # synthetic: scored at cameras, no folds
+    assert where_the_time_goes(summary, {"stages": {}})[-1]["inside"] == {}
+
+
 def test_the_fewest_views_ratios_put_the_cut_bundle_against_every_view():
     from photoimpostor.bench import _skips_ratios, _skips_records
 
