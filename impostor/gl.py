@@ -6,9 +6,10 @@ render_mesh / render_texmesh(bundle, camera, pose, options), in the bundle's cen
 Everything per bundle (reference texture arrays, proxy buffers, programs) is uploaded once;
 a frame only sets the candidate views' uniforms and draws. vdtm and perpixel draw in two passes: the
 proxy into a surface buffer, then the method's shader on a screen triangle, once per pixel it covers;
-every method's options are compiled in (methods.option_defines, a program per set). moderngl's gc_mode is None here: a GL
-object lives in the context until released, so the renderer owns all it makes and releases them when
-its bundle is dropped (gl_renderer); render targets are kept for the last few sizes drawn.
+their options and refine's are compiled in (methods.option_defines, a program per set). moderngl's
+gc_mode is None here: a GL object lives in the context until released, so the renderer owns all it makes
+and releases them when its bundle is dropped (gl_renderer); render targets are kept for the last few
+sizes drawn.
 """
 from __future__ import annotations
 
@@ -138,10 +139,11 @@ class GLRenderer:
         prog = self._program("proxy_surface")
         self._set_frame(prog, camera, pose, near, far)
         _set(prog, "u_camera_center", tuple(pose.center))
-        target["surface"].use()
+        surface = self._surface_target(target, camera.size)
+        surface.use()
         self.ctx.depth_func = "<"
         self._vao(("lod", proxy.faces), proxy.mesh, prog).render()
-        point, normal = target["surface"].color_attachments
+        point, normal = surface.color_attachments
         point.use(5)
         normal.use(6)
 
@@ -227,19 +229,25 @@ class GLRenderer:
             depth = ctx.depth_renderbuffer(size)
             # unlit frames write no normals: a framebuffer without that attachment saves the bandwidth
             self._targets[size] = {True: (ctx.framebuffer(textures, depth), textures),
-                                   False: (ctx.framebuffer(textures[:5], depth), textures),
-                                   # the proxy's first pass: world point and camera z, face normal
-                                   "surface": ctx.framebuffer([ctx.texture(size, 4, dtype="f4") for _ in range(2)],
-                                                              depth)}
+                                   False: (ctx.framebuffer(textures[:5], depth), textures)}
         return self._targets[size]
+
+    def _surface_target(self, target, size):
+        """The proxy's first pass's framebuffer at `size` (world point and camera z, face normal), sharing
+        the frame's depth; made at the first vdtm or perpixel frame of that size."""
+        if "surface" not in target:
+            textures = [self.ctx.texture(size, 4, dtype="f4") for _ in range(2)]
+            target["surface"] = self.ctx.framebuffer(textures, target[True][0].depth_attachment)
+        return target["surface"]
 
     def _release_target(self, size):
         target = self._targets.pop(size)
         target[False][0].release()
-        surface = target["surface"]
-        for texture in surface.color_attachments:
-            texture.release()
-        surface.release()
+        surface = target.get("surface")
+        if surface is not None:
+            for texture in surface.color_attachments:
+                texture.release()
+            surface.release()
         glcontext.release_target(target[True][0])  # the lit framebuffer has every texture attached, and the depth
 
     # --- frame ---

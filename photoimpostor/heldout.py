@@ -189,6 +189,17 @@ def score(bundle, cases: list[Case], rows: list[tuple[str, object]], backend: st
     return results, images
 
 
+def warm_up(bundle, case: Case, rows: list[tuple[str, object]]) -> None:
+    """One frame of each row at a 16-pixel-wide `case` camera, untimed: llvmpipe compiles a shader at its
+    first draw, and each row's proxy, shell and programs are uploaded at their first frame, which `score`
+    would otherwise count as that row's frame time."""
+    from impostor.render import render
+
+    camera = case.camera.scaled(16 / case.camera.width)
+    for method, options in rows:
+        render(bundle, camera, case.pose, method, options)
+
+
 def proxy_label(row: dict) -> str:
     """The proxy a scored row drew: the LOD it asked for, else the ones drawn (tuned for the bundle, or
     the largest)."""
@@ -293,7 +304,8 @@ def _fold(task: _FoldTask) -> tuple[dict, dict, tuple[list[dict], dict]]:
                   texmesh=TexmeshOptions() if with_texmesh else None, texmesh_exclude=task.held_out,
                   check_refine=False)
     t1 = time.perf_counter()
-    gl_renderer(bundle)  # the uploads, timed apart from the frames
+    gl_renderer(bundle)  # the uploads and the shaders' compiling, timed apart from the frames
+    warm_up(bundle, case, task.rows)
     t2 = time.perf_counter()
     ceiling = selection_ceiling(bundle, _photo_case(view), view.depth) if task.ceiling else None
     t3 = time.perf_counter()

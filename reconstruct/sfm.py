@@ -58,10 +58,10 @@ GLOBAL_MIN_SHARE = 0.5
 PRINCIPAL_POINT_GAIN = 0.01   # relative drop in mean reprojection error that justifies 2 more parameters
 # a field of view this narrow cannot fit radial distortion beside the focal length: at the image's edge
 # a telephoto ray is a tenth of the focal length off the axis, so k r^2 trades against f (dinoSparseRing,
-# 11.5 deg, no intrinsics given: SIMPLE_RADIAL self-calibrated k = -1.7 and registered 3/16, SIMPLE_PINHOLE
-# 16/16 at 0.41 deg median rotation error, f within 0.6 % of the measured one)
+# 11 deg, no intrinsics given: SIMPLE_RADIAL self-calibrated 13.6 deg with k = -1.7 and registered 3/16;
+# SIMPLE_PINHOLE 7/16, then with the weak-texture retry and the global fallback 16/16 at 0.41 deg median
+# rotation error, f within 0.8 % of the measured one)
 NARROW_VIEW_DEG = 15.0
-PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 # SIFT on the 2x-upsampled image helps small images (templeSparseRing and the torus at 640x480);
 # beyond this longest side it runs on the image itself, with fewer features
 UPSAMPLED_MAX_SIZE = 1000
@@ -629,9 +629,10 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     masks = working.masks_dir
     attempt = _calibrate(database, working, plans, prior, poses, matcher, guided, options, wide, out_dir, steps,
                          masks)
-    # a narrow view self-calibrated with distortion: again without it (NARROW_VIEW_DEG), kept if it registers more
+    # a narrow view self-calibrated with the default model's distortion: again without it (NARROW_VIEW_DEG),
+    # kept if it registers more
     narrow_view = {"tried": False, "field_of_view_deg": _field_of_view_deg(attempt.model)}
-    if (prior is None and attempt.registered < len(working.names) and options.camera_model not in PINHOLE_MODELS
+    if (prior is None and attempt.registered < len(working.names) and options.camera_model == SfmOptions.camera_model
             and narrow_view["field_of_view_deg"] is not None and narrow_view["field_of_view_deg"] < NARROW_VIEW_DEG):
         steps.reset(total=7)
         steps.update(3)
@@ -724,10 +725,15 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
 
 
 def _field_of_view_deg(model) -> float | None:
-    """The widest horizontal field of view among a pycolmap model's cameras, None without a model."""
-    if model is None or not model.cameras:
+    """The widest horizontal field of view among the cameras of a pycolmap model's registered images
+    (an unregistered device's camera keeps its prior), None without any."""
+    if model is None:
         return None
-    return max(float(np.degrees(2 * np.arctan(c.width / (2 * c.focal_length_x)))) for c in model.cameras.values())
+    cameras = {im.camera_id for im in model.images.values() if im.has_pose}
+    if not cameras:
+        return None
+    return max(float(np.degrees(2 * np.arctan(model.cameras[c].width / (2 * model.cameras[c].focal_length_x))))
+               for c in cameras)
 
 
 def _keep_database(kept: Path, database: Path) -> None:

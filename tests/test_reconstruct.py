@@ -206,8 +206,9 @@ def test_sfm_registers_the_weakly_textured_dino_with_its_intrinsics(shared_data,
 @pytest.mark.slow
 def test_sfm_registers_the_dino_without_intrinsics_as_a_narrow_view(shared_data, tmp_path):
     """The same photos with nothing known of the camera: the first attempt self-calibrates a narrow view
-    with radial distortion (registering 3/16, k = -1.7); again without distortion, all register and the
-    focal length comes out within 2 % of the measured one."""
+    with radial distortion (registering 3/16, k = -1.7); again without distortion it registers more (7),
+    the weak-texture retry and the global fallback then all, and the focal length comes out within 2 % of
+    the measured one."""
     from capture import read_model
     from capture.calibration import read_calibration
     from reconstruct.sfm import NARROW_VIEW_DEG, run_sfm

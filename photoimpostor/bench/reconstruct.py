@@ -86,7 +86,7 @@ def _sfm_row(dataset: str, setting: str, images_dir: Path, names, truth, out: Pa
     seconds = time.perf_counter() - t
     row = {"dataset": dataset, "setting": setting, "seconds": seconds, "images": len(names)}
     if options is not None and model is not None:
-        row.update({key: stats[key] for key in ("wide_baseline", "weak_texture", "mapper")})
+        row.update({key: stats[key] for key in ("narrow_view", "wide_baseline", "weak_texture", "mapper")})
     if model is not None and truth is None:  # photos without calibration: registration alone
         row["registered"] = len(model.images)
     elif model is not None:

@@ -114,6 +114,10 @@ export class ImpostorRenderer {
     gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, 5, n, 0, gl.RGBA, gl.FLOAT, table);
     this.nearest(gl.TEXTURE_2D);
 
+    if (!data.shader_defines) {
+      throw new Error(`impostor.glb is format version ${data.version}, without shader_defines: export it again ` +
+        "(photoimpostor export OUT --format web)");
+    }
     const vertex = shaders.proxy_vertex.replace("#version 330", HEADER);
     this.programs = {};
     for (const m of METHODS) {
