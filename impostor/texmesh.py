@@ -214,7 +214,9 @@ def texture_from_views(mesh: Mesh, uvs: np.ndarray, size: int, views, radius: fl
     if mode == "open3d":
         return _open3d_albedo(mesh, uvs, size, views)
     zbufs = zbuffers(mesh, views) if zbufs is None else zbufs
-    texels = rasterize_uv(mesh, uvs, size)
+    # no photo goes into the texels either: rasterized once per process for leave-one-out's folds (9 s of a
+    # monstree fold's 54 s at 2048²; about 70 bytes a texel kept), read here, never written
+    texels = once("uv texels", (digest(mesh.vertices, mesh.faces, uvs), size), lambda: rasterize_uv(mesh, uvs, size))
     normals = mesh.face_normals()[texels.face]
     total = np.zeros((len(texels.face), 3))
     weight = np.zeros(len(texels.face))
