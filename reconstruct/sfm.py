@@ -634,9 +634,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     narrow_view = {"tried": False, "field_of_view_deg": _field_of_view_deg(attempt.model)}
     if (prior is None and attempt.registered < len(working.names) and options.camera_model == SfmOptions.camera_model
             and narrow_view["field_of_view_deg"] is not None and narrow_view["field_of_view_deg"] < NARROW_VIEW_DEG):
-        steps.reset(total=7)
-        steps.update(3)
-        steps.set_description("sfm, narrow view")
+        _retry_progress(steps, "narrow view")
         pinhole = replace(options, camera_model="SIMPLE_PINHOLE")
         pinhole_plans = camera_plans(working, prior, pinhole.camera_model)
         retry = _calibrate(out_dir / "database.pinhole.db", working, pinhole_plans, prior, poses, matcher, guided,
@@ -652,9 +650,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     weak_texture = {"tried": False}
     if (poses != "given" and weak_masks is not None and attempt.registered < len(working.names)
             and options.weak_texture_peak_threshold < options.peak_threshold):
-        steps.reset(total=7)
-        steps.update(3)
-        steps.set_description("sfm, weak texture")
+        _retry_progress(steps, "weak texture")
         weak = replace(options, peak_threshold=options.weak_texture_peak_threshold)
         retry = _calibrate(out_dir / "database.weak.db", working, plans, prior, poses, matcher, guided, weak, wide,
                            out_dir, steps, weak_masks)
@@ -665,9 +661,7 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
     wide_baseline = {"tried": wide, "kept": wide}
     if (options.wide_baseline == "auto" and poses != "given"
             and attempt.registered < len(working.names)):
-        steps.reset(total=7)
-        steps.update(3)
-        steps.set_description("sfm, wide baseline")
+        _retry_progress(steps, "wide baseline")
         for tries in range(1, WIDE_BASELINE_TRIES + 1):
             if tries > 1:
                 steps.total += 3  # features, matches, mapping once more
@@ -722,6 +716,13 @@ def run_sfm(images_dir, names: list[str], out_dir, prior: SparseModel | None = N
         "cameras": {int(cid): {"model": c.model.name, "params": [float(p) for p in c.params]}
                     for cid, c in model.cameras.items()},
     }
+
+
+def _retry_progress(steps, what: str) -> None:
+    """The progress bar of SfM again: ingest, features and matches done once, its own three steps to come."""
+    steps.reset(total=7)
+    steps.update(3)
+    steps.set_description(f"sfm, {what}")
 
 
 def _field_of_view_deg(model) -> float | None:
