@@ -13,8 +13,9 @@ from it let rays through and `refine`'s inside tests fail. Here every voxel gets
 An object standing on a support (a turntable's cloth, a table, the ground) would be closed together
 with it: the support plane, found by RANSAC among the depth points with every camera on one side and
 (almost) nothing seen beyond it, is background where its pixels have the support's colour (the
-object's bottom lies in the plane's band too) or, where colour cannot tell them apart, outside the
-object's footprint in the plane, and the half-space beyond it is free (`support_plane`).
+object's bottom lies in the plane's band too) or lie outside the object's footprint in the plane
+(where colour cannot tell them apart, the footprint alone decides); the band outside the footprint
+and the half-space beyond the plane are free (`support_plane`, `SupportPlane.cleared`).
 The grid is padded with free voxels, so the zero level set is closed; Lorensen marching cubes gives a
 watertight 2-manifold mesh (checked). Space outside every view's frustum is free: no reference view
 could texture it. Tensor shapes: depth (H, W) float32 camera z (0 invalid), background (H, W) bool.
@@ -59,6 +60,8 @@ _PLANE_KEY_MAX = 0.5      # a wider key tells nothing apart (a forest floor, as 
 _FOOTPRINT_HEIGHT = 0.1   # of the extent: the object's points this far above the band mark its footprint ...
 _FOOTPRINT_CELL = 0.25    # ... on a grid of cells this fraction of the band wide, grown by one cell ...
 _FOOTPRINT_MIN_POINTS = 3 # ... each holding this many of them (a stray depth point above the table is no object)
+_FOOTPRINT_MARGIN = 1.0  # of the band: where colour tells the support, its footprint is grown this much: a
+                          # plinth or a sole lower than the band may jut out as far as the band is high
 _FOOTPRINT_MAX_SHARE = 0.5  # a footprint holding more of the plane's points is the object's own face
 _FOOTPRINT_MAX_TILT_DEG = 30.0  # ... and so is a plane farther than this from the cameras' up: a floor or a
                                 # table is level, a facade (all cameras on one side too) upright
@@ -172,18 +175,25 @@ class SupportPlane:
     def distance(self, X: np.ndarray) -> np.ndarray:
         return X @ self.normal + self.offset
 
-    def beyond(self, X: np.ndarray) -> np.ndarray:
-        return self.distance(X) < -self.band
+    def cleared(self, X: np.ndarray) -> np.ndarray:
+        """(N,) bool: points X (N, 3) no object can occupy: beyond the band, or in it outside the
+        object's footprint (where there is one)."""
+        d = self.distance(X)
+        off = np.abs(d) <= self.band
+        off &= ~self.footprint.contains(X) if self.footprint is not None else False
+        return off | (d < -self.band)
 
     def support(self, X: np.ndarray, rgb: np.ndarray | None) -> np.ndarray:
-        """(N,) bool: points X (N, 3) with colours rgb (N, 3) or None that are the support or beyond it."""
-        d = self.distance(X)
-        on = np.abs(d) <= self.band
+        """(N,) bool: points X (N, 3) with colours rgb (N, 3) or None that are the support or beyond it:
+        in the band, of the support's colour, or outside the object's footprint (every band point when
+        neither is known)."""
+        on = np.abs(self.distance(X)) <= self.band
         if self.colour is not None and rgb is not None:
-            on &= np.linalg.norm(rgb - self.colour, axis=1) < self.key
-        if self.footprint is not None:
+            on &= (np.linalg.norm(rgb - self.colour, axis=1) < self.key) | (
+                ~self.footprint.contains(X) if self.footprint is not None else False)
+        elif self.footprint is not None:
             on &= ~self.footprint.contains(X)
-        return on | (d < -self.band)
+        return on | self.cleared(X)
 
     def to_dict(self) -> dict:
         return {"normal": self.normal.tolist(), "offset": self.offset, "band": self.band,
@@ -298,8 +308,8 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
         colour = np.median(colours[core], axis=0)
         spread = np.percentile(np.linalg.norm(colours[core] - colour, axis=1), 100 * _PLANE_COLOUR_SHARE)
         key = max(_PLANE_KEY_FACTOR * float(spread), _PLANE_KEY_MIN)
-    footprint = None
-    if colours is None or key > _PLANE_KEY_MAX:  # a table as textured as the object: geometry alone tells
+    told_by_colour = colours is not None and key <= _PLANE_KEY_MAX
+    if not told_by_colour:  # a table as textured as the object: geometry alone tells
         tilt = None if up is None else float(np.degrees(np.arccos(np.clip(normal @ up / np.linalg.norm(up), -1, 1))))
         figures["tilt_from_up_deg"] = tilt
         if tilt is None or tilt > _FOOTPRINT_MAX_TILT_DEG:
@@ -308,14 +318,19 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
                           + ", and it is no floor under it (" + ("no up known" if tilt is None else
                                                             f"{tilt:.0f} deg from the cameras' up") +
                           "): a face of the object, e.g. a facade", **figures}
-        lifted = (d >= band) & (d < _FOOTPRINT_HEIGHT * extent)
-        if not lifted.any():
-            return None, {"found": False, "reason": "nothing stands on it", **figures}
-        footprint = Footprint.of(points[lifted], normal, _FOOTPRINT_CELL * band, _FOOTPRINT_CELL * band)
+    # the object's bottom lies in the band under its footprint only: outside it, the band is the support's
+    # whatever its colour (the support's shading varies, and its pieces left there would be closed with the object)
+    footprint, lifted = None, (d >= band) & (d < _FOOTPRINT_HEIGHT * extent)
+    if lifted.any():
+        grow = _FOOTPRINT_CELL if not told_by_colour else _FOOTPRINT_MARGIN
+        footprint = Footprint.of(points[lifted], normal, _FOOTPRINT_CELL * band, grow * band)
         figures["footprint_share"] = float(footprint.contains(points[np.abs(d) < band]).mean())
-        if figures["footprint_share"] > _FOOTPRINT_MAX_SHARE:
+        if figures["footprint_share"] > _FOOTPRINT_MAX_SHARE and not told_by_colour:
             return None, {"found": False, "reason": "colour cannot tell it from the object, and the object's "
                           "footprint covers most of it: the object's own face, not its support", **figures}
+    elif not told_by_colour:
+        return None, {"found": False, "reason": "nothing stands on it", **figures}
+    if not told_by_colour:
         figures["bounded_by_footprint"] = (f"its colours (key {key:.2f}) do not tell it from the object"
                                            if colours is not None else "no colours")
         colour = key = None
@@ -413,7 +428,7 @@ def _field_at(views: list[DepthView], X: np.ndarray, trunc: float, options: Clos
         carved = ((free >= options.free_votes) | (framed == 0)
                   | ((seen_into >= options.free_votes) & (seen_into >= options.empty_share * (seen_into + covered))))
         if plane is not None:
-            carved |= plane.beyond(P)
+            carved |= plane.cleared(P)
         value = np.where(carved, np.where(sdf > 0, sdf, 1.0), sdf)
         out[start:start + len(P)] = value
     return out

@@ -70,11 +70,12 @@ def _render(mesh, camera, pose):
     return depth, depth <= 0
 
 
-def _box_on_a_floor(rng, floor_like_the_box=False, upright=False):
+def _box_on_a_floor(rng, floor_like_the_box=False, upright=False, lit_around=False):
     """A bright unit cube standing on a large dark floor (z = 0; as bright and varied as the cube with
     `floor_like_the_box`), seen from a ring of cameras above: the views' depth and images, and the cube.
     `upright`: the scene turned so that the floor is a wall (x = 0) the cameras face, held level (up +z):
-    a relief on a facade."""
+    a relief on a facade. `lit_around`: the floor lit brighter within 1.0 of the cube's axis (light
+    thrown back by the cube, as on the temple's stand), out of the dark floor's colour."""
     turn = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]) if upright else np.eye(3)  # +z -> +x
     corners = np.array([[x, y, z] for z in (0, 1) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], float)
     cube_faces = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
@@ -93,6 +94,9 @@ def _box_on_a_floor(rng, floor_like_the_box=False, upright=False):
         image = np.zeros((90, 120, 3), np.uint8)
         floor_colours = rng.integers(0, 255, (len(v), 3)) if floor_like_the_box else rng.integers(20, 50, (len(v), 3))
         box_colours = rng.integers(0, 255, (len(v), 3)) if floor_like_the_box else rng.integers(150, 255, (len(v), 3))
+        if lit_around:
+            floor_colours = np.where((np.linalg.norm((X @ turn)[:, :2], axis=1) < 1.0)[:, None],
+                                     rng.integers(100, 140, (len(v), 3)), floor_colours)
         image[v, u] = np.where(((X @ turn)[:, 2] > 1e-4)[:, None], box_colours, floor_colours)
         views.append(DepthView(f"v{k}", camera, pose, depth, None, image))
     return views, Mesh(corners @ turn.T, cube_faces)
@@ -113,6 +117,21 @@ def test_the_support_an_object_stands_on_is_carved_away_and_its_bottom_kept(rng)
     # without the plane the floor, seen by every view and hiding what is under it, closes with the cube
     floored, _ = close_surface(views, ClosureOptions(voxels=64, support_plane=False))
     assert np.ptp(floored.vertices[:, 0]) > 2
+
+
+def test_a_support_lit_unevenly_is_carved_outside_the_object_s_footprint(rng):
+    """The floor brighter around the cube than its colour model: colour keeps those pieces in the
+    band, but no object lies in the band outside its footprint, so they are carved all the same."""
+    views, _ = _box_on_a_floor(rng, lit_around=True)
+    mesh, stats = close_surface(views, ClosureOptions(voxels=64))
+    plane = stats["support_plane"]
+    print(f"support plane: {plane}")
+    assert plane["found"] and plane["colour"] is not None  # told by colour, and bounded by the footprint too:
+    assert 1.0 <= plane["footprint_area"] < (1 + 2 * plane["band"]) ** 2 + 0.1  # the base grown by the band
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    reach = 0.5 + plane["band"] + 0.06  # the lit floor within the grown footprint stays (the old rule kept it to 0.95)
+    assert np.all(np.abs(lo[:2]) < reach) and np.all(hi[:2] < reach) and abs(hi[2] - 1) < 0.06
+    assert lo[2] < 0.05  # its bottom, inside the footprint, kept
 
 
 def test_one_view_seeing_through_the_object_does_not_carve_it(torus):
