@@ -39,6 +39,9 @@ _HULL_CELLS = 256            # grid cells along the longest side of the dilated 
 _SHORTFALL_PERCENTILE = 75   # of the mask pixels outside the surface's silhouette: the dilation covers this
                              # many of them (the rest: pieces of backdrop a mask kept, far from the object)
 _MAX_SHORTFALL = 0.05        # of the surface's bounding radius: a dilation no larger than this
+_CREASE_SMOOTHING = 0.5      # grid cells (Gaussian sigma): on the dino the 8000-face level came from the
+                             # coarsest remesh without it, from the 4x one with it (its silhouettes' mask IoU
+                             # 0.956 -> 0.966); the surface's own IoU 0.976 -> 0.975
 
 
 def mask_distances(view) -> np.ndarray:
@@ -92,6 +95,7 @@ def consistent_with_masks(surface: Mesh, views, cells: int = _HULL_CELLS) -> tup
     longest side, its largest pieces kept.
     Returns the mesh and the figures (dilation, silhouette IoU against the masks before and after);
     the surface itself when fewer than two views have a mask."""
+    from scipy.ndimage import gaussian_filter
     from skimage.measure import marching_cubes
 
     from .masks import mask_iou, silhouette
@@ -114,6 +118,9 @@ def consistent_with_masks(surface: Mesh, views, cells: int = _HULL_CELLS) -> tup
     nodes = grid_nodes(lo, spacing, shape).astype(np.float64)[held.ravel()]
     distances = [mask_distances(v) for v in views]
     field[held] = np.maximum(field[held], hull_distance(views, distances, nodes))
+    # the max() leaves a crease where the hull cuts the surface, which quadric decimation folds into
+    # self-intersections: rounded off, the levels decimate from finer starts (see _CREASE_SMOOTHING)
+    field = gaussian_filter(field, _CREASE_SMOOTHING, mode="nearest")
     field[[0, -1]] = field[:, [0, -1]] = field[:, :, [0, -1]] = clip  # closed: the box's faces are outside
     if not (field < 0).any():  # masks that disagree with the surface everywhere: nothing left to draw
         return surface, {"skipped": "the masks' hull leaves nothing of the surface"}
