@@ -58,7 +58,8 @@ _PLANE_KEY_MIN = 0.08     # ... and at least this distance (RGB in [0, 1]);
 _PLANE_KEY_MAX = 0.5      # a wider key tells nothing apart (a forest floor, as varied as the trunk on it):
                           # such a plane is not used (on monstree it sliced through the trunk's foot)
 _FOOTPRINT_HEIGHT = 0.1   # of the extent: the object's points this far above the band mark its footprint ...
-_FOOTPRINT_CELL = 0.25    # ... on a grid of cells this fraction of the band wide, grown by one cell ...
+_FOOTPRINT_CELL = 0.25    # ... on a grid of cells this fraction of the band wide, grown by one cell (by
+                          # _FOOTPRINT_MARGIN where colour tells the support) ...
 _FOOTPRINT_MIN_POINTS = 3 # ... each holding this many of them (a stray depth point above the table is no object)
 _FOOTPRINT_MARGIN = 1.0  # of the band: where colour tells the support, its footprint is grown this much: a
                           # plinth or a sole lower than the band may jut out as far as the band is high
@@ -162,15 +163,16 @@ def _depth_points(views: list[DepthView], samples_per_view: int = 20_000) -> tup
 @dataclass(frozen=True)
 class SupportPlane:
     """The plane n.X + offset = 0 the object stands on, n towards the cameras. Within `band` of it a
-    point is the support's if its colour (RGB in [0, 1]) lies within `key` of `colour` (or always when
-    no colour is known); beyond the band it is hidden by the support."""
+    point is the support's if its colour (RGB in [0, 1]) lies within `key` of `colour`, or if it lies
+    outside the object's footprint (every band point when neither is known); beyond the band it is
+    hidden by the support."""
 
     normal: np.ndarray
     offset: float
     band: float
     colour: np.ndarray | None = None
     key: float = 0.0
-    footprint: Footprint | None = None  # where no colour tells them apart: the object's, in the plane
+    footprint: Footprint | None = None  # where the object meets the plane (None: nothing stands on it)
 
     def distance(self, X: np.ndarray) -> np.ndarray:
         return X @ self.normal + self.offset
@@ -185,14 +187,12 @@ class SupportPlane:
 
     def support(self, X: np.ndarray, rgb: np.ndarray | None) -> np.ndarray:
         """(N,) bool: points X (N, 3) with colours rgb (N, 3) or None that are the support or beyond it:
-        in the band, of the support's colour, or outside the object's footprint (every band point when
-        neither is known)."""
-        on = np.abs(self.distance(X)) <= self.band
+        cleared, or in the band and of the support's colour (every band point when neither a colour nor
+        a footprint is known)."""
         if self.colour is not None and rgb is not None:
-            on &= (np.linalg.norm(rgb - self.colour, axis=1) < self.key) | (
-                ~self.footprint.contains(X) if self.footprint is not None else False)
-        elif self.footprint is not None:
-            on &= ~self.footprint.contains(X)
+            on = (np.abs(self.distance(X)) <= self.band) & (np.linalg.norm(rgb - self.colour, axis=1) < self.key)
+        else:
+            on = np.abs(self.distance(X)) <= self.band if self.footprint is None else np.zeros(len(X), bool)
         return on | self.cleared(X)
 
     def to_dict(self) -> dict:
@@ -253,8 +253,8 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
     (N, 3) within the band, less _BEYOND_PENALTY times those beyond it; kept if it holds at least
     _PLANE_MIN_SHARE of them, hides at most _PLANE_MAX_BEYOND and leaves _PLANE_MIN_ABOVE for the
     object, and, with colours, if they tell the support from the object (a key within _PLANE_KEY_MAX);
-    where they do not, a level plane (within _FOOTPRINT_MAX_TILT_DEG of the cameras' `up`) is bounded
-    by the object's footprint instead.
+    where they do not, only a level plane (within _FOOTPRINT_MAX_TILT_DEG of the cameras' `up`) is kept,
+    bounded by the object's footprint alone. Either way its band is the support's outside the footprint.
     A sphere of cameras around the object (no support) leaves no one-sided plane through it.
     The support's colour is modelled on the colours (N, 3) of the points nearest the plane outside
     the object's footprint (the object's bottom lies in the band too, often as much of it)."""

@@ -40,8 +40,9 @@ _SHORTFALL_PERCENTILE = 75   # of the mask pixels outside the surface's silhouet
                              # many of them (the rest: pieces of backdrop a mask kept, far from the object)
 _MAX_SHORTFALL = 0.05        # of the surface's bounding radius: a dilation no larger than this
 _CREASE_SMOOTHING = 0.5      # grid cells (Gaussian sigma): on the dino the 8000-face level came from the
-                             # coarsest remesh without it, from the 4x one with it (its silhouettes' mask IoU
-                             # 0.956 -> 0.966); the surface's own IoU 0.976 -> 0.975
+                             # coarsest remesh without it and from a finer one with it (2x in a run, 4x in a
+                             # one-off decimation: its silhouettes' mask IoU 0.956 -> 0.966); the surface's
+                             # own IoU 0.976 -> 0.975
 
 
 def mask_distances(view) -> np.ndarray:

@@ -70,18 +70,23 @@ def _render(mesh, camera, pose):
     return depth, depth <= 0
 
 
-def _box_on_a_floor(rng, floor_like_the_box=False, upright=False, lit_around=False):
+def _box_on_a_floor(rng, floor_like_the_box=False, upright=False, lit_around=False, plinth=0.0):
     """A bright unit cube standing on a large dark floor (z = 0; as bright and varied as the cube with
     `floor_like_the_box`), seen from a ring of cameras above: the views' depth and images, and the cube.
     `upright`: the scene turned so that the floor is a wall (x = 0) the cameras face, held level (up +z):
     a relief on a facade. `lit_around`: the floor lit brighter within 1.0 of the cube's axis (light
-    thrown back by the cube, as on the temple's stand), out of the dark floor's colour."""
+    thrown back by the cube, as on the temple's stand), out of the dark floor's colour. `plinth`: the cube
+    on a slab 0.08 high, jutting out this far beyond it on every side (as bright as the cube)."""
     turn = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]) if upright else np.eye(3)  # +z -> +x
     corners = np.array([[x, y, z] for z in (0, 1) for y in (-0.5, 0.5) for x in (-0.5, 0.5)], float)
     cube_faces = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
                            [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
     floor = np.array([[-4, -4, 0], [4, -4, 0], [-4, 4, 0], [4, 4, 0]], float)
-    scene = Mesh(np.concatenate([corners, floor]) @ turn.T, np.concatenate([cube_faces, [[8, 9, 10], [9, 11, 10]]])).with_normals()
+    vertices, faces = np.concatenate([corners, floor]), np.concatenate([cube_faces, [[8, 9, 10], [9, 11, 10]]])
+    if plinth:
+        slab = corners * [1 + 2 * plinth, 1 + 2 * plinth, 0.08]
+        vertices, faces = np.concatenate([vertices, slab]), np.concatenate([faces, cube_faces + len(vertices)])
+    scene = Mesh(vertices @ turn.T, faces).with_normals()
     camera = Camera.from_fov(120, 90, 50.0)
     views = []
     for k in range(12):
@@ -132,6 +137,19 @@ def test_a_support_lit_unevenly_is_carved_outside_the_object_s_footprint(rng):
     reach = 0.5 + plane["band"] + 0.06  # the lit floor within the grown footprint stays (the old rule kept it to 0.95)
     assert np.all(np.abs(lo[:2]) < reach) and np.all(hi[:2] < reach) and abs(hi[2] - 1) < 0.06
     assert lo[2] < 0.05  # its bottom, inside the footprint, kept
+
+
+def test_a_plinth_lower_than_the_band_is_kept_by_the_grown_footprint(rng):
+    """The cube on a slab lower than the plane's band, jutting out 0.15 (under the band's height) beyond
+    what stands above the band: its colour is the object's, and the footprint grown by the band holds it
+    (grown by a cell only, as where colour cannot tell, its rim would be cut away)."""
+    views, _ = _box_on_a_floor(rng, plinth=0.15)
+    mesh, stats = close_surface(views, ClosureOptions(voxels=64))
+    plane = stats["support_plane"]
+    assert plane["found"] and plane["colour"] is not None and plane["band"] > 0.15  # lower and narrower than the band
+    low = mesh.vertices[mesh.vertices[:, 2] < 0.08]
+    print(f"band {plane['band']:.3f}; the slab's extent {low[:, :2].min(0)} .. {low[:, :2].max(0)}")
+    assert np.all(low[:, :2].min(0) < -0.6) and np.all(low[:, :2].max(0) > 0.6)  # the slab reaches 0.65
 
 
 def test_one_view_seeing_through_the_object_does_not_carve_it(torus):
