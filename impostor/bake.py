@@ -258,7 +258,7 @@ def _synthetic_source(source: Path, capture) -> tuple[Mesh, Path, list[Reference
     return read_mesh(mesh_path), mesh_path, views, {"shading": capture.metadata.get("settings", {}).get("shading")}
 
 
-def _reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[ReferenceView], dict]:
+def reconstruction_source(source: Path, capture) -> tuple[Mesh, Path, list[ReferenceView], dict]:
     """Reconstruction WORK folder: the reference depth and normals of its depth views and the closed
     surface they were made consistent with (mesh/surface.ply, written by the reconstruct stage
     `reference`) as the surface proxies and shells must hold, and the textured fused mesh
@@ -351,7 +351,7 @@ def _given_proxies(source: Path) -> list[Mesh]:
 def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | None = None,
          coverage: float | None = None, exclude: tuple[str, ...] = (), proxies: list[Mesh] | None = None,
          keep_source_mesh: bool = True, texmesh: TexmeshOptions | None = None,
-         texmesh_exclude: tuple[str, ...] | None = None, reference_scale: float = 1.0,
+         texmesh_exclude: tuple[str, ...] | None = None, texmesh_cache=None, reference_scale: float = 1.0,
          check_refine: bool = True, progress: bool = True) -> Bundle:
     """Bake `source` into the bundle folder `out`.
 
@@ -364,7 +364,8 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     With `texmesh`, the textured-mesh baseline is made from every view not in `texmesh_exclude`
     (default: `exclude`; of any image size, levelled by exposure gains of their own) and written beside
     the manifest (bundle.TEXMESH); without, a textured mesh an earlier bake left there is kept (tuning
-    bakes again with fewer references: the baseline keeps every photo). `reference_scale` < 1 stores the
+    bakes again with fewer references: the baseline keeps every photo). `texmesh_cache`: a folder where
+    its surface and UV atlas are kept (texmesh.texmesh_atlas; `run` makes them while it reconstructs). `reference_scale` < 1 stores the
     reference views resized by it (a smaller bundle; `export --max-bytes` measures what it costs).
     `check_refine`: refine judged against perpixel at two references left out (refine_check, 1-3 s).
     """
@@ -381,7 +382,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
         dense, mesh_path, all_views, info = _synthetic_source(source, capture)
         given = []
     elif (source / "mesh").is_dir():
-        dense, mesh_path, all_views, info = _reconstruction_source(source, capture)
+        dense, mesh_path, all_views, info = reconstruction_source(source, capture)
         given = _given_proxies(source)
     else:
         raise CaptureError(f"{source}: neither gt/mesh.ply (a synthetic capture) nor mesh/ (a reconstruction) "
@@ -445,7 +446,7 @@ def bake(source, out, proxy_faces=DEFAULT_PROXY_FACES, reference_views: int | No
     out = Path(out)
     if texmesh is not None:
         t = time.perf_counter()
-        entry = write_texmesh(make_texmesh(dense, photos, radius, texmesh), out)
+        entry = write_texmesh(make_texmesh(dense, photos, radius, texmesh, texmesh_cache), out)
         write_json(out / TEXMESH, {**entry, "mode": texmesh.mode, "budget_faces": texmesh.faces,
                                    "photos": [v.name for v in photos], "source": str(source.resolve()),
                                    "seconds": round(time.perf_counter() - t, 3)})

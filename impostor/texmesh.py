@@ -22,12 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from capture import CaptureError
-from capture.files import contained, read_image, write_image, write_text
+from capture.files import contained, read_image, write_bytes, write_image, write_text
 from capture.geometry import PixelRays, bilinear_taps, gather_bilinear, project_points
 from capture.mesh import Mesh, outward, simplify_lods
 from capture.runtime.memo import digest, once
 
 TEXMESH_MODES = ("best", "blend", "open3d")
+ATLAS_CACHE = "cache/texmesh"  # under a reconstruction's WORK folder: texmesh_atlas's files for its surfaces
 _MIN_SIZE, _MAX_SIZE = 256, 4096
 _CONSERVATIVE_TEXELS = 0.75   # texels whose centre is this close to a face (texels) belong to it:
                               # bilinear lookups along a chart's border read coloured texels
@@ -266,21 +267,101 @@ def _open3d_albedo(mesh: Mesh, uvs: np.ndarray, size: int, views) -> np.ndarray:
     return np.ascontiguousarray(albedo.as_tensor().numpy()[::-1, :, :3]).astype(np.uint8)  # its rows run up
 
 
-def make_texmesh(surface: Mesh, views, radius: float, options: TexmeshOptions = TexmeshOptions()) -> TexturedMesh:
-    """The textured-mesh baseline of `surface` from `views` (module docstring)."""
-    if len(surface.faces) > options.faces:  # decimated once per process, a copy each time
-        fewer = once("texmesh surface", (digest(surface.vertices, surface.faces), options.faces),
-                     lambda: simplify_lods(surface, (options.faces,))[0])
-        surface = Mesh(fewer.vertices.copy(), fewer.faces.copy())
-    mesh = outward(surface).with_normals()
+def _fewer_faces(surface: Mesh, faces: int) -> Mesh:
+    """`surface` decimated to `faces` (as it is when it has no more), outward, with normals."""
+    fewer = simplify_lods(surface, (faces,))[0] if len(surface.faces) > faces else surface
+    return outward(Mesh(fewer.vertices.copy(), fewer.faces.copy())).with_normals()
+
+
+def atlas_cache_path(cache, surface: Mesh, options: TexmeshOptions) -> Path:
+    """The file in the folder `cache` that holds the texmesh's surface and UV atlas made from `surface`
+    with `options` (keyed by the surface's digest: another surface never reads it)."""
+    return Path(cache) / f"atlas_{digest(surface.vertices, surface.faces)[:24]}_{options.faces}_{options.atlas_partitions}.npz"
+
+
+def _read_atlas(path: Path | None) -> dict | None:
+    """A cache file's {'mesh': Mesh, 'uvs': {size: (M, 3, 2)}}, or None where there is none or it does not
+    hold together (it is only a cache: made again)."""
+    import zipfile
+
+    if path is None or not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            vertices, faces = f["vertices"].astype(np.float64), f["faces"].astype(np.int64)
+            uvs = {int(k[4:]): f[k].astype(np.float64) for k in f.files if k.startswith("uvs_")}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 or not len(faces) or \
+            faces.min() < 0 or faces.max() >= len(vertices) or not np.isfinite(vertices).all() or \
+            any(u.shape != (len(faces), 3, 2) or not np.isfinite(u).all() for u in uvs.values()):
+        return None
+    return {"mesh": outward(Mesh(vertices, faces)).with_normals(), "uvs": uvs}
+
+
+def _write_atlas(path: Path, entry: dict) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, vertices=entry["mesh"].vertices, faces=entry["mesh"].faces,
+             **{f"uvs_{size}": uvs for size, uvs in entry["uvs"].items()})
+    write_bytes(path, buf.getvalue())
+
+
+def texmesh_atlas(surface: Mesh, views, radius: float, options: TexmeshOptions = TexmeshOptions(),
+                  cache=None) -> tuple[Mesh, int, np.ndarray, list[np.ndarray]]:
+    """What the textured mesh of `surface` is made on, before any colour: the surface decimated to the
+    face budget, the texture size for `views` (options.texture_size, or the photos' resolution), its UV
+    atlas, and each view's z-buffer of it. No photo's colour goes into the surface or the atlas: they are
+    made once per process for leave-one-out's folds, and kept in the folder `cache` (when given) for the
+    other processes and runs (`prefetch_atlas` makes them while the reconstruction goes on; UVAtlas is
+    the slowest step, and not deterministic: a cached atlas also gives every fold the same one)."""
+    path = None if cache is None else atlas_cache_path(cache, surface, options)
+    key = (digest(surface.vertices, surface.faces), options.faces, options.atlas_partitions)
+    entry = once("texmesh atlas", key, lambda: _read_atlas(path) or {"mesh": _fewer_faces(surface, options.faces),
+                                                                     "uvs": {}})
+    mesh = entry["mesh"]
     zbufs = zbuffers(mesh, views)
     size = options.texture_size or photo_resolution_size(mesh, views, zbufs, radius)
-    # the charts' gutters are packed for the texture size; UVAtlas is the slowest step and no photo goes
-    # into it: made once per process for leave-one-out's folds
-    uvs = once("uv atlas", (digest(mesh.vertices, mesh.faces), size, options.atlas_partitions),
-               lambda: uv_atlas(mesh, size, options.atlas_partitions)).copy()
+    if size not in entry["uvs"]:  # the charts' gutters are packed for the texture size
+        entry["uvs"][size] = uv_atlas(mesh, size, options.atlas_partitions)
+        if path is not None:
+            _write_atlas(path, entry)
+    return Mesh(mesh.vertices.copy(), mesh.faces.copy(), mesh.normals.copy()), size, entry["uvs"][size].copy(), zbufs
+
+
+def make_texmesh(surface: Mesh, views, radius: float, options: TexmeshOptions = TexmeshOptions(),
+                 cache=None) -> TexturedMesh:
+    """The textured-mesh baseline of `surface` from `views` (module docstring); `cache`: texmesh_atlas's."""
+    mesh, size, uvs, zbufs = texmesh_atlas(surface, views, radius, options, cache)
     texture = texture_from_views(mesh, uvs, size, views, radius, options.mode, zbufs)
     return TexturedMesh(mesh.vertices, mesh.faces, uvs, texture, mesh.normals)
+
+
+def prefetch_atlas(work, cache, options: TexmeshOptions = TexmeshOptions()):
+    """A process making texmesh_atlas's cache for the reconstruction in `work` (its mesh/surface.ply and
+    reference views, as `bake` reads them) while this one goes on; returns its subprocess.Popen (its
+    output in cache/prefetch.log). `bake(..., texmesh_cache=cache)` then reads the atlas."""
+    import subprocess
+    import sys
+
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    with open(cache / "prefetch.log", "wb") as log:
+        return subprocess.Popen([sys.executable, "-m", "impostor.texmesh", str(work), str(cache), str(options.faces),
+                                 str(options.atlas_partitions)], stdout=log, stderr=subprocess.STDOUT)
+
+
+def _prefetch_main(argv: list[str]) -> None:
+    from capture import read_capture
+
+    from .bake import reconstruction_source
+
+    work, cache, faces, partitions = Path(argv[0]), Path(argv[1]), int(argv[2]), int(argv[3])
+    surface, _, views, _ = reconstruction_source(work, read_capture(work))
+    options = TexmeshOptions(faces=faces, atlas_partitions=partitions)
+    _, size, _, _ = texmesh_atlas(surface, views, surface.bounding_sphere()[1], options, cache)
+    print(f"texmesh atlas of {work / 'mesh' / 'surface.ply'}: {size}² in {atlas_cache_path(cache, surface, options)}")
 
 
 # --- files: OBJ + MTL + PNG, what every tool reads ---
@@ -341,3 +422,9 @@ def read_texmesh(root, entry: dict, where: str) -> TexturedMesh:
     if texture.ndim != 3 or texture.shape[2] < 3:
         raise CaptureError(f"{texture_path}: expected an RGB texture, got {texture.shape}")
     return TexturedMesh(vertices, corners[..., 0], uvs, np.ascontiguousarray(texture[..., :3]), normals)
+
+
+if __name__ == "__main__":  # prefetch_atlas's process: python -m impostor.texmesh WORK CACHE FACES PARTITIONS
+    import sys
+
+    _prefetch_main(sys.argv[1:])

@@ -290,9 +290,8 @@ def _fold(task: _FoldTask) -> tuple[dict, dict, tuple[list[dict], dict]]:
     import shutil
 
     from impostor.bake import bake
-    from impostor.texmesh import TexmeshOptions
-
     from impostor.gl import gl_renderer
+    from impostor.texmesh import ATLAS_CACHE, TexmeshOptions
 
     t0 = time.perf_counter()
     view = read_capture(task.work)[task.name]
@@ -302,7 +301,7 @@ def _fold(task: _FoldTask) -> tuple[dict, dict, tuple[list[dict], dict]]:
     with_texmesh = any(method == "texmesh" for method, _ in task.rows)
     bundle = bake(task.work, folder, exclude=task.exclude, progress=False, reference_scale=task.reference_scale,
                   texmesh=TexmeshOptions() if with_texmesh else None, texmesh_exclude=task.held_out,
-                  check_refine=False)
+                  texmesh_cache=Path(task.work) / ATLAS_CACHE, check_refine=False)
     t1 = time.perf_counter()
     gl_renderer(bundle)  # the uploads and the shaders' compiling, timed apart from the frames
     warm_up(bundle, case, task.rows)

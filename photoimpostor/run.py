@@ -57,7 +57,7 @@ def _bake_if_stale(out: Path, progress: bool, with_texmesh: bool, tune_key: str 
     get, None for none: a bundle tuned with other settings, or tuned at all when no tuning is asked
     for, is baked again). Returns (bundle, why it was baked or "up to date")."""
     from impostor.bundle import MANIFEST, read_bundle
-    from impostor.texmesh import TexmeshOptions
+    from impostor.texmesh import ATLAS_CACHE, TexmeshOptions
 
     from .tune import bake_in_place
 
@@ -73,7 +73,8 @@ def _bake_if_stale(out: Path, progress: bool, with_texmesh: bool, tune_key: str 
             return bundle, "up to date"
     why = ("not baked before" if not stamp else "the reconstruction or the bake's code changed"
            if stamp.get("bake") != key else "tuned with other settings")
-    bake_in_place(out, out / "bundle", progress=progress, texmesh=TexmeshOptions() if with_texmesh else None)
+    bake_in_place(out, out / "bundle", progress=progress, texmesh=TexmeshOptions() if with_texmesh else None,
+                  texmesh_cache=out / ATLAS_CACHE)
     write_json(stamp_path, {"bake": key, "tune": None})
     return read_bundle(out / "bundle"), why
 
@@ -112,21 +113,39 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
 
 def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor, t0: float) -> dict:
     from impostor.bake import bake
+    from impostor.texmesh import ATLAS_CACHE, prefetch_atlas
     from reconstruct.pipeline import ReconstructOptions, reconstruct
 
     if (source / "gt" / "mesh.ply").is_file():
         synthetic_truth(source)  # its held-out views need the scene re-rendered: refused now, not after the work
-    recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor)
-    t_bake = time.perf_counter()
-    tune_key = (digest.of({"views_tolerance_db": options.views_tolerance_db, "code": digest.code_version("photoimpostor.tune", "photoimpostor.heldout")})
-                if options.tune else None)
+    with_texmesh = "texmesh" in options.methods
+    prefetch = []
+
+    def after_stage(name: str, ran: bool) -> None:  # the texmesh's UV atlas made beside fusion and the proxies
+        if name == "reference" and ran and with_texmesh:
+            prefetch.append(prefetch_atlas(out, out / ATLAS_CACHE))
+
     try:
-        bundle, baked = _bake_if_stale(out, progress, "texmesh" in options.methods, tune_key)
-    except CaptureFailure:
-        raise
-    except CaptureError as e:
-        raise CaptureFailure("bake", str(e), next_steps=["add photos that see the object from every side you "
-                                                         "want to show"]) from e
+        recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor, after_stage)
+        t_bake = time.perf_counter()
+        for process in prefetch:  # the bake reads its atlas, or makes it where the process failed
+            process.wait()
+        atlas_wait_s = time.perf_counter() - t_bake
+        tune_key = (digest.of({"views_tolerance_db": options.views_tolerance_db,
+                               "code": digest.code_version("photoimpostor.tune", "photoimpostor.heldout")})
+                    if options.tune else None)
+        try:
+            bundle, baked = _bake_if_stale(out, progress, with_texmesh, tune_key)
+        except CaptureFailure:
+            raise
+        except CaptureError as e:
+            raise CaptureFailure("bake", str(e), next_steps=["add photos that see the object from every side you "
+                                                             "want to show"]) from e
+    finally:
+        for process in prefetch:  # stopped with the run
+            if process.poll() is None:
+                process.kill()
+                process.wait()
     bake_s = time.perf_counter() - t_bake
     t_tune = time.perf_counter()
     if options.tune:
@@ -172,7 +191,7 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
                           "texmesh": {k: v for k, v in (bundle.texmesh_entry() or {}).items() if k != "photos"},
                           "timings_s": bundle.provenance.get("timings_s", {}) if baked != "up to date" else {}},
                "stages_s": {k: v.get("wall_s") for k, v in recon["stages"].items()},
-               "bake_s": round(bake_s, 3), "tune_s": round(tune_s, 3), "tuning": tuning,
+               "bake_s": round(bake_s, 3), "atlas_wait_s": round(atlas_wait_s, 3), "tune_s": round(tune_s, 3), "tuning": tuning,
                "held_out_s": round(held_s, 3),
                "wall_s": round(time.perf_counter() - t0, 3),
                "held_out": {name: results for name, results, _, _ in sections}}
@@ -237,7 +256,8 @@ def where_the_time_goes(summary: dict, recon: dict) -> list[dict]:
                      "inside": rounded(inside) if not entry.get("skipped") else {}})
     baked = summary["bundle"].get("timings_s") or {}
     rows.append({"step": "bake", "seconds": summary["bake_s"],
-                 "inside": rounded({k: v for k, v in baked.items() if k != "total"})})
+                 "inside": rounded({"texmesh atlas, waited for": summary.get("atlas_wait_s", 0),
+                                    **{k: v for k, v in baked.items() if k != "total"}})})
     tuned = (summary.get("tuning") or {}).get("seconds", {})
     inside = {f"{what}: {k}": v for what, parts in tuned.items() for k, v in parts.items()}
     rows.append({"step": "tuning", "seconds": summary["tune_s"], "inside": rounded(inside)})

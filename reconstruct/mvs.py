@@ -34,6 +34,8 @@ _MIN_OBJECT_POINTS = 50   # fewer than this framed by most views: no common fiel
 MIN_PLANES = 16           # the fewest planes sweep_planes gives a view (torus 640x480: 16 planes, 3 px
                           # apart, raised the median error of a 50 px range by half; 25 planes, 2 px, did not)
 _SPAN_SAMPLES = 5         # image points per side whose epipolar span is measured
+_SWEEP_BAND_ROWS = 48     # refine_around sweeps bands of rows this high, each in its prior's columns (more
+                          # bands, fewer pixels beside the object; each adds its windows' margin of rows)
 _BAND_PIXELS = 32768      # CPU sweep bands of rows x width (51 rows of 640): with chunks of 4 planes, a
                           # VGA sweep took 0.98 s against 1.42 s in whole images and chunks of 8
 
@@ -283,11 +285,35 @@ def refine_around(reference: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.nda
                   device: torch.device | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel sweep around a prior depth (H, W) (0 = none): `steps` hypotheses over a relative
     depth span of +-`span`, scored like plane_sweep's full-resolution pass. Returns (depth, score):
-    the best hypothesis (parabola-refined) where it is confident and not at the span's ends, else 0."""
+    the best hypothesis (parabola-refined) where it is confident and not at the span's ends, else 0.
+    An object's pixels are a fraction of its photo: swept in bands of _SWEEP_BAND_ROWS rows, each in the
+    box of its prior's columns, with their windows' reach (the reference cropped, its principal point
+    moved); the same depths as the whole photo's sweep, to float rounding."""
     options = options or MvsOptions()
     device = device or default_device()
     if steps < 3 or steps % 2 == 0:
         raise ValueError(f"steps must be odd and at least 3, got {steps}")
+    h, w = prior.shape
+    reach = options.window // 2
+    depth, score = np.zeros(prior.shape, np.float32), np.zeros(prior.shape, np.float32)
+    for top in range(0, h, _SWEEP_BAND_ROWS):
+        bottom = min(top + _SWEEP_BAND_ROWS, h)
+        a, b = max(top - reach, 0), min(bottom + reach, h)  # the band's windows lie within rows a:b
+        cols = np.flatnonzero((prior[top:bottom] > 0).any(axis=0))
+        if not len(cols):
+            continue
+        left, right = max(cols[0] - reach, 0), min(cols[-1] + reach + 1, w)
+        shifted = np.array(K, np.float64)
+        shifted[:2, 2] -= [left, a]  # pixel (u, v) of the box is (u + left, v + a) of the photo
+        # the margins' rows swept too (a window reads its pixels at their own hypotheses), kept by their bands
+        d, c = _sweep_around(np.ascontiguousarray(reference[a:b, left:right]), shifted, R, t, neighbours,
+                             np.ascontiguousarray(prior[a:b, left:right]), span, steps, options, device)
+        depth[top:bottom, left:right], score[top:bottom, left:right] = d[top - a:bottom - a], c[top - a:bottom - a]
+    return depth, score
+
+
+def _sweep_around(reference, K, R, t, neighbours, prior, span, steps, options, device):
+    """refine_around of the whole (cropped) reference."""
     known = prior > 0
     inverse0 = torch.from_numpy(np.where(known, 1 / np.where(known, prior, 1), 0).astype(np.float64).reshape(1, -1))
     inverse0 = inverse0.to(device)

@@ -185,9 +185,11 @@ def _why_run(entry: dict, parts: dict, key: str, missing: list[str]) -> str | No
 
 
 def reconstruct(source, work, options: ReconstructOptions | None = None, progress: bool = True,
-                executor=None) -> dict:
+                executor=None, after_stage=None) -> dict:
     """Run (or resume) every stage of `source` (see read_source) into the folder `work`; returns the
-    report. The per-view depth runs on `executor` (capture.runtime.executor; in process by default)."""
+    report. The per-view depth runs on `executor` (capture.runtime.executor; in process by default).
+    `after_stage(name, ran)`, when given, is called after each stage (ran: False where it was up to
+    date): what only needs the stages so far can start beside the rest."""
     options = options or ReconstructOptions()
     work = Path(work)
     src = read_source(source, options.calibration)
@@ -200,11 +202,11 @@ def reconstruct(source, work, options: ReconstructOptions | None = None, progres
                            f"{source}: --poses given needs a capture folder with sparse/ (cameras and poses), "
                            "or a --calibration with poses")
     with folder_lock(work, f"photoimpostor reconstruct {source}"):
-        return _reconstruct(src, Path(source), work, options, poses, progress, executor)
+        return _reconstruct(src, Path(source), work, options, poses, progress, executor, after_stage)
 
 
 def _reconstruct(src: Source, source: Path, work: Path, options: ReconstructOptions, poses: str, progress: bool,
-                 executor) -> dict:
+                 executor, after_stage) -> dict:
     remove_stale_temporaries(work)  # a killed run's half-written files (the lock says no one else writes)
     report = _Report(work)
     t0 = time.perf_counter()
@@ -212,7 +214,7 @@ def _reconstruct(src: Source, source: Path, work: Path, options: ReconstructOpti
                         "images": len(src.names) + len(src.uncalibrated), "calibration": src.calibration,
                         "failure": None, "registered": None, "unregistered": dict(src.uncalibrated)})
     try:
-        return _stages(src, work, options, poses, report, t0, progress, executor)
+        return _stages(src, work, options, poses, report, t0, progress, executor, after_stage)
     except CaptureFailure as failure:  # said in the report, with what was finished
         report.data["failure"] = failure.to_dict()
         report.save()
@@ -326,7 +328,7 @@ STAGES = (
 
 
 def _stages(src: Source, work: Path, options: ReconstructOptions, poses: str, report: _Report, t0: float,
-            progress: bool, executor) -> dict:
+            progress: bool, executor, after_stage=None) -> dict:
     """Every stage of STAGES in order, each resumed where it is up to date (reconstruct)."""
     if options.masks == "estimate":  # judged without the capture's masks: SfM must not see them either
         options = replace(options, sfm=replace(options.sfm, feature_masks=False))
@@ -342,6 +344,8 @@ def _stages(src: Source, work: Path, options: ReconstructOptions, poses: str, re
         r.key = stage_key(parts)
         r.upstream, r.stats[stage.name] = report.run(stage.name, parts, stage.outputs(r), lambda: stage.run(r))
         stage.then(r, r.stats[stage.name])
+        if after_stage is not None:
+            after_stage(stage.name, not report.data["stages"][stage.name].get("skipped"))
     stages = report.data["stages"]
     report.data["depth_views"] = r.depth_views
     report.data["wall_s"] = {"this_run": round(time.perf_counter() - t0, 3),

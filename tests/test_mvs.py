@@ -255,6 +255,29 @@ def test_coverage_views_take_the_views_that_add_most_then_spread_the_rest():
     assert coverage_views(alone, 2) == ["a000", "a180"]
 
 
+def test_refine_around_sweeps_the_box_of_its_prior_to_the_depths_of_the_whole_photo(rng):
+    """refine_around crops the reference to its prior's pixels and their windows' reach: the same
+    depths and scores as the sweep of the whole photo (to float32 rounding of the box sums), nothing
+    outside the prior."""
+    from reconstruct.mvs import _sweep_around, refine_around
+
+    views = _plane_views(rng, (0.5, 0.0, -1.0), -0.2, [(0, 0), (0.6, 0), (-0.6, 0), (0, 0.6), (0, -0.6)])
+    (ref, pose, truth), others = views[0], views[1:]
+    neighbours = [(im, K, p.R, p.t) for im, p, _ in others]
+    prior = np.zeros_like(truth)
+    prior[30:70, 50:110] = truth[30:70, 50:110] * 1.03
+    options, cpu = MvsOptions(neighbours=4, best_of=2), torch.device("cpu")
+    depth, score = refine_around(ref, K, pose.R, pose.t, neighbours, prior, 0.1, 21, options, device=cpu)
+    whole_depth, whole_score = _sweep_around(ref, K, pose.R, pose.t, neighbours, prior, 0.1, 21, options, cpu)
+    assert (depth > 0).sum() > 0.9 * (prior > 0).sum()
+    assert ((depth > 0) != (whole_depth > 0)).sum() <= 2
+    both = (depth > 0) & (whole_depth > 0)
+    np.testing.assert_allclose(depth[both], whole_depth[both], rtol=1e-4)
+    np.testing.assert_allclose(score[both], whole_score[both], atol=1e-4)
+    assert not depth[prior == 0].any() and not score[prior == 0].any()
+    assert not refine_around(ref, K, pose.R, pose.t, neighbours, np.zeros_like(prior), 0.1, 21, options, cpu)[0].any()
+
+
 def test_refine_around_finds_the_depth_near_its_prior_and_nothing_beyond_its_span(rng):
     from reconstruct.mvs import refine_around
 

@@ -105,6 +105,44 @@ def test_a_fold_without_a_photo_reuses_the_atlas_and_textures_from_the_rest(work
     assert make_texmesh(surface, views, 1.0, options).uvs.max() > 0  # each call gets its own copy
 
 
+def test_a_process_makes_the_atlas_in_a_cache_that_bakes_read_back_and_a_broken_one_is_made_again(work, tmp_path):
+    """prefetch_atlas: another process makes the texmesh's surface and UV atlas of a reconstruction into
+    a cache folder; texmesh_atlas in this one (nothing in memory) reads them back to the bit (UVAtlas
+    varies from call to call, so the reuse shows as equal uvs). Another surface has a file of its own,
+    and a cache file that does not hold together is made again, not trusted."""
+    import shutil
+
+    from capture.files import write_bytes
+    from capture.mesh import Mesh, read_mesh
+    from capture.runtime.memo import forget
+    from impostor.bake import reconstruction_source
+    from impostor.texmesh import atlas_cache_path, prefetch_atlas, texmesh_atlas
+
+    recon = tmp_path / "work"
+    shutil.copytree(work / "capture", recon)
+    read_mesh(work / "capture" / "gt" / "mesh.ply").write_ply(recon / "mesh" / "surface.ply")
+    options, cache = TexmeshOptions(faces=3000), tmp_path / "cache"
+    process = prefetch_atlas(recon, cache, options)
+    assert process.wait(timeout=300) == 0, (cache / "prefetch.log").read_text()
+    surface, _, views, _ = reconstruction_source(recon, read_capture(recon))
+    path = atlas_cache_path(cache, surface, options)
+    assert path.is_file()
+    forget()
+    mesh, size, uvs, _ = texmesh_atlas(surface, views, surface.bounding_sphere()[1], options, cache)
+    with np.load(path) as stored:
+        np.testing.assert_array_equal(mesh.faces, stored["faces"])
+        np.testing.assert_array_equal(uvs, stored[f"uvs_{size}"])
+    assert len(mesh.faces) <= 3000
+    moved = Mesh(surface.vertices * 1.01, surface.faces)
+    assert atlas_cache_path(cache, moved, options) != path
+    write_bytes(path, path.read_bytes()[:1000])  # cut short
+    forget()
+    _, _, again, _ = texmesh_atlas(surface, views, surface.bounding_sphere()[1], options, cache)
+    assert again.shape == uvs.shape and again.min() >= 0 and again.max() <= 1
+    with np.load(path) as stored:  # made again, and written whole
+        np.testing.assert_array_equal(again, stored[f"uvs_{size}"])
+
+
 def _texel_claims(uvs, size):
     """(size, size) int: the faces whose uv triangle holds each texel's centre (strictly inside)."""
     claims = np.zeros((size, size), np.int64)

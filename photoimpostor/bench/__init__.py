@@ -233,7 +233,11 @@ def _skips_records(raw: dict, peak: float) -> list[dict]:
         _record("skip", f"{r['decision']}: {r['setting']}", f"torus octa:1, {r['source']}, tuning's folds", r["seconds"],
                 peak, {f"{m}_psnr_union_full_size": v for m, v in r["methods"].items()}, chosen_method=r["method"],
                 chosen=r["chosen"], size=r["photo_size"])
-        for r in raw.get("tuning_rows", [])]
+        for r in raw.get("tuning_rows", [])] + [
+        _record("skip", f"{r['decision']}: {r['setting']}", f"torus octa:1, {r['source']}, its exact depth as the prior",
+                r["seconds"], peak, {k: r[k] for k in ("largest_relative_change", "pixels_changed") if k in r},
+                views=r["views"], prior_share=round(r["prior_share"], 3), size=raw["size"])
+        for r in raw.get("sweep_rows", [])]
 
 
 def _skips_ratios(raw: dict) -> dict:
@@ -266,6 +270,11 @@ def _skips_ratios(raw: dict) -> dict:
         label = f"skip {with_skip['decision']} ({with_skip['setting']} / {without['setting']})"
         ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
         ratios[f"{label}, largest SSIM change"] = max(abs(with_skip[k] - without[k]) for k in ("ssim_union", "ssim_interior"))
+    for with_skip, without in skip_pairs(raw.get("sweep_rows", [])):
+        label = f"skip {with_skip['decision']} on {with_skip['source']} ({with_skip['setting']} / {without['setting']})"
+        ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]
+        ratios[f"{label}, largest relative depth change"] = with_skip["largest_relative_change"]
+        ratios[f"{label}, share of pixels with a depth in one only"] = with_skip["pixels_changed"] / max(with_skip["pixels"], 1)
     for with_skip, without in skip_pairs(raw.get("tuning_rows", [])):
         label = f"skip {with_skip['decision']} on {with_skip['source']} ({with_skip['setting']} / {without['setting']})"
         ratios[f"{label}, time"] = with_skip["seconds"] / without["seconds"]

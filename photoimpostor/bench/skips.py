@@ -26,6 +26,9 @@ without in one run.
 - Scoring a render (impostor.metrics.compare, for every row of every tuning and leave-one-out fold): SSIM
   from one map on the union's padded bounding box against a map per mask on the whole image, as it was:
   seconds a compare, and the SSIMs, which must be equal.
+- The reference stage's per-pixel sweep (mvs.refine_around) in the box its prior's pixels fill against
+  over the whole photo, around the exact-depth capture's own depth in 4 views: seconds, and the depths,
+  which must agree to float rounding.
 - Tuning's folds (photoimpostor.tune) with the photos and renders at half their size against at full size
   (tuning's), on the exact-depth capture and (--full) one at 640x480: time, the choices, and the half-size
   choices' union PSNR in the full-size folds against the full-size choices'. Not taken: it changed them.
@@ -156,12 +159,13 @@ def bench_skips(out: Path, quick: bool = False, progress: bool = True) -> dict:
         proxy_rows += _budget_skips(out / "render" / "work" / "mesh" / "surface.ply", "the reconstruction", budgets)
     scoring_rows = _scoring_skips(out / "render", out / "scoring")
     tuning_rows = _tuning_scale_skips(out / "render" / "capture", out / "tuning_scale")
+    sweep_rows = _sweep_box_skips(out / "render" / "capture")
     if not quick:  # photos twice as large
         big = synthesize(out / "tuning_scale_640", SynthSettings(scene="torus", layout="octa:1", size=(640, 480)),
                          progress=progress)
         tuning_rows += _tuning_scale_skips(big.root, out / "tuning_scale_640" / "folds")
     results = {"rows": rows, "render_rows": render_rows, "fold_rows": fold_rows, "proxy_rows": proxy_rows,
-               "scoring_rows": scoring_rows, "tuning_rows": tuning_rows, "size": list(SIZE)}
+               "scoring_rows": scoring_rows, "tuning_rows": tuning_rows, "sweep_rows": sweep_rows, "size": list(SIZE)}
     if not quick:
         results["views"] = _views_skip(out / "views", progress)
     results["wall_s"] = time.perf_counter() - t0
@@ -289,6 +293,50 @@ def _scoring_skips(render_dir: Path, out: Path, repeats: int = 5) -> list[dict]:
           f"figure), {b['setting']} {b['seconds'] * 1e3:.1f} ms (its SSIMs alone); SSIM change "
           f"{a['ssim_union'] - b['ssim_union']:+.2e} union, {a['ssim_interior'] - b['ssim_interior']:+.2e} interior",
           flush=True)
+    return rows
+
+
+def _sweep_box_skips(source: Path, views: int = 4) -> list[dict]:
+    """The reference stage's per-pixel sweep (mvs.refine_around, its options) around each view's depth of
+    `source`, in the box the prior's pixels fill (their windows' reach included) against over the whole
+    photo (mvs._sweep_around, as it was), for the first `views` depth views and their neighbours:
+    seconds, and how far the two depths lie apart (the most, relative) and on how many pixels one
+    has a depth the other does not, which must be all but none."""
+    from capture import read_capture, read_model
+    from reconstruct.mvs import (MvsOptions, _sweep_around, default_device, object_points, refine_around,
+                                 select_neighbours, view_geometry)
+    from reconstruct.reference import ReferenceOptions
+
+    capture = read_capture(source)
+    model = object_points(read_model(source / "sparse"))
+    options, mvs = ReferenceOptions(), MvsOptions()
+    settings = replace(mvs, min_ncc=options.min_ncc)
+    device = default_device()
+    names = sorted(v.name for v in capture if v.has("depth"))[:views]
+    picture = {v.name: v.image[..., :3].astype(np.float32) / 255 for v in capture}
+    cases = []
+    for name in names:
+        view = capture[name]
+        others = [(picture[o],) + view_geometry(model, o) for o in select_neighbours(model, name, mvs.neighbours)]
+        cases.append((picture[name], view_geometry(model, name), others, view.depth.astype(np.float64)))
+    rows, depths = [], {}
+    for setting, sweep in (("the prior's box (default)", refine_around), ("the whole photo (before)", _sweep_around)):
+        t, depths[setting], covered = time.perf_counter(), [], []
+        for image, (K, R, tv), others, prior in cases:
+            depth, _ = sweep(image, K, R, tv, others, prior, options.span, options.steps, settings, device)
+            depths[setting].append(depth)
+            covered.append(float((prior > 0).mean()))
+        rows.append({"decision": "reference sweep", "setting": setting, "source": source.name,
+                     "seconds": time.perf_counter() - t, "views": len(cases), "prior_share": float(np.mean(covered))})
+    a, b = depths.values()
+    both = [(x > 0) & (y > 0) for x, y in zip(a, b)]
+    rows[0]["largest_relative_change"] = max(float((np.abs(x - y)[m] / y[m]).max(initial=0)) for x, y, m in zip(a, b, both))
+    rows[0]["pixels_changed"] = int(sum(((x > 0) != (y > 0)).sum() for x, y in zip(a, b)))
+    rows[0]["pixels"] = int(sum((x > 0).sum() for x in b))
+    print(f"  reference sweep of {len(cases)} views of {source.name} (prior on {100 * rows[0]['prior_share']:.0f} % "
+          f"of the pixels): the prior's box {rows[0]['seconds']:.1f} s, the whole photo {rows[1]['seconds']:.1f} s: "
+          f"{rows[0]['seconds'] / rows[1]['seconds']:.3f}x the time; depths apart by {rows[0]['largest_relative_change']:.1e} "
+          f"at most, {rows[0]['pixels_changed']} of {rows[0]['pixels']} pixels with a depth in one only", flush=True)
     return rows
 
 
