@@ -29,6 +29,7 @@ from capture.runtime.memo import digest, once
 
 TEXMESH_MODES = ("best", "blend", "open3d")
 ATLAS_CACHE = "cache/texmesh"  # under a reconstruction's WORK folder: texmesh_atlas's files for its surfaces
+_ATLAS_CACHE_FILES = 4         # kept there, the newest (a run's surface; the ones before it, if it goes back)
 _MIN_SIZE, _MAX_SIZE = 256, 4096
 _CONSERVATIVE_TEXELS = 0.75   # texels whose centre is this close to a face (texels) belong to it:
                               # bilinear lookups along a chart's border read coloured texels
@@ -275,37 +276,50 @@ def _fewer_faces(surface: Mesh, faces: int) -> Mesh:
 
 def atlas_cache_path(cache, surface: Mesh, options: TexmeshOptions) -> Path:
     """The file in the folder `cache` that holds the texmesh's surface and UV atlas made from `surface`
-    with `options` (keyed by the surface's digest: another surface never reads it)."""
-    return Path(cache) / f"atlas_{digest(surface.vertices, surface.faces)[:24]}_{options.faces}_{options.atlas_partitions}.npz"
+    with `options` by this code and this Open3D (keyed by their digest: another surface, budget or
+    version never reads it)."""
+    import open3d as o3d
+
+    from capture.digest import code_version
+
+    key = digest(surface.vertices, surface.faces, np.array([options.faces, options.atlas_partitions]),
+                 np.frombuffer(f"{code_version('impostor.texmesh')} {o3d.__version__}".encode(), np.uint8))
+    return Path(cache) / f"atlas_{key[:32]}.npz"
 
 
 def _read_atlas(path: Path | None) -> dict | None:
     """A cache file's {'mesh': Mesh, 'uvs': {size: (M, 3, 2)}}, or None where there is none or it does not
-    hold together (it is only a cache: made again)."""
-    import zipfile
-
+    hold together: it is only a cache, made again rather than trusted."""
     if path is None or not path.is_file():
         return None
     try:
         with np.load(path, allow_pickle=False) as f:
             vertices, faces = f["vertices"].astype(np.float64), f["faces"].astype(np.int64)
             uvs = {int(k[4:]): f[k].astype(np.float64) for k in f.files if k.startswith("uvs_")}
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+    except Exception:  # noqa: BLE001 - whatever np.load makes of a file that is not what _write_atlas wrote
         return None
     if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 or not len(faces) or \
             faces.min() < 0 or faces.max() >= len(vertices) or not np.isfinite(vertices).all() or \
             any(u.shape != (len(faces), 3, 2) or not np.isfinite(u).all() for u in uvs.values()):
         return None
-    return {"mesh": outward(Mesh(vertices, faces)).with_normals(), "uvs": uvs}
+    return {"mesh": Mesh(vertices, faces).with_normals(), "uvs": uvs}  # outward when written
 
 
 def _write_atlas(path: Path, entry: dict) -> None:
+    """The entry into its cache file (atomically), and the cache's older files out past _ATLAS_CACHE_FILES;
+    a cache that cannot be written is said and left."""
     import io
+    import sys
 
     buf = io.BytesIO()
     np.savez(buf, vertices=entry["mesh"].vertices, faces=entry["mesh"].faces,
              **{f"uvs_{size}": uvs for size, uvs in entry["uvs"].items()})
-    write_bytes(path, buf.getvalue())
+    try:
+        write_bytes(path, buf.getvalue())
+        for old in sorted(path.parent.glob("atlas_*.npz"), key=lambda p: p.stat().st_mtime)[:-_ATLAS_CACHE_FILES]:
+            old.unlink(missing_ok=True)
+    except OSError as e:
+        print(f"texmesh: the atlas cache {path} not written ({e}); made again next time", file=sys.stderr)
 
 
 def texmesh_atlas(surface: Mesh, views, radius: float, options: TexmeshOptions = TexmeshOptions(),
@@ -350,6 +364,20 @@ def prefetch_atlas(work, cache, options: TexmeshOptions = TexmeshOptions()):
     with open(cache / "prefetch.log", "wb") as log:
         return subprocess.Popen([sys.executable, "-m", "impostor.texmesh", str(work), str(cache), str(options.faces),
                                  str(options.atlas_partitions)], stdout=log, stderr=subprocess.STDOUT)
+
+
+def prefetched(process, cache) -> dict:
+    """Wait for prefetch_atlas's `process`: {"returncode"} and, where it failed, the end of its log, also
+    said on stderr (the bake then makes the atlas itself)."""
+    import sys
+
+    returncode = process.wait()
+    if returncode == 0:
+        return {"returncode": 0}
+    log = Path(cache) / "prefetch.log"
+    tail = log.read_text(errors="replace")[-800:] if log.is_file() else ""
+    print(f"texmesh: the atlas's process stopped with {returncode} (the bake makes it): {tail}", file=sys.stderr)
+    return {"returncode": returncode, "log_tail": tail}
 
 
 def _prefetch_main(argv: list[str]) -> None:

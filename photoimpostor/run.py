@@ -113,7 +113,7 @@ def run(source, out, options: RunOptions | None = None, progress: bool = True, e
 
 def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor, t0: float) -> dict:
     from impostor.bake import bake
-    from impostor.texmesh import ATLAS_CACHE, prefetch_atlas
+    from impostor.texmesh import ATLAS_CACHE, prefetch_atlas, prefetched
     from reconstruct.pipeline import ReconstructOptions, reconstruct
 
     if (source / "gt" / "mesh.ply").is_file():
@@ -128,9 +128,9 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
     try:
         recon = reconstruct(source, out, options.reconstruct or ReconstructOptions(), progress, executor, after_stage)
         t_bake = time.perf_counter()
-        for process in prefetch:  # the bake reads its atlas, or makes it where the process failed
-            process.wait()
-        atlas_wait_s = time.perf_counter() - t_bake
+        # the bake reads its atlas, or makes it where the process failed
+        atlas = prefetched(prefetch[0], out / ATLAS_CACHE) if prefetch else {"skipped": "no new surface, or no texmesh"}
+        atlas["waited_s"] = round(time.perf_counter() - t_bake, 3)
         tune_key = (digest.of({"views_tolerance_db": options.views_tolerance_db,
                                "code": digest.code_version("photoimpostor.tune", "photoimpostor.heldout")})
                     if options.tune else None)
@@ -191,7 +191,7 @@ def _run(source: Path, out: Path, options: RunOptions, progress: bool, executor,
                           "texmesh": {k: v for k, v in (bundle.texmesh_entry() or {}).items() if k != "photos"},
                           "timings_s": bundle.provenance.get("timings_s", {}) if baked != "up to date" else {}},
                "stages_s": {k: v.get("wall_s") for k, v in recon["stages"].items()},
-               "bake_s": round(bake_s, 3), "atlas_wait_s": round(atlas_wait_s, 3), "tune_s": round(tune_s, 3), "tuning": tuning,
+               "bake_s": round(bake_s, 3), "atlas_prefetch": atlas, "tune_s": round(tune_s, 3), "tuning": tuning,
                "held_out_s": round(held_s, 3),
                "wall_s": round(time.perf_counter() - t0, 3),
                "held_out": {name: results for name, results, _, _ in sections}}
@@ -256,7 +256,7 @@ def where_the_time_goes(summary: dict, recon: dict) -> list[dict]:
                      "inside": rounded(inside) if not entry.get("skipped") else {}})
     baked = summary["bundle"].get("timings_s") or {}
     rows.append({"step": "bake", "seconds": summary["bake_s"],
-                 "inside": rounded({"texmesh atlas, waited for": summary.get("atlas_wait_s", 0),
+                 "inside": rounded({"texmesh atlas, waited for": summary.get("atlas_prefetch", {}).get("waited_s", 0),
                                     **{k: v for k, v in baked.items() if k != "total"}})})
     tuned = (summary.get("tuning") or {}).get("seconds", {})
     inside = {f"{what}: {k}": v for what, parts in tuned.items() for k, v in parts.items()}

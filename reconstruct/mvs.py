@@ -35,7 +35,9 @@ MIN_PLANES = 16           # the fewest planes sweep_planes gives a view (torus 6
                           # apart, raised the median error of a 50 px range by half; 25 planes, 2 px, did not)
 _SPAN_SAMPLES = 5         # image points per side whose epipolar span is measured
 _SWEEP_BAND_ROWS = 48     # refine_around sweeps bands of rows this high, each in its prior's columns (more
-                          # bands, fewer pixels beside the object; each adds its windows' margin of rows)
+                          # bands, fewer pixels beside the object; each adds its windows' margin of rows) ...
+_SWEEP_BANDS_MAX_SHARE = 0.8  # ... unless they hold more of the photo than this: then the prior's one box
+                              # (monstree, a prior on 58-87 % of each photo: 0.82-1.08x the whole photo's time)
 _BAND_PIXELS = 32768      # CPU sweep bands of rows x width (51 rows of 640): with chunks of 4 planes, a
                           # VGA sweep took 0.98 s against 1.42 s in whole images and chunks of 8
 
@@ -111,7 +113,8 @@ def _box(x: torch.Tensor, window: int) -> torch.Tensor:
 
 
 class _Stereo:
-    """One reference view and its neighbours at one image scale, on one torch device."""
+    """One reference view and its neighbours at one image scale, on one torch device (neighbour images as
+    arrays (h, w[, C]) or as _tensor made them)."""
 
     def __init__(self, reference, K, R, t, neighbours, window, device):
         self.h, self.w = reference.shape[:2]
@@ -128,11 +131,12 @@ class _Stereo:
             t_rel = tn - R_rel @ t
             # x_n ~ K_n R_rel K^-1 p + K_n t_rel / z: the plane-induced homography, per pixel; scaled
             # so that x / z - 1 is grid_sample's coordinate (pixel edges at -1 and 1)
-            hn, wn = image.shape[:2]
+            image = image if isinstance(image, torch.Tensor) else _tensor(image, device)  # (1, C, h, w)
+            hn, wn = image.shape[-2:]
             to_grid = np.diag([2 / wn, 2 / hn, 1.0]) @ Kn
             M = torch.from_numpy((to_grid @ R_rel @ rays).astype(np.float32)).to(device)
             e = torch.from_numpy((to_grid @ t_rel).astype(np.float32)).to(device)
-            self.views.append((M, e, _tensor(image, device)))
+            self.views.append((M, e, image))
 
     def scores(self, inverse: torch.Tensor, best_of: int) -> torch.Tensor:
         """ZNCC, mean of the best `best_of` neighbours, for inverse depths (c, 1) (planes) or
@@ -295,14 +299,19 @@ def refine_around(reference: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.nda
         raise ValueError(f"steps must be odd and at least 3, got {steps}")
     h, w = prior.shape
     reach = options.window // 2
-    depth, score = np.zeros(prior.shape, np.float32), np.zeros(prior.shape, np.float32)
+    boxes = []  # (top, bottom, left, right): a band's rows and its prior's columns, with the windows' reach
     for top in range(0, h, _SWEEP_BAND_ROWS):
         bottom = min(top + _SWEEP_BAND_ROWS, h)
-        a, b = max(top - reach, 0), min(bottom + reach, h)  # the band's windows lie within rows a:b
         cols = np.flatnonzero((prior[top:bottom] > 0).any(axis=0))
-        if not len(cols):
-            continue
-        left, right = max(cols[0] - reach, 0), min(cols[-1] + reach + 1, w)
+        if len(cols):
+            boxes.append((top, bottom, max(cols[0] - reach, 0), min(cols[-1] + reach + 1, w)))
+    if sum((b - t + 2 * reach) * (r - l) for t, b, l, r in boxes) > _SWEEP_BANDS_MAX_SHARE * h * w:
+        # a prior on most of the photo: one box (each band's margin would cost more than its crop saves)
+        boxes = [(boxes[0][0], boxes[-1][1], min(b[2] for b in boxes), max(b[3] for b in boxes))]
+    depth, score = np.zeros(prior.shape, np.float32), np.zeros(prior.shape, np.float32)
+    neighbours = [(_tensor(image, device), Kn, Rn, tn) for image, Kn, Rn, tn in neighbours]  # once, not per band
+    for top, bottom, left, right in boxes:
+        a, b = max(top - reach, 0), min(bottom + reach, h)  # the band's windows lie within rows a:b
         shifted = np.array(K, np.float64)
         shifted[:2, 2] -= [left, a]  # pixel (u, v) of the box is (u + left, v + a) of the photo
         # the margins' rows swept too (a window reads its pixels at their own hypotheses), kept by their bands

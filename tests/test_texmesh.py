@@ -105,7 +105,8 @@ def test_a_fold_without_a_photo_reuses_the_atlas_and_textures_from_the_rest(work
     assert make_texmesh(surface, views, 1.0, options).uvs.max() > 0  # each call gets its own copy
 
 
-def test_a_process_makes_the_atlas_in_a_cache_that_bakes_read_back_and_a_broken_one_is_made_again(work, tmp_path):
+def test_a_process_makes_the_atlas_in_a_cache_that_bakes_read_back_and_a_broken_one_is_made_again(work, tmp_path,
+                                                                                                    monkeypatch):
     """prefetch_atlas: another process makes the texmesh's surface and UV atlas of a reconstruction into
     a cache folder; texmesh_atlas in this one (nothing in memory) reads them back to the bit (UVAtlas
     varies from call to call, so the reuse shows as equal uvs). Another surface has a file of its own,
@@ -116,19 +117,27 @@ def test_a_process_makes_the_atlas_in_a_cache_that_bakes_read_back_and_a_broken_
     from capture.mesh import Mesh, read_mesh
     from capture.runtime.memo import forget
     from impostor.bake import reconstruction_source
-    from impostor.texmesh import atlas_cache_path, prefetch_atlas, texmesh_atlas
+    from impostor import texmesh as texmesh_module
+    from impostor.texmesh import atlas_cache_path, prefetch_atlas, prefetched, texmesh_atlas
 
     recon = tmp_path / "work"
     shutil.copytree(work / "capture", recon)
     read_mesh(work / "capture" / "gt" / "mesh.ply").write_ply(recon / "mesh" / "surface.ply")
     options, cache = TexmeshOptions(faces=3000), tmp_path / "cache"
-    process = prefetch_atlas(recon, cache, options)
-    assert process.wait(timeout=300) == 0, (cache / "prefetch.log").read_text()
+    assert prefetched(prefetch_atlas(recon, cache, options), cache) == {"returncode": 0}
     surface, _, views, _ = reconstruction_source(recon, read_capture(recon))
     path = atlas_cache_path(cache, surface, options)
     assert path.is_file()
+    written = path.read_bytes()
     forget()
+
+    def no_atlas(*args):
+        raise AssertionError("UVAtlas called: the cache was not read")
+
+    monkeypatch.setattr(texmesh_module, "uv_atlas", no_atlas)
     mesh, size, uvs, _ = texmesh_atlas(surface, views, surface.bounding_sphere()[1], options, cache)
+    monkeypatch.undo()
+    assert path.read_bytes() == written
     with np.load(path) as stored:
         np.testing.assert_array_equal(mesh.faces, stored["faces"])
         np.testing.assert_array_equal(uvs, stored[f"uvs_{size}"])
@@ -137,6 +146,8 @@ def test_a_process_makes_the_atlas_in_a_cache_that_bakes_read_back_and_a_broken_
     assert atlas_cache_path(cache, moved, options) != path
     write_bytes(path, path.read_bytes()[:1000])  # cut short
     forget()
+    failed = prefetch_atlas(tmp_path / "nowhere", tmp_path / "cache_of_nothing", options)
+    assert prefetched(failed, tmp_path / "cache_of_nothing")["returncode"] != 0  # said, and the bake goes on
     _, _, again, _ = texmesh_atlas(surface, views, surface.bounding_sphere()[1], options, cache)
     assert again.shape == uvs.shape and again.min() >= 0 and again.max() <= 1
     with np.load(path) as stored:  # made again, and written whole

@@ -26,8 +26,8 @@ without in one run.
 - Scoring a render (impostor.metrics.compare, for every row of every tuning and leave-one-out fold): SSIM
   from one map on the union's padded bounding box against a map per mask on the whole image, as it was:
   seconds a compare, and the SSIMs, which must be equal.
-- The reference stage's per-pixel sweep (mvs.refine_around) in the box its prior's pixels fill against
-  over the whole photo, around the exact-depth capture's own depth in 4 views: seconds, and the depths,
+- The reference stage's per-pixel sweep (mvs.refine_around) in the bands of rows its prior's pixels fill,
+  each cropped to their columns, against over the whole photo, around the exact-depth capture's own depth in 4 views: seconds, and the depths,
   which must agree to float rounding.
 - Tuning's folds (photoimpostor.tune) with the photos and renders at half their size against at full size
   (tuning's), on the exact-depth capture and (--full) one at 640x480: time, the choices, and the half-size
@@ -298,7 +298,7 @@ def _scoring_skips(render_dir: Path, out: Path, repeats: int = 5) -> list[dict]:
 
 def _sweep_box_skips(source: Path, views: int = 4) -> list[dict]:
     """The reference stage's per-pixel sweep (mvs.refine_around, its options) around each view's depth of
-    `source`, in the box the prior's pixels fill (their windows' reach included) against over the whole
+    `source`, in bands cropped to the prior's pixels (their windows' reach included) against over the whole
     photo (mvs._sweep_around, as it was), for the first `views` depth views and their neighbours:
     seconds, and how far the two depths lie apart (the most, relative) and on how many pixels one
     has a depth the other does not, which must be all but none."""
@@ -320,7 +320,7 @@ def _sweep_box_skips(source: Path, views: int = 4) -> list[dict]:
         others = [(picture[o],) + view_geometry(model, o) for o in select_neighbours(model, name, mvs.neighbours)]
         cases.append((picture[name], view_geometry(model, name), others, view.depth.astype(np.float64)))
     rows, depths = [], {}
-    for setting, sweep in (("the prior's box (default)", refine_around), ("the whole photo (before)", _sweep_around)):
+    for setting, sweep in (("the prior's bands (default)", refine_around), ("the whole photo (before)", _sweep_around)):
         t, depths[setting], covered = time.perf_counter(), [], []
         for image, (K, R, tv), others, prior in cases:
             depth, _ = sweep(image, K, R, tv, others, prior, options.span, options.steps, settings, device)
@@ -334,7 +334,7 @@ def _sweep_box_skips(source: Path, views: int = 4) -> list[dict]:
     rows[0]["pixels_changed"] = int(sum(((x > 0) != (y > 0)).sum() for x, y in zip(a, b)))
     rows[0]["pixels"] = int(sum((x > 0).sum() for x in b))
     print(f"  reference sweep of {len(cases)} views of {source.name} (prior on {100 * rows[0]['prior_share']:.0f} % "
-          f"of the pixels): the prior's box {rows[0]['seconds']:.1f} s, the whole photo {rows[1]['seconds']:.1f} s: "
+          f"of the pixels): the prior's bands {rows[0]['seconds']:.1f} s, the whole photo {rows[1]['seconds']:.1f} s: "
           f"{rows[0]['seconds'] / rows[1]['seconds']:.3f}x the time; depths apart by {rows[0]['largest_relative_change']:.1e} "
           f"at most, {rows[0]['pixels_changed']} of {rows[0]['pixels']} pixels with a depth in one only", flush=True)
     return rows
