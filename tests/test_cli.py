@@ -334,8 +334,12 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
     assert half["scale"] == 0.5 and full["scale"] == 1.0
     assert set(half["methods"]) == set(full["methods"]) == {"vdtm", "perpixel", "refine"}
     assert all(full["methods"][m] >= half["methods"][m] - LOD_TOLERANCE_DB - 1e-9 for m in full["methods"])
+    # the reference sweep in its prior's bands: the whole photo's depths, a tie or two aside
+    bands, whole = raw["sweep_rows"]
+    assert bands["pixels"] > 1000 and bands["pixels_changed"] <= 0.001 * bands["pixels"]
+    assert bands["views"] == whole["views"] == 4 and 0 < bands["prior_share"] < 1
     ratios = json.loads((tmp_path / "bench.json").read_text())["ratios"]
-    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 6  # one per decision measured
+    assert sum(k.startswith("skip ") and k.endswith(", time") for k in ratios) == 7  # one per decision measured
     assert sum(k.startswith("skip ") and k.endswith(", frame time") for k in ratios) == 2
 
 
