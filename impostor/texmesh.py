@@ -278,13 +278,16 @@ def atlas_cache_path(cache, surface: Mesh, options: TexmeshOptions) -> Path:
     """The file in the folder `cache` that holds the texmesh's surface and UV atlas made from `surface`
     with `options` by this code and this Open3D (keyed by their digest: another surface, budget or
     version never reads it)."""
+    return _atlas_file(cache, digest(surface.vertices, surface.faces), options)
+
+
+def _atlas_file(cache, surface_digest: str, options: TexmeshOptions) -> Path:
     import open3d as o3d
 
     from capture.digest import code_version
 
-    key = digest(surface.vertices, surface.faces, np.array([options.faces, options.atlas_partitions]),
-                 np.frombuffer(f"{code_version('impostor.texmesh')} {o3d.__version__}".encode(), np.uint8))
-    return Path(cache) / f"atlas_{key[:32]}.npz"
+    made_by = f"{surface_digest} {options.faces} {options.atlas_partitions} {code_version('impostor.texmesh')} {o3d.__version__}"
+    return Path(cache) / f"atlas_{digest(np.frombuffer(made_by.encode(), np.uint8))[:32]}.npz"
 
 
 def _read_atlas(path: Path | None) -> dict | None:
@@ -330,8 +333,8 @@ def texmesh_atlas(surface: Mesh, views, radius: float, options: TexmeshOptions =
     made once per process for leave-one-out's folds, and kept in the folder `cache` (when given) for the
     other processes and runs (`prefetch_atlas` makes them while the reconstruction goes on; UVAtlas is
     the slowest step, and not deterministic: a cached atlas also gives every fold the same one)."""
-    path = None if cache is None else atlas_cache_path(cache, surface, options)
     key = (digest(surface.vertices, surface.faces), options.faces, options.atlas_partitions)
+    path = None if cache is None else _atlas_file(cache, key[0], options)
     entry = once("texmesh atlas", key, lambda: _read_atlas(path) or {"mesh": _fewer_faces(surface, options.faces),
                                                                      "uvs": {}})
     mesh = entry["mesh"]
@@ -385,6 +388,9 @@ def _prefetch_main(argv: list[str]) -> None:
 
     from .bake import reconstruction_source
 
+    if len(argv) != 4 or not argv[2].isdigit() or not argv[3].isdigit():
+        raise SystemExit(f"usage: python -m impostor.texmesh WORK CACHE FACES PARTITIONS (FACES and PARTITIONS "
+                         f"whole numbers), got {argv}")
     work, cache, faces, partitions = Path(argv[0]), Path(argv[1]), int(argv[2]), int(argv[3])
     surface, _, views, _ = reconstruction_source(work, read_capture(work))
     options = TexmeshOptions(faces=faces, atlas_partitions=partitions)
