@@ -408,6 +408,7 @@ def _reconstruct_options(args):
         proxy_error=args.proxy_error, masks=args.masks, dense_max_size=args.dense_max_size,
         min_registered=args.min_registered,
         sfm=SfmOptions(matcher=args.matcher, mapper=args.mapper, hierarchical_piece_images=args.piece_images,
+                       mapper_threads=args.mapper_threads,
                        wide_baseline=args.wide_baseline,
                        camera_model=args.camera_model,
                        fix_intrinsics=args.fix_intrinsics, max_features=args.max_features,
@@ -444,6 +445,9 @@ def _add_reconstruct_options(p: argparse.ArgumentParser) -> None:
                         "them (default: %(default)s, see bench reconstruct)")
     p.add_argument("--piece-images", type=int, default=defaults.sfm.hierarchical_piece_images,
                    help="images per piece of --mapper hierarchical (default: %(default)s)")
+    p.add_argument("--mapper-threads", type=int, default=defaults.sfm.mapper_threads,
+                   help="threads of COLMAP's mappers and bundle adjustment; -1 every core, faster on large "
+                        "captures but not the same model to the bit from run to run (default: %(default)s)")
     p.add_argument("--wide-baseline", choices=WIDE_BASELINE, default=defaults.sfm.wide_baseline,
                    help="SfM again with affine-adapted SIFT for views far apart: auto = when the first try "
                         "leaves photos unregistered (twice if the first registers no more), kept if it registers "

@@ -50,6 +50,8 @@ _PLANE_SAMPLE = 40_000    # depth points the support-plane RANSAC scores hypothe
 _PLANE_HYPOTHESES = 3000  # planes through 3 random points
 _PLANE_BAND = 0.02        # of the points' extent: a point this close to the plane is on it (cloth wrinkles,
                           # MVS noise); so is the object's bottom, which colour tells apart
+_PLANE_THICKNESS_SPREADS = 3.0  # the support's thickness: this many robust spreads of its points' distances
+_PLANE_THICKNESS_MIN = 0.05     # ... and at least this share of the band (a plane fitted to exact depth)
 _PLANE_CORE = 1 / 3       # of the band: the points whose colours model the support's, outside the object's
 _FOOTPRINT_PERCENTILE = 95  # footprint (this percentile of the in-plane distances of the points above it)
 _PLANE_COLOUR_SHARE = 0.8 # the support's colour spread: this percentile of the core's distances to its median
@@ -164,8 +166,9 @@ def _depth_points(views: list[DepthView], samples_per_view: int = 20_000) -> tup
 class SupportPlane:
     """The plane n.X + offset = 0 the object stands on, n towards the cameras. Within `band` of it a
     point is the support's if its colour (RGB in [0, 1]) lies within `key` of `colour`, or if it lies
-    outside the object's footprint (every band point when neither is known); beyond the band it is
-    hidden by the support."""
+    outside the object's footprint, or in it within `thickness` of the plane where no colour is known
+    (every band point when neither is known); farther than `thickness` under it, it is hidden by the
+    support."""
 
     normal: np.ndarray
     offset: float
@@ -173,30 +176,33 @@ class SupportPlane:
     colour: np.ndarray | None = None
     key: float = 0.0
     footprint: Footprint | None = None  # where the object meets the plane (None: nothing stands on it)
+    # how far the support's own points scatter about the plane (at most `band`): nothing of the object
+    # lies farther under it, and where colour cannot tell, a point in the footprint this close is the support's
+    thickness: float = 0.0
 
     def distance(self, X: np.ndarray) -> np.ndarray:
         return X @ self.normal + self.offset
 
     def cleared(self, X: np.ndarray) -> np.ndarray:
-        """(N,) bool: points X (N, 3) no object can occupy: beyond the band, or in it outside the
-        object's footprint (where there is one)."""
+        """(N,) bool: points X (N, 3) no object can occupy: under the support's thickness, or in the
+        band outside the object's footprint (where there is one)."""
         d = self.distance(X)
         off = np.abs(d) <= self.band
         off &= ~self.footprint.contains(X) if self.footprint is not None else False
-        return off | (d < -self.band)
+        return off | (d < -self.thickness)
 
     def support(self, X: np.ndarray, rgb: np.ndarray | None) -> np.ndarray:
         """(N,) bool: points X (N, 3) with colours rgb (N, 3) or None that are the support or beyond it:
-        cleared, or in the band and of the support's colour (every band point when neither a colour nor
-        a footprint is known)."""
+        cleared, or in the band and of the support's colour, or in its thickness where no colour is known
+        (every band point when neither a colour nor a footprint is known)."""
         if self.colour is not None and rgb is not None:
             on = (np.abs(self.distance(X)) <= self.band) & (np.linalg.norm(rgb - self.colour, axis=1) < self.key)
         else:
-            on = np.abs(self.distance(X)) <= self.band if self.footprint is None else np.zeros(len(X), bool)
+            on = np.abs(self.distance(X)) <= (self.band if self.footprint is None else self.thickness)
         return on | self.cleared(X)
 
     def to_dict(self) -> dict:
-        return {"normal": self.normal.tolist(), "offset": self.offset, "band": self.band,
+        return {"normal": self.normal.tolist(), "offset": self.offset, "band": self.band, "thickness": self.thickness,
                 "colour": None if self.colour is None else self.colour.tolist(), "colour_key": self.key,
                 "footprint_area": None if self.footprint is None else self.footprint.area}
 
@@ -334,7 +340,11 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
         figures["bounded_by_footprint"] = (f"its colours (key {key:.2f}) do not tell it from the object"
                                            if colours is not None else "no colours")
         colour = key = None
-    plane = SupportPlane(normal, offset, band, colour, 0.0 if key is None else key, footprint)
+    # the support's scatter: its points are most of the band's (a robust spread, on the half-normal
+    # of the distances), the object's bottom a few
+    spread = 1.4826 * float(np.median(np.abs(d[np.abs(d) < band])))
+    thickness = float(np.clip(_PLANE_THICKNESS_SPREADS * spread, _PLANE_THICKNESS_MIN * band, band))
+    plane = SupportPlane(normal, offset, band, colour, 0.0 if key is None else key, footprint, thickness)
     return plane, {"found": True, **plane.to_dict(), **figures}
 
 

@@ -80,6 +80,11 @@ class SfmOptions:
     # (pycolmap.hierarchical_mapping)
     hierarchical_piece_images: int = 500
     seed: int = 0   # COLMAP's RANSAC, mappers and two-view verification: the same seed, the same run
+    # threads of COLMAP's mappers and bundle adjustment (-1: every core). Multithreaded Ceres sums in the
+    # order its threads finish: two runs on the dino with its calibration gave other poses and points
+    # in the last digits, and other depth ranges and surfaces after them; on one thread they are the same
+    # to the bit, and took as long on 2 cores (32-40 s against 39-43 s)
+    mapper_threads: int = 1
     camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per EXIF device, size and focal
     fix_intrinsics: bool = False          # keep given intrinsics fixed while estimating poses
     # principal point in a last bundle adjustment: 'auto' keeps it only where it lowers the mean
@@ -137,6 +142,9 @@ class SfmOptions:
         if self.hierarchical_piece_images < 3:
             raise ValueError(f"hierarchical_piece_images (--piece-images) must be at least 3, "
                              f"got {self.hierarchical_piece_images}")
+        if self.mapper_threads == 0 or self.mapper_threads < -1:
+            raise ValueError(f"mapper_threads (--mapper-threads) must be -1 (every core) or at least 1, "
+                             f"got {self.mapper_threads}")
         if self.wide_baseline not in WIDE_BASELINE:
             raise ValueError(f"wide_baseline must be one of {', '.join(WIDE_BASELINE)}, got {self.wide_baseline!r}")
         if self.refine_principal_point not in ("auto", "yes", "no"):
@@ -393,6 +401,7 @@ def _bundle_adjust(reconstruction, options: SfmOptions, fix_poses: bool, fix_int
     ba.refine_focal_length = ba.refine_extra_params = not fix_intrinsics
     ba.refine_principal_point = principal_point and not fix_intrinsics
     ba.refine_rig_from_world = not fix_poses
+    ba.ceres.solver_options.num_threads = options.mapper_threads
     with _stderr_silenced():
         pycolmap.bundle_adjustment(reconstruction, ba)
 
@@ -467,18 +476,21 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
     scratch.mkdir()
     try:
         if poses == "given":
-            triangulation = pycolmap.IncrementalPipelineOptions()
+            triangulation = _incremental_options(options)
             triangulation.triangulation.ignore_two_view_tracks = False  # poses are known: two views suffice
             return pycolmap.triangulate_points(_model_from_database(database, prior), database, working.images_dir,
                                                scratch, options=triangulation), "triangulation (given poses)"
         fixed = prior is not None and options.fix_intrinsics
         if options.mapper == "global":
-            models = pycolmap.global_mapping(database, working.images_dir, scratch,
-                                             _global_options(fixed, options.seed))
+            models = pycolmap.global_mapping(database, working.images_dir, scratch, _global_options(fixed, options))
         else:
-            hierarchy = pycolmap.HierarchicalPipelineOptions() if options.mapper == "hierarchical" else None
-            mapping = hierarchy.incremental_options if hierarchy else pycolmap.IncrementalPipelineOptions()
-            mapping.random_seed = mapping.mapper.random_seed = mapping.triangulation.random_seed = options.seed
+            hierarchy = None
+            mapping = _incremental_options(options)
+            if options.mapper == "hierarchical":
+                hierarchy = pycolmap.HierarchicalPipelineOptions()
+                hierarchy.incremental_options = mapping  # a copy: the changes below go to the held one
+                hierarchy.num_threads = options.mapper_threads
+                mapping = hierarchy.incremental_options
             if wide:
                 mapping.mapper.abs_pose_min_num_inliers = options.wide_baseline_pose_inliers
                 # most correspondences between views 45 degrees apart are in two views only, and they
@@ -523,19 +535,31 @@ def _continued(database: Path, working: WorkingImages, mapping, scratch: Path, m
     return continued or models
 
 
-def _global_options(fixed_intrinsics: bool, seed: int):
+def _incremental_options(options: SfmOptions):
+    """COLMAP's incremental mapper's options, seeded and on options.mapper_threads."""
     import pycolmap
 
-    options = pycolmap.GlobalPipelineOptions()
-    options.random_seed = options.mapper.random_seed = seed
-    options.mapper.rotation_averaging.random_seed = options.mapper.global_positioning.random_seed = seed
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.random_seed = mapping.mapper.random_seed = mapping.triangulation.random_seed = options.seed
+    mapping.num_threads = mapping.mapper.num_threads = options.mapper_threads
+    return mapping
+
+
+def _global_options(fixed_intrinsics: bool, options: SfmOptions):
+    import pycolmap
+
+    mapping = pycolmap.GlobalPipelineOptions()
+    mapping.random_seed = mapping.mapper.random_seed = options.seed
+    mapping.mapper.rotation_averaging.random_seed = mapping.mapper.global_positioning.random_seed = options.seed
+    mapping.num_threads = mapping.mapper.num_threads = options.mapper_threads
     if fixed_intrinsics:
-        options.mapper.bundle_adjustment.refine_focal_length = False
-        options.mapper.bundle_adjustment.refine_extra_params = False
-    return options
+        mapping.mapper.bundle_adjustment.refine_focal_length = False
+        mapping.mapper.bundle_adjustment.refine_extra_params = False
+    return mapping
 
 
-def _global_fallback(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path, seed: int):
+def _global_fallback(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path,
+                     options: SfmOptions):
     """The global model of `database` with the cameras held at `incremental`'s intrinsics (or the
     given ones, `fixed`), if it registers more photos than `incremental` and agrees with it: on the
     photos both registered (at least 3), relative rotations within GLOBAL_AGREEMENT_DEG. Else None.
@@ -543,13 +567,13 @@ def _global_fallback(database: Path, working: WorkingImages, incremental, fixed:
     shutil.rmtree(scratch, ignore_errors=True)
     scratch.mkdir(parents=True)
     try:
-        return _agreeing_global_model(database, working, incremental, fixed, scratch, seed)
+        return _agreeing_global_model(database, working, incremental, fixed, scratch, options)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _agreeing_global_model(database: Path, working: WorkingImages, incremental, fixed: bool, scratch: Path,
-                           seed: int):
+                           options: SfmOptions):
     import pycolmap
 
     from capture.colmap import from_pycolmap
@@ -574,7 +598,7 @@ def _agreeing_global_model(database: Path, working: WorkingImages, incremental, 
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # a fallback that finds no model is an answer, not an error to print
     try:
-        models = pycolmap.global_mapping(copy, working.images_dir, scratch / "models", _global_options(True, seed))
+        models = pycolmap.global_mapping(copy, working.images_dir, scratch / "models", _global_options(True, options))
     finally:
         pycolmap.logging.minloglevel = level
     if not models:
@@ -590,8 +614,7 @@ def _agreeing_global_model(database: Path, working: WorkingImages, incremental, 
     # adjustment (dinoSparseRing, known intrinsics: median rotation error 2.9 -> 2.0 deg, 0.84 after refine)
     (scratch / "global_model").mkdir()
     model.write(str(scratch / "global_model"))
-    continued = pycolmap.IncrementalPipelineOptions()
-    continued.random_seed = continued.mapper.random_seed = continued.triangulation.random_seed = seed
+    continued = _incremental_options(options)
     continued.ba_refine_focal_length = continued.ba_refine_extra_params = False
     continued.triangulation.ignore_two_view_tracks = False
     (scratch / "continued").mkdir()
@@ -819,7 +842,7 @@ def _calibrate(database: Path, working: WorkingImages, plans: list[CameraPlan], 
             and len(working.names) > registered >= GLOBAL_MIN_SHARE * len(working.names)):
         steps.set_postfix_str("global mapping")
         rescued = _global_fallback(database, working, model, prior is not None and options.fix_intrinsics,
-                                   out_dir / "mapping_global", options.seed)
+                                   out_dir / "mapping_global", options)
         global_fallback = {"tried": True, "kept": rescued is not None, "registered_incremental": registered,
                            "registered_global": None if rescued is None else rescued.num_reg_images()}
         if rescued is not None:

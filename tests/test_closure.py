@@ -116,6 +116,8 @@ def test_the_support_an_object_stands_on_is_carved_away_and_its_bottom_kept(rng)
     lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
     assert np.all(np.abs(lo[:2] + 0.5) < 0.06) and np.all(np.abs(hi - (0.5, 0.5, 1)) < 0.06)  # the cube, no floor
     assert lo[2] < 0.03 < plane["band"]  # its bottom lies in the plane's band, kept by its colour
+    # and nothing under it: the floor's exact depth makes it thin (a slab the band deep, before)
+    assert plane["thickness"] < 0.1 * plane["band"] and lo[2] > -stats["voxel"]
     points, _ = surface_samples(cube, 5000)
     distance = mesh.raycasting_scene().compute_distance(points.astype(np.float32)).numpy()
     assert np.median(distance) < stats["voxel"]
@@ -245,7 +247,7 @@ def test_a_support_as_textured_as_the_object_is_told_apart_by_the_object_s_footp
     assert 1.0 <= plane["footprint_area"] < 1.6  # the unit cube's base, grown by a cell
     lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
     assert np.all(np.abs(lo[:2] + 0.5) < 0.12) and np.all(np.abs(hi - (0.5, 0.5, 1)) < 0.12)
-    assert lo[2] < 0.05
+    assert -stats["voxel"] < lo[2] < 0.05  # under the footprint too, the floor hides nothing of the cube
 
 
 def test_a_wall_as_textured_as_its_relief_is_no_support():

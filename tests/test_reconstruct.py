@@ -283,6 +283,21 @@ def test_the_matcher_follows_the_capture():
         SfmOptions(matcher="vocabtree")
 
 
+def test_colmap_maps_on_the_threads_the_options_give():
+    """One thread by default (multithreaded Ceres and mapping gave the dino other points from run to
+    run), every core where asked, and nothing else accepted."""
+    from reconstruct.sfm import _global_options, _incremental_options
+
+    incremental = _incremental_options(SfmOptions())
+    assert incremental.num_threads == incremental.mapper.num_threads == 1
+    every_core = _global_options(True, SfmOptions(mapper_threads=-1))
+    assert every_core.num_threads == every_core.mapper.num_threads == -1
+    assert not every_core.mapper.bundle_adjustment.refine_focal_length
+    for threads in (0, -2):
+        with pytest.raises(ValueError, match=r"mapper_threads \(--mapper-threads\)"):
+            SfmOptions(mapper_threads=threads)
+
+
 def test_spatial_matching_from_given_poses(capture_dir, tmp_path):
     from capture import read_model
 
