@@ -1,8 +1,17 @@
 import os
 from pathlib import Path
 
-import numpy as np
-import pytest
+# xdist's workers share the cores: torch's and Open3D's OpenMP threads spin while they wait, so two
+# workers each starting a thread per core fight over them. Two reconstructions of the 256x192 torus side
+# by side took 300 s each so (its depth stage 119 s, 6 s alone), 69 s each with one thread per worker
+# (50 s alone). Set before numpy, torch or Open3D is imported; the CLI's subprocesses inherit it.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _WORKERS > 1:
+    for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_variable, str(max(1, len(os.sched_getaffinity(0)) // _WORKERS)))
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 # Files whose tests share what is costly to make (a module fixture, the temple's reconstruction, a Ray
