@@ -57,16 +57,31 @@ def shared_data() -> Path:
 
 
 @pytest.fixture(scope="session")
-def torus_work(tmp_path_factory):
+def torus_work(tmp_path_factory, worker_id):
     """One reconstruction shared by the tests that read it: the torus octa:1 at 256x192, given poses,
-    proxies of 300 and 1200 faces. (capture folder, WORK folder, report); copy WORK before changing it."""
+    proxies of 300 and 1200 faces. (capture folder, WORK folder, report); copy WORK before changing it.
+    Made once for all xdist workers (the first to ask makes it, the others wait for it): each worker
+    making its own took both 130-160 s side by side."""
+    import fcntl
+    import json
+
     from reconstruct.pipeline import ReconstructOptions, reconstruct
     from sample_synthetic.synth import SynthSettings, synthesize
 
-    root = tmp_path_factory.mktemp("torus_work")
-    synthesize(root / "capture", SynthSettings(scene="torus", layout="octa:1", size=(256, 192)), progress=False)
-    report = reconstruct(root / "capture", root / "work", ReconstructOptions(proxy_faces=(300, 1200)), progress=False)
-    return root / "capture", root / "work", report
+    # the workers' temporary folders share one parent; a run without xdist owns its own
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if worker_id != "master" else base) / "torus_work"
+    root.mkdir(exist_ok=True)
+    with open(root / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or the worker dies
+        if not (root / "report.json").is_file():
+            synthesize(root / "capture", SynthSettings(scene="torus", layout="octa:1", size=(256, 192)),
+                       progress=False)
+            report = reconstruct(root / "capture", root / "work", ReconstructOptions(proxy_faces=(300, 1200)),
+                                 progress=False)
+            (root / "report.json.part").write_text(json.dumps(report))
+            (root / "report.json.part").replace(root / "report.json")
+    return root / "capture", root / "work", json.loads((root / "report.json").read_text())
 
 
 @pytest.fixture(scope="session")

@@ -344,9 +344,9 @@ def test_bench_skips_measures_each_skip_decision_with_and_without(tmp_path):
 
 
 @pytest.mark.slow
-def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
-    out = run("bench", "impostor", "reconstruct", "--quick", "--out", str(tmp_path)).stdout
-    assert "bench: impostor" in out and "bench: reconstruct" in out and "end-to-end" not in out
+def test_bench_impostor_quick_measures_every_method_on_every_axis(tmp_path):
+    out = run("bench", "impostor", "--quick", "--out", str(tmp_path)).stdout
+    assert "bench: impostor" in out and "bench: reconstruct" not in out  # only the benchmark named
     impostor = json.loads((tmp_path / "impostor" / "bench_impostor.json").read_text())
     assert {row["method"] for row in impostor["rows"]} == {"vdtm", "perpixel", "refine", "mesh", "texmesh"}
     assert all(np.isfinite(row["psnr_interior"]) and row["frame_ms"] > 0 for row in impostor["rows"])
@@ -361,6 +361,10 @@ def test_bench_quick_runs_the_stages_named_and_tabulates_them(tmp_path):
     assert set(frames) == {"perpixel", "perpixel_thesis", "vdtm", "refine", "mesh"} and frames["mesh"]["over_mesh"] == 1
     assert all(r["frame_ms"] > 0 and r["psnr_interior"] > 25 for r in frames.values())
 
+
+@pytest.mark.slow
+def test_bench_reconstruct_quick_compares_each_stage_with_colmaps_defaults(tmp_path):
+    run("bench", "reconstruct", "--quick", "--out", str(tmp_path))
     results = json.loads((tmp_path / "reconstruct" / "bench_reconstruct.json").read_text())
     # views 45 degrees apart (octa:1 at 640x480): plain SIFT registers 5, the wide-baseline retry (affine
     # SIFT, fewer pose inliers, two-view tracks) all, and is kept because it registers more
