@@ -15,7 +15,8 @@ with it: the support plane, found by RANSAC among the depth points with every ca
 (almost) nothing seen beyond it, is background where its pixels have the support's colour (the
 object's bottom lies in the plane's band too) or lie outside the object's footprint in the plane
 (where colour cannot tell them apart, the footprint alone decides); the band outside the footprint
-and the half-space beyond the plane are free (`support_plane`, `SupportPlane.cleared`).
+and the half-space beyond the support's thickness (its points' scatter about the plane) are free
+(`support_plane`, `SupportPlane.cleared`).
 The grid is padded with free voxels, so the zero level set is closed; Lorensen marching cubes gives a
 watertight 2-manifold mesh (checked). Space outside every view's frustum is free: no reference view
 could texture it. Tensor shapes: depth (H, W) float32 camera z (0 invalid), background (H, W) bool.
@@ -52,6 +53,7 @@ _PLANE_BAND = 0.02        # of the points' extent: a point this close to the pla
                           # MVS noise); so is the object's bottom, which colour tells apart
 _PLANE_THICKNESS_SPREADS = 3.0  # the support's thickness: this many robust spreads of its points' distances
 _PLANE_THICKNESS_MIN = 0.05     # ... and at least this share of the band (a plane fitted to exact depth)
+_PLANE_THICKNESS_MIN_POINTS = 100  # ... measured outside the object's footprint where that many are there
 _PLANE_CORE = 1 / 3       # of the band: the points whose colours model the support's, outside the object's
 _FOOTPRINT_PERCENTILE = 95  # footprint (this percentile of the in-plane distances of the points above it)
 _PLANE_COLOUR_SHARE = 0.8 # the support's colour spread: this percentile of the core's distances to its median
@@ -173,12 +175,12 @@ class SupportPlane:
     normal: np.ndarray
     offset: float
     band: float
+    # how far the support's own points scatter about the plane (at most `band`): nothing of the object
+    # lies farther under it, and where colour cannot tell, a point in the footprint this close is the support's
+    thickness: float
     colour: np.ndarray | None = None
     key: float = 0.0
     footprint: Footprint | None = None  # where the object meets the plane (None: nothing stands on it)
-    # how far the support's own points scatter about the plane (at most `band`): nothing of the object
-    # lies farther under it, and where colour cannot tell, a point in the footprint this close is the support's
-    thickness: float = 0.0
 
     def distance(self, X: np.ndarray) -> np.ndarray:
         return X @ self.normal + self.offset
@@ -340,11 +342,15 @@ def support_plane(points: np.ndarray, centres: np.ndarray, colours: np.ndarray |
         figures["bounded_by_footprint"] = (f"its colours (key {key:.2f}) do not tell it from the object"
                                            if colours is not None else "no colours")
         colour = key = None
-    # the support's scatter: its points are most of the band's (a robust spread, on the half-normal
-    # of the distances), the object's bottom a few
-    spread = 1.4826 * float(np.median(np.abs(d[np.abs(d) < band])))
+    # the support's scatter (a robust spread, on the half-normal of the distances), of its band's points
+    # outside the object's footprint: in it, the object's bottom and lower walls are in the band too
+    on_band = np.abs(d) < band
+    if footprint is not None:
+        outside = on_band & ~footprint.contains(points)
+        on_band = outside if outside.sum() >= _PLANE_THICKNESS_MIN_POINTS else on_band
+    spread = 1.4826 * float(np.median(np.abs(d[on_band])))
     thickness = float(np.clip(_PLANE_THICKNESS_SPREADS * spread, _PLANE_THICKNESS_MIN * band, band))
-    plane = SupportPlane(normal, offset, band, colour, 0.0 if key is None else key, footprint, thickness)
+    plane = SupportPlane(normal, offset, band, thickness, colour, 0.0 if key is None else key, footprint)
     return plane, {"found": True, **plane.to_dict(), **figures}
 
 

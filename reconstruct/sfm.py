@@ -80,10 +80,11 @@ class SfmOptions:
     # (pycolmap.hierarchical_mapping)
     hierarchical_piece_images: int = 500
     seed: int = 0   # COLMAP's RANSAC, mappers and two-view verification: the same seed, the same run
-    # threads of COLMAP's mappers and bundle adjustment (-1: every core). Multithreaded Ceres sums in the
-    # order its threads finish: two runs on the dino with its calibration gave other poses and points
-    # in the last digits, and other depth ranges and surfaces after them; on one thread they are the same
-    # to the bit, and took as long on 2 cores (32-40 s against 39-43 s)
+    # threads of COLMAP's mappers and bundle adjustment (-1: every core). On several threads the mapping
+    # is not the same from run to run (the order threads finish in): two runs on the dino with its
+    # calibration gave other poses and points in the last digits, and other depth ranges and surfaces
+    # after them; on one thread they are the same to the bit, at 0.8-1.1x the time on 2 cores (the dino
+    # 32-40 s against 39-43 s, monstree 1.10x)
     mapper_threads: int = 1
     camera_model: str = "SIMPLE_RADIAL"   # for images without known intrinsics; one camera per EXIF device, size and focal
     fix_intrinsics: bool = False          # keep given intrinsics fixed while estimating poses
@@ -142,7 +143,8 @@ class SfmOptions:
         if self.hierarchical_piece_images < 3:
             raise ValueError(f"hierarchical_piece_images (--piece-images) must be at least 3, "
                              f"got {self.hierarchical_piece_images}")
-        if self.mapper_threads == 0 or self.mapper_threads < -1:
+        if (not isinstance(self.mapper_threads, int) or isinstance(self.mapper_threads, bool)
+                or self.mapper_threads == 0 or self.mapper_threads < -1):
             raise ValueError(f"mapper_threads (--mapper-threads) must be -1 (every core) or at least 1, "
                              f"got {self.mapper_threads}")
         if self.wide_baseline not in WIDE_BASELINE:
@@ -487,10 +489,8 @@ def map_images(database: Path, working: WorkingImages, prior: SparseModel | None
             hierarchy = None
             mapping = _incremental_options(options)
             if options.mapper == "hierarchical":
-                hierarchy = pycolmap.HierarchicalPipelineOptions()
-                hierarchy.incremental_options = mapping  # a copy: the changes below go to the held one
-                hierarchy.num_threads = options.mapper_threads
-                mapping = hierarchy.incremental_options
+                hierarchy = _hierarchical_options(mapping, options)
+                mapping = hierarchy.incremental_options  # a copy: the changes below go to the held one
             if wide:
                 mapping.mapper.abs_pose_min_num_inliers = options.wide_baseline_pose_inliers
                 # most correspondences between views 45 degrees apart are in two views only, and they
@@ -543,6 +543,17 @@ def _incremental_options(options: SfmOptions):
     mapping.random_seed = mapping.mapper.random_seed = mapping.triangulation.random_seed = options.seed
     mapping.num_threads = mapping.mapper.num_threads = options.mapper_threads
     return mapping
+
+
+def _hierarchical_options(mapping, options: SfmOptions):
+    """COLMAP's hierarchical mapper's options around the incremental `mapping` (copied in): its pieces
+    mapped side by side, as many as options.mapper_threads, and merged in the order they finish."""
+    import pycolmap
+
+    hierarchy = pycolmap.HierarchicalPipelineOptions()
+    hierarchy.incremental_options = mapping
+    hierarchy.num_threads = hierarchy.num_workers = options.mapper_threads
+    return hierarchy
 
 
 def _global_options(fixed_intrinsics: bool, options: SfmOptions):

@@ -3,6 +3,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -360,6 +361,7 @@ def test_bench_impostor_quick_measures_every_method_on_every_axis(tmp_path):
     frames = {r["method"]: r for r in impostor["axes"]["frames"]}  # every method's frame beside the mesh's
     assert set(frames) == {"perpixel", "perpixel_thesis", "vdtm", "refine", "mesh"} and frames["mesh"]["over_mesh"] == 1
     assert all(r["frame_ms"] > 0 and r["psnr_interior"] > 25 for r in frames.values())
+    _assert_tabulated(tmp_path, {"render", "storage", "viewer"}, "render torus: perpixel / mesh", ("render",))
 
 
 @pytest.mark.slow
@@ -397,16 +399,19 @@ def test_bench_reconstruct_quick_compares_each_stage_with_colmaps_defaults(tmp_p
     for plot in ("time_vs_pose_error.png", "time_vs_depth_error.png", "triangles_vs_proxy_error.png",
                  "proxy_method_vs_held_out_psnr.png"):
         assert (tmp_path / "reconstruct" / plot).stat().st_size > 10_000
+    _assert_tabulated(tmp_path, {"sfm", "mvs", "fusion", "proxy"}, "mvs: ours per VGA view",
+                      ("mvs", "proxy"))  # (--quick's SfM has one row with a rotation error: no front)
 
-    table = json.loads((tmp_path / "bench.json").read_text())
-    stages = {r["stage"] for r in table["records"]}
-    assert stages == {"sfm", "mvs", "fusion", "proxy", "render", "storage", "viewer"}
+
+def _assert_tabulated(out: Path, stages: set[str], ratio: str, fronts: tuple[str, ...]):
+    """bench's own table of one benchmark's run in `out`: its stages' records, a ratio, Pareto plots."""
+    table = json.loads((out / "bench.json").read_text())
+    assert {r["stage"] for r in table["records"]} == stages
     assert all(r["peak_rss_mb"] > 50 for r in table["records"])
-    assert any(k.startswith("mvs: ours per VGA view") for k in table["ratios"])
-    assert any(k.startswith("render torus: perpixel / mesh") for k in table["ratios"])
-    md = (tmp_path / "bench.md").read_text()
-    for stage in ("mvs", "proxy", "render"):  # (--quick's SfM has one row with a rotation error: no front)
-        assert (tmp_path / f"pareto_{stage}.png").stat().st_size > 10_000 and f"pareto_{stage}.png" in md
+    assert any(k.startswith(ratio) for k in table["ratios"])
+    md = (out / "bench.md").read_text()
+    for stage in fronts:
+        assert (out / f"pareto_{stage}.png").stat().st_size > 10_000 and f"pareto_{stage}.png" in md
 
 
 def test_end_to_end_ratios_pair_each_variant_with_its_baseline():

@@ -286,14 +286,17 @@ def test_the_matcher_follows_the_capture():
 def test_colmap_maps_on_the_threads_the_options_give():
     """One thread by default (multithreaded Ceres and mapping gave the dino other points from run to
     run), every core where asked, and nothing else accepted."""
-    from reconstruct.sfm import _global_options, _incremental_options
+    from reconstruct.sfm import _global_options, _hierarchical_options, _incremental_options
 
     incremental = _incremental_options(SfmOptions())
     assert incremental.num_threads == incremental.mapper.num_threads == 1
+    hierarchy = _hierarchical_options(incremental, SfmOptions())
+    assert hierarchy.num_threads == hierarchy.num_workers == hierarchy.incremental_options.num_threads == 1
+    assert hierarchy.incremental_options.random_seed == incremental.random_seed
     every_core = _global_options(True, SfmOptions(mapper_threads=-1))
     assert every_core.num_threads == every_core.mapper.num_threads == -1
     assert not every_core.mapper.bundle_adjustment.refine_focal_length
-    for threads in (0, -2):
+    for threads in (0, -2, 1.5, True):
         with pytest.raises(ValueError, match=r"mapper_threads \(--mapper-threads\)"):
             SfmOptions(mapper_threads=threads)
 
