@@ -63,8 +63,8 @@ def torus_work(tmp_path_factory, worker_id):
     Made once for all xdist workers (the first to ask makes it, the others wait for it): each worker
     making its own took both 130-160 s side by side."""
     import fcntl
-    import json
 
+    from capture.files import read_json, write_json
     from reconstruct.pipeline import ReconstructOptions, reconstruct
     from sample_synthetic.synth import SynthSettings, synthesize
 
@@ -79,9 +79,8 @@ def torus_work(tmp_path_factory, worker_id):
                        progress=False)
             report = reconstruct(root / "capture", root / "work", ReconstructOptions(proxy_faces=(300, 1200)),
                                  progress=False)
-            (root / "report.json.part").write_text(json.dumps(report))
-            (root / "report.json.part").replace(root / "report.json")
-    return root / "capture", root / "work", json.loads((root / "report.json").read_text())
+            write_json(root / "report.json", report)  # atomic: its presence says the work is whole
+    return root / "capture", root / "work", read_json(root / "report.json")
 
 
 @pytest.fixture(scope="session")

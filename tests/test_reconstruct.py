@@ -284,8 +284,8 @@ def test_the_matcher_follows_the_capture():
 
 
 def test_colmap_maps_on_the_threads_the_options_give():
-    """One thread by default (multithreaded Ceres and mapping gave the dino other points from run to
-    run), every core where asked, and nothing else accepted."""
+    """One thread by default (multithreaded mapping gave the dino other points from run to run), every
+    core where asked, and nothing else accepted."""
     from reconstruct.sfm import _global_options, _hierarchical_options, _incremental_options
 
     incremental = _incremental_options(SfmOptions())
